@@ -1,0 +1,1 @@
+"""Command-line interface: ``llampc <command>``; one module per command."""

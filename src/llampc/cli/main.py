@@ -1,0 +1,58 @@
+"""Entry point of the ``llampc`` console script.
+
+Each command lives in its own module of this package exposing ``register(subparsers)``, which
+adds a sub-parser whose ``func(args) -> int`` runs the command. Bad user input
+(:class:`~llampc.errors.LlampcInputError`) is reported on one line, exit code 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .. import __version__
+from ..errors import LlampcInputError
+
+COMMANDS = ("race", "track", "bench", "reproduce")
+"""Command modules, in the order ``--help`` lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="llampc", description="LLA-MPC: adaptive model-predictive racing under changing grip.")
+    parser.add_argument("--version", action="version", version=f"llampc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"{__package__}.{name}")
+        except ModuleNotFoundError as e:  # a command whose module is not part of this build
+            if e.name != f"{__package__}.{name}":
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        if args.command is None and "race" in parser._subparsers._group_actions[0].choices:
+            # No command: the main job, a race with default settings.
+            args = parser.parse_args(["race"] + (argv or []))
+        else:
+            parser.print_help()
+            return 0
+    try:
+        return int(args.func(args) or 0)
+    except LlampcInputError as e:
+        print(f"llampc: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("llampc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

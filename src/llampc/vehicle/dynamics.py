@@ -1,0 +1,184 @@
+"""Vehicle dynamics as pure, batch-first functions ``f(x, u, theta) -> xdot``.
+
+One definition, two back ends: every model is written once against a tiny math namespace
+(:data:`NUMPY_OPS` or :data:`CASADI_OPS`), so the numpy bank and the CasADi NMPC evaluate exactly
+the same equations.
+
+Layouts
+-------
+state  ``x = [x, y, psi, vx, vy, omega]``  (m, m, rad, m/s, m/s, rad/s), shape ``(..., 6)``
+input  ``u = [d, delta]``                  (PWM duty -, steering rad),   shape ``(..., 2)``
+params ``theta = [Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2]``                      shape ``(..., 8)``
+consts ``c = [lf, lr, m, Iz, Cm1, Cm2]`` (:attr:`VehicleParams.fixed`), shape ``(6,)``
+
+All leading dimensions broadcast: ``x`` of shape ``(N, 6)`` with ``theta`` of shape ``(N, 8)``
+evaluates a bank of ``N`` models in one call; ``x`` of shape ``(6,)`` with ``theta`` ``(N, 8)``
+evaluates ``N`` models from one state.
+
+Low and zero speed
+------------------
+The slip angles of the dynamic model divide by ``vx``. We handle standstill deliberately:
+
+* slip angles use ``vx_s = max(vx, V_SLIP_MIN)`` (``V_SLIP_MIN = 0.1`` m/s) in the ``atan2``, and
+  the steering angle enters the front slip scaled by ``clip(vx / V_SLIP_MIN, 0, 1)``: the
+  equations are *exactly* the paper's for ``vx >= 0.1`` m/s; below, the lateral tire forces act
+  as a bounded damping of ``vy`` and ``omega`` instead of an infinitely stiff one, and turning the
+  wheels of a car at rest creates no force;
+* rolling resistance opposes motion: ``Cr0 * tanh(vx / V_ROLL)`` with ``V_ROLL = 0.01`` m/s, so a
+  car at rest with zero throttle stays at rest (the paper's constant ``Cr0`` would push it
+  backwards); for ``vx >= 0.2`` m/s, ``tanh`` equals 1 to double precision;
+* drag is ``Cr2 * vx * |vx|`` (equals ``Cr2 vx^2`` for ``vx >= 0``).
+
+No NaN can arise at ``vx = 0`` (``atan2`` has a positive second argument everywhere).
+"""
+
+from __future__ import annotations
+
+import types
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .params import NTHETA, NU, NX, VehicleParams
+
+V_SLIP_MIN = 0.1
+"""Floor on the longitudinal speed in the slip-angle formulas [m/s]."""
+V_ROLL = 0.01
+"""Speed scale of the rolling-resistance sign smoothing [m/s]."""
+
+NUMPY_OPS = types.SimpleNamespace(
+    sin=np.sin, cos=np.cos, tan=np.tan, atan=np.arctan, atan2=np.arctan2, tanh=np.tanh,
+    fmax=np.maximum, fmin=np.minimum, fabs=np.abs,
+    stack=lambda cols: np.stack(np.broadcast_arrays(*cols), axis=-1),
+)
+
+
+def _casadi_ops():
+    import casadi as ca
+
+    return types.SimpleNamespace(
+        sin=ca.sin, cos=ca.cos, tan=ca.tan, atan=ca.atan, atan2=ca.atan2, tanh=ca.tanh,
+        fmax=ca.fmax, fmin=ca.fmin, fabs=ca.fabs, stack=lambda cols: ca.vertcat(*cols),
+    )
+
+
+def _split(a, n):
+    """Components of a ``(..., n)`` numpy array or an ``(n, 1)`` CasADi vector."""
+    if isinstance(a, np.ndarray):
+        return [a[..., i] for i in range(n)]
+    return [a[i] for i in range(n)]
+
+
+def dynamic_bicycle_forces(x, u, theta, consts, ops=NUMPY_OPS):
+    """Tire and drive forces ``(Frx, Ffy, Fry, alpha_f, alpha_r)`` of the dynamic bicycle model."""
+    _, _, _, vx, vy, omega = _split(x, NX)
+    d, delta = _split(u, NU)
+    Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2 = _split(theta, NTHETA)
+    lf, lr, m, Iz, Cm1, Cm2 = _split(consts, 6)
+    vx_s = ops.fmax(vx, V_SLIP_MIN)
+    steer = delta * ops.fmin(ops.fmax(vx / V_SLIP_MIN, 0.0), 1.0)  # wheels at rest steer no force
+    alpha_f = steer - ops.atan2(omega * lf + vy, vx_s)
+    alpha_r = ops.atan2(omega * lr - vy, vx_s)
+    Ffy = Df * ops.sin(Cf * ops.atan(Bf * alpha_f))
+    Fry = Dr * ops.sin(Cr * ops.atan(Br * alpha_r))
+    Frx = (Cm1 - Cm2 * vx) * d - Cr0 * ops.tanh(vx / V_ROLL) - Cr2 * vx * ops.fabs(vx)
+    return Frx, Ffy, Fry, alpha_f, alpha_r
+
+
+def dynamic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
+    """Dynamic bicycle model with Pacejka lateral tires and a PWM motor (paper, Sec. III-A).
+
+    ``xdot = [vx cos psi - vy sin psi, vx sin psi + vy cos psi, omega,
+    (Frx - Ffy sin delta)/m + vy omega, (Fry + Ffy cos delta)/m - vx omega,
+    (Ffy lf cos delta - Fry lr)/Iz]`` with the forces of :func:`dynamic_bicycle_forces`.
+    """
+    _, _, psi, vx, vy, omega = _split(x, NX)
+    _, delta = _split(u, NU)
+    lf, lr, m, Iz, _, _ = _split(consts, 6)
+    Frx, Ffy, Fry, _, _ = dynamic_bicycle_forces(x, u, theta, consts, ops)
+    cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
+    return ops.stack([
+        vx * cpsi - vy * spsi,
+        vx * spsi + vy * cpsi,
+        omega,
+        (Frx - Ffy * sdel) / m + vy * omega,
+        (Fry + Ffy * cdel) / m - vx * omega,
+        (Ffy * lf * cdel - Fry * lr) / Iz,
+    ])
+
+
+KINEMATIC_TAU = 0.02
+"""Relaxation time [s] of ``vy`` and ``omega`` to their kinematic values in the kinematic model."""
+
+
+def kinematic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
+    """Kinematic bicycle on the same 6-state layout (a second model structure, paper remark 2).
+
+    Position and heading follow the no-slip kinematics (side-slip ``beta = atan(lr tan(delta)/L)``
+    at the centre of mass); ``vx`` follows the same drive and resistance forces as the dynamic
+    model (``theta[6:8]`` = ``Cr0, Cr2``; the tire entries are ignored); ``vy`` and ``omega``
+    relax with time constant :data:`KINEMATIC_TAU` to their kinematic values
+    ``vx tan(beta)`` and ``vx tan(delta)/L`` so the model predicts the full observed state.
+    """
+    _, _, psi, vx, vy, omega = _split(x, NX)
+    d, delta = _split(u, NU)
+    th = _split(theta, NTHETA)
+    Cr0, Cr2 = th[6], th[7]
+    lf, lr, m, Iz, Cm1, Cm2 = _split(consts, 6)
+    L = lf + lr
+    tan_beta = lr * ops.tan(delta) / L
+    beta = ops.atan(tan_beta)
+    v = vx / ops.cos(beta)
+    Frx = (Cm1 - Cm2 * vx) * d - Cr0 * ops.tanh(vx / V_ROLL) - Cr2 * vx * ops.fabs(vx)
+    return ops.stack([
+        v * ops.cos(psi + beta),
+        v * ops.sin(psi + beta),
+        vx * ops.tan(delta) / L,
+        Frx / m,
+        (vx * tan_beta - vy) / KINEMATIC_TAU,
+        (vx * ops.tan(delta) / L - omega) / KINEMATIC_TAU,
+    ])
+
+
+@dataclass(frozen=True)
+class ModelStructure:
+    """A model structure: a pure right-hand side written once for both back ends."""
+
+    name: str
+    rhs: Callable
+    """``rhs(x, u, theta, consts, ops) -> xdot`` (see the module docstring for layouts)."""
+    doc: str = ""
+
+    def numpy(self, x, u, theta, consts) -> np.ndarray:
+        """Evaluate with numpy (batch-first, broadcasting)."""
+        return self.rhs(np.asarray(x, float), np.asarray(u, float), np.asarray(theta, float),
+                        np.asarray(consts, float), NUMPY_OPS)
+
+    def casadi(self, x, u, theta, consts):
+        """Evaluate symbolically (CasADi SX/MX column vectors; ``consts`` numeric or symbolic)."""
+        return self.rhs(x, u, theta, consts, _casadi_ops())
+
+    def casadi_function(self, consts=None, name: str | None = None):
+        """A ``casadi.Function`` ``f(x[6], u[2], theta[8]) -> xdot[6]`` with the constants embedded."""
+        import casadi as ca
+
+        consts = np.asarray(VehicleParams().fixed if consts is None else consts, float)
+        x, u, th = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("theta", NTHETA)
+        return ca.Function(name or f"f_{self.name}", [x, u, th],
+                           [self.casadi(x, u, th, ca.DM(consts))], ["x", "u", "theta"], ["xdot"])
+
+
+MODELS: dict[str, ModelStructure] = {
+    "dynamic": ModelStructure("dynamic", dynamic_bicycle, "dynamic bicycle, Pacejka tires"),
+    "kinematic": ModelStructure("kinematic", kinematic_bicycle, "kinematic bicycle, relaxed vy/omega"),
+}
+"""Registered model structures by name."""
+
+
+def get_model(name: str) -> ModelStructure:
+    """The model structure called ``name`` (clear error listing the known ones otherwise)."""
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise KeyError(f"unknown model structure {name!r}; known: {', '.join(MODELS)}") from None
