@@ -1,0 +1,404 @@
+"""Friction schedules: how the plant's true tire parameters change over a race.
+
+A :class:`FrictionSchedule` maps the simulation history -- sample times ``t`` [s], unwrapped
+progress ``s`` [m] and completed laps ``lap`` -- to multiplicative factors on the tire parameters
+``(Bf, Br, Cf, Cr, Df, Dr)`` (:data:`FACTOR_NAMES`; by default only ``Df`` and ``Dr`` change, so
+``mu`` scales by the same factor). It is a frozen settings dataclass (TOML table ``[scenario]``)
+with two equivalent evaluations:
+
+* :meth:`FrictionSchedule.factors` -- batch, a pure function of a whole ordered history
+  (arrays of shape ``(N,)``) returning ``(N, 6)`` factors;
+* :meth:`FrictionSchedule.advance` -- incremental, ``(state, t, s, lap) -> (state', factors (6,))``
+  with an immutable :class:`ScheduleState`; the plant uses it (O(1) per step) and a test checks it
+  equals the batch form sample by sample.
+
+Global change (``kind``)
+------------------------
+``constant``  factor 1.
+``gradual``   ``factor ** ((t - t_on) / step_dt)`` for ``t >= t_on`` (default ``factor = 1 - 1/2600``
+              per ``step_dt = 0.02`` s: about -1.9 %/s), optionally limited to ``duration`` seconds and
+              bounded below by ``floor``.
+``sudden``    the same law limited to ``duration = 0.2`` s with ``factor = 1 - 1/22`` per step:
+              ``(21/22)**10 = 0.628`` (about -37 %) after 0.2 s, constant afterwards.
+
+The law is written in continuous time so that sampled every ``step_dt`` from the onset it is
+exactly the research code's "multiply by ``factor`` every step": ``factor**k`` after ``k`` steps.
+
+Onset (``onset``)
+-----------------
+``"t>=T"`` (a time [s]), ``"lap>=N"`` (``N`` laps completed) or ``"s>=S"`` (unwrapped progress
+[m]). A time onset starts at ``t_on = T``. An event onset is detected on the history: ``t_on`` is
+the first sample time at which the condition holds, and it stays latched afterwards (a car that
+reverses over the line does not undo it). Default ``"lap>=1"``: the moment lap 1 is completed, so
+scenarios work on any track.
+
+Patches (``patches``)
+---------------------
+A :class:`FrictionPatch` multiplies its parameters by ``factor`` while the car's within-lap
+progress ``s mod length`` lies in ``[s_start, s_end]`` (an interval with ``s_start > s_end`` wraps
+over the start line), on every lap. ``ramp > 0`` blends smoothly (C1 smoothstep) from 1 to
+``factor`` over the first and last ``ramp`` metres *inside* the interval, so a patch never acts
+outside it. Patches multiply with the global change and with each other; they need the track
+length (pass ``length``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..settings import from_mapping, in_range, one_of, positive, setting, suggest, validate
+from ..vehicle import VehicleParams
+
+FACTOR_NAMES: tuple[str, ...] = ("Bf", "Br", "Cf", "Cr", "Df", "Dr")
+"""Parameters a schedule can scale, in the order of the factor vectors (= ``THETA_NAMES[:6]``)."""
+
+KINDS = ("constant", "gradual", "sudden")
+"""Kinds of global friction change."""
+
+GRADUAL_FACTOR = 1.0 - 1.0 / 2600.0
+"""Default per-step factor of ``gradual`` (per 0.02 s: about -1.9 %/s)."""
+SUDDEN_FACTOR = 1.0 - 1.0 / 22.0
+"""Default per-step factor of ``sudden``."""
+SUDDEN_DURATION = 0.2
+"""Default duration of ``sudden`` [s] (10 steps of 0.02 s: factor 0.628)."""
+
+_ONSET_RE = re.compile(r"^\s*(t|lap|s)\s*>=\s*([-+0-9.eE]+)\s*$")
+
+
+# ---------------------------------------------------------------------------------------------
+# onset
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Onset:
+    """A parsed onset condition: ``variable >= value`` with variable ``"t"``, ``"lap"`` or ``"s"``."""
+
+    variable: str
+    value: float
+
+    @classmethod
+    def parse(cls, text: str) -> "Onset":
+        """Parse ``"t>=14.3"``, ``"lap>=1"`` or ``"s>=5"`` (:class:`ConfigError` otherwise)."""
+        m = _ONSET_RE.match(text) if isinstance(text, str) else None
+        if m is None:
+            raise ConfigError(f"onset {text!r}: expected 't>=SECONDS', 'lap>=N' or 's>=METRES'")
+        try:
+            value = float(m.group(2))
+        except ValueError:
+            raise ConfigError(f"onset {text!r}: {m.group(2)!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ConfigError(f"onset {text!r}: value must be finite")
+        return cls(m.group(1), value)
+
+    def holds(self, t, s, lap):
+        """Whether the condition holds at samples ``(t, s, lap)`` (arrays broadcast)."""
+        v = {"t": t, "s": s, "lap": lap}[self.variable]
+        return np.asarray(v, float) >= self.value
+
+    def __str__(self) -> str:
+        v = int(self.value) if self.variable == "lap" and float(self.value).is_integer() else self.value
+        return f"{self.variable}>={v}"
+
+
+def _check_onset(v):
+    try:
+        Onset.parse(v)
+    except ConfigError as e:
+        return str(e).split(": ", 1)[-1]
+    return None
+
+
+def _check_names(v):
+    bad = [n for n in v if n not in FACTOR_NAMES]
+    if bad:
+        return f"has unknown parameter {bad[0]!r}{suggest(bad[0], FACTOR_NAMES)}; known: {', '.join(FACTOR_NAMES)}"
+    if not v:
+        return "must name at least one parameter"
+    if len(set(v)) != len(v):
+        return "must not repeat a parameter"
+    return None
+
+
+def _mask(names) -> np.ndarray:
+    return np.array([n in names for n in FACTOR_NAMES])
+
+
+# ---------------------------------------------------------------------------------------------
+# patches
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FrictionPatch:
+    """A wet or oily stretch: ``factor`` on ``applies_to`` while ``s mod length`` is in ``[s_start, s_end]``."""
+
+    s_start: float = setting(0.0, "start of the stretch, arc length from the start line [m]", check=lambda v: None if v >= 0 else "must be >= 0")
+    s_end: float = setting(1.0, "end of the stretch [m] (s_end < s_start wraps over the start line)", check=lambda v: None if v >= 0 else "must be >= 0")
+    factor: float = setting(0.6, "multiplicative factor inside the stretch [-]", check=positive)
+    ramp: float = setting(0.0, "length of the smooth blend inside each end of the stretch [m]", check=lambda v: None if v >= 0 else "must be >= 0")
+    applies_to: list[str] | tuple[str, ...] = setting(("Df", "Dr"), "parameters scaled (of Bf, Br, Cf, Cr, Df, Dr)", check=_check_names)
+
+    def __post_init__(self):
+        object.__setattr__(self, "applies_to", tuple(self.applies_to))
+        validate(self)
+        if self.s_start == self.s_end:
+            raise ConfigError(f"FrictionPatch: s_start = s_end = {self.s_start}: the stretch is empty")
+
+    def weight(self, s, length: float) -> np.ndarray:
+        """Blend weight in ``[0, 1]`` at unwrapped progress ``s`` [m] (shape of ``s``); 0 outside."""
+        s_lap = np.mod(np.asarray(s, float), length)
+        span = (self.s_end - self.s_start) % length
+        pos = np.mod(s_lap - self.s_start, length)  # distance into the stretch
+        inside = pos <= span
+        if self.ramp > 0:
+            a = np.clip(pos / self.ramp, 0.0, 1.0)
+            b = np.clip((span - pos) / self.ramp, 0.0, 1.0)
+            w = (a * a * (3 - 2 * a)) * (b * b * (3 - 2 * b))
+        else:
+            w = np.ones_like(pos)
+        return np.where(inside, w, 0.0)
+
+    def factors(self, s, length: float) -> np.ndarray:
+        """Factors ``(..., 6)`` on :data:`FACTOR_NAMES` at progress ``s``."""
+        w = self.weight(s, length)[..., None] * _mask(self.applies_to)
+        return (1.0 - w) + self.factor * w  # exact 1 outside, exact factor in the full-effect part
+
+
+# ---------------------------------------------------------------------------------------------
+# schedule
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScheduleState:
+    """Incremental state of a schedule: the latched onset time (``None`` before the onset)."""
+
+    t_on: float | None = None
+
+
+@dataclass(frozen=True)
+class FrictionSchedule:
+    """A friction scenario (TOML table ``[scenario]``); see the module docstring for the laws."""
+
+    kind: str = setting("constant", "global change: constant, gradual or sudden", check=one_of(*KINDS))
+    onset: str = setting("lap>=1", "when the change starts: 't>=SECONDS', 'lap>=N' or 's>=METRES'", check=_check_onset)
+    factor: float | None = setting(None, "factor per step_dt (default: 1-1/2600 gradual, 1-1/22 sudden)", check=in_range(0.0, 1.0e6, lo_open=True))
+    step_dt: float = setting(0.02, "the step the per-step factor refers to [s]", check=positive)
+    duration: float | None = setting(None, "how long the change lasts [s] (default: unlimited gradual, 0.2 sudden)", check=lambda v: None if v >= 0 else "must be >= 0")
+    floor: float = setting(0.0, "lowest value of the global factor [-]", check=lambda v: None if v >= 0 else "must be >= 0")
+    applies_to: list[str] | tuple[str, ...] = setting(("Df", "Dr"), "parameters scaled (of Bf, Br, Cf, Cr, Df, Dr)", check=_check_names)
+    patches: list | tuple = setting((), "friction patches (tables with s_start, s_end, factor, ramp, applies_to)")
+    name: str = setting("", "label of the scenario (reports only)")
+
+    def __post_init__(self):
+        object.__setattr__(self, "applies_to", tuple(self.applies_to))
+        patches = []
+        for i, p in enumerate(self.patches):
+            if isinstance(p, Mapping):
+                p = from_mapping(FrictionPatch, p, where=f"patches[{i}]")
+            elif not isinstance(p, FrictionPatch):
+                raise ConfigError(f"patches[{i}]: expected a table, got {type(p).__name__}")
+            patches.append(p)
+        object.__setattr__(self, "patches", tuple(patches))
+        validate(self)
+        object.__setattr__(self, "_onset", Onset.parse(self.onset))
+        object.__setattr__(self, "_mask", _mask(self.applies_to))
+
+    # -- resolved defaults ----------------------------------------------------------------
+    @property
+    def rate(self) -> float:
+        """The per-``step_dt`` factor in use (kind default when ``factor`` is unset)."""
+        if self.factor is not None:
+            return float(self.factor)
+        return {"constant": 1.0, "gradual": GRADUAL_FACTOR, "sudden": SUDDEN_FACTOR}[self.kind]
+
+    @property
+    def active_duration(self) -> float:
+        """How long the change lasts [s] (``inf`` for unlimited)."""
+        if self.duration is not None:
+            return float(self.duration)
+        return SUDDEN_DURATION if self.kind == "sudden" else math.inf
+
+    @property
+    def onset_condition(self) -> Onset:
+        return self._onset  # type: ignore[attr-defined]
+
+    # -- evaluation ----------------------------------------------------------------------
+    def global_factor(self, t, t_on) -> np.ndarray:
+        """Global factor at times ``t`` given the onset time ``t_on`` (``None``/NaN: not yet)."""
+        t = np.asarray(t, float)
+        if self.kind == "constant" or t_on is None:
+            return np.ones_like(t)
+        t_on = np.asarray(t_on, float)
+        elapsed = np.clip(t - t_on, 0.0, self.active_duration)
+        elapsed = np.where(np.isnan(elapsed), 0.0, elapsed)
+        return np.maximum(self.rate ** (elapsed / self.step_dt), self.floor)
+
+    def onset_time(self, t, s, lap) -> float | None:
+        """Onset time [s] on an ordered history (arrays ``(N,)``), ``None`` if not reached."""
+        on = self.onset_condition
+        if on.variable == "t":
+            return on.value
+        hit = np.flatnonzero(on.holds(t, s, lap))
+        return float(np.asarray(t, float).reshape(-1)[hit[0]]) if hit.size else None
+
+    def factors(self, t, s, lap, length: float | None = None) -> np.ndarray:
+        """Factors ``(N, 6)`` on :data:`FACTOR_NAMES` for an ordered history of ``N`` samples.
+
+        ``t`` [s], ``s`` unwrapped progress [m], ``lap`` completed laps, each of shape ``(N,)``;
+        ``length`` [m] is the track length (needed only with patches). Pure: the same history
+        always gives the same factors.
+        """
+        t, s, lap = (np.atleast_1d(np.asarray(a, float)) for a in (t, s, lap))
+        t_on = self.onset_time(t, s, lap)
+        out = np.where(self._mask, self.global_factor(t, t_on)[:, None], 1.0)  # type: ignore[attr-defined]
+        return out * self._patch_factors(s, length)
+
+    def start(self) -> ScheduleState:
+        """Initial incremental state (no onset seen)."""
+        return ScheduleState(self.onset_condition.value if self.onset_condition.variable == "t" else None)
+
+    def advance(self, state: ScheduleState, t: float, s: float, lap: float,
+                length: float | None = None) -> tuple[ScheduleState, np.ndarray]:
+        """One sample of the history: returns the new state and the factors ``(6,)`` at it."""
+        if state.t_on is None and bool(self.onset_condition.holds(t, s, lap)):
+            state = ScheduleState(float(t))
+        g = float(self.global_factor(t, state.t_on))
+        out = np.where(self._mask, g, 1.0)  # type: ignore[attr-defined]
+        return state, out * self._patch_factors(np.float64(s), length)
+
+    def _patch_factors(self, s, length):
+        out = np.ones(np.shape(s) + (len(FACTOR_NAMES),))
+        if not self.patches:
+            return out
+        if length is None or not (length > 0):
+            raise ConfigError("friction patches need the track length (simulate with a track)")
+        for p in self.patches:
+            out = out * p.factors(s, length)
+        return out
+
+    # -- helpers -------------------------------------------------------------------------
+    def to_config(self) -> dict[str, Any]:
+        """A plain mapping that :func:`scenario_from_config` turns back into this schedule."""
+        d: dict[str, Any] = {"kind": self.kind, "onset": self.onset, "step_dt": self.step_dt,
+                             "floor": self.floor, "applies_to": list(self.applies_to)}
+        if self.factor is not None:
+            d["factor"] = self.factor
+        if self.duration is not None:
+            d["duration"] = self.duration
+        if self.name:
+            d["name"] = self.name
+        if self.patches:
+            d["patches"] = [dict(dataclasses.asdict(p), applies_to=list(p.applies_to)) for p in self.patches]
+        return d
+
+    def to_toml(self) -> str:
+        """The schedule as a TOML ``[scenario]`` table (readable by ``tomllib``)."""
+        lines = ["[scenario]"]
+        cfg = self.to_config()
+        patches = cfg.pop("patches", [])
+        lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.items()]
+        for p in patches:
+            lines += ["", "[[scenario.patches]]"] + [f"{k} = {_toml_value(v)}" for k, v in p.items()]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def apply_factors(base: VehicleParams, factors) -> VehicleParams:
+    """``base`` with its tire parameters multiplied by ``factors`` (6,) on :data:`FACTOR_NAMES`."""
+    f = np.asarray(factors, float)
+    return base.scaled(**{n: float(f[i]) for i, n in enumerate(FACTOR_NAMES) if f[i] != 1.0})
+
+
+# ---------------------------------------------------------------------------------------------
+# named scenarios
+# ---------------------------------------------------------------------------------------------
+_PAPER_ONSETS = {
+    # experiment: {track: onset time [s]}  (paper Sec. V / research code)
+    "paper-exp1": ("gradual", {"ethz": 14.3, "ethzmobil": 5.0}),
+    "paper-exp2": ("sudden", {"ethz": 14.3, "ethzmobil": 10.0}),
+    "paper-exp3": ("sudden", {"ethz": 3.3, "ethzmobil": 5.0}),
+}
+
+_DESCRIPTIONS = {
+    "constant": "nominal friction throughout",
+    "gradual": "Df, Dr x (1-1/2600) per 0.02 s (~-1.9 %/s) from the completion of lap 1",
+    "sudden": "Df, Dr x (1-1/22) per 0.02 s for 0.2 s (x0.628) at the completion of lap 1",
+    "paper-exp1": "paper Exp. 1: gradual from t = 14.3 s (ETHZ) / 5 s (ETHZMobil)",
+    "paper-exp2": "paper Exp. 2: sudden in 14.3 < t < 14.5 s (ETHZ) / 10 < t < 10.2 s (ETHZMobil)",
+    "paper-exp3": "paper Exp. 3: early sudden in 3.3 < t < 3.5 s (ETHZ) / 5 < t < 5.2 s (ETHZMobil)",
+}
+
+
+def list_scenarios() -> list[str]:
+    """Names accepted by :func:`scenario_from_name`."""
+    return list(_DESCRIPTIONS)
+
+
+def describe_scenarios() -> dict[str, str]:
+    """``{name: one-line description}`` of the named scenarios."""
+    return dict(_DESCRIPTIONS)
+
+
+def _track_key(track_name: str | None) -> str:
+    return re.sub(r"[^a-z0-9]", "", (track_name or "").lower().rsplit("/", 1)[-1].removesuffix(".csv"))
+
+
+def scenario_from_name(name: str, track_name: str | None = None) -> FrictionSchedule:
+    """A named scenario (see :func:`list_scenarios`).
+
+    The ``paper-exp*`` presets use the paper's onset times on ``ethz`` and ``ethzmobil``
+    (``track_name`` compared case-insensitively, a ``.csv`` path's stem works too); on any other
+    track they fall back to the lap-event onset ``lap>=1`` (the moment lap 1 is completed).
+    """
+    if name not in _DESCRIPTIONS:
+        from ..errors import LlampcInputError
+
+        raise LlampcInputError(f"unknown scenario {name!r}{suggest(name, _DESCRIPTIONS)}; "
+                               f"known: {', '.join(_DESCRIPTIONS)}")
+    if name in KINDS:
+        return FrictionSchedule(kind=name, name=name)
+    kind, onsets = _PAPER_ONSETS[name]
+    t0 = onsets.get(_track_key(track_name))
+    onset = f"t>={t0}" if t0 is not None else "lap>=1"
+    return FrictionSchedule(kind=kind, onset=onset, name=name)
+
+
+def scenario_from_config(config: Mapping[str, Any], where: str = "[scenario]") -> FrictionSchedule:
+    """A schedule from a ``[scenario]`` table, strictly (unknown keys -> :class:`ConfigError`).
+
+    A table ``{"preset": "paper-exp1", "track": "ethz"}`` is the named scenario instead; a
+    ``kind`` outside ``constant/gradual/sudden`` is rejected with the list of known kinds.
+    """
+    if not isinstance(config, Mapping):
+        raise ConfigError(f"{where}: expected a table, got {type(config).__name__}")
+    if "preset" in config:
+        extra = set(config) - {"preset", "track"}
+        if extra:
+            raise ConfigError(f"{where}: with 'preset' only 'track' may be given, not {sorted(extra)}")
+        try:
+            return scenario_from_name(config["preset"], config.get("track"))
+        except ConfigError:
+            raise
+        except Exception as e:  # LlampcInputError from an unknown name
+            raise ConfigError(f"{where}: {e}") from None
+    kind = config.get("kind", "constant")
+    if kind not in KINDS:
+        raise ConfigError(f"{where}.kind = {kind!r}: unknown scenario kind{suggest(str(kind), KINDS)}; "
+                          f"known: {', '.join(KINDS)} (named scenarios: {', '.join(list_scenarios())})")
+    return from_mapping(FrictionSchedule, config, where=where)
