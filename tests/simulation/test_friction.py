@@ -132,7 +132,8 @@ def test_patches_apply_only_inside_their_interval():
     inside = (s_lap >= 9.0) | (s_lap <= 1.0)
     assert np.all(w[~inside] == 0.0)
     assert np.all(w[(s_lap >= 9.5) | (s_lap <= 0.5)] == pytest.approx(1.0))
-    assert np.all(np.abs(np.diff(w)) < 0.02)  # no jump (C1 blend sampled every 1 cm)
+    # continuous: the steepest smoothstep slope is 1.5 / ramp, sampled every 1 cm
+    assert np.max(np.abs(np.diff(w))) <= 1.5 / 0.5 * 0.01 + 1e-9
 
 
 def test_patches_need_a_length():
