@@ -251,8 +251,9 @@ class Simulator:
         theta = self._theta
         x_next = self._step(self._x, u, theta)
         if not np.all(np.isfinite(x_next)):
-            raise SimulationError(f"non-finite state at t = {self.t + self.dt:.3f} s after applying u = {u} "
-                                  f"from x = {self._x}")
+            fmt = lambda a: np.array2string(a, precision=3, separator=", ", max_line_width=10**6)
+            raise SimulationError(f"non-finite state at t = {self.t + self.dt:.3f} s (step {self._k}) "
+                                  f"applying u = {fmt(u)} from x = {fmt(self._x)}")
         s_prev = self._s
         if self._progress is not None:
             self._s, self._lap = self._progress.update(x_next[:2])
