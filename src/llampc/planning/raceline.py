@@ -1,0 +1,418 @@
+"""Minimum-curvature race line (after Heilmeier et al. 2020), our own QP formulation.
+
+The closed centre line is resampled uniformly in arc length (periodic cubic spline, spacing
+``step``); node ``i`` may move along the centre line's left normal ``n_i`` by a lateral offset
+``alpha_i`` (m, > 0 to the left), bounded so that the line keeps ``margin`` to each border:
+``-(w_right_i - margin) <= alpha_i <= w_left_i - margin``.
+
+Objective: the discrete integral of squared curvature ``F(alpha) = sum_i kappa_i^2 ds_i`` of the
+closed polygon ``p_i = c_i + alpha_i n_i``, with the curvature of node ``i`` from central
+differences in the node index (parameterisation invariant to first order):
+``a_i = (p_{i+1} - p_{i-1}) / 2``, ``b_i = p_{i+1} - 2 p_i + p_{i-1}``,
+``kappa_i = (a_i x b_i) / |a_i|^3``, ``ds_i = |a_i|``.
+
+Each iteration linearises ``kappa(alpha)`` around the current line (Gauss-Newton: the Jacobian is
+periodic tridiagonal) and solves the convex QP ``min sum_i ds_i (kappa_i + J_i dalpha)^2`` over the
+step ``dalpha`` inside the offset bounds and a trust region, with OSQP (sparse). A backtracking line
+search on the true ``F`` keeps every accepted step a descent step; iterations stop when the offsets
+change by less than ``tol``. After convergence the distance of the (spline-interpolated) line to the
+border polylines is checked, and nodes that come closer than ``margin`` get tightened bounds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.interpolate import CubicSpline
+
+from ..errors import LlampcInputError, TrackError
+from ..settings import positive, setting, validate
+
+DEFAULT_MARGIN = 0.04
+"""Default clearance [m] of the race line (the car's centre of mass) to each border.
+
+The car's half-width is ``ORCA_HALF_WIDTH = 0.023`` m; a good MPC tracks the line within about
+1-2 cm, so ``0.023 + 0.017 = 0.04`` m keeps the whole body on the track for tracking errors up to
+~1.7 cm while giving away only ~15 mm of the 0.185 m half-width of ETHZ (the physical-limit laps in
+``time_optimal_laps.md`` use 0.025 m, i.e. no tracking allowance)."""
+
+
+@dataclass(frozen=True)
+class RaceLineSettings:
+    """Settings of :func:`min_curvature_line`."""
+
+    margin: float = setting(DEFAULT_MARGIN, "clearance of the line to each border [m]",
+                            check=lambda v: None if v >= 0 else "must be >= 0")
+    step: float = setting(0.04, "node spacing of the resampled centre line and of the output [m]",
+                          check=positive)
+    max_iter: int = setting(60, "most Gauss-Newton QP iterations", check=positive)
+    tol: float = setting(1e-5, "stop when the offsets change by less than this [m]", check=positive)
+    trust: float = setting(0.05, "largest offset change per iteration [m]", check=positive)
+
+    def __post_init__(self):
+        validate(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# closed curves
+# ---------------------------------------------------------------------------------------------
+def _as_closed_xy(xy, name="centre") -> np.ndarray:
+    xy = np.asarray(xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 4:
+        raise TrackError(f"{name} must have shape (M, 2) with M >= 4, got {xy.shape}")
+    if not np.all(np.isfinite(xy)):
+        raise TrackError(f"{name} contains non-finite values")
+    if np.linalg.norm(xy[0] - xy[-1]) < 1e-9:  # first point repeated at the end
+        xy = xy[:-1]
+    seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+    if np.any(seg < 1e-9):
+        raise TrackError(f"{name} has repeated consecutive points")
+    return xy
+
+
+def _periodic_spline(xy: np.ndarray):
+    """Periodic cubic spline through the closed polygon ``xy`` (M, 2), chord-length parameter."""
+    closed = np.vstack([xy, xy[:1]])
+    t = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+    return CubicSpline(t, closed, bc_type="periodic"), t
+
+
+def _arc_length_table(spline, t_end: float, n_dense: int):
+    u = np.linspace(0.0, t_end, n_dense + 1)
+    speed = np.linalg.norm(spline(u, 1), axis=1)
+    # trapezoid on a dense grid (error ~ 1e-9 relative for smooth curves)
+    s = np.r_[0.0, np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(u))]
+    return u, s
+
+
+def resample_closed(xy, step: float, n: int | None = None):
+    """Uniform arc-length resampling of a closed curve.
+
+    Returns ``(points (K,2), s (K,), length, u (K,), spline)`` where ``u`` are the spline
+    parameters of the points (for evaluating derivatives) and ``K = n`` or ``round(length/step)``.
+    """
+    xy = _as_closed_xy(xy)
+    spline, t = _periodic_spline(xy)
+    u_d, s_d = _arc_length_table(spline, t[-1], 20 * len(xy))
+    length = float(s_d[-1])
+    k = int(n) if n is not None else max(8, int(round(length / step)))
+    s = np.arange(k) * (length / k)
+    u = np.interp(s, s_d, u_d)
+    return spline(u), s, length, u, spline
+
+
+# ---------------------------------------------------------------------------------------------
+# RaceLine
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RaceLine:
+    """A closed race line sampled uniformly in arc length.
+
+    Attributes (``K`` points, the first not repeated at the end):
+    ``xy (K,2)`` [m]; ``s (K,)`` arc length from the first point, ``s[0] = 0`` [m]; ``psi (K,)``
+    heading of the tangent [rad, continuous/unwrapped]; ``kappa (K,)`` signed curvature [1/m]
+    (> 0 turning left); ``length`` total length [m]; ``offset (K,)`` lateral offset from the
+    centre line [m] (> 0 left of it; zeros for a centre line).
+    """
+
+    xy: np.ndarray
+    s: np.ndarray
+    psi: np.ndarray
+    kappa: np.ndarray
+    length: float
+    offset: np.ndarray
+
+    def __post_init__(self):
+        k = len(self.s)
+        for name, shape in (("xy", (k, 2)), ("psi", (k,)), ("kappa", (k,)), ("offset", (k,))):
+            if np.shape(getattr(self, name)) != shape:
+                raise LlampcInputError(f"RaceLine.{name} must have shape {shape}, "
+                                       f"got {np.shape(getattr(self, name))}")
+        for name in ("xy", "s", "psi", "kappa", "offset"):
+            arr = np.array(getattr(self, name), dtype=float)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "length", float(self.length))
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_points(cls, xy, step: float = 0.04, offset_nodes=None, n: int | None = None) -> "RaceLine":
+        """Race line through the closed polygon ``xy (M,2)`` (periodic cubic spline), resampled at
+        ``step`` [m] (or to ``n`` points). ``offset_nodes (M,)`` are lateral offsets at the input
+        points, interpolated along the line (zeros when omitted)."""
+        xy = _as_closed_xy(xy, "xy")
+        pts, s, length, u, spline = resample_closed(xy, step, n)
+        d1, d2 = spline(u, 1), spline(u, 2)
+        psi = np.unwrap(np.arctan2(d1[:, 1], d1[:, 0]))
+        kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
+        if offset_nodes is None:
+            off = np.zeros(len(s))
+        else:
+            offset_nodes = np.asarray(offset_nodes, float)
+            _, t = _periodic_spline(xy)
+            u_d, s_d = _arc_length_table(spline, t[-1], 20 * len(xy))
+            s_nodes = np.interp(t[:-1], u_d, s_d)
+            off = np.interp(s, s_nodes, offset_nodes, period=length)
+        return cls(xy=pts, s=s, psi=psi, kappa=kappa, length=length, offset=off)
+
+    # -- queries --------------------------------------------------------------------------
+    @property
+    def ds(self) -> float:
+        """Uniform spacing of the points [m]."""
+        return self.length / len(self.s)
+
+    @property
+    def curvature_cost(self) -> float:
+        """``integral kappa^2 ds`` over the closed line [1/m]."""
+        return float(np.sum(self.kappa ** 2) * self.ds)
+
+    def wrap(self, s) -> np.ndarray:
+        """Arc length(s) wrapped into ``[0, length)``."""
+        return np.mod(np.asarray(s, float), self.length)
+
+    def _interp(self, s, values):
+        return np.interp(self.wrap(s), self.s, values, period=self.length)
+
+    def xy_at(self, s) -> np.ndarray:
+        """Position(s) at arc length ``s (...)`` (wraps), shape ``(..., 2)``; linear between points."""
+        s = np.asarray(s, float)
+        return np.stack([self._interp(s, self.xy[:, 0]), self._interp(s, self.xy[:, 1])], axis=-1)
+
+    def psi_at(self, s) -> np.ndarray:
+        """Heading(s) [rad] at ``s (...)`` (wraps), wrapped to ``(-pi, pi]``."""
+        # interpolate unit vectors: robust to the 2 pi jump of the unwrapped heading at the seam
+        c, si = self._interp(s, np.cos(self.psi)), self._interp(s, np.sin(self.psi))
+        return np.arctan2(si, c)
+
+    def kappa_at(self, s) -> np.ndarray:
+        """Curvature(s) [1/m] at ``s (...)`` (wraps)."""
+        return self._interp(s, self.kappa)
+
+    def offset_at(self, s) -> np.ndarray:
+        """Lateral offset(s) from the centre line [m] at ``s (...)`` (wraps)."""
+        return self._interp(s, self.offset)
+
+    def interpolate(self, s):
+        """``(xy (...,2), psi (...), kappa (...))`` at arc length ``s`` (wraps)."""
+        return self.xy_at(s), self.psi_at(s), self.kappa_at(s)
+
+    def project(self, xy) -> np.ndarray:
+        """Arc length of the nearest line point to each ``xy (..., 2)`` (brute force over the
+        segments, exact point-to-segment projection)."""
+        xy = np.asarray(xy, float)
+        a = self.xy
+        b = np.roll(self.xy, -1, axis=0)
+        ab = b - a
+        q = xy.reshape(-1, 1, 2)
+        t = np.clip(np.sum((q - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
+        d2 = np.sum((a + t[..., None] * ab - q) ** 2, -1)
+        j = np.argmin(d2, axis=1)
+        seg_len = np.linalg.norm(ab, axis=1)
+        s = self.s[j] + t[np.arange(len(j)), j] * seg_len[j]
+        return self.wrap(s).reshape(xy.shape[:-1])
+
+
+def centre_line(centre, step: float = 0.04) -> RaceLine:
+    """The centre line itself as a :class:`RaceLine` (offset 0), for comparisons."""
+    return RaceLine.from_points(centre, step)
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry helpers
+# ---------------------------------------------------------------------------------------------
+def distance_to_polyline(points, poly, closed: bool = True) -> np.ndarray:
+    """Euclidean distance of each ``points (N,2)`` to the polyline ``poly (M,2)`` [m], shape (N,)."""
+    p = np.asarray(points, float).reshape(-1, 2)
+    a = np.asarray(poly, float)
+    b = np.roll(a, -1, axis=0) if closed else a[1:]
+    a = a if closed else a[:-1]
+    ab = b - a
+    l2 = np.maximum(np.sum(ab * ab, -1), 1e-300)
+    out = np.empty(len(p))
+    for lo in range(0, len(p), 256):  # chunks keep memory at 256 x M
+        q = p[lo:lo + 256, None, :]
+        t = np.clip(np.sum((q - a) * ab, -1) / l2, 0.0, 1.0)
+        out[lo:lo + 256] = np.sqrt(np.min(np.sum((a + t[..., None] * ab - q) ** 2, -1), axis=1))
+    return out
+
+
+def min_border_distance(xy, left, right) -> float:
+    """Smallest distance [m] of the points ``xy (N,2)`` to the closed border polylines."""
+    return float(min(distance_to_polyline(xy, left).min(), distance_to_polyline(xy, right).min()))
+
+
+def _normals(d1: np.ndarray) -> np.ndarray:
+    t = d1 / np.linalg.norm(d1, axis=1, keepdims=True)
+    return np.stack([-t[:, 1], t[:, 0]], axis=1)
+
+
+def _curvature_and_jacobian(c, n, alpha):
+    """Discrete curvature ``kappa (M,)``, weights ``ds (M,)`` and the sparse Jacobian
+    ``d kappa / d alpha`` (M, M) of the closed polygon ``c + alpha n``."""
+    p = c + alpha[:, None] * n
+    pn, pp = np.roll(p, -1, 0), np.roll(p, 1, 0)
+    a = 0.5 * (pn - pp)
+    b = pn - 2.0 * p + pp
+    na2 = np.sum(a * a, 1)
+    na = np.sqrt(na2)
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    kappa = cross / na ** 3
+    # gradients of kappa with respect to a and b
+    g_a = np.stack([b[:, 1], -b[:, 0]], 1) / na[:, None] ** 3 - 3.0 * (kappa / na2)[:, None] * a
+    g_b = np.stack([-a[:, 1], a[:, 0]], 1) / na[:, None] ** 3
+    m = len(c)
+    i = np.arange(m)
+    d_next = np.sum((0.5 * g_a + g_b) * np.roll(n, -1, 0), 1)
+    d_prev = np.sum((-0.5 * g_a + g_b) * np.roll(n, 1, 0), 1)
+    d_self = np.sum(-2.0 * g_b * n, 1)
+    J = sp.csc_matrix((np.r_[d_prev, d_self, d_next],
+                       (np.r_[i, i, i], np.r_[(i - 1) % m, i, (i + 1) % m])), shape=(m, m))
+    return kappa, na, J
+
+
+def _cost(c, n, alpha) -> float:
+    p = c + alpha[:, None] * n
+    pn, pp = np.roll(p, -1, 0), np.roll(p, 1, 0)
+    a = 0.5 * (pn - pp)
+    b = pn - 2.0 * p + pp
+    na = np.linalg.norm(a, axis=1)
+    kappa = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / na ** 3
+    return float(np.sum(kappa ** 2 * na))
+
+
+def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings):
+    """Gauss-Newton / OSQP iterations on the offsets; returns ``(alpha, iterations)``."""
+    m = len(c)
+    eye = sp.identity(m, format="csc")
+    trust = settings.trust
+    f = _cost(c, n, alpha)
+    for it in range(1, settings.max_iter + 1):
+        kappa, w, J = _curvature_and_jacobian(c, n, alpha)
+        WJ = sp.diags(w) @ J
+        # tiny Levenberg term keeps P positive definite (the objective is invariant to nothing,
+        # but J can be rank deficient on straights)
+        P = 2.0 * (J.T @ WJ) + 2e-6 * float(np.max(w)) * eye
+        q = 2.0 * (WJ.T @ kappa)
+        lo = np.maximum(lb - alpha, -trust)
+        hi = np.minimum(ub - alpha, trust)
+        prob = osqp.OSQP()
+        prob.setup(sp.triu(P, format="csc"), q, eye, lo, hi, verbose=False, eps_abs=1e-6,
+                   eps_rel=1e-6, max_iter=4000, polish=True)
+        res = prob.solve()
+        step = np.clip(np.nan_to_num(np.asarray(res.x, float)), lo, hi)
+        t, accepted = 1.0, False
+        for _ in range(12):
+            f_new = _cost(c, n, alpha + t * step)
+            if f_new <= f:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            return alpha, it
+        alpha = np.clip(alpha + t * step, lb, ub)
+        f = f_new
+        if np.max(np.abs(t * step)) < settings.tol:
+            return alpha, it
+    return alpha, settings.max_iter
+
+
+@dataclass(frozen=True)
+class RaceLineResult:
+    """Diagnostics of :func:`min_curvature_line`: iterations and the bound-tightening rounds."""
+
+    iterations: int
+    tightening_rounds: int
+    min_margin: float
+
+
+def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
+                       settings: RaceLineSettings | None = None, borders=None,
+                       return_info: bool = False):
+    """Minimum-curvature race line of a closed track.
+
+    Parameters
+    ----------
+    centre : (M, 2) closed centre line [m], driving order, first point not repeated at the end
+    w_left, w_right : (M,) distances from the centre to the left / right border [m] (> 0)
+    margin : clearance of the line to each border [m]; overrides ``settings.margin``
+        (default :data:`DEFAULT_MARGIN` = 0.04 m, see there for why)
+    settings : :class:`RaceLineSettings`
+    borders : optional ``(left (N,2), right (N,2))`` closed border polylines to check the margin
+        against (e.g. ``Track.border_polylines()``); default: the implied borders ``centre +- w n``
+    return_info : also return a :class:`RaceLineResult`
+
+    Returns
+    -------
+    :class:`RaceLine` sampled every ``settings.step`` metres (and the info when asked).
+    The offset bounds use ``centre +- w n`` (n the unit left normal); after convergence the
+    distance of the line to the border polylines is checked and, where it is below ``margin``,
+    the bounds of the nearby nodes are tightened and the QP iterations resumed (<= 5 rounds).
+    """
+    settings = settings or RaceLineSettings()
+    margin = settings.margin if margin is None else float(margin)
+    if not (np.isfinite(margin) and margin >= 0):
+        raise LlampcInputError(f"margin must be a finite number >= 0, got {margin!r}")
+    centre = np.asarray(centre, float)
+    w_left, w_right = np.asarray(w_left, float), np.asarray(w_right, float)
+    if centre.ndim != 2 or centre.shape[1] != 2:
+        raise TrackError(f"centre must have shape (M, 2), got {centre.shape}")
+    if w_left.shape != (len(centre),) or w_right.shape != (len(centre),):
+        raise TrackError(f"w_left and w_right must have shape ({len(centre)},), "
+                         f"got {w_left.shape} and {w_right.shape}")
+    if not (np.all(w_left > 0) and np.all(w_right > 0)):
+        raise TrackError("track widths w_left and w_right must be > 0 everywhere")
+    if np.linalg.norm(centre[0] - centre[-1]) < 1e-9:
+        centre, w_left, w_right = centre[:-1], w_left[:-1], w_right[:-1]
+    centre = _as_closed_xy(centre)
+
+    # uniform resampling of the centre line and its widths
+    c, s_c, length, u, spline = resample_closed(centre, settings.step)
+    _, t = _periodic_spline(centre)
+    wl = np.interp(u, t, np.r_[w_left, w_left[0]])
+    wr = np.interp(u, t, np.r_[w_right, w_right[0]])
+    n = _normals(spline(u, 1))
+    lb, ub = -(wr - margin), wl - margin
+    if np.any(lb > ub):
+        i = int(np.argmax(lb - ub))
+        raise TrackError(f"track is narrower than 2 x margin = {2 * margin:.3f} m at s = {s_c[i]:.2f} m "
+                         f"(width {wl[i] + wr[i]:.3f} m)")
+    if borders is None:  # implied borders centre +- w n, sampled 4x finer than the nodes
+        cf, _, _, uf, _ = resample_closed(centre, settings.step, 4 * len(c))
+        nf = _normals(spline(uf, 1))
+        wlf = np.interp(uf, t, np.r_[w_left, w_left[0]])
+        wrf = np.interp(uf, t, np.r_[w_right, w_right[0]])
+        left_border, right_border = cf + wlf[:, None] * nf, cf - wrf[:, None] * nf
+    else:
+        left_border, right_border = (np.asarray(b, float) for b in borders)
+
+    alpha = np.clip(np.zeros(len(c)), lb, ub)
+    total_it, rounds = 0, 0
+    for rounds in range(6):
+        alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings)
+        total_it += it
+        line = RaceLine.from_points(c + alpha[:, None] * n, settings.step, offset_nodes=alpha)
+        dl = distance_to_polyline(line.xy, left_border)
+        dr = distance_to_polyline(line.xy, right_border)
+        d = np.minimum(dl, dr)
+        if d.min() >= margin - 1e-6:
+            break
+        # tighten the bounds of the nodes nearest to the offending line points
+        bad = np.flatnonzero(d < margin - 1e-6)
+        node = np.argmin(np.sum((c[None, :, :] - line.xy[bad, None, :]) ** 2, -1), axis=1)
+        for b_i, j in zip(bad, node):
+            deficit = margin - d[b_i] + 1e-4
+            for jj in ((j - 1) % len(c), j, (j + 1) % len(c)):
+                if dl[b_i] < dr[b_i]:
+                    ub[jj] = max(lb[jj], min(ub[jj], alpha[jj] - deficit))
+                else:
+                    lb[jj] = min(ub[jj], max(lb[jj], alpha[jj] + deficit))
+        alpha = np.clip(alpha, lb, ub)
+    info = RaceLineResult(iterations=total_it, tightening_rounds=rounds, min_margin=float(d.min()))
+    return (line, info) if return_info else line
+
+
+__all__ = ["DEFAULT_MARGIN", "RaceLine", "RaceLineResult", "RaceLineSettings", "centre_line",
+           "distance_to_polyline", "min_border_distance", "min_curvature_line", "resample_closed"]
