@@ -1,0 +1,212 @@
+"""Controllers: one interface, ``reset(x0)`` then ``step(observation) -> u``, plus diagnostics.
+
+All of them share the same machinery (one :class:`~llampc.control.mpc.NMPC` solver, the same
+:class:`~llampc.planning.reference.Planner`); they differ only in where the prediction model's
+parameters and the friction estimate come from:
+
+* ``lla``: LLA-MPC (paper, Algorithm 1). Every step the model bank predicts the step just taken,
+  the look-back window selects the best model (nominal model for k < W), its ``theta`` goes to the
+  NMPC and its ``mu = (Df + Dr)/(m g)``, exponentially smoothed, to the planner.
+* ``oracle``: the plant's true current parameters and true mu at every step.
+* ``nominal``: the nominal ORCA model and nominal mu, no adaptation.
+* ``apacrace``: see :mod:`llampc.control.apacrace`.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..vehicle import ORCA, VehicleParams
+from .mpc import Boundary
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What the plant knows and only the Oracle may read: the true parameters and mu now."""
+
+    params: VehicleParams
+    mu: float
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a controller sees at step ``k``: time ``t`` [s], measured state ``x (6,)``, the input
+    ``u_prev (2,)`` actually applied over the previous step, and (for the Oracle only) ``truth``."""
+
+    t: float
+    x: np.ndarray
+    u_prev: np.ndarray
+    truth: Truth | None = None
+
+
+@dataclass
+class StepDiagnostics:
+    """Per-step diagnostics of a controller (the race runner records them)."""
+
+    mu_est: float = float("nan")
+    model_index: int = -1
+    mpc_cost: float = float("nan")
+    mpc_success: bool = True
+    mpc_status: str = ""
+    fallback: str = "none"
+    sample_rejected: bool = False
+    deviation: float = float("nan")
+    """Signed lateral distance of the car to the race line [m] (left > 0)."""
+    v_ref: float = float("nan")
+    """Reference speed at the car's position [m/s]."""
+    timings: dict = field(default_factory=dict)
+    """Seconds spent per phase: ``bank``, ``window``, ``planner``, ``mpc``, ``other``."""
+
+
+class Controller(ABC):
+    """Common interface of every controller."""
+
+    name: str = "controller"
+    needs_truth: bool = False
+
+    @abstractmethod
+    def reset(self, x0: np.ndarray) -> None:
+        """Start a new race from state ``x0``."""
+
+    @abstractmethod
+    def step(self, obs: Observation) -> np.ndarray:
+        """The input ``u = [d, delta]`` to apply over the next period."""
+
+    @property
+    @abstractmethod
+    def diagnostics(self) -> StepDiagnostics:
+        """Diagnostics of the last step."""
+
+
+class MPCController(Controller):
+    """A controller made of a parameter/friction source, the planner and the NMPC.
+
+    Subclasses implement :meth:`adapt`, returning ``(p, mu, model_index)``: the prediction-model
+    parameter vector for the NMPC, the friction estimate for the planner, and an index for the
+    trace (-1 when not from a bank).
+    """
+
+    def __init__(self, nmpc, planner):
+        self.nmpc = nmpc
+        self.planner = planner
+        self._diag = StepDiagnostics()
+        self.failures = 0
+
+    @property
+    def diagnostics(self) -> StepDiagnostics:
+        return self._diag
+
+    def reset(self, x0: np.ndarray) -> None:
+        self.planner.reset()
+        self.nmpc.reset()
+        self.failures = 0
+
+    @abstractmethod
+    def adapt(self, obs: Observation, diag: StepDiagnostics) -> tuple[np.ndarray, float, int]:
+        """Parameters for the NMPC, friction estimate, model index (fills ``diag.timings``)."""
+
+    def step(self, obs: Observation) -> np.ndarray:
+        t_start = time.perf_counter()
+        diag = StepDiagnostics()
+        timings = diag.timings
+        p, mu, index = self.adapt(obs, diag)
+        t0 = time.perf_counter()
+        ref = self.planner.reference(obs.x, mu)
+        c = ref.corridor
+        boundary = Boundary(c.c, c.n, c.lo, c.hi)
+        t1 = time.perf_counter()
+        res = self.nmpc.solve(obs.x, obs.u_prev, ref.xy, boundary, p)
+        t2 = time.perf_counter()
+        timings["planner"] = t1 - t0
+        timings["mpc"] = t2 - t1
+        diag.mu_est, diag.model_index = float(mu), int(index)
+        diag.deviation, diag.v_ref = float(ref.e0), float(ref.v[0])
+        diag.mpc_cost, diag.mpc_success = float(res.cost), bool(res.success)
+        diag.mpc_status, diag.fallback = str(res.status), str(res.fallback)
+        if not res.success:
+            self.failures += 1
+        timings["other"] = max(0.0, (t2 - t_start) - sum(timings.values()))
+        self._diag = diag
+        return np.asarray(res.u[0], float)
+
+
+class NominalController(MPCController):
+    """MPC with the nominal model and nominal mu; no adaptation."""
+
+    name = "nominal"
+
+    def __init__(self, nmpc, planner, params: VehicleParams = ORCA):
+        super().__init__(nmpc, planner)
+        self.theta = params.theta
+        self.mu = float(params.mu)
+
+    def adapt(self, obs, diag):
+        return self.theta, self.mu, -1
+
+
+class OracleController(MPCController):
+    """MPC that knows the plant's true current parameters and true mu at every step."""
+
+    name = "oracle"
+    needs_truth = True
+
+    def adapt(self, obs, diag):
+        if obs.truth is None:
+            raise ValueError("the oracle controller needs the plant's truth in each observation")
+        return obs.truth.params.theta, float(obs.truth.mu), -1
+
+
+class LLAController(MPCController):
+    """LLA-MPC: look-back model selection from a bank, look-ahead NMPC with the selected model.
+
+    Parameters
+    ----------
+    lookback: a :class:`~llampc.adaptation.LookBack` over the model bank.
+    estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
+    nominal: parameters used while fewer than W samples are in the window.
+    """
+
+    name = "lla"
+
+    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA):
+        super().__init__(nmpc, planner)
+        self.lookback = lookback
+        self.estimator = estimator
+        self.nominal_theta = nominal.theta
+        self._x_prev = None
+        self._best = None
+
+    def reset(self, x0):
+        super().reset(x0)
+        self.lookback.reset()
+        self.estimator.reset()
+        self._x_prev = np.array(x0, float)
+        self._best = None
+
+    def adapt(self, obs, diag):
+        t0 = time.perf_counter()
+        x = np.asarray(obs.x, float)
+        if self._x_prev is not None:
+            best = self.lookback.update(self._x_prev, obs.u_prev, x)
+            diag.sample_rejected = bool(getattr(self.lookback, "last_rejected", False))
+        else:
+            best = None
+        t1 = time.perf_counter()
+        if np.all(np.isfinite(x)):
+            self._x_prev = x
+        bank = self.lookback.bank
+        if best is None:
+            theta, index = self.nominal_theta, -1
+            mu = self.estimator.mu
+        else:
+            theta, index = bank.theta[best], int(best)
+            mu = self.estimator.update(self.lookback.mu_of(best))
+        self._best = best
+        t2 = time.perf_counter()
+        diag.timings["bank"] = getattr(self.lookback, "last_timings", {}).get("bank", t1 - t0)
+        diag.timings["window"] = (t1 - t0) - diag.timings["bank"] + (t2 - t1)
+        return theta, mu, index
