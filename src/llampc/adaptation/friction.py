@@ -1,0 +1,68 @@
+"""Friction estimate from the selected model(s) (paper, Sec. III-C, eqs. (9)-(10)).
+
+``mu_bar_k = (Df + Dr) / (m g)`` of the selected model (or the mean over the ``K`` best), smoothed
+``mu_k = gamma mu_bar_k + (1 - gamma) mu_{k-1}``; ``mu_k = mu0`` until a first model is selected.
+(The paper prints ``2 m g``; see :mod:`llampc.vehicle.params` for why the sum of the per-axle peak
+forces is divided by ``m g``.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import LlampcInputError
+
+DEFAULT_GAMMA = 0.3
+"""Smoothing factor: chosen by ``benchmarks/study_lookback.py`` (time constant ~3 steps = 0.06 s;
+within 0.05 of the truth 0.5 s after the sudden drop, and it halves the step-to-step jitter of the
+raw estimate compared with ``gamma = 1``)."""
+
+
+class FrictionEstimator:
+    """Exponentially smoothed friction coefficient of the selected model(s).
+
+    Parameters
+    ----------
+    gamma : smoothing factor in ``(0, 1]`` (1: no smoothing).
+    mu0 : estimate before the first selection (the paper starts at 1.0).
+    K : number of best models averaged for ``mu_bar`` (used by :meth:`update_from`).
+    """
+
+    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1):
+        if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
+            raise LlampcInputError(f"FrictionEstimator gamma must be in (0, 1], got {gamma!r}")
+        if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
+            raise LlampcInputError(f"FrictionEstimator mu0 must be finite and > 0, got {mu0!r}")
+        if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
+            raise LlampcInputError(f"FrictionEstimator K must be an integer >= 1, got {K!r}")
+        self.gamma = float(gamma)
+        self.mu0 = float(mu0)
+        self.K = int(K)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to ``mu0`` (no selection seen)."""
+        self.mu = self.mu0
+        """The current estimate ``mu_k``."""
+        self.mu_bar: float | None = None
+        """The last raw estimate ``mu_bar_k`` (None before the first selection)."""
+
+    def update(self, mu_bar: float | None) -> float:
+        """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``)."""
+        if mu_bar is None or not math.isfinite(mu_bar):
+            return self.mu
+        self.mu_bar = float(mu_bar)
+        self.mu = self.gamma * self.mu_bar + (1.0 - self.gamma) * self.mu
+        return self.mu
+
+    def update_from(self, lookback) -> float:
+        """One step from a :class:`~llampc.adaptation.LookBack`: mean ``mu`` of its ``K`` best models."""
+        if not lookback.ready:
+            return self.update(None)
+        idx = lookback.best_k(self.K) if self.K > 1 else (
+            np.array([lookback.best]) if lookback.best is not None else np.zeros(0, int))
+        if idx.size == 0:
+            return self.update(None)
+        return self.update(float(np.mean(lookback.bank.mu[idx])))

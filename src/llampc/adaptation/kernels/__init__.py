@@ -1,0 +1,249 @@
+"""Bank kernels: the weighted squared one-step prediction error of every model of a bank.
+
+Interface (:class:`BankKernel`)::
+
+    kernel = make_kernel(bank, weights, backend="auto", substeps=1, threads=2)
+    e = kernel.step(x_prev (6,), u_prev (2,), x_obs (6,), dt, out=None)   # -> (N,)
+
+``e[j] = sum_i w_i (f_j(x_prev, u_prev)_i - x_obs_i)^2`` where ``f_j`` is one RK4 step over ``dt``
+(in ``substeps`` sub-steps, :func:`llampc.vehicle.rk4`) of model ``j``'s structure with its
+parameters. A new backend (GPU: JAX, torch) only has to implement :class:`BankKernel` for one
+structure group and register in :data:`BACKENDS`; the look-back and the controller do not change.
+
+Precision: ``x`` and ``y`` do not enter the dynamics, so every backend predicts from ``x_prev``
+with its position moved to the origin and compares the predicted *increment* with
+``x_obs - x_prev`` computed in float64 before any cast: float32 backends keep sub-micrometre
+resolution anywhere on the track. ``psi`` only enters through sin/cos and is wrapped to
+``[-pi, pi]`` for the float32 backends.
+
+Backends (:func:`available_backends`):
+
+* ``"numpy64"`` (alias ``"numpy"``): float64 reference, every structure, exactly
+  :func:`llampc.vehicle.rk4` on :data:`llampc.vehicle.MODELS`.
+* ``"numpy32"``: the same equations in float32 numpy (fallback when the C module is missing).
+* ``"c"``: compiled float32 kernel (``_bank_c``, OpenMP threads, libmvec SIMD) for the
+  ``"dynamic"`` structure; the models of any other structure in a mixed bank go through the
+  ``numpy32`` path and their errors are scattered into the same output.
+* ``"auto"``: ``"c"`` when the compiled module imports, else ``"numpy32"``; the chosen kernel's
+  :attr:`BankKernel.name` says which.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from ...errors import LlampcInputError
+from ...vehicle import MODELS, rk4
+from ...vehicle.dynamics import NUMPY_OPS
+
+try:  # the optional compiled module (built by setup.py; absent without a C compiler)
+    from . import _bank_c  # type: ignore[attr-defined]
+    C_IMPORT_ERROR: str | None = None
+except ImportError as exc:  # pragma: no cover - depends on the build
+    _bank_c = None
+    C_IMPORT_ERROR = str(exc)
+
+BACKENDS = ("auto", "numpy64", "numpy", "numpy32", "c")
+"""Backend names :func:`make_kernel` accepts."""
+
+TWO_PI = 2.0 * math.pi
+
+
+def c_available() -> bool:
+    """Whether the compiled kernel module imported."""
+    return _bank_c is not None
+
+
+def c_build_info() -> dict:
+    """How the compiled module was built (``{}`` when it is not available)."""
+    return dict(_bank_c.build_info()) if _bank_c is not None else {}
+
+
+def available_backends() -> list[str]:
+    """Backends usable on this machine (``"c"`` only when the compiled module imports)."""
+    return ["numpy64", "numpy32"] + (["c"] if c_available() else [])
+
+
+def resolve_backend(backend: str) -> str:
+    """The concrete backend for a name (``"auto"`` -> ``"c"`` or ``"numpy32"``)."""
+    if backend not in BACKENDS:
+        raise LlampcInputError(f"unknown bank backend {backend!r}; known: {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "c" if c_available() else "numpy32"
+    if backend == "numpy":
+        return "numpy64"
+    if backend == "c" and not c_available():
+        raise LlampcInputError(f"bank backend 'c' is not available (compiled module failed to import: "
+                               f"{C_IMPORT_ERROR}); use 'auto' or 'numpy32'")
+    return backend
+
+
+def _check_weights(weights) -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (6,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
+        raise LlampcInputError(f"weights must be 6 finite values >= 0, not all 0, got {weights!r}")
+    return w
+
+
+def _check_inputs(x_prev, u_prev, x_obs, dt):
+    x_prev = np.asarray(x_prev, dtype=np.float64)
+    u_prev = np.asarray(u_prev, dtype=np.float64)
+    x_obs = np.asarray(x_obs, dtype=np.float64)
+    if x_prev.shape != (6,) or x_obs.shape != (6,) or u_prev.shape != (2,):
+        raise LlampcInputError(f"bank step needs x_prev (6,), u_prev (2,), x_obs (6,); got "
+                               f"{x_prev.shape}, {u_prev.shape}, {x_obs.shape}")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise LlampcInputError(f"bank step needs dt > 0, got {dt!r}")
+    return x_prev, u_prev, x_obs
+
+
+class BankKernel(ABC):
+    """Errors of a group of models that share one structure (see the module docstring)."""
+
+    name: str = "?"
+    """Backend and precision, e.g. ``"c-float32"``."""
+    dtype: np.dtype = np.dtype(np.float64)
+    """dtype of the returned errors."""
+
+    def __init__(self, theta: np.ndarray, structure: str, consts: np.ndarray, weights, substeps: int = 1):
+        if structure not in MODELS:
+            raise LlampcInputError(f"unknown model structure {structure!r}; known: {', '.join(MODELS)}")
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise LlampcInputError(f"substeps must be an integer >= 1, got {substeps!r}")
+        self.n = int(theta.shape[0])
+        self.structure = structure
+        self.weights = _check_weights(weights)
+        self.substeps = int(substeps)
+        self.consts = np.asarray(consts, np.float64)
+
+    @abstractmethod
+    def errors(self, x_prev: np.ndarray, u_prev: np.ndarray, dobs: np.ndarray, dt: float,
+               out: np.ndarray) -> None:
+        """Write the ``(n,)`` errors into ``out`` (inputs already validated, float64;
+        ``dobs = x_obs - x_prev``)."""
+
+    def step(self, x_prev, u_prev, x_obs, dt: float, out: np.ndarray | None = None) -> np.ndarray:
+        """Weighted squared one-step errors ``(n,)`` of the models (``out``: optional destination)."""
+        x_prev, u_prev, x_obs = _check_inputs(x_prev, u_prev, x_obs, dt)
+        if out is None:
+            out = np.empty(self.n, self.dtype)
+        self.errors(x_prev, u_prev, x_obs - x_prev, float(dt), out)
+        return out
+
+
+class NumpyKernel(BankKernel):
+    """numpy kernel in float64 (reference) or float32, any registered structure.
+
+    Uses :func:`llampc.vehicle.rk4` on the structure's right-hand side evaluated with
+    :data:`llampc.vehicle.dynamics.NUMPY_OPS` in the kernel's dtype. ``theta`` is stored as
+    ``(8, n)`` rows (struct of arrays) so every parameter is a contiguous vector.
+    """
+
+    def __init__(self, theta, structure, consts, weights, substeps=1, dtype=np.float64):
+        super().__init__(theta, structure, consts, weights, substeps)
+        self.dtype = np.dtype(dtype)
+        self.name = f"numpy-{self.dtype.name}"
+        with np.errstate(over="ignore"):
+            self._soa = np.ascontiguousarray(np.asarray(theta, np.float64).T, dtype=self.dtype)
+        self._bad = ~np.all(np.isfinite(self._soa), axis=0)  # float32 overflow of huge parameters
+        self._c = self.consts.astype(self.dtype)
+        rhs = MODELS[structure].rhs
+        self._f = lambda x, u, th, c: rhs(x, u, th, c, NUMPY_OPS)
+
+    def errors(self, x_prev, u_prev, dobs, dt, out):
+        dt_ = self.dtype.type
+        x0 = x_prev.copy()
+        x0[:2] = 0.0
+        if self.dtype != np.float64:
+            x0[2] = math.remainder(x0[2], TWO_PI)
+        x0 = x0.astype(self.dtype)
+        with np.errstate(all="ignore"):
+            xn = rk4(self._f, x0, u_prev.astype(self.dtype), self._soa.T, self._c, dt_(dt), self.substeps)
+            r = (xn - x0) - dobs.astype(self.dtype)
+            np.einsum("ij,ij,j->i", r, r, self.weights.astype(self.dtype), out=out)
+        if self._bad.any():
+            out[self._bad] = np.inf
+
+
+class CKernel(BankKernel):
+    """Compiled float32 kernel for the ``"dynamic"`` structure (OpenMP threads, SIMD math).
+
+    ``threads`` worker threads (OpenMP) for banks of at least 2048 models; below, one thread.
+    """
+
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, theta, structure, consts, weights, substeps=1, threads: int = 2):
+        if _bank_c is None:
+            raise LlampcInputError(f"the compiled bank kernel is not available: {C_IMPORT_ERROR}")
+        if structure != "dynamic":
+            raise LlampcInputError(f"the C kernel implements the 'dynamic' structure only, not {structure!r}")
+        super().__init__(theta, structure, consts, weights, substeps)
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+            raise LlampcInputError(f"threads must be an integer >= 1, got {threads!r}")
+        self.threads = int(threads)
+        self.name = "c-float32"
+        with np.errstate(over="ignore"):
+            self._soa = np.ascontiguousarray(np.asarray(theta, np.float64).T, dtype=np.float32)
+        self._bad = ~np.all(np.isfinite(self._soa), axis=0)
+        self._consts = tuple(float(v) for v in self.consts)
+        self._w = tuple(float(v) for v in self.weights)
+
+    def errors(self, x_prev, u_prev, dobs, dt, out):
+        if out.dtype != np.float32 or not out.flags.c_contiguous or out.shape != (self.n,):
+            raise LlampcInputError(f"C kernel output must be a contiguous float32 ({self.n},) array")
+        _bank_c.step_dynamic(self._soa, self.n, self._consts, tuple(float(v) for v in x_prev[2:]),
+                             (float(u_prev[0]), float(u_prev[1])), tuple(float(v) for v in dobs), self._w,
+                             dt, self.substeps, self.threads, out)
+        if self._bad.any():
+            out[self._bad] = np.inf
+
+
+class GroupedKernel(BankKernel):
+    """The kernel of a whole bank: one sub-kernel per structure group, errors scattered into ``(N,)``."""
+
+    def __init__(self, bank, weights, backend: str = "auto", substeps: int = 1, threads: int = 2):
+        self.backend = resolve_backend(backend)
+        self.n = bank.n
+        self.weights = _check_weights(weights)
+        self.substeps = substeps
+        self.parts: list[tuple[slice | np.ndarray, BankKernel]] = []
+        for name, idx in bank.groups():
+            sel = slice(None) if idx.size == bank.n else (
+                slice(int(idx[0]), int(idx[-1]) + 1) if idx[-1] - idx[0] + 1 == idx.size else idx)
+            th = bank.theta[sel]
+            if self.backend == "c" and name == "dynamic":
+                k = CKernel(th, name, bank.consts, weights, substeps, threads)
+            elif self.backend == "numpy64":
+                k = NumpyKernel(th, name, bank.consts, weights, substeps, np.float64)
+            else:
+                k = NumpyKernel(th, name, bank.consts, weights, substeps, np.float32)
+            self.parts.append((sel, k))
+        dts = {k.dtype for _, k in self.parts}
+        self.dtype = np.dtype(np.float64) if np.dtype(np.float64) in dts else np.dtype(np.float32)
+        self.name = "+".join(dict.fromkeys(k.name for _, k in self.parts))
+
+    def errors(self, x_prev, u_prev, dobs, dt, out):
+        if len(self.parts) == 1 and out.dtype == self.parts[0][1].dtype and out.flags.c_contiguous:
+            self.parts[0][1].errors(x_prev, u_prev, dobs, dt, out)
+            return
+        for sel, k in self.parts:
+            if isinstance(sel, slice) and out.dtype == k.dtype and out[sel].flags.c_contiguous:
+                k.errors(x_prev, u_prev, dobs, dt, out[sel])
+            else:
+                tmp = np.empty(k.n, k.dtype)
+                k.errors(x_prev, u_prev, dobs, dt, tmp)
+                out[sel] = tmp
+
+
+def make_kernel(bank, weights=(1, 1, 1, 1, 1, 1), backend: str = "auto", substeps: int = 1,
+                threads: int = 2) -> GroupedKernel:
+    """The kernel computing the errors of all models of ``bank`` (see the module docstring)."""
+    return GroupedKernel(bank, weights, backend, substeps, threads)
+
+
+__all__ = ["BACKENDS", "BankKernel", "CKernel", "GroupedKernel", "NumpyKernel", "available_backends",
+           "c_available", "c_build_info", "make_kernel", "resolve_backend"]

@@ -1,0 +1,194 @@
+"""Look-back model selection (paper, Sec. III-B, eqs. (3)-(5)).
+
+Every step, the bank kernel gives the one-step prediction error ``e_k^j`` of all ``N`` models;
+:class:`LookBack` keeps the sliding sum over the last ``W`` accepted samples,
+``E_k^j = sum_{i<W} e_{k-i}^j``, and returns ``argmin_j E_k^j`` once ``W`` samples have been seen
+(``None`` before: the controller uses its nominal model).
+
+Memory and cost
+---------------
+An exact sliding window has to subtract the error that leaves it, so the errors of the last ``W``
+steps are stored: a ring buffer of ``W x N`` values in the kernel's dtype (float32 for the C and
+numpy32 backends: 40 MB at ``N = 10^6, W = 10``) plus the running sum ``(N,)`` in float64. This is
+the honest minimum for an exact window (the paper's "O(N)" would need an exponential forgetting
+window instead). Each step costs ``O(N)``: subtract the leaving row, add the new one, argmin; the
+float64 sum is re-synchronised from the ring every ``resync_every`` steps (``O(N W)``, amortised
+negligible) so rounding cannot accumulate over a long race.
+
+Non-finite values
+-----------------
+* An error that is NaN or inf (a model that diverged) is stored as ``+inf``; the model is excluded
+  (never selected, never in :meth:`LookBack.best_k`) while that value is inside the window, and
+  comes back once it has left (a per-model count of non-finite entries is kept; the running sum
+  only holds the finite ones).
+* A sample whose ``x_prev``, ``u_prev`` or ``x_obs`` is not finite is *rejected*: nothing is added,
+  :attr:`LookBack.last_rejected` is set, :attr:`LookBack.n_rejected` counts them, and ``update``
+  returns the previous selection.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import LlampcInputError
+from .bank import ModelBank
+from .kernels import make_kernel
+
+DEFAULT_WINDOW = 10
+"""Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
+
+DEFAULT_WEIGHTS = (0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
+"""Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``.
+
+Chosen by ``benchmarks/study_lookback.py`` (see the numbers there and in the adaptation report):
+velocities in m/s and the yaw rate scaled by ``0.1 s`` (``0.01`` on its square) so that the
+velocity and yaw-rate channels contribute equally to the error of a wrong tyre model; position
+and heading carry no independent information one step ahead (their one-step errors are
+``dt/2`` times the velocity errors) and are left out."""
+
+
+class LookBack:
+    """Sliding-window selection of the best model of a bank.
+
+    Parameters
+    ----------
+    bank : the :class:`~llampc.adaptation.ModelBank`.
+    window : ``W`` >= 1 [steps].
+    weights : 6 weights of the squared error per state component (default :data:`DEFAULT_WEIGHTS`).
+    backend : kernel backend (``"auto"``, ``"c"``, ``"numpy32"``, ``"numpy64"``, see
+        :mod:`llampc.adaptation.kernels`); :attr:`backend_name` says which one runs.
+    dt : sampling period [s] of ``update`` calls (default 0.02).
+    substeps : RK4 sub-steps of the prediction (must match the MPC's prediction model; default 1).
+    threads : threads of the C kernel.
+    resync_every : steps between exact recomputations of the running sum from the ring.
+    """
+
+    def __init__(self, bank: ModelBank, window: int = DEFAULT_WINDOW, weights=DEFAULT_WEIGHTS,
+                 backend: str = "auto", dt: float = 0.02, substeps: int = 1, threads: int = 2,
+                 resync_every: int = 1000):
+        if not isinstance(bank, ModelBank):
+            raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
+        if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+            raise LlampcInputError(f"LookBack window must be an integer >= 1, got {window!r}")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise LlampcInputError(f"LookBack dt must be > 0, got {dt!r}")
+        if isinstance(resync_every, bool) or not isinstance(resync_every, (int, np.integer)) or resync_every < 1:
+            raise LlampcInputError(f"LookBack resync_every must be an integer >= 1, got {resync_every!r}")
+        self.bank = bank
+        self.window = int(window)
+        self.dt = float(dt)
+        self.resync_every = int(resync_every)
+        self.kernel = make_kernel(bank, weights, backend, substeps, threads)
+        self.weights = self.kernel.weights
+        n = bank.n
+        self._ring = np.zeros((self.window, n), self.kernel.dtype)
+        self._row_bad = np.zeros(self.window, bool)
+        self._sum = np.zeros(n, np.float64)
+        self._bad = np.zeros(n, np.int32)
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget all samples (the window starts empty)."""
+        self._ring[...] = 0
+        self._row_bad[:] = False
+        self._sum[:] = 0.0
+        self._bad[:] = 0
+        self._pos = 0
+        self.count = 0
+        """Accepted samples since the last reset."""
+        self.n_rejected = 0
+        """Samples rejected for a non-finite state or input."""
+        self.last_rejected = False
+        """Whether the last ``update`` rejected its sample."""
+        self.best: int | None = None
+        """Index of the selected model (``None`` before ``W`` samples or when all are excluded)."""
+
+    @property
+    def backend_name(self) -> str:
+        """The kernel that runs, e.g. ``"c-float32"`` or ``"numpy-float32"``."""
+        return self.kernel.name
+
+    @property
+    def ready(self) -> bool:
+        """Whether ``W`` samples have been accepted (a model is selected from now on)."""
+        return self.count >= self.window
+
+    @property
+    def window_errors(self) -> np.ndarray:
+        """``E^j`` over the samples in the window, ``(N,)`` float64; ``+inf`` for excluded models."""
+        e = self._sum.copy()
+        e[self._bad > 0] = np.inf
+        return e
+
+    # -- update --------------------------------------------------------------------------------
+    def update(self, x_prev, u_prev, x_obs) -> int | None:
+        """Add the sample ``(x_prev, u_prev) -> x_obs`` and return the selected model index or None."""
+        x_prev = np.asarray(x_prev, np.float64)
+        u_prev = np.asarray(u_prev, np.float64)
+        x_obs = np.asarray(x_obs, np.float64)
+        if x_prev.shape != (6,) or u_prev.shape != (2,) or x_obs.shape != (6,):
+            raise LlampcInputError(f"LookBack.update needs x_prev (6,), u_prev (2,), x_obs (6,); got "
+                                   f"{x_prev.shape}, {u_prev.shape}, {x_obs.shape}")
+        if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(x_obs))):
+            self.last_rejected = True
+            self.n_rejected += 1
+            return self.best
+        self.last_rejected = False
+        slot = self._pos
+        row = self._ring[slot]
+        if self.count >= self.window:  # the oldest sample leaves the window
+            if self._row_bad[slot]:
+                fin = np.isfinite(row)
+                self._sum -= np.where(fin, row, 0.0)
+                self._bad -= ~fin
+            else:
+                self._sum += -row.astype(np.float64) if row.dtype != np.float64 else -row
+        self.kernel.step(x_prev, u_prev, x_obs, self.dt, out=row)
+        total = float(np.sum(row, dtype=np.float64))
+        if math.isfinite(total):  # all finite (a sum of finite float32 cannot overflow float64)
+            self._sum += row
+            self._row_bad[slot] = False
+        else:
+            fin = np.isfinite(row)
+            row[~fin] = np.inf
+            self._sum += np.where(fin, row, 0.0)
+            self._bad += ~fin
+            self._row_bad[slot] = True
+        self._pos = (slot + 1) % self.window
+        self.count += 1
+        if self.count % self.resync_every == 0:
+            self._resync()
+        self.best = self._select() if self.count >= self.window else None
+        return self.best
+
+    def _resync(self) -> None:
+        rows = self._ring[: min(self.count, self.window)]
+        with np.errstate(invalid="ignore"):
+            fin = np.isfinite(rows)
+            self._sum[:] = np.where(fin, rows, 0.0).sum(axis=0, dtype=np.float64)
+        self._bad[:] = (~fin).sum(axis=0)
+
+    def _select(self) -> int | None:
+        e = self._sum
+        if self._row_bad.any():
+            e = np.where(self._bad > 0, np.inf, e)
+        j = int(np.argmin(e))
+        return j if math.isfinite(e[j]) else None
+
+    def best_k(self, k: int) -> np.ndarray:
+        """Indices of the ``k`` models with the smallest window error, best first (ties: lower index).
+
+        Excluded models never appear, so fewer than ``k`` may come back; empty before ``W`` samples.
+        """
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise LlampcInputError(f"best_k needs an integer k >= 1, got {k!r}")
+        if self.count < self.window:
+            return np.zeros(0, np.int64)
+        e = self.window_errors
+        k = min(int(k), e.size)
+        idx = np.argpartition(e, k - 1)[:k] if k < e.size else np.arange(e.size)
+        idx = idx[np.lexsort((idx, e[idx]))]
+        return idx[np.isfinite(e[idx])]
