@@ -4,10 +4,13 @@ from .friction import (FACTOR_NAMES, KINDS, FrictionPatch, FrictionSchedule, Ons
                        apply_factors, describe_scenarios, list_scenarios, scenario_from_config,
                        scenario_from_name)
 from .plant import BACKENDS, SimulationError, Simulator, StepResult, make_stepper, start_state
+from .env import ENV_ID, RacingEnv, register_env
+
+register_env()
 
 __all__ = [
     "FACTOR_NAMES", "KINDS", "FrictionPatch", "FrictionSchedule", "Onset", "ScheduleState",
     "apply_factors", "describe_scenarios", "list_scenarios", "scenario_from_config",
     "scenario_from_name", "BACKENDS", "SimulationError", "Simulator", "StepResult", "make_stepper",
-    "start_state",
+    "start_state", "ENV_ID", "RacingEnv", "register_env",
 ]
