@@ -1,0 +1,395 @@
+"""Nonlinear MPC for reference-point tracking inside soft track boundaries.
+
+One optimisation problem is built at construction; the model parameters ``p`` are parameters of
+it, so switching between the nominal model and any bank model costs nothing.
+
+Problem (stages ``k = 0..H``, ``Ts`` sampling period)::
+
+    min   sum_{k=1..H} q_k ||p_k - ref_k||^2                        (q_H = q + q_terminal)
+        + sum_{k=0..H-1} (u_k - u_{k-1})' R (u_k - u_{k-1})          (u_{-1} = previously applied input)
+        + sum_{k=1..H} (w_slack2 s_k^2 + w_slack1 s_k)
+    s.t.  x_0 = x0,  x_{k+1} = RK4(f(., ., p), x_k, u_k, Ts)
+          u_min <= u_k <= u_max,  |delta_k - delta_{k-1}| <= delta_rate_max * Ts
+          lo_k - s_k <= (p_k - c_k) . n_k <= hi_k + s_k,  s_k >= 0   (k = 1..H)
+
+where ``p_k = x_k[0:2]`` is the predicted position. The cost is quadratic in the decision
+variables, so its Gauss-Newton Hessian is exact and constant; only the dynamics are linearised.
+
+Decision variables are laid out for the structure-exploiting QP solver HPIPM: augmented stage
+states ``z_k = [x_k (6), u_{k-1} (2), s_k (1)]`` and stage controls ``v_k = [u_k (2), sigma_k (1)]``
+with ``z_{k+1} = [f(x_k, u_k), u_k, sigma_k]``, so the input-increment cost, the steering-rate
+bound and the soft boundary are all stage-wise (``w = [z_0, v_0, z_1, ..., v_{H-1}, z_H]``).
+
+Solvers (:attr:`MPCSettings.solver`):
+
+* ``"rti"``: real-time iteration, one Gauss-Newton SQP step per call: one CasADi function builds
+  the QP (linearisation at the shifted previous solution) and calls HPIPM through ``casadi.conic``;
+* ``"sqp"``: the same step iterated until the step is below :attr:`MPCSettings.sqp_tol`;
+* ``"ipopt"``: reference path, IPOPT with the exact Hessian, converged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import LlampcInputError
+from ..settings import non_negative, one_of, positive, setting, validate
+from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
+from .models import PredictionModel
+
+
+def ca_norm_inf(v) -> float:
+    import casadi as ca
+
+    return float(ca.norm_inf(v))
+
+NZ = NX + NU + 1
+"""Augmented stage state ``z = [x (6), u_prev (2), slack (1)]``."""
+NV = NU + 1
+"""Stage control ``v = [u (2), next slack (1)]``."""
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of :class:`NMPC` (TOML table ``[mpc]``)."""
+
+    horizon: int = setting(20, "prediction horizon H [steps]", check=positive)
+    Ts: float = setting(0.02, "sampling period [s]", check=positive)
+    q: float = setting(2000.0, "weight of the position error ||p_k - ref_k||^2, k = 1..H [1/m^2]",
+                       check=positive)
+    q_terminal: float = setting(2000.0, "extra weight on the last position error ||p_H - ref_H||^2 "
+                                "[1/m^2]", check=non_negative)
+    r_d: float = setting(5e-3, "weight of the duty-cycle increment (d_k - d_{k-1})^2 [-]", check=non_negative)
+    r_delta: float = setting(1.0, "weight of the steering increment (delta_k - delta_{k-1})^2 [1/rad^2]",
+                             check=non_negative)
+    w_slack2: float = setting(1e5, "quadratic penalty on the boundary slack s_k^2 [1/m^2]", check=positive)
+    w_slack1: float = setting(1e3, "linear penalty on the boundary slack s_k [1/m]", check=non_negative)
+    solver: str = setting("rti", "'rti' (one Gauss-Newton SQP step, HPIPM), 'sqp' (iterated to "
+                          "convergence), 'ipopt' (exact Hessian, converged)", check=one_of("rti", "sqp", "ipopt"))
+    hpipm_mode: str = setting("speed_abs", "HPIPM mode for 'rti'/'sqp'", check=one_of(
+        "speed_abs", "speed", "balance", "robust"))
+    hpipm_warm_start: bool = setting(False, "start HPIPM's interior point from the shifted solution")
+    sqp_max_iter: int = setting(20, "most SQP iterations for solver 'sqp'", check=positive)
+    sqp_tol: float = setting(1e-8, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
+    ipopt_max_iter: int = setting(200, "most IPOPT iterations for solver 'ipopt'", check=positive)
+    ipopt_tol: float = setting(1e-8, "IPOPT convergence tolerance", check=positive)
+
+    def __post_init__(self):
+        validate(self)
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Local track geometry of the soft boundary constraint, stages ``k = 1..H``.
+
+    ``lo_k - s_k <= (p_k - c_k) . n_k <= hi_k + s_k`` with ``c`` points (H, 2) [m], unit normals
+    ``n`` (H, 2), bounds ``lo``, ``hi`` (H,) [m] (``lo <= hi``).
+    """
+
+    c: np.ndarray
+    n: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self):
+        for name in ("c", "n", "lo", "hi"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
+        H = self.lo.shape[0] if self.lo.ndim == 1 else -1
+        if not (self.c.shape == (H, 2) and self.n.shape == (H, 2) and self.lo.shape == (H,)
+                and self.hi.shape == (H,)):
+            raise LlampcInputError(f"Boundary: need c (H,2), n (H,2), lo (H,), hi (H,); got {self.c.shape}, "
+                                   f"{self.n.shape}, {self.lo.shape}, {self.hi.shape}")
+        if np.any(self.lo > self.hi):
+            raise LlampcInputError("Boundary: lo must be <= hi at every stage")
+
+    @classmethod
+    def free(cls, horizon: int) -> "Boundary":
+        """No boundary (a constraint ``-1 <= 0 <= 1`` that never binds)."""
+        return cls(np.zeros((horizon, 2)), np.zeros((horizon, 2)), -np.ones(horizon), np.ones(horizon))
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """Outcome of one :meth:`NMPC.solve`. Apply ``u[0]``.
+
+    ``u`` (H, 2) planned inputs; ``x`` (H+1, 6) predicted states (``x[0]`` = the measured state;
+    NaN for a ``"brake"`` fallback); ``cost`` the objective of the returned plan (NaN on a
+    fallback); ``iterations`` SQP / IPOPT iterations; ``solve_time_s`` wall time of the call [s];
+    ``fallback`` ``"none"`` | ``"shifted"`` (the previous plan shifted) | ``"brake"``.
+    """
+
+    success: bool
+    status: str
+    cost: float
+    u: np.ndarray
+    x: np.ndarray
+    iterations: int
+    solve_time_s: float
+    fallback: str = "none"
+    slack: np.ndarray | None = None
+    """Boundary slacks ``s_k`` (H,) [m] of stages 1..H (None on a fallback)."""
+
+
+class NMPC:
+    """Nonlinear MPC with one solver built at construction; ``p`` is a parameter of it.
+
+    ``NMPC(settings, model, limits).solve(x0, u_prev, ref_xy, boundary, p) -> MPCResult``.
+    Solver failures never raise: they return a fallback and are counted in :attr:`failures`.
+    """
+
+    def __init__(self, settings: MPCSettings | None = None, model: PredictionModel | None = None,
+                 limits: InputLimits = ORCA_LIMITS):
+        import casadi as ca
+
+        self.settings = s = settings or MPCSettings()
+        self.model = model or PredictionModel.from_structure("dynamic")
+        self.limits = limits
+        self.failures = 0
+        self.H = H = s.horizon
+        self.n_p = self.model.n_p
+        self.nw = NZ * (H + 1) + NV * H
+        self._prev_w: np.ndarray | None = None   # last accepted solution (for warm start)
+        self._plan: tuple[np.ndarray, np.ndarray] | None = None  # (u, x) of the last success
+        self._plan_offset = 0                    # how many steps the plan has been shifted by
+
+        # ---- symbols and layout --------------------------------------------------------------
+        w = ca.SX.sym("w", self.nw)
+        P = ca.SX.sym("P", 8 * H + self.n_p)       # ref(2H) c(2H) n(2H) lo(H) hi(H) p(n_p)
+        ref = ca.reshape(P[0:2 * H], 2, H)
+        cc = ca.reshape(P[2 * H:4 * H], 2, H)
+        nn = ca.reshape(P[4 * H:6 * H], 2, H)
+        lo, hi = P[6 * H:7 * H], P[7 * H:8 * H]
+        p = P[8 * H:]
+        zi = [slice(k * (NZ + NV), k * (NZ + NV) + NZ) for k in range(H + 1)]
+        vi = [slice(k * (NZ + NV) + NZ, (k + 1) * (NZ + NV)) for k in range(H)]
+        self._zi, self._vi = zi, vi
+        Z = [w[sl] for sl in zi]
+        V = [w[sl] for sl in vi]
+
+        # ---- cost (quadratic in w) -----------------------------------------------------------
+        R = ca.diag(ca.DM([s.r_d, s.r_delta]))
+        J = 0
+        for k in range(H):
+            du = V[k][0:NU] - Z[k][NX:NX + NU]
+            J += ca.mtimes([du.T, R, du])
+        for k in range(1, H + 1):
+            e = Z[k][0:2] - ref[:, k - 1]
+            qk = s.q + (s.q_terminal if k == H else 0.0)
+            J += qk * ca.dot(e, e)
+            sk = Z[k][NZ - 1]
+            J += s.w_slack2 * sk ** 2 + s.w_slack1 * sk
+
+        # ---- constraints in HPIPM order [gap0, con0, gap1, con1, ..., conH] ------------------
+        rate = limits.delta_rate_max * s.Ts
+        g, lbg, ubg = [], [], []
+        lbg_sym, ubg_sym = [], []
+        for k in range(H + 1):
+            if k < H:
+                xk, uk = Z[k][0:NX], V[k][0:NU]
+                xnext = self.model.discrete(xk, uk, p, s.Ts)
+                g.append(ca.vertcat(xnext, uk, V[k][NU]) - Z[k + 1])
+                lbg_sym.append(ca.DM.zeros(NZ))
+                ubg_sym.append(ca.DM.zeros(NZ))
+                g.append(V[k][1] - Z[k][NX + 1])     # steering rate
+                lbg_sym.append(ca.DM(-rate))
+                ubg_sym.append(ca.DM(rate))
+            if k >= 1:
+                proj = ca.dot(Z[k][0:2] - cc[:, k - 1], nn[:, k - 1])
+                sk = Z[k][NZ - 1]
+                g.append(ca.vertcat(proj + sk, proj - sk))
+                lbg_sym.append(ca.vertcat(lo[k - 1], -ca.inf))
+                ubg_sym.append(ca.vertcat(ca.inf, hi[k - 1]))
+        g = ca.vertcat(*g)
+        lbg_e = ca.vertcat(*lbg_sym)
+        ubg_e = ca.vertcat(*ubg_sym)
+        self.ng = g.shape[0]
+
+        # ---- variable bounds (x0, u_prev enter through z_0) ------------------------------------
+        xu = ca.SX.sym("xu", NX + NU)                  # [x0, u_prev]
+        z0 = ca.vertcat(xu, 0.0)
+        lbx = np.full(self.nw, -np.inf)
+        ubx = np.full(self.nw, np.inf)
+        for k in range(H):
+            lbx[vi[k]] = [limits.d_min, -limits.delta_max, 0.0]
+            ubx[vi[k]] = [limits.d_max, limits.delta_max, np.inf]
+        for k in range(1, H + 1):
+            lbx[zi[k].stop - 1] = 0.0
+        lbx_e = ca.vertcat(z0, ca.DM(lbx[NZ:]))
+        ubx_e = ca.vertcat(z0, ca.DM(ubx[NZ:]))
+
+        # ---- warm starts: shifted previous solution, or a forward simulation ------------------
+        wp = ca.SX.sym("w_prev", self.nw)
+        zl, vl = wp[zi[H]], wp[vi[H - 1]]
+        # (stage 0 dropped: z_0 <- measured, v_0..v_{H-2} <- v_1..v_{H-1}, v_{H-1} repeated)
+        w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], vl,
+                             self.model.discrete(zl[0:NX], vl[0:NU], p, s.Ts), vl)
+        u_hold = ca.fmin(ca.fmax(xu[NX:], ca.DM(limits.lower)), ca.DM(limits.upper))
+        parts, xs = [z0], xu[0:NX]
+        for k in range(H):
+            parts.append(ca.vertcat(u_hold, 0.0))
+            xs = self.model.discrete(xs, u_hold, p, s.Ts)
+            parts.append(ca.vertcat(xs, u_hold, 0.0))
+        w_init = ca.vertcat(*parts)
+        self._f_shift = ca.Function("w_shift", [wp, xu, P], [w_shift])
+        self._f_init = ca.Function("w_init", [xu, P], [w_init])
+        self._f_J = ca.Function("J", [w, P], [J])
+
+        const_cost = 0
+        for k in range(1, H + 1):
+            const_cost += (s.q + (s.q_terminal if k == H else 0.0)) * ca.dot(ref[:, k - 1], ref[:, k - 1])
+
+        if s.solver in ("rti", "sqp"):
+            Hs = ca.hessian(J, w)[0]
+            Hdm = ca.DM(ca.evalf(ca.substitute(Hs, ca.vertcat(w, P), ca.DM.zeros(w.shape[0] + P.shape[0]))))
+            g_lin = ca.substitute(ca.gradient(J, w), w, ca.DM.zeros(self.nw))   # J = w'Hw/2 + g_lin'w + c
+            A = ca.jacobian(g, w)
+            off = g - ca.mtimes(A, w)                     # g(w) ~ A w + off near the linearisation point
+            f_qp = ca.Function("qp_data", [w, xu, P],
+                               [g_lin, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e, const_cost])
+            ws = f_qp(w_shift, xu, P)
+            wi = f_qp(w_init, xu, P)
+            self._qp_iter = f_qp
+            self._qp_shift = ca.Function("qp_shift", [wp, xu, P], [w_shift, *ws])
+            self._qp_init = ca.Function("qp_init", [xu, P], [w_init, *wi])
+            ng_stage = [1] + [3] * (H - 1) + [2]
+            opts = {"N": H, "nx": [NZ] * (H + 1), "nu": [NV] * H + [0], "ng": ng_stage,
+                    "print_time": False, "error_on_fail": False, "inf": 1e4,
+                    "hpipm": {"mode": s.hpipm_mode, "iter_max": 100, "warm_start": int(s.hpipm_warm_start)}}
+            self._conic = ca.conic("qp", "hpipm", {"h": Hdm.sparsity(), "a": A.sparsity()}, opts)
+            self._H = Hdm
+            self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
+        else:
+            nlp = {"x": w, "p": P, "f": J, "g": g}
+            opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
+                                                     "max_iter": s.ipopt_max_iter, "tol": s.ipopt_tol}}
+            self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
+            self._bounds = ca.Function("bounds", [xu, P], [lbx_e, ubx_e, lbg_e, ubg_e])
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the warm start and the last plan (``failures`` is kept)."""
+        self._prev_w = None
+        self._plan = None
+        self._plan_offset = 0
+
+    def _pack(self, ref_xy, boundary: Boundary, p) -> np.ndarray:
+        return np.concatenate([ref_xy.reshape(-1), boundary.c.reshape(-1), boundary.n.reshape(-1),
+                               boundary.lo, boundary.hi, p])
+
+    def _check(self, x0, u_prev, ref_xy, boundary, p):
+        H = self.H
+        x0 = np.asarray(x0, float).reshape(-1) if np.size(x0) == NX else np.asarray(x0, float)
+        if x0.shape != (NX,):
+            raise LlampcInputError(f"x0 must have shape (6,), got {x0.shape}")
+        u_prev = np.asarray(u_prev, float)
+        if u_prev.shape != (NU,):
+            raise LlampcInputError(f"u_prev must have shape (2,), got {u_prev.shape}")
+        ref_xy = np.asarray(ref_xy, float)
+        if ref_xy.shape != (H, 2):
+            raise LlampcInputError(f"ref_xy must have shape ({H}, 2), got {ref_xy.shape}")
+        if boundary is None:
+            boundary = Boundary.free(H)
+        elif not isinstance(boundary, Boundary):
+            raise LlampcInputError(f"boundary must be a Boundary or None, got {type(boundary).__name__}")
+        elif boundary.lo.shape != (H,):
+            raise LlampcInputError(f"boundary must have H = {H} stages, got {boundary.lo.shape[0]}")
+        if p is None:
+            if self.model.p_nominal is None:
+                raise LlampcInputError(f"model {self.model.name!r} has no p_nominal: pass p ({self.n_p},)")
+            p = self.model.p_nominal
+        p = np.asarray(p, float).reshape(-1)
+        if p.shape != (self.n_p,):
+            raise LlampcInputError(f"p must have shape ({self.n_p},), got {p.shape}")
+        return x0, u_prev, ref_xy, boundary, p
+
+    def solve(self, x0, u_prev, ref_xy, boundary: Boundary | None = None, p=None) -> MPCResult:
+        """One MPC step from state ``x0`` (6,) with previously applied input ``u_prev`` (2,),
+        reference positions ``ref_xy`` (H, 2) [m] for stages 1..H, ``boundary`` (or None) and model
+        parameters ``p`` (n_p,) (None: the model's ``p_nominal``). Never raises on solver failure."""
+        t0 = time.perf_counter()
+        x0, u_prev, ref_xy, boundary, p = self._check(x0, u_prev, ref_xy, boundary, p)
+        P = self._pack(ref_xy, boundary, p)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(P))):
+            return self._fail("non-finite input (x0, u_prev, ref, boundary or p)", x0, u_prev, t0)
+        xu = np.concatenate([x0, u_prev])
+        try:
+            if self.settings.solver == "ipopt":
+                w, ok, status, iters, cost = self._solve_ipopt(xu, P)
+            else:
+                w, ok, status, iters, cost = self._solve_sqp(xu, P)
+        except Exception as e:  # noqa: BLE001 - any solver exception is a failure, never raised
+            return self._fail(f"exception: {type(e).__name__}: {e}", x0, u_prev, t0)
+        if not ok:
+            return self._fail(status, x0, u_prev, t0)
+        if not np.all(np.isfinite(w)):
+            return self._fail("non-finite solution", x0, u_prev, t0)
+        self._prev_w = w
+        W = w.reshape(-1)
+        Zs = np.concatenate([W, np.zeros(NV)]).reshape(self.H + 1, NZ + NV)
+        U, X = Zs[:-1, NZ:NZ + NU].copy(), Zs[:, :NX].copy()
+        self._plan, self._plan_offset = (U, X), 0
+        return MPCResult(True, status, cost, U, X, iters, time.perf_counter() - t0, "none",
+                         slack=Zs[1:, NZ - 1].copy())
+
+    # ------------------------------------------------------------------------------------------
+    def _solve_sqp(self, xu, P):
+        s = self.settings
+        conic, Hm, lam0 = self._conic, self._H, self._lam0
+        if self._prev_w is not None:
+            w, g, A, lba, uba, lbx, ubx, c0 = self._qp_shift.call([self._prev_w, xu, P])
+        else:
+            w, g, A, lba, uba, lbx, ubx, c0 = self._qp_init.call([xu, P])
+        n_iter = 1 if s.solver == "rti" else s.sqp_max_iter
+        status = "max_iter"
+        for it in range(1, n_iter + 1):
+            x_new, cost = conic.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[:2]
+            st = conic.stats()
+            if not st["success"]:
+                return w, False, f"qp failed: {st.get('return_status')}", it, np.nan
+            if s.solver == "rti":
+                return x_new.full(), True, "rti", 1, float(cost) + float(c0)
+            step = float(ca_norm_inf(x_new - w))
+            w = x_new
+            if step <= s.sqp_tol:
+                status = "converged"
+                break
+            g, A, lba, uba, lbx, ubx, c0 = self._qp_iter.call([w, xu, P])
+        return w.full(), True, status, it, float(cost) + float(c0)
+
+    def _solve_ipopt(self, xu, P):
+        if self._prev_w is not None:
+            w0 = self._f_shift.call([self._prev_w, xu, P])[0]
+        else:
+            w0 = self._f_init.call([xu, P])[0]
+        lbx, ubx, lbg, ubg = self._bounds.call([xu, P])
+        sol = self._nlp(x0=w0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        st = self._nlp.stats()
+        return (sol["x"].full(), bool(st["success"]), str(st["return_status"]),
+                int(st.get("iter_count", -1)), float(sol["f"]))
+
+    def _fail(self, status: str, x0, u_prev, t0) -> MPCResult:
+        """Fallback: the last plan shifted by one more step, else a braking input."""
+        self.failures += 1
+        self._prev_w = None                      # re-initialise from a forward simulation
+        H = self.H
+        u_prev = np.asarray(u_prev, float)
+        if self._plan is not None and self._plan_offset + 1 < H:
+            self._plan_offset += 1
+            U0, X0 = self._plan
+            o = self._plan_offset
+            U = np.concatenate([U0[o:], np.repeat(U0[-1:], o, axis=0)])
+            X = np.concatenate([X0[o:], np.repeat(X0[-1:], o, axis=0)])
+            if np.all(np.isfinite(u_prev)):
+                U[0] = self.limits.clip(U[0], u_prev, self.settings.Ts)
+            return MPCResult(False, status, float("nan"), U, X, 0, time.perf_counter() - t0, "shifted")
+        self._plan = None
+        steer = float(u_prev[1]) if np.isfinite(u_prev[1]) else 0.0
+        steer = float(np.clip(steer, -self.limits.delta_max, self.limits.delta_max))
+        vx = float(x0[3]) if np.isfinite(x0[3]) else 0.0
+        d = self.limits.d_min if vx > 0.5 else max(0.0, self.limits.d_min)
+        U = np.tile([d, steer], (H, 1))
+        X = np.full((H + 1, NX), np.nan)
+        return MPCResult(False, status, float("nan"), U, X, 0, time.perf_counter() - t0, "brake")
