@@ -100,7 +100,13 @@ def make_stepper(model: str = "dynamic", consts=None, dt: float = 0.02, substeps
 
 
 class _Progress:
-    """Unwrapped progress and completed laps from successive projections on a track."""
+    """Unwrapped progress and completed laps from successive projections on a track.
+
+    Progress is counted from the start position; a lap is completed each time the unwrapped
+    progress passes a multiple of the track length (driving backwards undoes progress, so a car
+    cannot gain a lap by crossing the start line backwards and forwards). One projection per step
+    (with the previous ``s`` as hint) gives progress and the on-track test
+    ``-w_right(s) + half_width <= n <= w_left(s) - half_width`` (as ``Track.is_inside``)."""
 
     def __init__(self, track, xy):
         self.track = track
@@ -110,13 +116,16 @@ class _Progress:
         self.s_start = float(s)
         self.s = 0.0  # progress since the start position
 
-    def update(self, xy) -> tuple[float, int]:
-        s, _ = self.track.project(np.asarray(xy, float), s_hint=self.s_wrapped)
-        s = float(s)
+    def update(self, xy, half_width: float) -> tuple[float, int, bool]:
+        """Advance to position ``xy``: ``(unwrapped progress, laps, car disc inside the borders)``."""
+        s, n = self.track.project(np.asarray(xy, float), s_hint=self.s_wrapped)
+        s, n = float(s), float(n)
         ds = (s - self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
         self.s_wrapped = s
         self.s += ds
-        return self.s, self.lap
+        _, _, wl, wr = self.track.interpolate(np.float64(s))
+        inside = (n <= float(wl) - half_width) and (n >= -float(wr) + half_width)
+        return self.s, self.lap, bool(inside)
 
     @property
     def lap(self) -> int:
@@ -137,7 +146,7 @@ class Simulator:
     ----------
     params, limits : nominal parameters (scaled by the schedule) and actuator limits.
     schedule : :class:`FrictionSchedule` (default: constant friction).
-    track : a ``llampc.tracks.Track`` (or anything with ``length``, ``project``, ``is_inside``);
+    track : a ``llampc.tracks.Track`` (or anything with ``length``, ``project``, ``interpolate``);
         ``None``: progress is the odometer (distance driven), ``lap = 0``, always on track.
     dt : control period [s]; substeps : RK4 steps per period; model : ``"dynamic"`` or
         ``"kinematic"``; backend : ``"casadi"`` or ``"numpy"`` (same equations, see module doc).
@@ -256,8 +265,7 @@ class Simulator:
                                   f"applying u = {fmt(u)} from x = {fmt(self._x)}")
         s_prev = self._s
         if self._progress is not None:
-            self._s, self._lap = self._progress.update(x_next[:2])
-            on_track = bool(np.all(self.track.is_inside(x_next[:2], half_width=self.half_width)))
+            self._s, self._lap, on_track = self._progress.update(x_next[:2], self.half_width)
         else:
             self._s = s_prev + float(np.hypot(*(x_next[:2] - self._x[:2])))
             on_track = True

@@ -1,0 +1,48 @@
+"""Plant on the paper's tracks (read from ../shared, via llampc.tracks)."""
+
+import numpy as np
+import pytest
+
+from llampc.simulation import Simulator, scenario_from_name, start_state
+from llampc.vehicle import ORCA
+
+tracks_io = pytest.importorskip("llampc.tracks.io")
+
+
+@pytest.mark.parametrize("fixture, heading", [("ethz_csv", -np.pi / 4), ("ethzmobil_csv", 0.0)])
+def test_start_state_matches_research_code(request, fixture, heading):
+    track = tracks_io.load_track(request.getfixturevalue(fixture))
+    x0 = start_state(track)
+    np.testing.assert_allclose(x0[:2], track.centre[0], atol=1e-12)
+    # the spline heading of the track differs from the research code's constant by < 1 degree
+    assert abs(x0[2] - heading) < np.deg2rad(1.0)
+    np.testing.assert_array_equal(x0[3:], [0.1, 0.0, 0.0])
+
+
+def pursuit(track, x, s, lookahead=0.25, v_ref=1.2):
+    """Pure pursuit of the centre line with a proportional speed loop (test driver only)."""
+    target, _, _, _ = track.interpolate(np.float64(s + lookahead))
+    dx, dy = target - x[:2]
+    alpha = np.arctan2(dy, dx) - x[2]
+    delta = np.arctan2(2 * ORCA.wheelbase * np.sin(alpha), np.hypot(dx, dy))
+    return np.array([0.15 + 0.5 * (v_ref - x[3]), delta])
+
+
+def test_one_lap_on_ethz_with_lap_event_onset(ethz_csv):
+    track = tracks_io.load_track(ethz_csv)
+    sim = Simulator(track=track, schedule=scenario_from_name("sudden"))
+    x = sim.reset(start_state(track))
+    res = []
+    for _ in range(2000):
+        r = sim.step(pursuit(track, x, sim.s % track.length))
+        x = r.x
+        res.append(r)
+        if r.s > track.length + 0.3:  # a bit past the line: the drop (0.2 s) is complete
+            break
+    laps = np.array([r.lap for r in res])
+    assert laps[-1] == 1 and all(r.on_track for r in res)
+    i1 = int(np.argmax(laps >= 1))
+    assert res[i1 - 1].s < track.length <= res[i1].s
+    mus = np.array([r.mu_true for r in res])
+    np.testing.assert_allclose(mus[: i1 + 2], ORCA.mu)
+    np.testing.assert_allclose(mus[i1 + 11:], ORCA.mu * (21 / 22) ** 10, rtol=1e-9)
