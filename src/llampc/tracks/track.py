@@ -1,0 +1,503 @@
+"""The :class:`Track`: a closed centre line with left/right widths, and its geometry.
+
+The centre line is the periodic cubic spline through the centre points, parameterised by its own
+arc length ``s`` [m] (refitted until the parameter is the arc length to ~1e-9 relative), so the
+position, heading and normal are continuous and ``project`` is exact: a point ``c(s) + n N(s)``
+projects back to ``(s, n)`` whenever ``|n|`` is below the local radius of curvature. Widths are
+interpolated linearly and periodically in ``s``.
+
+Conventions: ``left`` is left of the driving direction (the direction of increasing point index),
+``n > 0`` is left of the centre line, the unit normal ``N = (-sin psi, cos psi)`` points left.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_right
+import math
+
+import numpy as np
+from scipy.interpolate import CubicSpline, splev, splprep
+from scipy.spatial import cKDTree
+
+from ..errors import TrackError
+
+MIN_POINTS = 10
+"""Fewest centre points a track may have."""
+MIN_LENGTH_M = 0.5
+MAX_LENGTH_M = 50_000.0
+"""Plausible range of the centre-line length [m]; outside it the units are almost surely wrong."""
+OPEN_GAP_SPACINGS = 5.0
+OPEN_GAP_FRACTION = 0.005
+"""A loop whose end is farther than ``5 x`` the median spacing *and* ``0.5 %`` of the length from its
+start is an open polyline, not a closed track."""
+DUPLICATE_END_SPACINGS = 0.25
+"""An end point closer than ``0.25 x`` the median spacing to the start repeats it and is dropped."""
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+_SEARCH_WINDOW_M = 1.0   # half-width of the local search around ``s_hint`` [m]
+_NEWTON_ITERS = 30
+
+
+def _fail(where: str, problem: str):
+    raise TrackError(f"{where}: {problem}")
+
+
+def _segments_intersect(p: np.ndarray, s: np.ndarray | None = None, period: float = 0.0,
+                        min_sep: float = 0.0) -> tuple[int, int] | None:
+    """First pair ``(i, j)`` of non-adjacent segments of the closed polyline ``p (M, 2)`` that cross
+    (proper crossings or touching), or ``None``. Candidate pairs come from a k-d tree on the segment
+    midpoints, so this is ``O(M log M)`` for well-spread polylines. With ``s (M,)`` (a parameter of
+    period ``period``), pairs closer than ``min_sep`` in ``s`` are ignored (local folds)."""
+    m = len(p)
+    a, b = p, np.roll(p, -1, axis=0)
+    seg_len = np.linalg.norm(b - a, axis=1)
+    mid = 0.5 * (a + b)
+    pairs = cKDTree(mid).query_pairs(float(seg_len.max()) * (1 + 1e-9), output_type="ndarray")
+    if len(pairs) == 0:
+        return None
+    i, j = pairs[:, 0], pairs[:, 1]
+    gap = np.abs(i - j)
+    keep = (gap != 1) & (gap != m - 1)
+    if s is not None and min_sep > 0:
+        sep = np.abs(s[i] - s[j])
+        keep &= np.minimum(sep, period - sep) >= min_sep
+    i, j = i[keep], j[keep]
+    if len(i) == 0:
+        return None
+
+    def orient(o, q, r):
+        return (q[:, 0] - o[:, 0]) * (r[:, 1] - o[:, 1]) - (q[:, 1] - o[:, 1]) * (r[:, 0] - o[:, 0])
+
+    eps = 1e-12 * float(np.max(np.ptp(p, axis=0))) ** 2
+    d1, d2 = orient(a[j], b[j], a[i]), orient(a[j], b[j], b[i])
+    d3, d4 = orient(a[i], b[i], a[j]), orient(a[i], b[i], b[j])
+    hit = (d1 * d2 <= eps) & (d3 * d4 <= eps)
+    # exclude collinear non-overlapping pairs (all four orientations ~0 but disjoint boxes)
+    lo_i, hi_i = np.minimum(a[i], b[i]), np.maximum(a[i], b[i])
+    lo_j, hi_j = np.minimum(a[j], b[j]), np.maximum(a[j], b[j])
+    boxes = np.all((lo_i <= hi_j) & (lo_j <= hi_i), axis=1)
+    hit &= boxes
+    if not np.any(hit):
+        return None
+    k = int(np.argmax(hit))
+    return int(i[k]), int(j[k])
+
+
+def _periodic_spline(points: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Coefficients ``(M, 4, 2)`` of the periodic cubic through ``points (M, 2)`` at knots
+    ``u (M+1,)``; on segment ``i`` with ``t = s - u[i]``: ``c = ((a t + b) t + c1) t + d``."""
+    cs = CubicSpline(u, np.vstack([points, points[:1]]), bc_type="periodic", axis=0)
+    return np.ascontiguousarray(np.transpose(cs.c, (1, 0, 2)))
+
+
+def _segment_arc_lengths(coef: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Arc length of each spline segment ``(M,)`` by 8-point Gauss-Legendre quadrature."""
+    t = 0.5 * h[:, None] * (_GL_X[None, :] + 1.0)               # (M, 8)
+    a, b, c = coef[:, 0, None, :], coef[:, 1, None, :], coef[:, 2, None, :]
+    d = (3 * a * t[..., None] + 2 * b) * t[..., None] + c         # (M, 8, 2)
+    speed = np.linalg.norm(d, axis=-1)
+    return 0.5 * h * (speed @ _GL_W)
+
+
+def _close_loop(points: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a centre polyline and return ``(points, keep)``: the closed loop without a repeated
+    end point and the indices kept. Raises :class:`TrackError` for an open or degenerate loop."""
+    if points.ndim != 2 or points.shape[1] != 2:
+        _fail(where, f"centre line must have shape (M, 2), got {points.shape}")
+    if not np.all(np.isfinite(points)):
+        row = int(np.argmax(~np.all(np.isfinite(points), axis=1)))
+        _fail(where, f"centre point {row} is not finite (NaN or inf)")
+    m = len(points)
+    if m < MIN_POINTS:
+        _fail(where, f"only {m} centre points, need at least {MIN_POINTS}")
+    keep = np.arange(m)
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    med = float(np.median(seg))
+    if med <= 0:
+        _fail(where, "zero-length segments: most consecutive centre points coincide")
+    gap = float(np.linalg.norm(points[-1] - points[0]))
+    if gap < DUPLICATE_END_SPACINGS * med:
+        points, keep = points[:-1], keep[:-1]
+        if len(points) < MIN_POINTS:
+            _fail(where, f"only {len(points)} distinct centre points, need at least {MIN_POINTS}")
+    else:
+        total = float(seg.sum()) + gap
+        if gap > OPEN_GAP_SPACINGS * med and gap > OPEN_GAP_FRACTION * total:
+            _fail(where, f"open polyline, cannot be closed: its end is {gap:.3g} m from its start "
+                         f"({gap / med:.0f} x the median spacing {med:.3g} m)")
+    seg = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    zero = np.flatnonzero(seg <= 1e-9 * max(med, 1e-300))
+    if len(zero):
+        i = int(zero[0])
+        _fail(where, f"zero-length segment: centre points {i} and {(i + 1) % len(points)} coincide "
+                     f"({len(zero)} such segment{'s' if len(zero) > 1 else ''})")
+    length = float(seg.sum())
+    if not (MIN_LENGTH_M <= length <= MAX_LENGTH_M):
+        _fail(where, f"absurd scale: centre-line length {length:.4g} m is outside "
+                     f"[{MIN_LENGTH_M}, {MAX_LENGTH_M:.0f}] m (wrong units?)")
+    return points, keep
+
+
+class Track:
+    """A closed race track: centre line, widths to the left and right border, arc length.
+
+    Attributes (read-only arrays):
+        name: str
+        centre: (M, 2) centre points [m], closed loop, the first point is not repeated at the end.
+        w_left, w_right: (M,) distances from the centre to the left / right border [m], > 0.
+        s: (M,) arc length of the centre line at each centre point [m], ``s[0] = 0``.
+        length: total length of the closed centre line [m].
+
+    ``Track(centre, w_left, w_right, name)`` validates and closes the loop (an end point that repeats
+    the start is dropped, a small gap is connected, a large one is refused) and refuses
+    self-intersecting centre lines or borders. See :meth:`from_borders`, :meth:`from_widths` and
+    :func:`llampc.tracks.load_track` for file formats.
+    """
+
+    __slots__ = ("name", "centre", "w_left", "w_right", "s", "length", "_coef", "_coef_rows", "_knots",
+                 "_seg_len", "_win", "_tree", "_cx", "_cy", "_where", "_knots_py")
+
+    def __init__(self, centre, w_left, w_right, name: str = "track", *, where: str | None = None):
+        where = where or f"track {name!r}"
+        centre = np.asarray(centre, dtype=float)
+        points, keep = _close_loop(centre, where)
+        widths = []
+        for side, w in (("w_left", w_left), ("w_right", w_right)):
+            w = np.asarray(w, dtype=float)
+            if w.ndim == 0:
+                w = np.full(len(centre), float(w))
+            if w.shape != (len(centre),):
+                _fail(where, f"{side} must have shape ({len(centre)},) like the centre line, got {w.shape}")
+            w = w[keep]
+            if not np.all(np.isfinite(w)):
+                _fail(where, f"{side}[{int(np.argmax(~np.isfinite(w)))}] is not finite (NaN or inf)")
+            if np.any(w <= 0):
+                i = int(np.argmax(w <= 0))
+                _fail(where, f"{side}[{i}] = {w[i]:.4g} m: widths must be > 0")
+            widths.append(w)
+        set_ = object.__setattr__
+        set_(self, "_where", where)
+        set_(self, "name", str(name))
+        coef, knots = self._fit(points)
+        m = len(points)
+        self._set_arrays(points, widths[0], widths[1], knots[:-1])
+        set_(self, "length", float(knots[-1]))
+        set_(self, "_coef", coef)
+        set_(self, "_knots", knots)
+        set_(self, "_knots_py", knots.tolist())
+        set_(self, "_seg_len", np.diff(knots))
+        set_(self, "_coef_rows", [tuple(r) for r in coef.transpose(0, 2, 1).reshape(m, 8).tolist()])
+        set_(self, "_win", int(min(m // 2 - 2, math.ceil(_SEARCH_WINDOW_M / float(np.min(np.diff(knots)))))))
+        set_(self, "_tree", None)
+        set_(self, "_cx", np.ascontiguousarray(points[:, 0]))
+        set_(self, "_cy", np.ascontiguousarray(points[:, 1]))
+        hit = _segments_intersect(points)
+        if hit is not None:
+            x, y = points[hit[0]]
+            _fail(where, f"self-intersecting centre line: segments {hit[0]} and {hit[1]} cross "
+                         f"near ({x:.3f}, {y:.3f})")
+        # Borders offset from the centre line fold locally where a bend is tighter than the width
+        # (ETHZ has 0.17 m radii with 0.185 m half-width); only crossings between parts of the
+        # border that are far apart along the track (overlapping track) are refused here.
+        left, right = self.border_polylines()
+        fold = 4.0 * float(np.max(self.w_left + self.w_right))
+        for side, poly in (("left", left), ("right", right)):
+            hit = _segments_intersect(poly, self.s, self.length, fold)
+            if hit is not None:
+                x, y = poly[hit[0]]
+                _fail(where, f"self-intersecting {side} border: segments {hit[0]} and {hit[1]} cross "
+                             f"near ({x:.3f}, {y:.3f}) (width larger than the radius of a bend?)")
+
+    # -- construction helpers -------------------------------------------------------------------
+    def _set_arrays(self, centre, w_left, w_right, s):
+        for k, v in (("centre", centre), ("w_left", w_left), ("w_right", w_right), ("s", s)):
+            v = np.array(v, dtype=float)
+            v.flags.writeable = False
+            object.__setattr__(self, k, v)
+
+    @staticmethod
+    def _fit(points: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+        """Periodic cubic through ``points``, refitted until its parameter is its arc length.
+        Returns ``(coef (M,4,2), knots (M+1,))``."""
+        chord = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+        knots = np.concatenate([[0.0], np.cumsum(chord)])
+        for _ in range(iterations):
+            coef = _periodic_spline(points, knots)
+            arcs = _segment_arc_lengths(coef, np.diff(knots))
+            new = np.concatenate([[0.0], np.cumsum(arcs)])
+            done = np.max(np.abs(new - knots)) < 1e-12 * new[-1]
+            knots = new
+            if done:
+                break
+        return _periodic_spline(points, knots), knots
+
+    def __setattr__(self, key, value):
+        raise AttributeError(f"Track is immutable (cannot set {key!r})")
+
+    def __repr__(self):
+        return (f"Track({self.name!r}, {len(self.centre)} points, length={self.length:.3f} m, "
+                f"width {float(np.min(self.w_left + self.w_right)):.3f}-"
+                f"{float(np.max(self.w_left + self.w_right)):.3f} m)")
+
+    def __reduce__(self):
+        return (_rebuild, (self.centre, self.w_left, self.w_right, self.name))
+
+    @classmethod
+    def from_borders(cls, centre, inner, outer, name: str = "track", *, where: str | None = None) -> "Track":
+        """Track from a centre line and two border polylines at the same indices (the format of the
+        ETHZ ``x_center,y_center,x_inner,y_inner,x_outer,y_outer`` files), all ``(M, 2)`` [m].
+
+        Which border is on the left is decided by geometry (the side each border lies on relative to
+        the driving direction), not by its name. Widths are the distances centre -> border point."""
+        where = where or f"track {name!r}"
+        c, bi, bo = (np.asarray(a, dtype=float) for a in (centre, inner, outer))
+        for label, a in (("centre", c), ("inner border", bi), ("outer border", bo)):
+            if a.ndim != 2 or a.shape[1] != 2:
+                _fail(where, f"{label} must have shape (M, 2), got {a.shape}")
+            if a.shape != c.shape:
+                _fail(where, f"{label} has {len(a)} points but the centre line has {len(c)}")
+            if not np.all(np.isfinite(a)):
+                row = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
+                _fail(where, f"{label} point {row} is not finite (NaN or inf)")
+        pts, keep = _close_loop(c, where)
+        tangent = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
+        sides = []
+        for label, b in (("inner", bi[keep]), ("outer", bo[keep])):
+            off = b - pts
+            cross = tangent[:, 0] * off[:, 1] - tangent[:, 1] * off[:, 0]
+            sides.append(np.sign(cross))
+        left_is_inner = np.median(sides[0]) > 0
+        left, right = (bi, bo) if left_is_inner else (bo, bi)
+        sign_left, sign_right = (sides[0], sides[1]) if left_is_inner else (sides[1], sides[0])
+        if np.median(sign_left) <= 0 or np.median(sign_right) >= 0:
+            _fail(where, "inner and outer borders lie on the same side of the centre line")
+        bad = np.flatnonzero((sign_left <= 0) | (sign_right >= 0))
+        if len(bad):
+            _fail(where, f"a border crosses the centre line at point {int(keep[bad[0]])}: widths must be > 0")
+        w_left = np.linalg.norm(left - c, axis=1)
+        w_right = np.linalg.norm(right - c, axis=1)
+        track = cls(c, w_left, w_right, name, where=where)
+        for label, b in (("inner", bi[keep]), ("outer", bo[keep])):
+            hit = _segments_intersect(b)
+            if hit is not None:
+                x, y = b[hit[0]]
+                _fail(where, f"self-intersecting {label} border: segments {hit[0]} and {hit[1]} cross "
+                             f"near ({x:.3f}, {y:.3f})")
+        return track
+
+    @classmethod
+    def from_widths(cls, centre, w_right, w_left, name: str = "track", *, where: str | None = None) -> "Track":
+        """Track from a centre line ``(M, 2)`` and widths ``(M,)`` to the right and left border [m]
+        (the argument order of the TUM / F1TENTH ``x, y, w_right, w_left`` format)."""
+        return cls(centre, w_left, w_right, name, where=where)
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def _locate(self, s):
+        s = np.mod(np.asarray(s, dtype=float), self.length)
+        idx = np.clip(np.searchsorted(self._knots, s, side="right") - 1, 0, len(self.centre) - 1)
+        return idx, s - self._knots[idx]
+
+    def _eval(self, s, order: int = 1):
+        """Position, first (and second) derivative of the centre spline at ``s``, each ``(..., 2)``."""
+        idx, t = self._locate(s)
+        c = self._coef[idx]                       # (..., 4, 2)
+        t = t[..., None]
+        a, b, c1, d = c[..., 0, :], c[..., 1, :], c[..., 2, :], c[..., 3, :]
+        pos = ((a * t + b) * t + c1) * t + d
+        d1 = (3 * a * t + 2 * b) * t + c1
+        if order == 1:
+            return pos, d1
+        return pos, d1, 6 * a * t + 2 * b
+
+    def _widths(self, s):
+        s = np.mod(np.asarray(s, dtype=float), self.length)
+        xp = self._knots
+        wl = np.interp(s, xp, np.append(self.w_left, self.w_left[0]))
+        wr = np.interp(s, xp, np.append(self.w_right, self.w_right[0]))
+        return wl, wr
+
+    def interpolate(self, s):
+        """Centre point, heading and widths at arc length ``s`` (any shape ``S``, wraps modulo
+        ``length``) -> ``(xy (*S, 2) [m], heading (*S,) [rad], w_left (*S,) [m], w_right (*S,) [m])``."""
+        pos, d1 = self._eval(s)
+        heading = np.arctan2(d1[..., 1], d1[..., 0])
+        wl, wr = self._widths(s)
+        return pos, heading, wl, wr
+
+    def normal(self, s):
+        """Unit normal of the centre line pointing left, ``(*S, 2)``, at arc length ``s`` [m]."""
+        _, d1 = self._eval(s)
+        d1 = d1 / np.linalg.norm(d1, axis=-1, keepdims=True)
+        return np.stack([-d1[..., 1], d1[..., 0]], axis=-1)
+
+    def curvature(self, s=None):
+        """Signed curvature of the centre line [1/m] (> 0 turning left) at the centre points
+        ``(M,)``, or at arc lengths ``s`` (any shape)."""
+        _, d1, d2 = self._eval(self.s if s is None else s, order=2)
+        cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+        return cross / np.linalg.norm(d1, axis=-1) ** 3
+
+    def border_polylines(self):
+        """``(left (M, 2), right (M, 2))``: the borders at the centre points [m]."""
+        nrm = self.normal(self.s)
+        return self.centre + self.w_left[:, None] * nrm, self.centre - self.w_right[:, None] * nrm
+
+    # -- projection -----------------------------------------------------------------------------
+    def _newton(self, p, s0):
+        """Vectorised Newton on ``|c(s) - p|^2``: ``p (N, 2)``, ``s0 (N,)`` -> ``s (N,)`` (wrapped)."""
+        s = np.mod(s0, self.length)
+        hmax = float(np.max(self._seg_len))
+        for _ in range(_NEWTON_ITERS):
+            pos, d1, d2 = self._eval(s, order=2)
+            r = pos - p
+            g = np.sum(r * d1, axis=-1)
+            v2 = np.sum(d1 * d1, axis=-1)
+            h = v2 + np.sum(r * d2, axis=-1)
+            h = np.where(h > 0.1 * v2, h, v2)
+            step = np.clip(-g / h, -hmax, hmax)
+            s = np.mod(s + step, self.length)
+            if np.max(np.abs(step)) < 1e-12 * self.length:
+                break
+        return s
+
+    def _signed(self, p, s):
+        pos, d1 = self._eval(s)
+        r = p - pos
+        return (d1[..., 0] * r[..., 1] - d1[..., 1] * r[..., 0]) / np.linalg.norm(d1, axis=-1)
+
+    def _project_one(self, px: float, py: float, s_hint: float):
+        """Scalar fast path: local search around ``s_hint``, then Newton in plain floats."""
+        m, L, knots = len(self.centre), self.length, self._knots
+        sh = s_hint % L
+        i = bisect_right(self._knots_list(), sh) - 1
+        w = self._win
+        lo = i - w
+        idx = np.arange(lo, i + w + 2) % m
+        d2 = (self._cx[idx] - px) ** 2 + (self._cy[idx] - py) ** 2
+        j = int(np.argmin(d2))
+        if j == 0 or j == len(idx) - 1:       # hint too far off: search everywhere
+            s, n = self._project_many(np.array([[px, py]]), None)
+            return float(s[0]), float(n[0])
+        seg = int(idx[j])
+        s = float(knots[seg])
+        rows, kl = self._coef_rows, self._knots_list()
+        hmax = float(self._seg_len[seg]) * 2.0
+        for _ in range(_NEWTON_ITERS):
+            k = bisect_right(kl, s) - 1
+            if k >= m:
+                k = m - 1
+            elif k < 0:
+                k = 0
+            ax, bx, cx, dx, ay, by, cy, dy = rows[k]
+            t = s - kl[k]
+            x = ((ax * t + bx) * t + cx) * t + dx - px
+            y = ((ay * t + by) * t + cy) * t + dy - py
+            x1 = (3 * ax * t + 2 * bx) * t + cx
+            y1 = (3 * ay * t + 2 * by) * t + cy
+            x2 = 6 * ax * t + 2 * bx
+            y2 = 6 * ay * t + 2 * by
+            g = x * x1 + y * y1
+            v2 = x1 * x1 + y1 * y1
+            h = v2 + x * x2 + y * y2
+            if h < 0.1 * v2:
+                h = v2
+            step = -g / h
+            if step > hmax:
+                step = hmax
+            elif step < -hmax:
+                step = -hmax
+            s = (s + step) % L
+            if abs(step) < 1e-12 * L:
+                break
+        k = min(max(bisect_right(kl, s) - 1, 0), m - 1)
+        ax, bx, cx, dx, ay, by, cy, dy = rows[k]
+        t = s - kl[k]
+        x = px - (((ax * t + bx) * t + cx) * t + dx)
+        y = py - (((ay * t + by) * t + cy) * t + dy)
+        x1 = (3 * ax * t + 2 * bx) * t + cx
+        y1 = (3 * ay * t + 2 * by) * t + cy
+        return s, (x1 * y - y1 * x) / math.hypot(x1, y1)
+
+    def _knots_list(self):
+        return self._knots_py
+
+    def _project_many(self, p: np.ndarray, s_hint):
+        """``p (N, 2)``, ``s_hint (N,)`` or ``None`` -> ``(s (N,), n (N,))``."""
+        m = len(self.centre)
+        if s_hint is None:
+            if self._tree is None:
+                object.__setattr__(self, "_tree", cKDTree(self.centre))
+            _, seg = self._tree.query(p)
+        else:
+            sh = np.mod(np.broadcast_to(np.asarray(s_hint, dtype=float), p.shape[:1]), self.length)
+            i = np.clip(np.searchsorted(self._knots, sh, side="right") - 1, 0, m - 1)
+            offs = np.arange(-self._win, self._win + 2)
+            idx = (i[:, None] + offs[None, :]) % m                                # (N, K)
+            d2 = np.sum((self.centre[idx] - p[:, None, :]) ** 2, axis=-1)
+            j = np.argmin(d2, axis=1)
+            seg = idx[np.arange(len(p)), j]
+            edge = (j == 0) | (j == len(offs) - 1)
+            if np.any(edge):
+                if self._tree is None:
+                    object.__setattr__(self, "_tree", cKDTree(self.centre))
+                seg[edge] = self._tree.query(p[edge])[1]
+        s = self._newton(p, self._knots[seg])
+        return s, self._signed(p, s)
+
+    def project(self, xy, s_hint=None):
+        """Arc length and signed lateral offset of points ``xy (*S, 2)`` [m] -> ``(s (*S,), n (*S,))``,
+        ``s`` in ``[0, length)``, ``n > 0`` left of the centre line. The foot point is the nearest
+        point of the centre line (from the nearest centre point, refined by Newton on the spline).
+
+        With ``s_hint`` (scalar or ``(*S,)``, e.g. the previous ``s``) the search is local (within
+        about 1 m of arc length around the hint) and falls back to a global search when the nearest
+        point lies at the edge of that window; a single point with a hint costs tens of microseconds.
+        """
+        xy = np.asarray(xy, dtype=float)
+        if xy.shape[-1:] != (2,):
+            raise TrackError(f"{self._where}: project() needs points of shape (..., 2), got {xy.shape}")
+        if xy.ndim == 1 and s_hint is not None and np.ndim(s_hint) == 0:
+            s, n = self._project_one(float(xy[0]), float(xy[1]), float(s_hint))
+            return np.float64(s), np.float64(n)
+        shape = xy.shape[:-1]
+        p = xy.reshape(-1, 2)
+        hint = None if s_hint is None else np.broadcast_to(np.asarray(s_hint, dtype=float), shape).reshape(-1)
+        s, n = self._project_many(p, hint)
+        return s.reshape(shape), n.reshape(shape)
+
+    def is_inside(self, xy, half_width: float = 0.0, s_hint=None):
+        """Whether a disc of radius ``half_width`` [m] centred at each point ``xy (*S, 2)`` lies
+        inside both borders -> bool ``(*S,)``: ``-w_right(s) + half_width <= n <= w_left(s) - half_width``."""
+        s, n = self.project(xy, s_hint)
+        wl, wr = self._widths(s)
+        return (n <= wl - half_width) & (n >= -wr + half_width)
+
+    # -- derived tracks -------------------------------------------------------------------------
+    def resampled(self, ds: float, smoothing: float = 0.0, name: str | None = None) -> "Track":
+        """A copy with centre points spaced uniformly by about ``ds`` [m] along the arc.
+
+        The centre line is a periodic smoothing spline (``scipy.interpolate.splprep``, ``per=1``)
+        whose RMS deviation from the centre points is about ``smoothing`` [m] (0: interpolating).
+        Widths are interpolated at the new points' arc lengths."""
+        if not (isinstance(ds, (int, float)) and math.isfinite(ds) and ds > 0):
+            raise TrackError(f"{self._where}: resampled(ds={ds!r}): ds must be a finite number > 0")
+        n_new = int(round(self.length / ds))
+        if n_new < MIN_POINTS:
+            raise TrackError(f"{self._where}: resampled(ds={ds}) would leave {n_new} points, "
+                             f"need at least {MIN_POINTS}")
+        pts = np.vstack([self.centre, self.centre[:1]])
+        u = self._knots / self.length
+        tck, _ = splprep([pts[:, 0], pts[:, 1]], u=u, s=len(self.centre) * smoothing**2, per=1, k=3)
+        dense_u = np.linspace(0.0, 1.0, 20 * n_new + 1)
+        dense = np.column_stack(splev(dense_u, tck))
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        target = np.arange(n_new) * (arc[-1] / n_new)
+        u_new = np.interp(target, arc, dense_u)
+        xy = np.column_stack(splev(u_new, tck))
+        s_old = u_new * self.length
+        wl, wr = self._widths(s_old)
+        return Track(xy, wl, wr, self.name if name is None else name)
+
+
+def _rebuild(centre, w_left, w_right, name):
+    return Track(centre, w_left, w_right, name)
