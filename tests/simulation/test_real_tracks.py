@@ -46,3 +46,20 @@ def test_one_lap_on_ethz_with_lap_event_onset(ethz_csv):
     mus = np.array([r.mu_true for r in res])
     np.testing.assert_allclose(mus[: i1 + 2], ORCA.mu)
     np.testing.assert_allclose(mus[i1 + 11:], ORCA.mu * (21 / 22) ** 10, rtol=1e-9)
+
+
+@pytest.mark.parametrize("fixture", ["ethz_csv", "ethzmobil_csv"])
+def test_on_track_flag_matches_track_is_inside(request, fixture):
+    from llampc.vehicle import ORCA_HALF_WIDTH
+
+    track = tracks_io.load_track(request.getfixturevalue(fixture))
+    sim = Simulator(track=track)
+    x = start_state(track, 1.0)
+    x[2] += 0.4  # aim at the left border: the car leaves the track
+    sim.reset(x)
+    flags, truth = [], []
+    for _ in range(60):
+        r = sim.step([0.3, 0.0])
+        flags.append(r.on_track)
+        truth.append(bool(track.is_inside(r.x[:2], half_width=ORCA_HALF_WIDTH)))
+    assert flags == truth and flags[0] and not flags[-1]

@@ -77,7 +77,8 @@ def _casadi_stepper(model_name: str, consts: tuple, dt: float, substeps: int):
     model = get_model(model_name)
     x, u, th = ca.SX.sym("x", NX), ca.SX.sym("u", 2), ca.SX.sym("theta", 8)
     xn = rk4(model.casadi, x, u, th, ca.DM(np.array(consts)), dt, substeps)
-    return ca.Function(f"plant_{model_name}_{substeps}", [x, u, th], [xn])
+    # one stacked input [x; u; theta]: one numpy->DM conversion per call (about 2x cheaper than three)
+    return ca.Function(f"plant_{model_name}_{substeps}", [ca.vertcat(x, u, th)], [xn])
 
 
 def make_stepper(model: str = "dynamic", consts=None, dt: float = 0.02, substeps: int = 10,
@@ -94,7 +95,7 @@ def make_stepper(model: str = "dynamic", consts=None, dt: float = 0.02, substeps
         F = _casadi_stepper(model, tuple(map(float, consts)), float(dt), int(substeps))
 
         def step(x, u, theta):
-            return np.asarray(F.call([x, u, theta])[0]).reshape(NX)
+            return F.call([np.concatenate((x, u, theta))])[0].full().reshape(NX)
         return step
     raise LlampcInputError(f"unknown plant backend {backend!r}; known: {', '.join(BACKENDS)}")
 
@@ -115,6 +116,10 @@ class _Progress:
         self.s_wrapped = float(s)
         self.s_start = float(s)
         self.s = 0.0  # progress since the start position
+        # widths are linear in s between centre points (as Track.is_inside): closed-loop tables
+        self._xp = np.append(np.asarray(track.s, float), self.length)
+        self._wl = np.append(track.w_left, track.w_left[0]).astype(float)
+        self._wr = np.append(track.w_right, track.w_right[0]).astype(float)
 
     def update(self, xy, half_width: float) -> tuple[float, int, bool]:
         """Advance to position ``xy``: ``(unwrapped progress, laps, car disc inside the borders)``."""
@@ -123,8 +128,9 @@ class _Progress:
         ds = (s - self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
         self.s_wrapped = s
         self.s += ds
-        _, _, wl, wr = self.track.interpolate(np.float64(s))
-        inside = (n <= float(wl) - half_width) and (n >= -float(wr) + half_width)
+        sl = s % self.length
+        wl, wr = np.interp(sl, self._xp, self._wl), np.interp(sl, self._xp, self._wr)
+        inside = (n <= wl - half_width) and (n >= -wr + half_width)
         return self.s, self.lap, bool(inside)
 
     @property
@@ -146,7 +152,8 @@ class Simulator:
     ----------
     params, limits : nominal parameters (scaled by the schedule) and actuator limits.
     schedule : :class:`FrictionSchedule` (default: constant friction).
-    track : a ``llampc.tracks.Track`` (or anything with ``length``, ``project``, ``interpolate``);
+    track : a ``llampc.tracks.Track`` (or anything with ``length``, ``s``, ``w_left``, ``w_right``,
+        ``project``, ``interpolate``);
         ``None``: progress is the odometer (distance driven), ``lap = 0``, always on track.
     dt : control period [s]; substeps : RK4 steps per period; model : ``"dynamic"`` or
         ``"kinematic"``; backend : ``"casadi"`` or ``"numpy"`` (same equations, see module doc).
@@ -249,9 +256,15 @@ class Simulator:
         u = np.asarray(u, float).reshape(-1)
         if u.shape != (2,):
             raise LlampcInputError(f"u must be [d, delta], got shape {u.shape}")
-        if not np.all(np.isfinite(u)):
+        d, delta = float(u[0]), float(u[1])
+        if not (math.isfinite(d) and math.isfinite(delta)):
             raise LlampcInputError(f"u must be finite, got {u!r}")
-        return self.limits.clip(u, self._u_prev, self.dt)
+        lim = self.limits  # same as InputLimits.clip(u, u_prev, dt), on floats (cheap)
+        d = min(max(d, lim.d_min), lim.d_max)
+        delta = min(max(delta, -lim.delta_max), lim.delta_max)
+        rate, prev = lim.delta_rate_max * self.dt, float(self._u_prev[1])
+        delta = min(max(delta, prev - rate), prev + rate)
+        return np.array([d, delta])
 
     def step(self, u) -> StepResult:
         """Apply command ``u = [d, delta]`` for one period ``dt`` and advance the plant."""
