@@ -36,7 +36,7 @@ def register(sub) -> None:
     p.add_argument("--state-noise", dest="state_noise", type=float, nargs=6,
                    metavar=("SX", "SY", "SPSI", "SVX", "SVY", "SOMEGA"),
                    help="std. dev. of Gaussian noise added to the observed state")
-    p.add_argument("--bank-backend", dest="bank_backend", choices=["auto", "c", "numpy", "numpy64"])
+    p.add_argument("--bank-backend", dest="bank_backend", choices=["auto", "c", "numpy32", "numpy64"])
     p.add_argument("--mpc-solver", dest="mpc_solver", choices=["rti", "sqp", "ipopt"])
     p.add_argument("--config", type=Path, help="TOML file with race settings and [mpc]/[planner]/"
                                                "[bank]/[lookback]/[scenario] tables")

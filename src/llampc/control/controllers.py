@@ -178,35 +178,26 @@ class LLAController(MPCController):
         self.estimator = estimator
         self.nominal_theta = nominal.theta
         self._x_prev = None
-        self._best = None
 
     def reset(self, x0):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
         self._x_prev = np.array(x0, float)
-        self._best = None
 
     def adapt(self, obs, diag):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
-        if self._x_prev is not None:
-            best = self.lookback.update(self._x_prev, obs.u_prev, x)
-            diag.sample_rejected = bool(getattr(self.lookback, "last_rejected", False))
-        else:
-            best = None
+        best = self.lookback.update(self._x_prev, obs.u_prev, x) if self._x_prev is not None else None
+        diag.sample_rejected = bool(self.lookback.last_rejected)
         t1 = time.perf_counter()
-        if np.all(np.isfinite(x)):
+        if not diag.sample_rejected:
             self._x_prev = x
-        bank = self.lookback.bank
+        mu = self.estimator.update_from(self.lookback)
         if best is None:
             theta, index = self.nominal_theta, -1
-            mu = self.estimator.mu
         else:
-            theta, index = bank.theta[best], int(best)
-            mu = self.estimator.update(self.lookback.mu_of(best))
-        self._best = best
-        t2 = time.perf_counter()
-        diag.timings["bank"] = getattr(self.lookback, "last_timings", {}).get("bank", t1 - t0)
-        diag.timings["window"] = (t1 - t0) - diag.timings["bank"] + (t2 - t1)
+            theta, index = self.lookback.bank.theta[best], int(best)
+        diag.timings["bank"] = t1 - t0
+        diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index

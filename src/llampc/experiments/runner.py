@@ -49,12 +49,12 @@ class RaceSettings:
     dt: float = setting(0.02, "control period Ts [s]", check=in_range(1e-4, 1.0))
     speed_scale: float = setting(0.9, "factor on the planned speed profile (paper: 0.9)",
                                  check=in_range(0.0, 2.0, lo_open=True))
-    gamma: float = setting(0.2, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
+    gamma: float = setting(0.3, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
                            check=in_range(0.0, 1.0, lo_open=True))
     max_time: float = setting(0.0, "time limit [s] (0 = 20 s per lap)", check=non_negative)
     state_noise: list[float] | None = setting(None, "std. dev. of Gaussian noise on the observed "
                                               "[x, y, psi, vx, vy, omega] (not on the plant)", check=_check_noise)
-    bank_backend: str = setting("auto", "bank kernel backend: auto | c | numpy | numpy64")
+    bank_backend: str = setting("auto", "bank kernel backend: auto | c | numpy32 | numpy64", check=one_of("auto", "c", "numpy32", "numpy64"))
     mpc_solver: str = setting("rti", "NMPC solver: rti | sqp | ipopt")
     plant_substeps: int = setting(10, "RK4 sub-steps of the plant per period", check=in_range(1, 1000))
 
