@@ -189,3 +189,19 @@ def test_bad_arguments():
         Simulator().reset([0, 0, 0])
     with pytest.raises(RuntimeError):
         Simulator().step([0, 0])
+
+
+def test_friction_patch_in_the_plant(circle):
+    sched = FrictionSchedule(patches=[{"s_start": 1.0, "s_end": 2.0, "factor": 0.5}])
+    sim = Simulator(track=circle, schedule=sched)
+    sim.reset(start_state(circle, 1.0))
+    s_prev = 0.0
+    for _ in range(400):
+        r = sim.step([0.25, np.arctan(ORCA.wheelbase / circle.R) * 1.15])
+        s_lap = s_prev % circle.length  # the step used the grip at its start
+        expected = 0.5 if 1.0 <= s_lap <= 2.0 else 1.0
+        assert r.mu_true == pytest.approx(expected * ORCA.mu)
+        s_prev = r.s
+    assert s_prev > 2.5
+    with pytest.raises(Exception, match="length"):
+        Simulator(schedule=sched).reset([0, 0, 0, 1.0, 0, 0])

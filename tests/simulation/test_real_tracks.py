@@ -63,3 +63,20 @@ def test_on_track_flag_matches_track_is_inside(request, fixture):
         flags.append(r.on_track)
         truth.append(bool(track.is_inside(r.x[:2], half_width=ORCA_HALF_WIDTH)))
     assert flags == truth and flags[0] and not flags[-1]
+
+
+def test_env_on_ethz_with_paper_preset(ethz_csv):
+    from llampc.simulation import RacingEnv
+
+    env = RacingEnv(track=tracks_io.load_track(ethz_csv), scenario="paper-exp3", laps=1, max_time=4.0)
+    assert env.schedule.onset == "t>=3.3"  # the track's name selects the ETHZ onset
+    obs, info = env.reset(seed=0)
+    mus = []
+    for _ in range(200):
+        obs, r, term, trunc, info = env.step(pursuit(env.track, obs, info["s"] % env.track.length))
+        mus.append(info["mu_true"])
+        if term or trunc:
+            break
+    assert trunc and info["t"] == pytest.approx(4.0)
+    assert mus[int(3.3 / 0.02) - 1] == pytest.approx(ORCA.mu)
+    assert mus[-1] == pytest.approx(ORCA.mu * (21 / 22) ** 10)
