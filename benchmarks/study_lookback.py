@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from llampc.adaptation import BankBounds, LookBack, sample_bank
+from llampc.adaptation import DEFAULT_WEIGHTS, BankBounds, LookBack, sample_bank
 from llampc.adaptation.kernels import make_kernel
 from llampc.vehicle import ORCA, get_model, rk4
 
@@ -114,9 +114,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--noise", type=float, default=0.0, help="observation noise scale (1 = 1 mm, 1 mrad, 1 cm/s, 0.1 rad/s)")
+    ap.add_argument("--seeds", type=int, default=5, help="number of bank seeds")
     ap.add_argument("--quick", action="store_true", help="defaults only")
     a = ap.parse_args(argv)
-    rng = np.random.default_rng(a.seed)
     xs, obs, us, mus = simulate(noise=a.noise, rng=np.random.default_rng(a.seed + 100))
     print(f"plant: vx {xs[:, 3].min():.2f}..{xs[:, 3].max():.2f} m/s, |vy| max {np.abs(xs[:, 4]).max():.2f} m/s, "
           f"|omega| max {np.abs(xs[:, 5]).max():.2f} rad/s; mu true {mus[0]:.3f} -> {mus[-1]:.3f}")
@@ -128,34 +128,44 @@ def main(argv=None):
     bounds = {"D[0.3,1.3] o+-20%": BankBounds.uniform((0.3, 1.3), 0.2),
               "D[0.4,1.2] o+-20%": BankBounds.uniform((0.4, 1.2), 0.2),
               "D[0.2,2.0] o+-20%": BankBounds.uniform((0.2, 2.0), 0.2),
+              "D[0.4,1.2] o+-10%": BankBounds.uniform((0.4, 1.2), 0.1),
               "D[0.3,1.3] o+-50%": BankBounds.uniform((0.3, 1.3), 0.5),
-              "D[0.4,1.2] o+-50%": BankBounds.uniform((0.4, 1.2), 0.5),
               "D[0.2,2.0] o+-50%": BankBounds.uniform((0.2, 2.0), 0.5)}
+    weights = {"unit": np.ones(6), "vel+yaw": np.array([0, 0, 0, 1, 1, 1.0]),
+               "vel+yaw/10": np.array([0, 0, 0, 1, 1, 0.01]), "invvar": None}
     if a.quick:
-        bounds = {"D[0.3,1.3] o+-20%": BankBounds()}
-    print(f"\nN = {a.n}, seed {a.seed}, W = 10; |mu err| at t=2.5 s, 2.7 s; mean before drop; mean/max after 2.7 s; "
-          f"mean |d mu| per step after 2.7 s")
-    hdr = f"{'bounds':20s} {'weights':12s} {'gamma':>5s} {'K':>2s} | {'e(2.5)':>6s} {'e(2.7)':>6s} {'pre':>6s} {'post':>6s} {'max':>6s} {'jit':>6s}"
+        bounds = {"default": BankBounds()}
+        weights = {"default": np.asarray(DEFAULT_WEIGHTS)}
+    seeds = range(a.seed, a.seed + a.seeds)
+    print(f"\nN = {a.n}, W = 10, bank seeds {list(seeds)}; |mu err| at t=2.5 s, 2.7 s; mean before the drop "
+          f"(0.5-2 s); mean and max after 2.7 s; mean |d mu| per step after 2.7 s. 'mean' over seeds, 'worst' = "
+          f"max over seeds")
+    hdr = (f"{'bounds':18s} {'weights':10s} {'gamma':>5s} {'K':>2s} | {'e(2.5)':>6s} {'e(2.7)':>6s} {'pre':>6s} "
+           f"{'post':>6s} {'max':>6s} {'jit':>6s} | worst: {'e(2.7)':>6s} {'post':>6s} {'max':>6s}")
     print(hdr)
     print("-" * len(hdr))
     for bname, b in bounds.items():
-        bank = sample_bank(a.n, b, np.random.default_rng(a.seed))
         inside = b.contains(np.array([ORCA.scaled(Df=s, Dr=s).theta for s in (1.0, 0.5)])).all()
-        ws = {"unit": np.ones(6), "vel+yaw": np.array([0, 0, 0, 1, 1, 1.0]),
-              "vel+yaw/10": np.array([0, 0, 0, 1, 1, 0.01]), "invvar": inverse_variance_weights(bank, obs, us, a.backend)}
-        if a.quick:
-            ws = {"default": None}
-        for wname, w in ws.items():
-            t0 = time.perf_counter()
-            raw, rawk = run(bank, obs, us, w if w is not None else __import__("llampc.adaptation", fromlist=["x"]).DEFAULT_WEIGHTS, a.backend)
-            dt = time.perf_counter() - t0
-            for gamma in (1.0, 0.5, 0.3, 0.1):
-                for K, r in ((1, raw), (10, rawk)):
-                    if K == 10 and gamma not in (1.0, 0.3):
-                        continue
-                    m = metrics(smooth(r, gamma), mus)
-                    print(f"{bname:20s} {wname:12s} {gamma:5.2f} {K:2d} | " + " ".join(f"{v:6.3f}" for v in m))
-        print(f"  (truth inside bounds: {inside}; {dt:.1f} s per run)")
+        res: dict = {}
+        t0 = time.perf_counter()
+        for seed in seeds:
+            bank = sample_bank(a.n, b, np.random.default_rng(seed))
+            for wname, w in weights.items():
+                w = inverse_variance_weights(bank, obs, us, a.backend) if w is None else w
+                raw, rawk = run(bank, obs, us, w, a.backend)
+                for gamma in (1.0, 0.5, 0.3, 0.1):
+                    for K, r in ((1, raw), (10, rawk)):
+                        res.setdefault((wname, gamma, K), []).append(metrics(smooth(r, gamma), mus))
+        for (wname, gamma, K), ms in res.items():
+            ms = np.array(ms)
+            mean, worst = ms.mean(0), ms.max(0)
+            print(f"{bname:18s} {wname:10s} {gamma:5.2f} {K:2d} | " + " ".join(f"{v:6.3f}" for v in mean)
+                  + f" |        {worst[1]:6.3f} {worst[3]:6.3f} {worst[4]:6.3f}")
+        print(f"  (truth inside bounds: {inside}; {time.perf_counter() - t0:.1f} s)")
+    if not a.quick:
+        bank = sample_bank(a.n, BankBounds(), np.random.default_rng(a.seed))
+        print("inverse-variance weights (default bounds):", np.array2string(
+            inverse_variance_weights(bank, obs, us, a.backend), precision=3))
 
 
 if __name__ == "__main__":

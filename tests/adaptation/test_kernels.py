@@ -1,0 +1,116 @@
+import numpy as np
+import pytest
+
+from llampc.adaptation import (ModelBank, available_backends, c_available, make_kernel, resolve_backend,
+                               sample_bank)
+from llampc.errors import LlampcInputError
+from llampc.vehicle import ORCA, get_model, rk4
+from llampc.vehicle.dynamics import V_SLIP_MIN
+
+needs_c = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
+UNIT = np.ones(6)
+
+
+def brute_force_errors(bank, x_prev, u, x_obs, w, dt=0.02, substeps=1):
+    """Oracle: rk4 of each model on its own, from the unshifted state, float64."""
+    out = np.empty(bank.n)
+    for j in range(bank.n):
+        f = get_model(bank.structure_name(j)).numpy
+        r = rk4(f, x_prev, u, bank.theta[j], bank.consts, dt, substeps) - x_obs
+        out[j] = np.sum(w * r * r)
+    return out
+
+
+def random_cases(rng, n, low_speed=False):
+    """States on a 10 m track incl. standstill, reversing creep and low speed; observations nearby."""
+    vx = rng.uniform(-0.05, 2 * V_SLIP_MIN, n) if low_speed else rng.uniform(0.0, 3.5, n)
+    x = np.column_stack([rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(-60, 60, n), vx,
+                         rng.uniform(-0.8, 0.8, n), rng.uniform(-6, 6, n)])
+    u = np.column_stack([rng.uniform(-0.1, 1, n), rng.uniform(-0.35, 0.35, n)])
+    dx = rng.normal(0, 1, (n, 6)) * [0.05, 0.05, 0.05, 0.1, 0.1, 0.5]
+    return x, u, x + dx
+
+
+def test_numpy64_equals_per_model_rk4_oracle():
+    rng = np.random.default_rng(0)
+    bank = sample_bank(40, None, rng, structures=("dynamic", "kinematic"))
+    w = rng.uniform(0.1, 2, 6)
+    for x, u, xo in zip(*random_cases(rng, 4)):
+        for sub in (1, 3):
+            e = make_kernel(bank, w, "numpy64", substeps=sub).step(x, u, xo, 0.02)
+            np.testing.assert_allclose(e, brute_force_errors(bank, x, u, xo, w, 0.02, sub), rtol=1e-9, atol=1e-15)
+
+
+def _agree(e, ref, tol):
+    # |sqrt(e) - sqrt(ref)| <= ||pred - pred_ref||_W (triangle inequality): bounds the float32 prediction error
+    d = np.abs(np.sqrt(e.astype(np.float64)) - np.sqrt(ref))
+    assert np.max(d) < tol, np.max(d)
+
+
+@pytest.mark.parametrize("backend", ["numpy32", pytest.param("c", marks=needs_c)])
+@pytest.mark.parametrize("low_speed", [False, True])
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_float32_backends_agree_with_float64(backend, low_speed, substeps):
+    rng = np.random.default_rng(1 + low_speed + 2 * substeps)
+    bank = sample_bank(3000, None, rng)  # > 2 chunks of the C kernel: threads and the tail loop run
+    ref_k = make_kernel(bank, UNIT, "numpy64", substeps=substeps)
+    k = make_kernel(bank, UNIT, backend, substeps=substeps)
+    assert k.dtype == np.float32
+    for x, u, xo in zip(*random_cases(rng, 6, low_speed)):
+        _agree(k.step(x, u, xo, 0.02), ref_k.step(x, u, xo, 0.02), 1e-5)
+
+
+@needs_c
+def test_c_kernel_mixed_structures_agree_with_float64():
+    rng = np.random.default_rng(5)
+    bank = sample_bank(2500, None, rng, structures={"dynamic": 0.6, "kinematic": 0.4})
+    perm = rng.permutation(bank.n)  # interleaved structures: the scatter path
+    bank2 = ModelBank(bank.theta[perm], bank.structure[perm], bank.structures, bank.consts)
+    for b in (bank, bank2):
+        k = make_kernel(b, UNIT, "c")
+        assert k.name == "c-float32+numpy-float32"
+        ref = make_kernel(b, UNIT, "numpy64")
+        for x, u, xo in zip(*random_cases(rng, 3)):
+            _agree(k.step(x, u, xo, 0.02), ref.step(x, u, xo, 0.02), 1e-5)
+
+
+@pytest.mark.parametrize("backend", ["numpy32", pytest.param("c", marks=needs_c)])
+def test_float32_keeps_submicrometre_resolution_far_from_origin(backend):
+    # observed state = exact float64 prediction of model 0, 10 m from the origin after many laps
+    bank = sample_bank(64, None, np.random.default_rng(2), include=ORCA.theta)
+    x = np.array([10.3, -9.7, 40.0, 2.5, 0.2, 3.0])
+    u = np.array([0.7, 0.2])
+    xo = rk4(get_model("dynamic").numpy, x, u, ORCA.theta, ORCA.fixed, 0.02)
+    w = np.array([1, 1, 1, 0, 0, 0.0])  # positions and heading only
+    e = make_kernel(bank, w, backend).step(x, u, xo, 0.02)
+    assert np.sqrt(e[0]) < 1e-6  # < 1 um / 1 urad; a float32 absolute position would be ~1e-6 m coarse
+    assert np.argmin(e) == 0
+
+
+@pytest.mark.parametrize("backend", ["numpy32", pytest.param("c", marks=needs_c)])
+def test_parameters_that_overflow_float32_give_inf(backend):
+    theta = np.array([ORCA.theta, ORCA.theta])
+    theta[1, 4] = 1e39
+    e = make_kernel(ModelBank(theta, 0), UNIT, backend).step(np.array([0, 0, 0, 1, 0, 0.0]), [0.5, 0.1],
+                                                            np.array([0.02, 0, 0, 1, 0, 0.0]), 0.02)
+    assert np.isfinite(e[0]) and e[1] == np.inf
+
+
+def test_auto_backend_says_which():
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    k = make_kernel(bank, UNIT, "auto")
+    assert k.name == ("c-float32" if c_available() else "numpy-float32")
+    assert resolve_backend("auto") in available_backends()
+
+
+def test_kernel_input_errors():
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    with pytest.raises(LlampcInputError, match="unknown bank backend"):
+        make_kernel(bank, UNIT, "cuda")
+    with pytest.raises(LlampcInputError, match="weights"):
+        make_kernel(bank, np.zeros(6))
+    k = make_kernel(bank, UNIT, "numpy32")
+    with pytest.raises(LlampcInputError, match="x_prev"):
+        k.step(np.zeros(5), np.zeros(2), np.zeros(6), 0.02)
+    with pytest.raises(LlampcInputError, match="dt"):
+        k.step(np.zeros(6), np.zeros(2), np.zeros(6), 0.0)

@@ -1,0 +1,162 @@
+import numpy as np
+import pytest
+
+from llampc.adaptation import (DEFAULT_WEIGHTS, FrictionEstimator, LookBack, ModelBank, c_available,
+                               sample_bank)
+from llampc.errors import LlampcInputError
+from llampc.vehicle import G, ORCA, get_model, rk4
+
+needs_c = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
+F = get_model("dynamic").numpy
+
+
+class ScriptedKernel:
+    """Stands in for a bank kernel: returns pre-drawn error rows (incl. NaN/inf) in order."""
+
+    def __init__(self, rows):
+        self.rows, self.i = rows, 0
+        self.dtype = rows.dtype
+        self.name = "scripted"
+        self.weights = np.ones(6)
+
+    def step(self, x_prev, u_prev, x_obs, dt, out=None):
+        out[...] = self.rows[self.i]
+        self.i += 1
+        return out
+
+
+def drive(theta_true, steps, substeps=10, seed=0):
+    """Samples (x_prev, u, x_obs) of the true plant under sinusoidal racing inputs."""
+    rng = np.random.default_rng(seed)
+    x = np.array([0.5, -1.0, 0.3, 1.5, 0.0, 0.0])
+    out = []
+    for k in range(steps):
+        u = np.array([0.6 + 0.2 * np.sin(0.1 * k), 0.25 * np.sin(0.2 * k + rng.uniform(0, 0.1))])
+        xn = rk4(F, x, u, theta_true, ORCA.fixed, 0.02, substeps)
+        out.append((x, u, xn))
+        x = xn
+    return out
+
+
+@pytest.mark.parametrize("backend, substeps", [("numpy64", 1), pytest.param("c", 10, marks=needs_c),
+                                               ("numpy32", 10)])
+def test_selection_recovers_true_parameters_exactly(backend, substeps):
+    rng = np.random.default_rng(3)
+    true = ORCA.scaled(Df=0.62, Dr=0.58, Bf=1.1).theta
+    bank = sample_bank(500, None, rng)
+    j_true = 137
+    theta = bank.theta.copy()
+    theta[j_true] = true
+    bank = ModelBank(theta, 0)
+    look = LookBack(bank, window=5, backend=backend)
+    picks = [look.update(*s) for s in drive(true, 30, substeps)]
+    assert picks[:4] == [None] * 4  # k < W: no selection
+    assert all(p == j_true for p in picks[4:])
+    assert look.best_k(3)[0] == j_true
+    est = FrictionEstimator(gamma=1.0)
+    assert est.update_from(look) == pytest.approx((true[4] + true[5]) / (ORCA.m * G), abs=1e-12)
+
+
+@pytest.mark.parametrize("window, steps", [(1, 6), (3, 17), (7, 40)])
+def test_window_bookkeeping_equals_brute_force(window, steps):
+    rng = np.random.default_rng(window)
+    n = 50
+    rows = rng.exponential(1.0, (steps, n)).astype(np.float32)
+    rows[rng.random((steps, n)) < 0.03] = np.nan
+    rows[rng.random((steps, n)) < 0.02] = np.inf
+    rows[5, :] = np.nan  # a step where every model is bad
+    look = LookBack(sample_bank(n, None, rng), window=window, backend="numpy32", resync_every=5)
+    look.kernel = ScriptedKernel(rows)
+    z = np.zeros(6)
+    for k in range(steps):
+        best = look.update(z, np.zeros(2), z)
+        w = rows[max(0, k + 1 - window): k + 1].astype(np.float64)
+        excluded = ~np.all(np.isfinite(w), axis=0)
+        ref = np.where(excluded, np.inf, np.where(np.isfinite(w), w, 0).sum(0))
+        if k + 1 < window:
+            assert best is None
+            continue
+        np.testing.assert_allclose(look.window_errors, ref, rtol=1e-12, atol=0)
+        if np.all(excluded):
+            assert best is None
+        else:
+            assert best == int(np.argmin(ref)) and not excluded[best]  # NaN/inf models never win
+            order = np.lexsort((np.arange(n), ref))
+            expect = [j for j in order[:4] if np.isfinite(ref[j])]
+            np.testing.assert_array_equal(look.best_k(4), expect)
+
+
+def test_nan_model_is_excluded_while_in_window_then_returns():
+    n, W = 4, 3
+    rows = np.ones((8, n), np.float32)
+    rows[:, 2] = 0.1  # model 2 is best ...
+    rows[3, 2] = np.nan  # ... except for one NaN error at step 3
+    look = LookBack(sample_bank(n, None, np.random.default_rng(0)), window=W, backend="numpy32")
+    look.kernel = ScriptedKernel(rows)
+    z = np.zeros(6)
+    picks = [look.update(z, np.zeros(2), z) for _ in range(8)]
+    assert picks == [None, None, 2, 0, 0, 0, 2, 2]
+
+
+def test_non_finite_samples_are_rejected_and_flagged():
+    true = ORCA.theta
+    bank = ModelBank(np.vstack([sample_bank(20, None, np.random.default_rng(1)).theta, true]), 0)
+    look = LookBack(bank, window=3, backend="numpy64")
+    samples = drive(true, 6, substeps=1)
+    for s in samples[:3]:
+        look.update(*s)
+    before = look.window_errors.copy()
+    bad_x = samples[3][2].copy()
+    bad_x[4] = np.nan
+    assert look.update(samples[3][0], samples[3][1], bad_x) == 20
+    assert look.last_rejected and look.n_rejected == 1 and look.count == 3
+    np.testing.assert_array_equal(look.window_errors, before)  # nothing was added
+    assert look.update(samples[3][0], np.array([np.inf, 0.0]), samples[3][2]) == 20 and look.n_rejected == 2
+    assert look.update(*samples[3]) == 20 and not look.last_rejected and look.count == 4
+
+
+@pytest.mark.parametrize("n", [1, 10**6])
+def test_bank_sizes_one_and_one_million(n):
+    bank = sample_bank(n, None, np.random.default_rng(0))
+    look = LookBack(bank, window=1)
+    s = drive(ORCA.theta, 1)[0]
+    j = look.update(*s)
+    assert 0 <= j < n and np.isfinite(look.window_errors).all()
+
+
+def test_same_seed_same_selection():
+    picks = []
+    for _ in range(2):
+        look = LookBack(sample_bank(300, None, np.random.default_rng(11)), window=4)
+        picks.append([look.update(*s) for s in drive(ORCA.scaled(Df=0.7, Dr=0.7).theta, 12)])
+    assert picks[0] == picks[1]
+
+
+def test_mixed_structures_pick_the_right_structure():
+    # plant = kinematic model with the bank's parameters: a kinematic model must win
+    bank = sample_bank(40, None, np.random.default_rng(4), structures=("dynamic", "kinematic"))
+    j_kin = 33
+    fk = get_model("kinematic").numpy
+    x, samples = np.array([0, 0, 0, 1.2, 0, 0.0]), []
+    for k in range(8):
+        u = np.array([0.5, 0.2 * np.sin(0.3 * k)])
+        xn = rk4(fk, x, u, bank.theta[j_kin], bank.consts, 0.02)
+        samples.append((x, u, xn))
+        x = xn
+    look = LookBack(bank, window=4, weights=np.ones(6))
+    picks = [look.update(*s) for s in samples]
+    assert picks[3:] == [j_kin] * 5 and bank.structure_name(j_kin) == "kinematic"
+
+
+def test_lookback_input_errors():
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    with pytest.raises(LlampcInputError, match="window"):
+        LookBack(bank, window=0)
+    with pytest.raises(LlampcInputError, match="ModelBank"):
+        LookBack(bank.theta)
+    look = LookBack(bank, weights=DEFAULT_WEIGHTS)
+    with pytest.raises(LlampcInputError, match="x_prev"):
+        look.update(np.zeros(4), np.zeros(2), np.zeros(6))
+    with pytest.raises(LlampcInputError, match="k >= 1"):
+        look.best_k(0)
+    assert look.best_k(3).size == 0  # not ready yet
