@@ -16,7 +16,7 @@ from bisect import bisect_right
 import math
 
 import numpy as np
-from scipy.interpolate import CubicSpline, splev, splprep
+from scipy.interpolate import CubicSpline, make_smoothing_spline
 from scipy.spatial import cKDTree
 
 from ..errors import TrackError
@@ -206,7 +206,7 @@ class Track:
             if hit is not None:
                 x, y = poly[hit[0]]
                 _fail(where, f"self-intersecting {side} border: segments {hit[0]} and {hit[1]} cross "
-                             f"near ({x:.3f}, {y:.3f}) (width larger than the radius of a bend?)")
+                             f"near ({x:.3f}, {y:.3f}): the track overlaps itself")
 
     # -- construction helpers -------------------------------------------------------------------
     def _set_arrays(self, centre, w_left, w_right, s):
@@ -473,28 +473,40 @@ class Track:
         return (n <= wl - half_width) & (n >= -wr + half_width)
 
     # -- derived tracks -------------------------------------------------------------------------
-    def resampled(self, ds: float, smoothing: float = 0.0, name: str | None = None) -> "Track":
+    def resampled(self, ds: float, smoothing: float = 1e-5, name: str | None = None) -> "Track":
         """A copy with centre points spaced uniformly by about ``ds`` [m] along the arc.
 
-        The centre line is a periodic smoothing spline (``scipy.interpolate.splprep``, ``per=1``)
-        whose RMS deviation from the centre points is about ``smoothing`` [m] (0: interpolating).
-        Widths are interpolated at the new points' arc lengths."""
+        The new centre line is a periodic smoothing spline of ``x(s), y(s)``: the penalised
+        cubic spline of :func:`scipy.interpolate.make_smoothing_spline` with weight ``smoothing``
+        (``lam`` [m^3]; 0: this track's interpolating spline, 1e-5: moves the ETHZ line by < 1 mm,
+        1e-3: by ~1 cm and lowers its peak curvature), made periodic by fitting a copy padded with a
+        third of the loop on each side. Widths are interpolated at the new points' arc lengths."""
         if not (isinstance(ds, (int, float)) and math.isfinite(ds) and ds > 0):
             raise TrackError(f"{self._where}: resampled(ds={ds!r}): ds must be a finite number > 0")
+        if not (isinstance(smoothing, (int, float)) and math.isfinite(smoothing) and smoothing >= 0):
+            raise TrackError(f"{self._where}: resampled(smoothing={smoothing!r}): must be a finite number >= 0")
         n_new = int(round(self.length / ds))
         if n_new < MIN_POINTS:
             raise TrackError(f"{self._where}: resampled(ds={ds}) would leave {n_new} points, "
                              f"need at least {MIN_POINTS}")
-        pts = np.vstack([self.centre, self.centre[:1]])
-        u = self._knots / self.length
-        tck, _ = splprep([pts[:, 0], pts[:, 1]], u=u, s=len(self.centre) * smoothing**2, per=1, k=3)
-        dense_u = np.linspace(0.0, 1.0, 20 * n_new + 1)
-        dense = np.column_stack(splev(dense_u, tck))
+        L = self.length
+        dense_s = np.linspace(0.0, L, 20 * n_new + 1)
+        if smoothing > 0:
+            m = len(self.s)
+            k = max(m // 3, 4)
+            sp = np.concatenate([self.s[-k:] - L, self.s, self.s[:k] + L])
+            pts = np.vstack([self.centre[-k:], self.centre, self.centre[:k]])
+            fx = make_smoothing_spline(sp, pts[:, 0], lam=smoothing)
+            fy = make_smoothing_spline(sp, pts[:, 1], lam=smoothing)
+            dense = np.column_stack([fx(dense_s), fy(dense_s)])
+            dense[-1] = dense[0]
+        else:
+            dense = self._eval(dense_s)[0]
+            dense[-1] = dense[0]
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
         target = np.arange(n_new) * (arc[-1] / n_new)
-        u_new = np.interp(target, arc, dense_u)
-        xy = np.column_stack(splev(u_new, tck))
-        s_old = u_new * self.length
+        s_old = np.interp(target, arc, dense_s)
+        xy = np.column_stack([np.interp(target, arc, dense[:, 0]), np.interp(target, arc, dense[:, 1])])
         wl, wr = self._widths(s_old)
         return Track(xy, wl, wr, self.name if name is None else name)
 
