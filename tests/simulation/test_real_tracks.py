@@ -80,3 +80,24 @@ def test_env_on_ethz_with_paper_preset(ethz_csv):
     assert trunc and info["t"] == pytest.approx(4.0)
     assert mus[int(3.3 / 0.02) - 1] == pytest.approx(ORCA.mu)
     assert mus[-1] == pytest.approx(ORCA.mu * (21 / 22) ** 10)
+
+
+def test_progress_matches_tracks_progress_tracker(ethzmobil_csv):
+    from llampc.tracks import ProgressTracker
+
+    track = tracks_io.load_track(ethzmobil_csv)
+    x0 = start_state(track, 0.5)
+    xy, heading, _, _ = track.interpolate(np.float64(track.length - 0.4))  # on the grid behind the line
+    x0[:3] = [xy[0], xy[1], heading]
+    sim = Simulator(track=track)
+    sim.reset(x0)
+    tracker = ProgressTracker(track)
+    s0, _ = tracker.update(x0[:2])
+    assert sim.s == pytest.approx(s0) and s0 == pytest.approx(-0.4, abs=1e-6)
+    x = x0
+    for k in range(1100):
+        r = sim.step(pursuit(track, x, sim.s % track.length, v_ref=1.5))
+        x = r.x
+        s_ref, lap_ref = tracker.update(x[:2])
+        assert r.s == pytest.approx(s_ref, abs=1e-9) and r.lap == lap_ref
+    assert r.lap == 1

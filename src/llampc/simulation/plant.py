@@ -52,7 +52,8 @@ class StepResult:
     mu_true: float
     """True friction coefficient ``(Df + Dr)/(m g)`` over the step [-]."""
     s: float
-    """Unwrapped progress along the centre line at ``t`` [m] (odometer when there is no track)."""
+    """Unwrapped progress along the centre line at ``t`` [m], from the start line ``s = 0`` (as
+    ``llampc.tracks.ProgressTracker``; odometer from the start position when there is no track)."""
     lap: int
     """Laps completed at ``t``."""
     on_track: bool
@@ -101,21 +102,22 @@ def make_stepper(model: str = "dynamic", consts=None, dt: float = 0.02, substeps
 
 
 class _Progress:
-    """Unwrapped progress and completed laps from successive projections on a track.
+    """Unwrapped progress and completed laps, with the semantics of ``llampc.tracks.ProgressTracker``.
 
-    Progress is counted from the start position; a lap is completed each time the unwrapped
-    progress passes a multiple of the track length (driving backwards undoes progress, so a car
-    cannot gain a lap by crossing the start line backwards and forwards). One projection per step
-    (with the previous ``s`` as hint) gives progress and the on-track test
-    ``-w_right(s) + half_width <= n <= w_left(s) - half_width`` (as ``Track.is_inside``)."""
+    The start line is ``s = 0``; the first position sets the unwrapped arc length to its ``s``
+    wrapped into ``[-length/2, length/2)``; each update adds the wrapped change of ``s``, so backward
+    motion subtracts; ``lap = max(0, floor(s_unwrapped / length))``. Unlike ``ProgressTracker``
+    this keeps the lateral offset of its one projection per step (previous ``s`` as hint) for the
+    on-track test ``-w_right(s) + half_width <= n <= w_left(s) - half_width`` (as
+    ``Track.is_inside``), so a plant step costs one projection, not two. A test checks both agree.
+    """
 
     def __init__(self, track, xy):
         self.track = track
         self.length = float(track.length)
         s, _ = track.project(np.asarray(xy, float))
         self.s_wrapped = float(s)
-        self.s_start = float(s)
-        self.s = 0.0  # progress since the start position
+        self.s = (self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
         # widths are linear in s between centre points (as Track.is_inside): closed-loop tables
         self._xp = np.append(np.asarray(track.s, float), self.length)
         self._wl = np.append(track.w_left, track.w_left[0]).astype(float)
@@ -125,17 +127,15 @@ class _Progress:
         """Advance to position ``xy``: ``(unwrapped progress, laps, car disc inside the borders)``."""
         s, n = self.track.project(np.asarray(xy, float), s_hint=self.s_wrapped)
         s, n = float(s), float(n)
-        ds = (s - self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
+        self.s += (s - self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
         self.s_wrapped = s
-        self.s += ds
-        sl = s % self.length
-        wl, wr = np.interp(sl, self._xp, self._wl), np.interp(sl, self._xp, self._wr)
+        wl, wr = np.interp(s, self._xp, self._wl), np.interp(s, self._xp, self._wr)
         inside = (n <= wl - half_width) and (n >= -wr + half_width)
         return self.s, self.lap, bool(inside)
 
     @property
     def lap(self) -> int:
-        return max(0, int(math.floor(self.s / self.length + 1e-12)))
+        return max(0, int(math.floor(self.s / self.length)))
 
 
 def start_state(track, v0: float = 0.1) -> np.ndarray:
@@ -195,7 +195,7 @@ class Simulator:
         self._sched_state = self.schedule.start()
         if self.track is not None:
             self._progress = _Progress(self.track, x0[:2])
-            self._s, self._lap = 0.0, 0
+            self._s, self._lap = self._progress.s, self._progress.lap
         else:
             self._progress, self._s, self._lap = None, 0.0, 0
         self._refresh_factors()
