@@ -52,7 +52,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, LlampcInputError
 from ..settings import from_mapping, in_range, one_of, positive, setting, suggest, validate
 from ..vehicle import VehicleParams
 
@@ -367,8 +367,6 @@ def scenario_from_name(name: str, track_name: str | None = None) -> FrictionSche
     track they fall back to the lap-event onset ``lap>=1`` (the moment lap 1 is completed).
     """
     if name not in _DESCRIPTIONS:
-        from ..errors import LlampcInputError
-
         raise LlampcInputError(f"unknown scenario {name!r}{suggest(name, _DESCRIPTIONS)}; "
                                f"known: {', '.join(_DESCRIPTIONS)}")
     if name in KINDS:
@@ -393,9 +391,7 @@ def scenario_from_config(config: Mapping[str, Any], where: str = "[scenario]") -
             raise ConfigError(f"{where}: with 'preset' only 'track' may be given, not {sorted(extra)}")
         try:
             return scenario_from_name(config["preset"], config.get("track"))
-        except ConfigError:
-            raise
-        except Exception as e:  # LlampcInputError from an unknown name
+        except LlampcInputError as e:  # an unknown name
             raise ConfigError(f"{where}: {e}") from None
     kind = config.get("kind", "constant")
     if kind not in KINDS:

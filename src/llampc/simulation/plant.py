@@ -179,6 +179,8 @@ class Simulator:
         self.track, self.dt, self.substeps, self.model = track, float(dt), substeps, model
         self.half_width = float(half_width)
         self._length = float(track.length) if track is not None else None
+        if self.schedule.patches and track is None:
+            raise LlampcInputError("friction patches need a track (arc length); pass track=...")
         self._step = make_stepper(model, params.fixed, dt, substeps, backend)
         self._theta0 = params.theta
         self._x = None
