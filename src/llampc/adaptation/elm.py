@@ -369,6 +369,10 @@ class OnlineELM:
         self.settings = ELMSettings() if settings is None else settings
         self.model = ELMTireModel.from_settings(self.settings, params)
         self._m = float(self.model.consts[2])
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all data and the fit (the hidden layer is kept)."""
         W = self.settings.window
         # ring buffers of the window (order is irrelevant to the least-squares sums)
         self._A = np.zeros((W, 3, self.model.n_w))
@@ -399,7 +403,8 @@ class OnlineELM:
     @property
     def collecting(self) -> bool:
         """True during the data-collection phase (``collect_time`` not yet elapsed or untrained)."""
-        return (not self.trained) or self.n_updates * self.settings.dt < self.settings.collect_time
+        n_collect = int(round(self.settings.collect_time / self.settings.dt))
+        return (not self.trained) or self.n_updates < n_collect
 
     def update(self, x_prev, u_prev, x_next) -> bool:
         """Add transitions ``x_prev --u_prev--> x_next`` (over ``dt``); returns whether it re-solved."""
