@@ -71,9 +71,14 @@ class MPCSettings:
                           "convergence), 'ipopt' (exact Hessian, converged)", check=one_of("rti", "sqp", "ipopt"))
     hpipm_mode: str = setting("speed_abs", "HPIPM mode for 'rti'/'sqp'", check=one_of(
         "speed_abs", "speed", "balance", "robust"))
+    lm_reg: float = setting(1e-3, "Levenberg-Marquardt weight eps ||w - w_lin||^2 / 2 added to each QP "
+                            "(damps steps in unweighted states; does not move converged solutions)",
+                            check=non_negative)
     hpipm_warm_start: bool = setting(False, "start HPIPM's interior point from the shifted solution")
-    sqp_max_iter: int = setting(20, "most SQP iterations for solver 'sqp'", check=positive)
-    sqp_tol: float = setting(1e-8, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
+    sqp_max_iter: int = setting(50, "most SQP iterations for solver 'sqp'", check=positive)
+    sqp_tol: float = setting(1e-6, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
+    sqp_merit_mu: float = setting(1e3, "weight of the constraint violation in the L1 merit function "
+                                  "of the 'sqp' line search", check=positive)
     ipopt_max_iter: int = setting(200, "most IPOPT iterations for solver 'ipopt'", check=positive)
     ipopt_tol: float = setting(1e-8, "IPOPT convergence tolerance", check=positive)
 
@@ -148,6 +153,8 @@ class NMPC:
         self.model = model or PredictionModel.from_structure("dynamic")
         self.limits = limits
         self.failures = 0
+        self.qp_retries = 0
+        """How often the fast HPIPM mode failed and the robust mode was tried."""
         self.H = H = s.horizon
         self.n_p = self.model.n_p
         self.nw = NZ * (H + 1) + NV * H
@@ -247,24 +254,35 @@ class NMPC:
             g_lin = ca.substitute(ca.gradient(J, w), w, ca.DM.zeros(self.nw))   # J = w'Hw/2 + g_lin'w + c
             A = ca.jacobian(g, w)
             off = g - ca.mtimes(A, w)                     # g(w) ~ A w + off near the linearisation point
+            eps = s.lm_reg                                 # Levenberg-Marquardt term eps ||w - wbar||^2 / 2
             f_qp = ca.Function("qp_data", [w, xu, P],
-                               [g_lin, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e, const_cost])
+                               [g_lin - eps * w, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e, const_cost])
             ws = f_qp(w_shift, xu, P)
             wi = f_qp(w_init, xu, P)
             self._qp_iter = f_qp
+            # L1 merit for the SQP line search: cost + mu * (constraint violation)
+            viol = ca.sum1(ca.fabs(g[:0])) if False else (
+                ca.sum1(ca.fmax(lbg_e - g, 0) + ca.fmax(g - ubg_e, 0)))
+            self._merit = ca.Function("merit", [w, P], [J + s.sqp_merit_mu * viol])
             self._qp_shift = ca.Function("qp_shift", [wp, xu, P], [w_shift, *ws])
             self._qp_init = ca.Function("qp_init", [xu, P], [w_init, *wi])
             ng_stage = [1] + [3] * (H - 1) + [2]
             opts = {"N": H, "nx": [NZ] * (H + 1), "nu": [NV] * H + [0], "ng": ng_stage,
                     "print_time": False, "error_on_fail": False, "inf": 1e4,
                     "hpipm": {"mode": s.hpipm_mode, "iter_max": 100, "warm_start": int(s.hpipm_warm_start)}}
-            self._conic = ca.conic("qp", "hpipm", {"h": Hdm.sparsity(), "a": A.sparsity()}, opts)
-            self._H = Hdm
+            self._Hnp = np.asarray(Hdm.full())
+            self._H = Hdm + eps * ca.DM.eye(self.nw)
+            qp = {"h": self._H.sparsity(), "a": A.sparsity()}
+            self._conic = ca.conic("qp", "hpipm", qp, opts)
+            # same QP, HPIPM's robust mode: retried once when the fast mode fails
+            self._conic_robust = ca.conic("qp_robust", "hpipm", qp, dict(
+                opts, hpipm={"mode": "robust", "iter_max": 200, "warm_start": 0}))
             self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
         else:
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
-                                                     "max_iter": s.ipopt_max_iter, "tol": s.ipopt_tol}}
+                                                     "max_iter": s.ipopt_max_iter, "tol": s.ipopt_tol,
+                                                     "bound_relax_factor": 0.0}}
             self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
             self._bounds = ca.Function("bounds", [xu, P], [lbx_e, ubx_e, lbg_e, ubg_e])
 
@@ -343,21 +361,43 @@ class NMPC:
         else:
             w, g, A, lba, uba, lbx, ubx, c0 = self._qp_init.call([xu, P])
         n_iter = 1 if s.solver == "rti" else s.sqp_max_iter
+        wbar = w
         status = "max_iter"
         for it in range(1, n_iter + 1):
-            x_new, cost = conic.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[:2]
+            x_new = conic.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[0]
             st = conic.stats()
+            if not st["success"]:                     # retry once in HPIPM's robust mode
+                x_new = self._conic_robust.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[0]
+                st = self._conic_robust.stats()
+                self.qp_retries += 1
             if not st["success"]:
-                return w, False, f"qp failed: {st.get('return_status')}", it, np.nan
+                return w, False, f"qp failed: hpipm status {st.get('return_status')}", it, np.nan
             if s.solver == "rti":
-                return x_new.full(), True, "rti", 1, float(cost) + float(c0)
-            step = float(ca_norm_inf(x_new - w))
-            w = x_new
+                w = x_new.full().reshape(-1)
+                return w, True, "rti", 1, self._qp_cost(w, g, c0, wbar)
+            dw = x_new - w
+            step = float(ca_norm_inf(dw))
             if step <= s.sqp_tol:
+                w = x_new
                 status = "converged"
                 break
+            # backtracking on the L1 merit function (full step if it decreases the merit)
+            phi0 = float(self._merit.call([w, P])[0])
+            alpha = 1.0
+            for _ in range(8):
+                cand = w + alpha * dw
+                if float(self._merit.call([cand, P])[0]) < phi0:
+                    break
+                alpha *= 0.5
+            w = cand
             g, A, lba, uba, lbx, ubx, c0 = self._qp_iter.call([w, xu, P])
-        return w.full(), True, status, it, float(cost) + float(c0)
+        w = w.full().reshape(-1)
+        return w, True, status, it, float(self._f_J.call([w, P])[0])
+
+    def _qp_cost(self, w, g, c0, wbar) -> float:
+        """``J(w) = w'Hw/2 + g_lin'w + c0`` (the cost is quadratic: exact); ``g = g_lin - eps wbar``."""
+        g_lin = g.full().reshape(-1) + self.settings.lm_reg * wbar.full().reshape(-1)
+        return float(0.5 * w @ (self._Hnp @ w) + g_lin @ w + float(c0))
 
     def _solve_ipopt(self, xu, P):
         if self._prev_w is not None:
@@ -367,7 +407,7 @@ class NMPC:
         lbx, ubx, lbg, ubg = self._bounds.call([xu, P])
         sol = self._nlp(x0=w0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         st = self._nlp.stats()
-        return (sol["x"].full(), bool(st["success"]), str(st["return_status"]),
+        return (sol["x"].full().reshape(-1), bool(st["success"]), str(st["return_status"]),
                 int(st.get("iter_count", -1)), float(sol["f"]))
 
     def _fail(self, status: str, x0, u_prev, t0) -> MPCResult:

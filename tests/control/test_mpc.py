@@ -1,0 +1,308 @@
+import casadi as ca
+import numpy as np
+import pytest
+
+from llampc.control import NMPC, Boundary, MPCSettings, PredictionModel
+from llampc.errors import ConfigError, LlampcInputError
+from llampc.vehicle import ORCA, ORCA_LIMITS, get_model, rk4
+
+H, TS = 20, 0.02
+RATE = ORCA_LIMITS.delta_rate_max * TS
+DYN = get_model("dynamic")
+
+
+def plant(x, u, theta=ORCA.theta):
+    """The true plant: RK4 with 10 sub-steps on the ORCA dynamic model."""
+    return rk4(DYN.numpy, x, u, theta, ORCA.fixed, TS, 10)
+
+
+@pytest.fixture(scope="module")
+def rti():
+    return NMPC(MPCSettings(solver="rti"), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+
+
+@pytest.fixture(scope="module")
+def sqp():
+    return NMPC(MPCSettings(solver="sqp"), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+
+
+def assert_inputs_feasible(u_prev, U):
+    lo, hi = ORCA_LIMITS.lower, ORCA_LIMITS.upper
+    assert np.all(U >= lo - 1e-7) and np.all(U <= hi + 1e-7)
+    steer = np.concatenate([[u_prev[1]], U[:, 1]])
+    assert np.max(np.abs(np.diff(steer))) <= RATE + 1e-7
+
+
+def closed_loop(nmpc, x, ref_fn, steps, boundary_fn=None, theta=ORCA.theta, p=None):
+    """Run the loop on the true plant; returns states (steps+1, 6) and the results."""
+    nmpc.reset()
+    u = np.zeros(2)
+    xs, results = [x], []
+    for t in range(steps):
+        ref = ref_fn(t)
+        res = nmpc.solve(x, u, ref, boundary_fn(t) if boundary_fn else None, theta if p is None else p)
+        assert res.success, res.status
+        assert res.fallback == "none"
+        assert_inputs_feasible(u, res.u)
+        u = res.u[0]
+        x = plant(x, u, theta)
+        xs.append(x)
+        results.append(res)
+    return np.array(xs), results
+
+
+# -- closed loops -----------------------------------------------------------------------------
+def circle_ref(R, v, phi0=0.0):
+    w = v / R
+
+    def ref(t):  # time-parametrised: point k of step t is where the car should be at (t + k) Ts
+        ph = phi0 + w * TS * (t + np.arange(1, H + 1))
+        return np.column_stack([R * np.cos(ph), R * np.sin(ph)])
+
+    return ref
+
+
+def test_circle_follows_reference_points(rti):
+    R, v = 0.8, 1.5
+    x0 = np.array([R + 0.03, 0.0, np.pi / 2, v, 0.0, 0.0])  # 3 cm outside, on the right heading
+    xs, _ = closed_loop(rti, x0, circle_ref(R, v), 150)
+    ref_now = circle_ref(R, v, phi0=-v / R * TS)           # point k=1 of step t-1 = target of step t
+    target = np.array([ref_now(t)[0] for t in range(151)])
+    err = np.hypot(*(xs[:, :2] - target).T)
+    assert err[0] > 0.025
+    assert np.max(err[50:]) < 2e-3                           # after 1 s: within 2 mm of the point
+    assert np.max(np.abs(np.hypot(xs[50:, 0], xs[50:, 1]) - R)) < 2e-3
+    assert np.mean(xs[50:, 3]) == pytest.approx(v, abs=0.02)
+
+
+def test_circle_with_model_mismatch_stays_close(rti):
+    # plant has 20 % less grip than the model; the race line deviation must stay ~1-2 cm
+    R, v = 0.8, 2.0
+    theta = ORCA.scaled(Df=0.8, Dr=0.8).theta
+    x0 = np.array([R, 0.0, np.pi / 2, v, 0.0, 0.0])
+    nmpc = rti
+    nmpc.reset()
+    u, x, dev = np.zeros(2), x0, []
+    ref = circle_ref(R, v)
+    for t in range(150):
+        res = nmpc.solve(x, u, ref(t), None, ORCA.theta)
+        assert res.success
+        u = res.u[0]
+        x = plant(x, u, theta)
+        dev.append(abs(np.hypot(x[0], x[1]) - R))
+    assert np.max(dev[50:]) < 0.02
+
+
+def test_straight_converges_to_line(rti):
+    v = 1.0
+    x0 = np.array([0.0, 0.05, 0.0, v, 0.0, 0.0])           # 5 cm beside the line
+
+    def ref(t):
+        return np.column_stack([v * TS * (t + np.arange(1, H + 1)), np.zeros(H)])
+
+    xs, res = closed_loop(rti, x0, ref, 100)
+    assert np.max(np.abs(xs[50:, 1])) < 1e-3
+    assert np.max(np.abs(xs[50:, 0] - v * TS * np.arange(50, 101))) < 2e-3
+    assert np.max(np.abs(xs[50:, 2])) < 0.01
+
+
+# -- RTI/SQP against IPOPT ----------------------------------------------------------------------
+def fixed_problem():
+    R, v = 0.8, 1.5
+    x0 = np.array([R + 0.02, -0.01, np.pi / 2 + 0.05, 1.3, 0.02, 0.5])
+    u_prev = np.array([0.2, 0.05])
+    ref = circle_ref(R, v)(0)
+    ph = v / R * TS * np.arange(1, H + 1)
+    c = np.column_stack([R * np.cos(ph), R * np.sin(ph)])
+    n = -c / R                                               # normal pointing to the centre (left)
+    bnd = Boundary(c, n, -0.015 * np.ones(H), 0.1 * np.ones(H))
+    return x0, u_prev, ref, bnd
+
+
+def test_sqp_converged_matches_ipopt(sqp):
+    ipopt = NMPC(MPCSettings(solver="ipopt"), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+    accurate = NMPC(MPCSettings(solver="sqp", hpipm_mode="balance"))
+    x0, u_prev, ref, bnd = fixed_problem()
+    b = ipopt.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert b.success and b.iterations > 3
+    for nmpc, tol_x in ((sqp, 5e-4), (accurate, 1e-5)):
+        nmpc.reset()
+        a = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
+        assert a.success and a.status == "converged" and a.iterations > 3
+        np.testing.assert_allclose(a.u[0], b.u[0], atol=1e-5)    # the applied input
+        np.testing.assert_allclose(a.x, b.x, atol=tol_x)
+        assert a.cost == pytest.approx(b.cost, rel=1e-6)
+        # the boundary binds (the start is 2 cm outside a 1.5 cm bound): slacks are used, equally
+        assert np.max(a.slack) > 1e-3
+        np.testing.assert_allclose(a.slack, b.slack, atol=1e-5)
+    # one RTI step from the cold start is already close to the converged first input
+    r = NMPC(MPCSettings(solver="rti")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert np.max(np.abs(r.u[0] - b.u[0])) < 0.05
+
+
+# -- parameters without rebuilding ------------------------------------------------------------
+def test_changing_parameters_changes_prediction_without_rebuild(sqp):
+    x0 = np.array([0.8, 0.0, np.pi / 2, 1.5, 0.0, 1.8])
+    u_prev, ref, bnd = np.array([0.2, 0.08]), circle_ref(0.8, 1.5)(0), None
+    solver_ids = (id(sqp._conic), id(sqp._qp_shift), id(sqp._qp_iter))
+    preds = []
+    for theta in (ORCA.theta, ORCA.scaled(Df=0.6, Dr=0.6).theta, ORCA.scaled(Bf=1.5, Cr0=2.0).theta):
+        sqp.reset()
+        r = sqp.solve(x0, u_prev, ref, bnd, theta)
+        assert r.success and r.status == "converged"
+        # the prediction is the RK4 of the model with *these* parameters under the planned inputs
+        for k in range(H):
+            np.testing.assert_allclose(r.x[k + 1], rk4(DYN.numpy, r.x[k], r.u[k], theta, ORCA.fixed, TS, 1),
+                                       atol=1e-8)
+        preds.append(r.x)
+    assert (id(sqp._conic), id(sqp._qp_shift), id(sqp._qp_iter)) == solver_ids
+    assert np.max(np.abs(preds[0] - preds[1])) > 1e-2
+    assert np.max(np.abs(preds[0] - preds[2])) > 1e-3
+
+
+def test_custom_casadi_model_with_own_parameters():
+    # a "learned" model: the dynamic bicycle plus p-weighted features of the state (n_p = 12)
+    def rhs(x, u, p):
+        base = DYN.casadi(x, u, ca.DM(ORCA.theta), ca.DM(ORCA.fixed))
+        feats = ca.vertcat(ca.tanh(x[3]), ca.tanh(x[4]), ca.sin(x[5]), u[1])
+        W = ca.reshape(p, 4, 3)                               # W[i, j] = p[i + 4 j] (column-major)
+        return base + ca.vertcat(0, 0, 0, ca.mtimes(W.T, feats))
+
+    model = PredictionModel.from_casadi("elm", rhs, n_p=12, p_nominal=np.zeros(12))
+    nmpc = NMPC(MPCSettings(solver="sqp"), model, ORCA_LIMITS)
+    x0 = np.array([0.8, 0.0, np.pi / 2, 1.5, 0.0, 1.8])
+    u_prev, ref, bnd = np.array([0.2, 0.08]), circle_ref(0.8, 1.5)(0), None
+    p = np.random.default_rng(3).normal(0, 0.2, 12)
+    r = nmpc.solve(x0, u_prev, ref, bnd, p)
+    assert r.success and r.status == "converged"
+    M = p.reshape(3, 4)                                       # M[j, i] = p[4 j + i]
+
+    def f_np(x, u, _th, _c):
+        extra = M @ np.array([np.tanh(x[3]), np.tanh(x[4]), np.sin(x[5]), u[1]])
+        return DYN.numpy(x, u, ORCA.theta, ORCA.fixed) + np.concatenate([np.zeros(3), extra])
+
+    for k in range(H):
+        np.testing.assert_allclose(r.x[k + 1], rk4(f_np, r.x[k], r.u[k], None, None, TS, 1), atol=1e-8)
+
+
+def test_prediction_model_discretisation_equals_vehicle_rk4():
+    model = PredictionModel.from_structure("kinematic", substeps=3)
+    rng = np.random.default_rng(0)
+    x = np.array([0.1, -0.2, 0.3, 1.2, 0.05, 0.4])
+    U = rng.uniform([-0.1, -0.3], [1.0, 0.3], (5, 2))
+    th = ORCA.theta * rng.uniform(0.5, 1.5, 8)
+    X = model.simulate(x, U, th, TS)
+    ref = [x]
+    for u in U:
+        ref.append(rk4(get_model("kinematic").numpy, ref[-1], u, th, ORCA.fixed, TS, 3))
+    np.testing.assert_allclose(X, np.array(ref), atol=1e-12)
+
+
+# -- boundary -----------------------------------------------------------------------------------
+def test_boundary_keeps_car_in_narrow_corridor_when_reference_is_outside(rti):
+    v, half = 1.0, 0.02
+
+    def ref(t):  # reference 10 cm to the left, outside the +-2 cm corridor
+        return np.column_stack([v * TS * (t + np.arange(1, H + 1)), 0.10 * np.ones(H)])
+
+    def bnd(t):
+        xs = v * TS * (t + np.arange(1, H + 1))
+        return Boundary(np.column_stack([xs, np.zeros(H)]), np.tile([0.0, 1.0], (H, 1)),
+                        -half * np.ones(H), half * np.ones(H))
+
+    x0 = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
+    xs, res = closed_loop(rti, x0, ref, 100, bnd)
+    assert np.max(xs[:, 1]) < half + 1e-3                    # the car stays in the corridor
+    assert np.max(xs[:, 1]) > half - 3e-3                    # and rides along the bound
+    for r in res:
+        assert np.max(r.x[1:, 1]) < half + 1e-3              # every prediction too
+        assert np.max(r.slack) < 1e-3
+    # without the boundary the same reference is followed
+    xs_free, _ = closed_loop(rti, x0, ref, 100)
+    assert xs_free[-1, 1] == pytest.approx(0.10, abs=2e-3)
+
+
+# -- bounds -----------------------------------------------------------------------------------
+def test_input_and_rate_bounds_hold_on_an_aggressive_reference(rti):
+    # ask for a hairpin tighter than the steering allows (R < L / tan(delta_max) = 0.17 m)
+    R, v = 0.12, 0.5
+    x0 = np.array([R, -0.3, np.pi / 2, v, 0.0, 0.0])
+
+    def ref(t):
+        k = t + np.arange(1, H + 1)
+        ph = v / R * TS * k
+        return np.column_stack([R * np.cos(ph), R * np.sin(ph)])
+
+    xs, res = closed_loop(rti, x0, ref, 60)                  # asserts the bounds at every step
+    U = np.array([r.u[0] for r in res])
+    assert np.max(np.abs(U[:, 1])) > ORCA_LIMITS.delta_max - 1e-3           # steering saturated
+    steer = np.concatenate([[0.0], U[:, 1]])
+    assert np.max(np.abs(np.diff(steer))) > RATE - 1e-3                       # rate bound active
+
+
+# -- failures ---------------------------------------------------------------------------------
+class _Raising:
+    def call(self, *a, **k):
+        raise RuntimeError("injected")
+
+    def stats(self):
+        return {"success": False}
+
+
+def test_fallback_shifted_then_brake_and_counted(rti, monkeypatch):
+    x0, u_prev, ref, bnd = fixed_problem()
+    rti.reset()
+    f0 = rti.failures
+    ok = rti.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert ok.success and ok.fallback == "none"
+    bad = x0.copy()
+    bad[2] = np.nan
+    r1 = rti.solve(bad, ok.u[0], ref, bnd, ORCA.theta)       # NaN state: failure, never raises
+    assert not r1.success and r1.fallback == "shifted"
+    np.testing.assert_allclose(r1.u[0], ok.u[1])
+    np.testing.assert_allclose(r1.x[0], ok.x[1])
+    monkeypatch.setattr(rti, "_conic", _Raising())
+    monkeypatch.setattr(rti, "_conic_robust", _Raising())
+    fb, u_applied = [r1.fallback], r1.u[0]
+    for k in range(2, H + 2):
+        r = rti.solve(x0, u_applied, ref, bnd, ORCA.theta)
+        u_applied = r.u[0]
+        assert not r.success and "injected" in r.status
+        fb.append(r.fallback)
+        if r.fallback == "shifted":
+            np.testing.assert_allclose(r.u[0], ok.u[k])
+    assert fb == ["shifted"] * (H - 1) + ["brake"] * 2     # the plan runs out after H-1 shifts
+    assert r.u[0, 1] == ok.u[-1, 1]                         # steering held
+    assert r.u[0, 0] == ORCA_LIMITS.d_min                   # brakes (vx > 0.5 m/s)
+    assert rti.failures - f0 == H + 1
+    monkeypatch.undo()
+    again = rti.solve(x0, u_prev, ref, bnd, ORCA.theta)     # recovers from a forward simulation
+    assert again.success
+    np.testing.assert_allclose(again.u[0], ok.u[0], atol=1e-6)
+
+
+def test_brake_without_previous_plan():
+    nmpc = NMPC(MPCSettings(solver="rti"))
+    x0 = np.array([0.0, 0.0, 0.0, 0.2, 0.0, np.inf])
+    r = nmpc.solve(x0, [0.3, -0.1], np.zeros((H, 2)), None, ORCA.theta)
+    assert r.fallback == "brake" and nmpc.failures == 1
+    np.testing.assert_allclose(r.u, np.tile([0.0, -0.1], (H, 1)))   # slow: d = 0, steering held
+
+
+# -- input validation -------------------------------------------------------------------------
+def test_bad_inputs_raise_clear_errors(rti):
+    x0, u_prev, ref, bnd = fixed_problem()
+    with pytest.raises(LlampcInputError, match="ref_xy"):
+        rti.solve(x0, u_prev, ref[:5], bnd, ORCA.theta)
+    with pytest.raises(LlampcInputError, match="p must"):
+        rti.solve(x0, u_prev, ref, bnd, ORCA.theta[:4])
+    with pytest.raises(LlampcInputError, match="x0"):
+        rti.solve(x0[:4], u_prev, ref, bnd, ORCA.theta)
+    with pytest.raises(LlampcInputError, match="Boundary"):
+        Boundary(np.zeros((H, 2)), np.zeros((H, 3)), np.zeros(H), np.ones(H))
+    with pytest.raises(ConfigError, match="solver"):
+        MPCSettings(solver="acados")
+    with pytest.raises(ConfigError, match="horizon"):
+        MPCSettings(horizon=0)
+    with pytest.raises(LlampcInputError, match="unknown model structure"):
+        PredictionModel.from_structure("unicycle")
