@@ -40,6 +40,16 @@ The car's half-width is ``ORCA_HALF_WIDTH = 0.023`` m; a good MPC tracks the lin
 ``time_optimal_laps.md`` use 0.025 m, i.e. no tracking allowance)."""
 
 
+DEFAULT_LENGTH_WEIGHT = 10.0
+"""Default weight [1/m^2] of the path length next to the curvature integral.
+
+The pure minimum-curvature line (weight 0) of the 1:43 tracks runs wide through the hairpins,
+where this car is steering-limited at ~1 m/s anyway: on ETHZ it is 18.5 m long (centre line
+17.8 m) and plans 8.95 s at nominal grip, against 15.9 m and 8.08 s with weight 10 (the
+Braghin et al. 2008 compromise between shortest and minimum-curvature paths). Set 0 for the
+paper's pure minimum-curvature line."""
+
+
 @dataclass(frozen=True)
 class RaceLineSettings:
     """Settings of :func:`min_curvature_line`."""
@@ -51,6 +61,13 @@ class RaceLineSettings:
     max_iter: int = setting(60, "most Gauss-Newton QP iterations", check=positive)
     tol: float = setting(1e-5, "stop when the offsets change by less than this [m]", check=positive)
     trust: float = setting(0.05, "largest offset change per iteration [m]", check=positive)
+    homotopy: tuple[float, ...] = setting((10.0, 3.0, 1.0, 0.3), "length weights solved first, in "
+                                          "order, each warm-starting the next (those above "
+                                          "length_weight only): a continuation from near the "
+                                          "shortest path that avoids poor local minima")
+    length_weight: float = setting(DEFAULT_LENGTH_WEIGHT, "weight lambda [1/m^2] of the path length added to the "
+                                   "curvature integral (0 = pure minimum curvature)",
+                                   check=lambda v: None if v >= 0 else "must be >= 0")
 
     def __post_init__(self):
         validate(self)
@@ -273,22 +290,37 @@ def _curvature_and_jacobian(c, n, alpha):
     return kappa, na, J
 
 
-def _cost(c, n, alpha) -> float:
+def _cost(c, n, alpha, lam_h: float = 0.0) -> float:
     p = c + alpha[:, None] * n
     pn, pp = np.roll(p, -1, 0), np.roll(p, 1, 0)
     a = 0.5 * (pn - pp)
     b = pn - 2.0 * p + pp
     na = np.linalg.norm(a, axis=1)
     kappa = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / na ** 3
-    return float(np.sum(kappa ** 2 * na))
+    return float(np.sum(kappa ** 2 * na) + lam_h * np.sum((pn - p) ** 2))
 
 
-def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings):
+def _difference_operator(c, n):
+    """``(Bx, By, dc)`` with ``p_{i+1} - p_i = dc_i + (B alpha)_i`` per coordinate (sparse)."""
+    m = len(c)
+    i = np.arange(m)
+    rows, cols = np.r_[i, i], np.r_[(i + 1) % m, i]
+    Bx = sp.csc_matrix((np.r_[n[(i + 1) % m, 0], -n[:, 0]], (rows, cols)), shape=(m, m))
+    By = sp.csc_matrix((np.r_[n[(i + 1) % m, 1], -n[:, 1]], (rows, cols)), shape=(m, m))
+    return Bx, By, np.roll(c, -1, 0) - c
+
+
+def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings, length_weight: float):
     """Gauss-Newton / OSQP iterations on the offsets; returns ``(alpha, iterations)``."""
     m = len(c)
     eye = sp.identity(m, format="csc")
     trust = settings.trust
-    f = _cost(c, n, alpha)
+    # length term lambda * L ~ lambda / h * sum |p_{i+1} - p_i|^2 (exact quadratic in alpha)
+    h = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1)))
+    lam_h = length_weight / h
+    Bx, By, dc = _difference_operator(c, n)
+    P_len = 2.0 * lam_h * (Bx.T @ Bx + By.T @ By)
+    f = _cost(c, n, alpha, lam_h)
     for it in range(1, settings.max_iter + 1):
         kappa, w, J = _curvature_and_jacobian(c, n, alpha)
         WJ = sp.diags(w) @ J
@@ -296,6 +328,9 @@ def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings):
         # but J can be rank deficient on straights)
         P = 2.0 * (J.T @ WJ) + 2e-6 * float(np.max(w)) * eye
         q = 2.0 * (WJ.T @ kappa)
+        if lam_h > 0:
+            P = P + P_len
+            q = q + 2.0 * lam_h * (Bx.T @ (dc[:, 0] + Bx @ alpha) + By.T @ (dc[:, 1] + By @ alpha))
         lo = np.maximum(lb - alpha, -trust)
         hi = np.minimum(ub - alpha, trust)
         prob = osqp.OSQP()
@@ -305,7 +340,7 @@ def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings):
         step = np.clip(np.nan_to_num(np.asarray(res.x, float)), lo, hi)
         t, accepted = 1.0, False
         for _ in range(12):
-            f_new = _cost(c, n, alpha + t * step)
+            f_new = _cost(c, n, alpha + t * step, lam_h)
             if f_new <= f:
                 accepted = True
                 break
@@ -390,8 +425,12 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
 
     alpha = np.clip(np.zeros(len(c)), lb, ub)
     total_it, rounds = 0, 0
+    for lam in settings.homotopy:
+        if lam > settings.length_weight:
+            alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, lam)
+            total_it += it
     for rounds in range(6):
-        alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings)
+        alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, settings.length_weight)
         total_it += it
         line = RaceLine.from_points(c + alpha[:, None] * n, settings.step, offset_nodes=alpha)
         dl = distance_to_polyline(line.xy, left_border)
