@@ -155,7 +155,7 @@ class Track:
     """
 
     __slots__ = ("name", "centre", "w_left", "w_right", "s", "length", "_coef", "_coef_rows", "_knots",
-                 "_seg_len", "_win", "_tree", "_cx", "_cy", "_where", "_knots_py")
+                 "_seg_len", "_win", "_tree", "_cx", "_cy", "_where", "_knots_py", "_w_py")
 
     def __init__(self, centre, w_left, w_right, name: str = "track", *, where: str | None = None):
         where = where or f"track {name!r}"
@@ -185,12 +185,14 @@ class Track:
         set_(self, "_coef", coef)
         set_(self, "_knots", knots)
         set_(self, "_knots_py", knots.tolist())
+        set_(self, "_w_py", (self.w_left.tolist(), self.w_right.tolist()))
         set_(self, "_seg_len", np.diff(knots))
         set_(self, "_coef_rows", [tuple(r) for r in coef.transpose(0, 2, 1).reshape(m, 8).tolist()])
         set_(self, "_win", int(min(m // 2 - 2, math.ceil(_SEARCH_WINDOW_M / float(np.min(np.diff(knots)))))))
         set_(self, "_tree", None)
-        set_(self, "_cx", np.ascontiguousarray(points[:, 0]))
-        set_(self, "_cy", np.ascontiguousarray(points[:, 1]))
+        w = self._win
+        set_(self, "_cx", np.concatenate([points[-w:, 0], points[:, 0], points[:w + 2, 0]]))
+        set_(self, "_cy", np.concatenate([points[-w:, 1], points[:, 1], points[:w + 2, 1]]))
         hit = _segments_intersect(points)
         if hit is not None:
             x, y = points[hit[0]]
@@ -319,6 +321,18 @@ class Track:
     def interpolate(self, s):
         """Centre point, heading and widths at arc length ``s`` (any shape ``S``, wraps modulo
         ``length``) -> ``(xy (*S, 2) [m], heading (*S,) [rad], w_left (*S,) [m], w_right (*S,) [m])``."""
+        if np.ndim(s) == 0:                      # scalar fast path (plain floats)
+            m, kl = len(self.centre), self._knots_py
+            s = float(s) % self.length
+            k = min(max(bisect_right(kl, s) - 1, 0), m - 1)
+            ax, bx, cx, dx, ay, by, cy, dy = self._coef_rows[k]
+            t = s - kl[k]
+            f = t / (kl[k + 1] - kl[k])
+            k1 = (k + 1) % m
+            wl, wr = self._w_py
+            return (np.array([((ax * t + bx) * t + cx) * t + dx, ((ay * t + by) * t + cy) * t + dy]),
+                    np.float64(math.atan2((3 * ay * t + 2 * by) * t + cy, (3 * ax * t + 2 * bx) * t + cx)),
+                    np.float64(wl[k] + f * (wl[k1] - wl[k])), np.float64(wr[k] + f * (wr[k1] - wr[k])))
         pos, d1 = self._eval(s)
         heading = np.arctan2(d1[..., 1], d1[..., 0])
         wl, wr = self._widths(s)
@@ -365,22 +379,30 @@ class Track:
         r = p - pos
         return (d1[..., 0] * r[..., 1] - d1[..., 1] * r[..., 0]) / np.linalg.norm(d1, axis=-1)
 
-    def _project_one(self, px: float, py: float, s_hint: float):
-        """Scalar fast path: local search around ``s_hint``, then Newton in plain floats."""
+    def _nearest_knot(self, px: float, py: float) -> int:
+        if self._tree is None:
+            object.__setattr__(self, "_tree", cKDTree(self.centre))
+        return int(self._tree.query((px, py))[1])
+
+    def _project_one(self, px: float, py: float, s_hint: float | None):
+        """Scalar fast path: nearest centre point (near ``s_hint`` when given), then Newton in plain
+        floats."""
         m, L, knots = len(self.centre), self.length, self._knots
-        sh = s_hint % L
-        i = bisect_right(self._knots_list(), sh) - 1
-        w = self._win
-        lo = i - w
-        idx = np.arange(lo, i + w + 2) % m
-        d2 = (self._cx[idx] - px) ** 2 + (self._cy[idx] - py) ** 2
-        j = int(np.argmin(d2))
-        if j == 0 or j == len(idx) - 1:       # hint too far off: search everywhere
-            s, n = self._project_many(np.array([[px, py]]), None)
-            return float(s[0]), float(n[0])
-        seg = int(idx[j])
+        if s_hint is None:
+            seg = self._nearest_knot(px, py)
+        else:
+            i = bisect_right(self._knots_py, s_hint % L) - 1
+            w = self._win
+            # padded copies: window [i - w, i + w + 1] of the loop is the slice [i, i + 2w + 2)
+            cx, cy = self._cx[i:i + 2 * w + 2], self._cy[i:i + 2 * w + 2]
+            dx, dy = cx - px, cy - py
+            j = int(np.argmin(dx * dx + dy * dy))
+            if j == 0 or j == 2 * w + 1:          # hint too far off: search everywhere
+                seg = self._nearest_knot(px, py)
+            else:
+                seg = (i - w + j) % m
         s = float(knots[seg])
-        rows, kl = self._coef_rows, self._knots_list()
+        rows, kl = self._coef_rows, self._knots_py
         hmax = float(self._seg_len[seg]) * 2.0
         for _ in range(_NEWTON_ITERS):
             k = bisect_right(kl, s) - 1
@@ -418,29 +440,26 @@ class Track:
         y1 = (3 * ay * t + 2 * by) * t + cy
         return s, (x1 * y - y1 * x) / math.hypot(x1, y1)
 
-    def _knots_list(self):
-        return self._knots_py
-
     def _project_many(self, p: np.ndarray, s_hint):
         """``p (N, 2)``, ``s_hint (N,)`` or ``None`` -> ``(s (N,), n (N,))``."""
         m = len(self.centre)
-        if s_hint is None:
-            if self._tree is None:
-                object.__setattr__(self, "_tree", cKDTree(self.centre))
-            _, seg = self._tree.query(p)
-        else:
+        if self._tree is None:
+            object.__setattr__(self, "_tree", cKDTree(self.centre))
+        _, seg = self._tree.query(p)
+        if s_hint is not None:
+            # the global nearest centre point is also the nearest in the window when it lies inside
+            # the window; only the other rows need the windowed search
             sh = np.mod(np.broadcast_to(np.asarray(s_hint, dtype=float), p.shape[:1]), self.length)
             i = np.clip(np.searchsorted(self._knots, sh, side="right") - 1, 0, m - 1)
-            offs = np.arange(-self._win, self._win + 2)
-            idx = (i[:, None] + offs[None, :]) % m                                # (N, K)
-            d2 = np.sum((self.centre[idx] - p[:, None, :]) ** 2, axis=-1)
-            j = np.argmin(d2, axis=1)
-            seg = idx[np.arange(len(p)), j]
-            edge = (j == 0) | (j == len(offs) - 1)
-            if np.any(edge):
-                if self._tree is None:
-                    object.__setattr__(self, "_tree", cKDTree(self.centre))
-                seg[edge] = self._tree.query(p[edge])[1]
+            w = self._win
+            far = np.flatnonzero(np.abs((seg - i + m // 2) % m - m // 2) > w)
+            if len(far):
+                offs = np.arange(-w, w + 2)
+                idx = (i[far, None] + offs[None, :]) % m                           # (F, K)
+                d2 = np.sum((self.centre[idx] - p[far, None, :]) ** 2, axis=-1)
+                j = np.argmin(d2, axis=1)
+                inner = (j > 0) & (j < len(offs) - 1)      # at the window edge: keep the global one
+                seg[far[inner]] = idx[inner, j[inner]]
         s = self._newton(p, self._knots[seg])
         return s, self._signed(p, s)
 
@@ -456,8 +475,8 @@ class Track:
         xy = np.asarray(xy, dtype=float)
         if xy.shape[-1:] != (2,):
             raise TrackError(f"{self._where}: project() needs points of shape (..., 2), got {xy.shape}")
-        if xy.ndim == 1 and s_hint is not None and np.ndim(s_hint) == 0:
-            s, n = self._project_one(float(xy[0]), float(xy[1]), float(s_hint))
+        if xy.ndim == 1 and (s_hint is None or np.ndim(s_hint) == 0):
+            s, n = self._project_one(float(xy[0]), float(xy[1]), None if s_hint is None else float(s_hint))
             return np.float64(s), np.float64(n)
         shape = xy.shape[:-1]
         p = xy.reshape(-1, 2)
