@@ -76,21 +76,21 @@ def test_phases_parameters_and_mu_fed_to_the_planner():
     learner = OnlineELM()
     kin, elm = FakeNMPC(8), FakeNMPC(learner.n_p)
     planner = CirclePlanner()
-    ctrl = APACRaceController(kin, elm, planner, learner)
+    ctrl = APACRaceController(kin, elm, planner, learner, collect_mu=0.7)
     x0 = np.array([0, 0, 0, 2.2, 0, 0.0])
     ctrl.reset(x0)
     assert ctrl.phase == "collect" and kin.resets == 1 and elm.resets == 1
     x, out = drive(ctrl, x0, 399)  # 398 transitions seen: < 8 s of data
     assert len(kin.calls) == 399 and not elm.calls
     assert all(np.array_equal(p, ORCA.theta) for p in kin.calls)
-    assert planner.mus == [1.0] * 399  # mu0 during collection (paper: both methods start at 1)
+    assert planner.mus == [0.7] * 399  # collect_mu during collection
     assert {d.model_index for _, d in out} == {-1}
     assert learner.trained  # trains from 12 samples on, even while collecting
     x, out = drive(ctrl, x, 2, t0=399 * DT)  # the 400th transition ends the collection phase
     assert len(kin.calls) == 399 + 1 and len(elm.calls) == 1
     assert ctrl.phase == "learned" and out[-1][1].model_index == 0
     np.testing.assert_array_equal(elm.calls[-1], learner.params_vector())
-    assert planner.mus[-1] == learner.mu_estimate() != 1.0
+    assert planner.mus[-1] == learner.mu_estimate() != 0.7
     assert out[-1][1].mu_est == planner.mus[-1]
     ctrl.reset(x0)  # a new race forgets the data and goes back to the kinematic model
     assert ctrl.phase == "collect" and learner.n_samples == 0 and ctrl.nmpc is kin
@@ -99,7 +99,7 @@ def test_phases_parameters_and_mu_fed_to_the_planner():
 @pytest.fixture(scope="module")
 def built():
     settings = SimpleNamespace(seed=0, dt=DT)
-    return build_apacrace(settings, {}, CirclePlanner(), MPCSettings(horizon=H))
+    return build_apacrace(settings, {"apacrace": {"collect_mu": 1.0}}, CirclePlanner(), MPCSettings(horizon=H))
 
 
 def test_two_solvers_built_once(built):
@@ -107,6 +107,7 @@ def test_two_solvers_built_once(built):
     assert ctrl.nmpc_kinematic.model.name == "kinematic" and ctrl.nmpc_kinematic.n_p == 8
     assert ctrl.nmpc_elm.model.name == "elm" and ctrl.nmpc_elm.n_p == ctrl.learner.n_p == 66
     assert ctrl.learner.settings.seed == 0 and ctrl.learner.settings.dt == DT
+    assert ctrl.collect_mu == 1.0
 
 
 def test_closed_loop_circle_learned_model_tracks_better_than_kinematic(built):
@@ -141,3 +142,4 @@ def test_settings_tables():
                           MPCSettings(horizon=5))
     assert ctrl.learner.n_p == 26 and ctrl.nmpc_elm.n_p == 26
     assert ctrl.learner.settings.seed == 3 and ctrl.learner.settings.window == 100
+    assert ctrl.collect_mu == 0.6  # default

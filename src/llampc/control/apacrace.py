@@ -7,7 +7,7 @@ What it does
   ``c0``, ``c2``; exact sliding-window ridge least squares over 410 samples, first fit after 12).
 * Data-collection phase (``collect_time`` = 8 s, counted from the start of the race): the NMPC
   predicts with the kinematic bicycle (``PredictionModel.from_structure("kinematic")``, with the
-  nominal ``Cr0, Cr2``) and the planner gets ``mu0`` (1.0, as the paper starts both methods).
+  nominal ``Cr0, Cr2``) and the planner gets ``collect_mu`` (default 0.6, see difference 8).
 * Afterwards: a second NMPC, built once at construction, predicts with the ELM model (its
   ``p = OnlineELM.params_vector()`` changes every step without rebuilding anything) and the
   planner gets the ELM's ``mu_hat = (Df_hat + Dr_hat)/(m g)``.
@@ -39,6 +39,13 @@ Where this baseline differs from the APACRace paper / reference code, and why
    ``omega`` relaxed to their kinematic values) with the nominal rolling resistance and drag.
 7. *Switch*: the ELM NMPC starts cold at the switch (its first warm start is a forward
    simulation); the reference switches inside one NLP with a flag.
+8. *Collection speed*: the paper starts both methods at ``mu = 1``. With ``mu = 1`` the
+   kinematic NMPC of this package leaves the ETHZ track in the first hairpin (0.5 s in, stuck
+   at 6 s: the kinematic model has no friction limit and the shared planner's speeds at
+   ``mu = 1`` are near the limit). Measured on ETHZ, paper-exp2, 3 laps: collection ``mu`` 0.4
+   / 0.6 / 0.7 / 0.8 complete the race with 0.24 / 0.40 / 1.34 / 1.76 s off track. We use
+   0.6 (``collect_mu``; the reported ``mu_est`` is what the planner gets); ``collect_mu = 1``
+   restores the paper's setting.
 
 Diagnostics: ``model_index`` is -1 in the collection phase and 0 with the ELM model; timings
 ``bank`` = ELM update, ``window`` = parameter vector and mu estimate.
@@ -52,7 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..adaptation.elm import ELMSettings, OnlineELM
-from ..settings import from_mapping, positive, setting, validate
+from ..settings import from_mapping, in_range, positive, setting, validate
 from ..vehicle import ORCA, ORCA_LIMITS, VehicleParams
 from .controllers import MPCController, Observation, StepDiagnostics
 from .models import PredictionModel
@@ -68,6 +75,8 @@ class APACRaceSettings:
     elm: ELMSettings = setting(ELMSettings(), "the ELM learner (see llampc.adaptation.elm)")
     substeps: int = setting(1, "RK4 sub-steps per Ts of both prediction models (as the other "
                             "controllers' NMPC)", check=positive)
+    collect_mu: float = setting(0.6, "mu given to the planner during the collection phase (paper: "
+                                "1.0; see the module docstring)", check=in_range(0.0, 5.0, lo_open=True))
 
     def __post_init__(self):
         validate(self)
@@ -88,12 +97,13 @@ class APACRaceController(MPCController):
     planner: the shared reference planner (``reset()``, ``reference(x, mu)``).
     learner: the :class:`OnlineELM`.
     kinematic_theta: ``theta (8,)`` for the kinematic model (only ``Cr0, Cr2`` matter).
+    collect_mu: friction estimate given to the planner during the collection phase.
     """
 
     name = "apacrace"
 
     def __init__(self, nmpc_kinematic, nmpc_elm, planner, learner: OnlineELM,
-                 kinematic_theta=None):
+                 kinematic_theta=None, collect_mu: float = 0.6):
         super().__init__(nmpc_kinematic, planner)
         if nmpc_elm.n_p != learner.n_p:
             raise ValueError(f"nmpc_elm has n_p = {nmpc_elm.n_p}, the learner needs {learner.n_p}")
@@ -101,9 +111,10 @@ class APACRaceController(MPCController):
         self.nmpc_elm = nmpc_elm
         self.learner = learner
         self.kinematic_theta = np.asarray(ORCA.theta if kinematic_theta is None else kinematic_theta, float)
+        self.collect_mu = float(collect_mu)
         self._x_prev = None
         self.info = {"elm_n_hidden": learner.settings.n_hidden, "elm_window": learner.settings.window,
-                     "collect_time_s": learner.settings.collect_time}
+                     "collect_time_s": learner.settings.collect_time, "collect_mu": self.collect_mu}
 
     @property
     def phase(self) -> str:
@@ -131,7 +142,7 @@ class APACRaceController(MPCController):
         t1 = time.perf_counter()
         if self.learner.collecting:
             self.nmpc = self.nmpc_kinematic  # MPCController.step solves with self.nmpc
-            p, mu, index = self.kinematic_theta, float(self.learner.settings.mu0), -1
+            p, mu, index = self.kinematic_theta, self.collect_mu, -1
         else:
             self.nmpc = self.nmpc_elm
             p, mu, index = self.learner.params_vector(), self.learner.mu_estimate(), 0
@@ -156,4 +167,4 @@ def build_apacrace(settings, tables, planner, mpc_settings, params: VehicleParam
     learner = OnlineELM(a.elm, params)
     kin = NMPC(mpc_settings, PredictionModel.from_structure("kinematic", params.fixed, a.substeps), limits)
     elm = NMPC(mpc_settings, elm_prediction_model(learner, a.substeps), limits)
-    return APACRaceController(kin, elm, planner, learner, params.theta)
+    return APACRaceController(kin, elm, planner, learner, params.theta, a.collect_mu)
