@@ -54,7 +54,8 @@ def run(args) -> int:
     if args.list_scenarios:
         from ..simulation import describe_scenarios
 
-        print(describe_scenarios())
+        for name, text in describe_scenarios().items():
+            print(f"{name:12s} {text}")
         return 0
     if args.config is not None:
         base, tables = load_config(args.config)

@@ -47,7 +47,7 @@ class RaceSettings:
     horizon: int = setting(20, "MPC horizon H [steps]", check=in_range(1, 500))
     seed: int = setting(0, "seed of every random choice (bank sampling, noise)", check=non_negative)
     dt: float = setting(0.02, "control period Ts [s]", check=in_range(1e-4, 1.0))
-    speed_scale: float = setting(0.9, "factor on the planned speed profile (paper: 0.9)",
+    speed_scale: float = setting(1.0, "factor on the planned speed profile (the paper uses 0.9 on a less conservative profile)",
                                  check=in_range(0.0, 2.0, lo_open=True))
     gamma: float = setting(0.3, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
                            check=in_range(0.0, 1.0, lo_open=True))
