@@ -26,7 +26,7 @@
 #define V_ROLL 0.01f
 #define HALF_PI_F 1.57079632679489661923f
 
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && !defined(BANK_NO_CLONES)
 #define BANK_CLONES __attribute__((target_clones("arch=haswell", "default")))
 #else
 #define BANK_CLONES
@@ -150,7 +150,7 @@ step_dynamic(PyObject *self, PyObject *args)
         c.d = (float)u[0]; c.delta = (float)u[1];
         c.cdel = (float)cos(u[1]); c.sdel = (float)sin(u[1]);
         /* psi only enters through sin/cos: wrap it so float32 keeps its resolution */
-        float s0[4] = {(float)remainder(st[0], 2.0 * M_PI), (float)st[1], (float)st[2], (float)st[3]};
+        float s0[4] = {(float)remainder(st[0], 6.283185307179586476925), (float)st[1], (float)st[2], (float)st[3]};
         float ob[6], wf[6];
         for (int i = 0; i < 6; ++i) { ob[i] = (float)dobs[i]; wf[i] = (float)w[i]; }
         float h = (float)(dt / substeps);
@@ -186,7 +186,7 @@ build_info(PyObject *self, PyObject *noargs)
 #else
     int omp = 0;
 #endif
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && !defined(BANK_NO_CLONES)
     int clones = 1;
 #else
     int clones = 0;
