@@ -2,7 +2,7 @@
 metrics and the outputs ``summary.json``, ``trace.csv`` and plots.
 
 ``RaceSettings`` is the whole configuration of one race (also a TOML file: top-level keys are
-the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, ``[scenario]``).
+the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, ``[scenario]``, ``[apacrace]``).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def load_config(path) -> tuple[RaceSettings, dict[str, Any]]:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     tables = {k: v for k, v in data.items() if isinstance(v, dict)}
-    known_tables = {"mpc", "planner", "bank", "lookback", "scenario"}
+    known_tables = {"mpc", "planner", "bank", "lookback", "scenario", "apacrace"}
     for k in tables:
         if k not in known_tables:
             from ..settings import suggest
