@@ -1,0 +1,214 @@
+"""``llampc reproduce``: the paper's experiments as a resumable parallel sweep, with the paper's
+tables beside ours, figures and a self-contained HTML report.
+
+Default grid (paper Tables II and III): tracks ETHZ and ETHZMobil (``ethz.csv``, ``ethzmobil.csv``
+from ``--tracks-dir``), experiments ``paper-exp1/2/3``, controllers oracle, LLA-MPC N=20000 and
+N=10000, APACRace and nominal, seeds 0..9, 3 laps. ``--sweep-n`` and ``--sweep-w`` add the MPC-cost
+sweeps over the bank size N and the look-back window W (paper-exp1 on ETHZ). Rerunning the same
+command skips finished runs and retries failed ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from ..errors import ConfigError, TrackError
+
+DEFAULT_TRACKS = ("ethz", "ethzmobil")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "reproduce", help="reproduce the paper's tables and figures (resumable parallel sweep)",
+        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("docs/results"), metavar="DIR",
+                   help="output folder (default: docs/results); runs go to DIR/runs/<run_id>/")
+    p.add_argument("--runs", type=int, metavar="K", help="seeds per cell: 0..K-1 (default 10; --quick: 1)")
+    p.add_argument("--workers", type=int, metavar="J",
+                   help=f"parallel races (default: the number of CPUs, here {os.cpu_count()}); 1 = in this process")
+    p.add_argument("--only", action="append", metavar="KEY=VALUE[,KEY=VALUE]",
+                   help="run only matching runs; keys: track, experiment, scenario, controller (e.g. lla20k, "
+                        "or lla for all bank sizes), seed, N, W, group (paper, sweep-n, sweep-w); repeated keys "
+                        "or a|b are alternatives, different keys must all match")
+    p.add_argument("--quick", action="store_true",
+                   help="a small grid in minutes: 1 seed, controllers oracle, LLA-MPC (first bank size), "
+                        "APACRace; fewer N and W values in the sweeps")
+    p.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="local process pool (default) or Ray (pip install 'llampc[ray]')")
+    p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start Ray locally)")
+    p.add_argument("--sweep-n", action="store_true", help="add the sweep of MPC cost vs bank size N (10..20000)")
+    p.add_argument("--sweep-w", action="store_true", help="add the sweep of MPC cost vs look-back window W (1..100)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures (tables and report only)")
+    p.add_argument("--gif-frames", type=int, default=100, metavar="F",
+                   help="frames of the animated race GIF (default 100; 0 = no GIF)")
+    p.add_argument("--tracks", default=",".join(DEFAULT_TRACKS), metavar="T1,T2",
+                   help="tracks: names of CSV files in --tracks-dir, CSV paths or built-in names "
+                        "(default: ethz,ethzmobil)")
+    p.add_argument("--tracks-dir", type=Path, metavar="DIR",
+                   help="folder of ethz.csv and ethzmobil.csv (default: ../shared/tracks from the current "
+                        "folder, then from the repository root)")
+    p.add_argument("--laps", type=int, metavar="L", help="laps per race (default 3)")
+    p.add_argument("--max-time", dest="max_time", type=float, metavar="S",
+                   help="time limit of each race [s] (default: 20 s per lap)")
+    p.add_argument("--bank-sizes", default="20000,10000", metavar="N1,N2",
+                   help="bank sizes of the LLA-MPC columns (default: 20000,10000)")
+    p.add_argument("--window", type=int, default=10, metavar="W",
+                   help="look-back window W [steps] of the table runs (default 10 = 0.2 s)")
+    p.add_argument("--config", type=Path, metavar="TOML",
+                   help="race settings and [mpc]/[planner]/[bank]/[lookback] tables applied to every run")
+    p.add_argument("--rerun", action="store_true", help="rerun finished runs too")
+    p.add_argument("--list", action="store_true", help="print the grid with each run's status and exit")
+    p.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs, run nothing")
+    p.set_defaults(func=run)
+
+
+def _repo_root() -> Path:
+    import llampc
+
+    return Path(llampc.__file__).resolve().parents[2]
+
+
+def tracks_dir_candidates(tracks_dir: Path | None) -> list[Path]:
+    """Where the paper's track CSV files are looked for, in order."""
+    if tracks_dir is not None:
+        return [Path(tracks_dir)]
+    return [Path.cwd() / ".." / "shared" / "tracks", _repo_root() / ".." / "shared" / "tracks"]
+
+
+def resolve_tracks(names: list[str], tracks_dir: Path | None) -> dict[str, str]:
+    """``{short name: CSV path or built-in name}`` for ``--tracks`` (errors name what is missing)."""
+    from ..tracks import list_tracks
+
+    if tracks_dir is not None and not Path(tracks_dir).is_dir():
+        raise TrackError(f"--tracks-dir {tracks_dir}: not a folder")
+    out = {}
+    for name in names:
+        if name in list_tracks():
+            out[name] = name
+            continue
+        if name.endswith(".csv") or "/" in name or os.sep in name:
+            p = Path(name)
+            if not p.is_file():
+                raise TrackError(f"--tracks {name}: file not found")
+            out[p.stem] = str(p.resolve())
+            continue
+        tried = tracks_dir_candidates(tracks_dir)
+        for d in tried:
+            if (d / f"{name}.csv").is_file():
+                out[name] = str((d / f"{name}.csv").resolve())
+                break
+        else:
+            raise TrackError(f"track {name!r}: {name}.csv not found in {', '.join(str(d.resolve()) for d in tried)}"
+                             f" (pass --tracks-dir DIR, the folder of the paper's ethz.csv and ethzmobil.csv;"
+                             f" built-in tracks: {', '.join(list_tracks())})")
+    return out
+
+
+def _ints(text: str, what: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"{what} {text!r}: expected comma-separated integers") from None
+    if not vals or any(v < 1 for v in vals):
+        raise ConfigError(f"{what} {text!r}: expected integers >= 1")
+    return vals
+
+
+def build_grid(args) -> list:
+    """The grid of the command line (before ``--only``)."""
+    from ..experiments import sweep as sw
+
+    tracks = resolve_tracks([t.strip() for t in args.tracks.split(",") if t.strip()], args.tracks_dir)
+    if not tracks:
+        raise ConfigError("--tracks: no track given")
+    runs = args.runs if args.runs is not None else (1 if args.quick else sw.PAPER_SEEDS)
+    if runs < 1:
+        raise ConfigError(f"--runs {runs}: must be >= 1")
+    seeds = range(runs)
+    laps = args.laps if args.laps is not None else sw.PAPER_LAPS
+    if laps < 1:
+        raise ConfigError(f"--laps {laps}: must be >= 1")
+    if args.window < 1:
+        raise ConfigError(f"--window {args.window}: must be >= 1")
+    bank_sizes = _ints(args.bank_sizes, "--bank-sizes")
+    base, tables = {}, {}
+    if args.config is not None:
+        import dataclasses
+
+        from ..experiments.runner import load_config
+
+        settings, tables = load_config(args.config)
+        base = {k: v for k, v in dataclasses.asdict(settings).items()
+                if k not in ("track", "controller", "scenario", "laps", "seed", "bank_size", "window")}
+    if args.max_time is not None:
+        if args.max_time < 0:
+            raise ConfigError(f"--max-time {args.max_time}: must be >= 0")
+        base["max_time"] = float(args.max_time)
+    ctrls = sw.paper_controllers(bank_sizes)
+    if args.quick:
+        ctrls = tuple(c for c in ctrls if c.key in ("oracle", sw.lla_key(bank_sizes[0]), "apacrace"))
+    grid = sw.paper_grid(tracks, seeds, controllers=ctrls, laps=laps, window=args.window, base=base, tables=tables)
+    sweep_track = ("ethz", tracks["ethz"]) if "ethz" in tracks else next(iter(tracks.items()))
+    if args.sweep_n:
+        ns = sw.SWEEP_N_QUICK if args.quick else sw.SWEEP_N_VALUES
+        grid += sw.sweep_n_grid(sweep_track, seeds, ns, laps=laps, window=args.window, base=base, tables=tables)
+    if args.sweep_w:
+        ws = sw.SWEEP_W_QUICK if args.quick else sw.SWEEP_W_VALUES
+        grid += sw.sweep_w_grid(sweep_track, seeds, ws, bank_size=max(bank_sizes), laps=laps, base=base,
+                                tables=tables)
+    return sw.dedupe(grid)
+
+
+def run(args) -> int:
+    from ..experiments import sweep as sw
+    from ..experiments.report import write_report
+
+    grid = build_grid(args)
+    grid = sw.filter_grid(grid, sw.parse_filters(args.only))
+    out = args.out
+    if args.list:
+        for spec in grid:
+            print(f"{sw.run_status(out, spec):8s} {spec.run_id}")
+        print(f"{len(grid)} runs")
+        return 0
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be >= 1")
+    if args.gif_frames < 0:
+        raise ConfigError(f"--gif-frames {args.gif_frames}: must be >= 0")
+    extra = {"backend": args.backend, "workers": workers, "quick": bool(args.quick),
+             "arguments": {k: (v if isinstance(v, (int, float, bool, type(None))) else str(v))
+                           for k, v in vars(args).items() if k != "func"}}
+    failed_now = []
+    if not args.report_only:
+        print(f"llampc reproduce: {len(grid)} runs into {out}/runs ({args.backend}, {workers} worker"
+              f"{'s' if workers != 1 else ''})", file=sys.stderr)
+        try:
+            outcome = sw.run_sweep(grid, out, workers=workers, backend=args.backend,
+                                   ray_address=args.ray_address, rerun=args.rerun)
+        except KeyboardInterrupt:
+            print(f"llampc reproduce: interrupted; finished runs are kept in {out}/runs, "
+                  f"rerun the same command to resume", file=sys.stderr)
+            return 130
+        failed_now = outcome.failed
+        print(f"{len(outcome.ran)} runs now ({len(outcome.ran) - len(outcome.failed)} done, "
+              f"{len(outcome.failed)} failed), {len(outcome.skipped)} already done, "
+              f"{outcome.wall_s:.0f} s", file=sys.stderr)
+        for rid in outcome.failed[:10]:
+            print(f"  failed {rid}: {outcome.errors.get(rid)} (see {out}/runs/{rid}/error.json)", file=sys.stderr)
+        extra["sweep_wall_s"] = outcome.wall_s
+    paths = write_report(grid, out, figures=not args.no_figures, gif=args.gif_frames > 0,
+                         gif_frames=max(args.gif_frames, 1), command=sys.argv, extra=extra)
+    print(f"report: {paths.report_html}\ntables: {paths.tables_md}\nresults: {paths.results_csv}")
+    from ..experiments.report import load_runs
+
+    counts = {k: 0 for k in ("done", "failed", "missing")}
+    for r in load_runs(grid, out):
+        counts[r.status] += 1
+    if counts["failed"] or counts["missing"]:
+        print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(grid)}", file=sys.stderr)
+    return 1 if failed_now or counts["failed"] else 0
