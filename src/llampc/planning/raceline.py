@@ -6,13 +6,16 @@ The closed centre line is resampled uniformly in arc length (periodic cubic spli
 ``-(w_right_i - margin) <= alpha_i <= w_left_i - margin``.
 
 Objective: the discrete integral of squared curvature ``F(alpha) = sum_i kappa_i^2 ds_i`` of the
-closed polygon ``p_i = c_i + alpha_i n_i``, with the curvature of node ``i`` from central
+closed polygon ``p_i = c_i + alpha_i n_i`` plus an optional length term
+``lambda / h sum_i |p_{i+1} - p_i|^2`` (``= lambda L^2 / L_centre`` for evenly spaced nodes; a
+Braghin-style compromise towards the shortest path, :data:`DEFAULT_LENGTH_WEIGHT`), with the curvature of node ``i`` from central
 differences in the node index (parameterisation invariant to first order):
 ``a_i = (p_{i+1} - p_{i-1}) / 2``, ``b_i = p_{i+1} - 2 p_i + p_{i-1}``,
 ``kappa_i = (a_i x b_i) / |a_i|^3``, ``ds_i = |a_i|``.
 
 Each iteration linearises ``kappa(alpha)`` around the current line (Gauss-Newton: the Jacobian is
-periodic tridiagonal) and solves the convex QP ``min sum_i ds_i (kappa_i + J_i dalpha)^2`` over the
+periodic tridiagonal) and solves the convex QP ``min sum_i ds_i (kappa_i + J_i dalpha)^2`` (its
+linear term corrected to the exact gradient, which includes ``d ds_i / d alpha``) over the
 step ``dalpha`` inside the offset bounds and a trust region, with OSQP (sparse). A backtracking line
 search on the true ``F`` keeps every accepted step a descent step; iterations stop when the offsets
 change by less than ``tol``. After convergence the distance of the (spline-interpolated) line to the
@@ -40,14 +43,12 @@ The car's half-width is ``ORCA_HALF_WIDTH = 0.023`` m; a good MPC tracks the lin
 ``time_optimal_laps.md`` use 0.025 m, i.e. no tracking allowance)."""
 
 
-DEFAULT_LENGTH_WEIGHT = 10.0
-"""Default weight [1/m^2] of the path length next to the curvature integral.
+DEFAULT_LENGTH_WEIGHT = 0.0
+"""Default weight [1/m^2] of the optional length term (0: the pure minimum-curvature line).
 
-The pure minimum-curvature line (weight 0) of the 1:43 tracks runs wide through the hairpins,
-where this car is steering-limited at ~1 m/s anyway: on ETHZ it is 18.5 m long (centre line
-17.8 m) and plans 8.95 s at nominal grip, against 15.9 m and 8.08 s with weight 10 (the
-Braghin et al. 2008 compromise between shortest and minimum-curvature paths). Set 0 for the
-paper's pure minimum-curvature line."""
+A positive weight pulls the line towards the shortest path (Braghin et al. 2008); on ETHZ
+weight 3 gives 15.9 m and 7.85 s at nominal grip against 16.7 m and 7.84 s for weight 0, so
+the default keeps the paper's pure minimum-curvature line."""
 
 
 @dataclass(frozen=True)
@@ -59,14 +60,15 @@ class RaceLineSettings:
     step: float = setting(0.04, "node spacing of the resampled centre line and of the output [m]",
                           check=positive)
     max_iter: int = setting(60, "most Gauss-Newton QP iterations", check=positive)
-    tol: float = setting(1e-5, "stop when the offsets change by less than this [m]", check=positive)
+    tol: float = setting(1e-4, "stop when the offsets change by less than this [m]", check=positive)
     trust: float = setting(0.05, "largest offset change per iteration [m]", check=positive)
-    homotopy: tuple[float, ...] = setting((10.0, 3.0, 1.0, 0.3), "length weights solved first, in "
+    homotopy: tuple[float, ...] = setting((3.0, 0.3), "length weights solved first, in "
                                           "order, each warm-starting the next (those above "
                                           "length_weight only): a continuation from near the "
                                           "shortest path that avoids poor local minima")
-    length_weight: float = setting(DEFAULT_LENGTH_WEIGHT, "weight lambda [1/m^2] of the path length added to the "
-                                   "curvature integral (0 = pure minimum curvature)",
+    length_weight: float = setting(DEFAULT_LENGTH_WEIGHT, "weight lambda [1/m^2] of the length term "
+                                   "lambda L^2 / L_centre added to the curvature integral "
+                                   "(0 = pure minimum curvature)",
                                    check=lambda v: None if v >= 0 else "must be >= 0")
 
     def __post_init__(self):
@@ -227,8 +229,7 @@ class RaceLine:
         t = np.clip(np.sum((q - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
         d2 = np.sum((a + t[..., None] * ab - q) ** 2, -1)
         j = np.argmin(d2, axis=1)
-        seg_len = np.linalg.norm(ab, axis=1)
-        s = self.s[j] + t[np.arange(len(j)), j] * seg_len[j]
+        s = self.s[j] + t[np.arange(len(j)), j] * self.ds   # consistent with xy_at
         return self.wrap(s).reshape(xy.shape[:-1])
 
 
@@ -267,8 +268,8 @@ def _normals(d1: np.ndarray) -> np.ndarray:
 
 
 def _curvature_and_jacobian(c, n, alpha):
-    """Discrete curvature ``kappa (M,)``, weights ``ds (M,)`` and the sparse Jacobian
-    ``d kappa / d alpha`` (M, M) of the closed polygon ``c + alpha n``."""
+    """Discrete curvature ``kappa (M,)``, weights ``ds (M,)`` and the sparse Jacobians
+    ``d kappa / d alpha`` and ``d ds / d alpha`` (M, M) of the closed polygon ``c + alpha n``."""
     p = c + alpha[:, None] * n
     pn, pp = np.roll(p, -1, 0), np.roll(p, 1, 0)
     a = 0.5 * (pn - pp)
@@ -287,7 +288,11 @@ def _curvature_and_jacobian(c, n, alpha):
     d_self = np.sum(-2.0 * g_b * n, 1)
     J = sp.csc_matrix((np.r_[d_prev, d_self, d_next],
                        (np.r_[i, i, i], np.r_[(i - 1) % m, i, (i + 1) % m])), shape=(m, m))
-    return kappa, na, J
+    # d ds_i / d alpha: ds_i = |a_i|, a_i = (p_{i+1} - p_{i-1}) / 2
+    t = a / na[:, None]
+    Jw = sp.csc_matrix((np.r_[-0.5 * np.sum(t * np.roll(n, 1, 0), 1), 0.5 * np.sum(t * np.roll(n, -1, 0), 1)],
+                        (np.r_[i, i], np.r_[(i - 1) % m, (i + 1) % m])), shape=(m, m))
+    return kappa, na, J, Jw
 
 
 def _cost(c, n, alpha, lam_h: float = 0.0) -> float:
@@ -310,24 +315,30 @@ def _difference_operator(c, n):
     return Bx, By, np.roll(c, -1, 0) - c
 
 
+_OSQP_MAJOR = int(str(osqp.__version__).split(".")[0])
+_POLISH = "polishing" if _OSQP_MAJOR >= 1 else "polish"      # renamed in OSQP 1.0
+_SOLVE_KW = {"raise_error": False} if _OSQP_MAJOR >= 1 else {}
+
+
 def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings, length_weight: float):
     """Gauss-Newton / OSQP iterations on the offsets; returns ``(alpha, iterations)``."""
     m = len(c)
     eye = sp.identity(m, format="csc")
     trust = settings.trust
-    # length term lambda * L ~ lambda / h * sum |p_{i+1} - p_i|^2 (exact quadratic in alpha)
+    # length term lambda / h * sum |p_{i+1} - p_i|^2 = lambda L^2 / L_centre for evenly spaced
+    # nodes (h the centre spacing): an exact quadratic in alpha, ~ lambda L near the centre length
     h = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1)))
     lam_h = length_weight / h
     Bx, By, dc = _difference_operator(c, n)
     P_len = 2.0 * lam_h * (Bx.T @ Bx + By.T @ By)
     f = _cost(c, n, alpha, lam_h)
     for it in range(1, settings.max_iter + 1):
-        kappa, w, J = _curvature_and_jacobian(c, n, alpha)
+        kappa, w, J, Jw = _curvature_and_jacobian(c, n, alpha)
         WJ = sp.diags(w) @ J
         # tiny Levenberg term keeps P positive definite (the objective is invariant to nothing,
         # but J can be rank deficient on straights)
         P = 2.0 * (J.T @ WJ) + 2e-6 * float(np.max(w)) * eye
-        q = 2.0 * (WJ.T @ kappa)
+        q = 2.0 * (WJ.T @ kappa) + Jw.T @ (kappa ** 2)   # exact gradient of sum kappa^2 ds
         if lam_h > 0:
             P = P + P_len
             q = q + 2.0 * lam_h * (Bx.T @ (dc[:, 0] + Bx @ alpha) + By.T @ (dc[:, 1] + By @ alpha))
@@ -335,8 +346,8 @@ def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings, length_weight
         hi = np.minimum(ub - alpha, trust)
         prob = osqp.OSQP()
         prob.setup(sp.triu(P, format="csc"), q, eye, lo, hi, verbose=False, eps_abs=1e-6,
-                   eps_rel=1e-6, max_iter=4000, polish=True)
-        res = prob.solve()
+                   eps_rel=1e-6, max_iter=4000, **{_POLISH: True})
+        res = prob.solve(**_SOLVE_KW)
         step = np.clip(np.nan_to_num(np.asarray(res.x, float)), lo, hi)
         t, accepted = 1.0, False
         for _ in range(12):
@@ -436,10 +447,10 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
         dl = distance_to_polyline(line.xy, left_border)
         dr = distance_to_polyline(line.xy, right_border)
         d = np.minimum(dl, dr)
-        if d.min() >= margin - 1e-6:
+        if d.min() >= margin:
             break
         # tighten the bounds of the nodes nearest to the offending line points
-        bad = np.flatnonzero(d < margin - 1e-6)
+        bad = np.flatnonzero(d < margin)
         node = np.argmin(np.sum((c[None, :, :] - line.xy[bad, None, :]) ** 2, -1), axis=1)
         for b_i, j in zip(bad, node):
             deficit = margin - d[b_i] + 1e-4

@@ -1,0 +1,117 @@
+"""``llampc track``: list the built-in tracks, show a track's planning figures, plot its race line.
+
+``llampc track list``; ``llampc track show TRACK [--json]``; ``llampc track plot TRACK [--out FILE]``.
+TRACK is a built-in name or a CSV path. Planning goes through the on-disk cache
+(:func:`llampc.planning.plan_track`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+SHOW_MUS = (0.5, 0.7, 0.909, 1.0)
+"""Friction values whose planned lap times ``show`` prints."""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("track", help="list, show or plot tracks and their race lines",
+                       description="Tracks: list the built-in ones, show a track's race-line and "
+                                   "speed-profile figures, plot its race line coloured by speed.")
+    tsub = p.add_subparsers(dest="track_command", metavar="ACTION")
+    pl = tsub.add_parser("list", help="list the built-in tracks")
+    pl.set_defaults(func=_list)
+    ps = tsub.add_parser("show", help="print a track's figures (length, widths, race line, lap times)")
+    ps.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
+    ps.add_argument("--json", action="store_true", help="print one JSON object")
+    ps.set_defaults(func=_show)
+    pp = tsub.add_parser("plot", help="plot borders, centre line and race line coloured by speed")
+    pp.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
+    pp.add_argument("--out", default=None, help="output PNG (default: TRACKNAME.png)")
+    pp.add_argument("--mu", type=float, default=0.909, help="friction of the speed colouring (default 0.909)")
+    pp.set_defaults(func=_plot)
+    p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
+
+
+def _list(args) -> int:
+    from ..tracks import DEFAULT_TRACK, list_tracks
+
+    for name in list_tracks():
+        print(name + ("  (default)" if name == DEFAULT_TRACK else ""))
+    return 0
+
+
+def track_summary(track, mus=SHOW_MUS) -> dict:
+    """The figures ``llampc track show`` prints, as a plain dict."""
+    from ..planning import centre_line, min_border_distance, plan_track
+
+    raceline, library = plan_track(track)
+    left, right = track.border_polylines()
+    width = np.asarray(track.w_left) + np.asarray(track.w_right)
+    return {
+        "name": track.name,
+        "length_m": float(track.length),
+        "min_width_m": float(width.min()),
+        "raceline_length_m": raceline.length,
+        "raceline_min_margin_m": min_border_distance(raceline.xy, left, right),
+        "raceline_curvature_cost": raceline.curvature_cost,
+        "centerline_curvature_cost": centre_line(track.centre, raceline.ds).curvature_cost,
+        "planned_lap_time_s": {f"{mu:g}": float(library.lap_time(mu)) for mu in mus},
+        "planned_top_speed_mps": float(np.max(library.speed(0.909))),
+    }
+
+
+def _show(args) -> int:
+    from ..tracks import load_track
+
+    summary = track_summary(load_track(args.track))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    for k, v in summary.items():
+        if isinstance(v, dict):
+            print(f"{k}: " + ", ".join(f"mu={m}: {t:.3f}" for m, t in v.items()))
+        elif isinstance(v, float):
+            print(f"{k}: {v:.4f}")
+        else:
+            print(f"{k}: {v}")
+    return 0
+
+
+def _plot(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from ..planning import plan_track
+    from ..tracks import load_track
+
+    track = load_track(args.track)
+    raceline, library = plan_track(track)
+    left, right = track.border_polylines()
+    v = library.speed(args.mu)
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for b in (left, right):
+        bb = np.vstack([b, b[:1]])
+        ax.plot(bb[:, 0], bb[:, 1], "k-", lw=1.0)
+    c = np.vstack([track.centre, track.centre[:1]])
+    ax.plot(c[:, 0], c[:, 1], "--", color="0.6", lw=0.8, label="centre line")
+    xy = np.vstack([raceline.xy, raceline.xy[:1]])
+    seg = np.stack([xy[:-1], xy[1:]], axis=1)
+    lc = LineCollection(seg, cmap="viridis", linewidths=2.0)
+    lc.set_array(v)
+    ax.add_collection(lc)
+    fig.colorbar(lc, ax=ax, label=f"planned speed [m/s] at mu = {args.mu:g}")
+    ax.set_aspect("equal")
+    ax.set_title(f"{track.name}: race line {raceline.length:.2f} m, "
+                 f"lap {library.lap_time(args.mu):.2f} s at mu = {args.mu:g}")
+    ax.legend(loc="best")
+    out = Path(args.out) if args.out else Path(f"{track.name}.png")
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    print(out)
+    return 0
