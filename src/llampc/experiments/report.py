@@ -215,7 +215,8 @@ def compute_tables(records: Sequence[RunRecord]) -> list[Table]:
         exps = sorted({r.spec.experiment for r in recs})
         laps = max(int(r.spec.settings.get("laps", 3)) for r in recs)
         metrics = [m for m in TABLE_METRICS if not (m.startswith("lap") and int(m[3:-2]) > laps)]
-        metrics[laps:laps] = [f"lap{k}_s" for k in range(4, laps + 1)]  # more laps than the paper's 3
+        n_lap = min(laps, 3)
+        metrics[n_lap:n_lap] = [f"lap{k}_s" for k in range(4, laps + 1)]  # more laps than the paper's 3
         rows = [(e, m) for e in exps for m in metrics] + [("all", COMPUTE_METRIC)]
         for exp, metric in rows:
             cells = {}
@@ -431,7 +432,10 @@ def fig_trajectories(records, fig_dir, track: str, experiment: int) -> Path | No
     n = len(runs)
     ncol = min(n, 3)
     nrow = math.ceil(n / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 4.0 * nrow), squeeze=False)
+    c = _track_and_line(runs[0][0].spec)[0].centre
+    aspect = float(np.ptp(c[:, 1]) + 0.6) / float(np.ptp(c[:, 0]) + 0.6)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol + 1.0, (4.6 * aspect + 0.7) * nrow + 0.4),
+                             squeeze=False, constrained_layout=True)
     vmax = max(float(np.nanmax(np.hypot(tr["vx"], tr["vy"]))) for _, tr in runs)
     lc = None
     for ax, (r, tr) in zip(axes.ravel(), runs):
@@ -444,7 +448,7 @@ def fig_trajectories(records, fig_dir, track: str, experiment: int) -> Path | No
         ax.axis("off")
     fig.suptitle(f"{track}: experiment {experiment}", fontsize=10)
     if lc is not None:
-        fig.colorbar(lc, ax=axes.ravel().tolist(), label="speed [m/s]", shrink=0.8)
+        fig.colorbar(lc, ax=axes.ravel().tolist(), label="speed [m/s]", shrink=0.9)
     p = Path(fig_dir) / f"trajectories_{track}_exp{experiment}.png"
     fig.savefig(p, dpi=100)
     plt.close(fig)

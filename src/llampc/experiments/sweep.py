@@ -458,10 +458,19 @@ def _run_ray(todo: list[RunSpec], out, run_fn, workers: int, on_result, address:
         else:
             kw["num_cpus"] = max(1, workers)
             kw["include_dashboard"] = False
-            # Local workers see the driver's import path (for run functions defined outside the package).
-            paths = [p for p in sys.path if p and os.path.isdir(p)]
-            kw["runtime_env"] = {"env_vars": {"PYTHONPATH": os.pathsep.join(paths)}}
-        ray.init(**kw)
+        # Local workers inherit the environment of the Ray processes started here: give them the
+        # driver's import path (for run functions defined outside the package, e.g. in tests).
+        saved = os.environ.get("PYTHONPATH")
+        if not address:
+            os.environ["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+        try:
+            ray.init(**kw)
+        finally:
+            if not address:
+                if saved is None:
+                    os.environ.pop("PYTHONPATH", None)
+                else:
+                    os.environ["PYTHONPATH"] = saved
     remote = ray.remote(num_cpus=1, max_retries=1)(execute_run)
     out_s = str(Path(out).resolve())
     refs = {}
