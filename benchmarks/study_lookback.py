@@ -115,6 +115,9 @@ def main(argv=None):
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--noise", type=float, default=0.0, help="observation noise scale (1 = 1 mm, 1 mrad, 1 cm/s, 0.1 rad/s)")
     ap.add_argument("--seeds", type=int, default=5, help="number of bank seeds")
+    ap.add_argument("--bounds", nargs="+", help="bank boxes 'lo,hi:others', e.g. 0.4,1.2:0.1 (Df, Dr in "
+                    "[lo, hi] x nominal, the other six within 1 +- others)")
+    ap.add_argument("--weights", nargs="+", choices=["unit", "vel+yaw", "vel+yaw/10", "invvar"])
     ap.add_argument("--quick", action="store_true", help="defaults only")
     a = ap.parse_args(argv)
     xs, obs, us, mus = simulate(noise=a.noise, rng=np.random.default_rng(a.seed + 100))
@@ -133,6 +136,14 @@ def main(argv=None):
               "D[0.2,2.0] o+-50%": BankBounds.uniform((0.2, 2.0), 0.5)}
     weights = {"unit": np.ones(6), "vel+yaw": np.array([0, 0, 0, 1, 1, 1.0]),
                "vel+yaw/10": np.array([0, 0, 0, 1, 1, 0.01]), "invvar": None}
+    if a.bounds:
+        bounds = {}
+        for spec in a.bounds:
+            d, o = spec.split(":")
+            lo, hi = (float(v) for v in d.split(","))
+            bounds[f"D[{lo:g},{hi:g}] o+-{float(o) * 100:g}%"] = BankBounds.uniform((lo, hi), float(o))
+    if a.weights:
+        weights = {k: weights[k] for k in a.weights}
     if a.quick:
         bounds = {"default": BankBounds()}
         weights = {"default": np.asarray(DEFAULT_WEIGHTS)}

@@ -114,3 +114,15 @@ def test_kernel_input_errors():
         k.step(np.zeros(5), np.zeros(2), np.zeros(6), 0.02)
     with pytest.raises(LlampcInputError, match="dt"):
         k.step(np.zeros(6), np.zeros(2), np.zeros(6), 0.0)
+
+
+@pytest.mark.parametrize("backend", ["numpy64", "numpy32", pytest.param("c", marks=needs_c)])
+def test_heading_wrapped_by_the_observer_changes_nothing(backend):
+    bank = sample_bank(200, None, np.random.default_rng(9))
+    k = make_kernel(bank, UNIT, backend)
+    x = np.array([1.0, 2.0, np.pi - 0.01, 2.0, 0.1, 2.0])
+    u = np.array([0.5, 0.1])
+    xo = rk4(get_model("dynamic").numpy, x, u, ORCA.theta, ORCA.fixed, 0.02, 10)
+    wrapped = xo.copy()
+    wrapped[2] -= 2 * np.pi  # observer reports psi in [-pi, pi)
+    np.testing.assert_allclose(k.step(x, u, wrapped, 0.02), k.step(x, u, xo, 0.02), rtol=1e-6, atol=1e-12)

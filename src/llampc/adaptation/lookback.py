@@ -145,7 +145,7 @@ class LookBack:
                 self._sum -= np.where(fin, row, 0.0)
                 self._bad -= ~fin
             else:
-                self._sum += -row.astype(np.float64) if row.dtype != np.float64 else -row
+                np.subtract(self._sum, row, out=self._sum)
         self.kernel.step(x_prev, u_prev, x_obs, self.dt, out=row)
         total = float(np.sum(row, dtype=np.float64))
         if math.isfinite(total):  # all finite (a sum of finite float32 cannot overflow float64)

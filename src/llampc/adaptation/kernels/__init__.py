@@ -14,7 +14,8 @@ Precision: ``x`` and ``y`` do not enter the dynamics, so every backend predicts 
 with its position moved to the origin and compares the predicted *increment* with
 ``x_obs - x_prev`` computed in float64 before any cast: float32 backends keep sub-micrometre
 resolution anywhere on the track. ``psi`` only enters through sin/cos and is wrapped to
-``[-pi, pi]`` for the float32 backends.
+``[-pi, pi]`` for the float32 backends; the heading increment is wrapped to ``[-pi, pi]`` too, so
+an observer that wraps ``psi`` between two steps does not add ``(2 pi)^2`` to every error.
 
 Backends (:func:`available_backends`):
 
@@ -130,7 +131,9 @@ class BankKernel(ABC):
         x_prev, u_prev, x_obs = _check_inputs(x_prev, u_prev, x_obs, dt)
         if out is None:
             out = np.empty(self.n, self.dtype)
-        self.errors(x_prev, u_prev, x_obs - x_prev, float(dt), out)
+        dobs = x_obs - x_prev
+        dobs[2] = math.remainder(dobs[2], TWO_PI)  # heading wrapped by the observer between steps
+        self.errors(x_prev, u_prev, dobs, float(dt), out)
         return out
 
 
