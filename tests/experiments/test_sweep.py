@@ -281,3 +281,18 @@ def test_progress_bar_on_a_terminal_only():
     bar.update("done")
     bar.close()
     assert quiet.getvalue() == "" and bar.done == 1
+
+
+def test_a_run_shared_by_two_groups_runs_once_and_counts_in_both(tmp_path):
+    from llampc.experiments.report import load_runs, sweep_points
+
+    paper = [s for s in tiny_grid((0,)) if s.controller_key == "lla20k"]
+    sweep = sw.sweep_n_grid(("oval", "oval"), [0], (100, 20000))
+    grid = sw.dedupe(paper + sweep)
+    assert len(grid) == 3 and len(sw.dedupe(grid, across_groups=True)) == 2  # N=20000 is the paper's run
+    calls = []
+    res = sw.run_sweep(grid, tmp_path, run_fn=lambda s: calls.append(s.run_id) or SimpleNamespace(
+        trace={"t": np.arange(2.0)}, summary={"mpc_cost_mean": float(s.bank_size)}))
+    assert sorted(calls) == sorted(set(calls)) and len(calls) == 2 and len(res.grid) == 2
+    pts = sweep_points(load_runs(grid, tmp_path), "sweep-n", "N")
+    assert [(p[0], p[1]) for p in pts] == [(100, 100.0), (20000, 20000.0)]

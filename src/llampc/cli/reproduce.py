@@ -171,9 +171,9 @@ def run(args) -> int:
     grid = sw.filter_grid(grid, sw.parse_filters(args.only))
     out = args.out
     if args.list:
-        for spec in grid:
+        for spec in sw.dedupe(grid, across_groups=True):
             print(f"{sw.run_status(out, spec):8s} {spec.run_id}")
-        print(f"{len(grid)} runs")
+        print(f"{len(sw.dedupe(grid, across_groups=True))} runs")
         return 0
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:
@@ -185,7 +185,7 @@ def run(args) -> int:
                            for k, v in vars(args).items() if k != "func"}}
     failed_now = []
     if not args.report_only:
-        print(f"llampc reproduce: {len(grid)} runs into {out}/runs ({args.backend}, {workers} worker"
+        print(f"llampc reproduce: {len(sw.dedupe(grid, across_groups=True))} runs into {out}/runs ({args.backend}, {workers} worker"
               f"{'s' if workers != 1 else ''})", file=sys.stderr)
         try:
             outcome = sw.run_sweep(grid, out, workers=workers, backend=args.backend,
@@ -207,8 +207,9 @@ def run(args) -> int:
     from ..experiments.report import load_runs
 
     counts = {k: 0 for k in ("done", "failed", "missing")}
-    for r in load_runs(grid, out):
+    recs = {r.spec.run_id: r for r in load_runs(grid, out)}
+    for r in recs.values():
         counts[r.status] += 1
     if counts["failed"] or counts["missing"]:
-        print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(grid)}", file=sys.stderr)
+        print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(recs)}", file=sys.stderr)
     return 1 if failed_now or counts["failed"] else 0

@@ -76,6 +76,14 @@ def load_runs(grid: Sequence[RunSpec], out) -> list[RunRecord]:
     return recs
 
 
+def dedupe_records(records: Sequence[RunRecord]) -> list[RunRecord]:
+    """One record per ``run_id`` (a run shared by two groups is listed once)."""
+    seen: dict[str, RunRecord] = {}
+    for r in records:
+        seen.setdefault(r.spec.run_id, r)
+    return list(seen.values())
+
+
 # -- results.csv -------------------------------------------------------------------------------------
 def _scalar(v) -> bool:
     return v is None or isinstance(v, (str, int, float, bool, np.integer, np.floating, np.bool_))
@@ -123,7 +131,7 @@ def results_rows(records: Sequence[RunRecord]) -> list[dict]:
 
 def write_results_csv(path, records: Sequence[RunRecord]) -> Path:
     """``results.csv``: the union of the columns of :func:`results_rows` (first-seen order)."""
-    rows = results_rows(records)
+    rows = results_rows(dedupe_records(records))
     names: dict[str, None] = {}
     for row in rows:
         for k in row:
@@ -581,7 +589,8 @@ def _git_commit() -> str | None:
 def manifest(grid: Sequence[RunSpec], records: Sequence[RunRecord], command: Sequence[str] | None = None,
              extra: dict | None = None) -> dict:
     """The exact command, package version, date, platform and the grid of the report."""
-    counts = {k: sum(r.status == k for r in records) for k in ("done", "failed", "missing")}
+    unique = {r.spec.run_id: r.status for r in records}
+    counts = {k: sum(v == k for v in unique.values()) for k in ("done", "failed", "missing")}
     grid = dedupe(grid)
     return {
         "command": shlex.join(list(command if command is not None else sys.argv)),
@@ -592,7 +601,7 @@ def manifest(grid: Sequence[RunSpec], records: Sequence[RunRecord], command: Seq
         "platform": platform.platform(),
         "counts": counts,
         "grid_summary": {
-            "runs": len(grid),
+            "runs": len(dedupe(grid, across_groups=True)),
             "groups": sorted({s.group for s in grid}),
             "tracks": list(dict.fromkeys(s.track for s in grid)),
             "scenarios": list(dict.fromkeys(s.scenario for s in grid)),
@@ -619,7 +628,7 @@ def _img(path: Path) -> str:
 def report_html(tables, records, figures: Sequence[Path], man: dict) -> str:
     """One self-contained page: tables, figures inlined as base64, failures, provenance."""
     c = man.get("counts", {})
-    fails = [r for r in records if r.status == "failed"]
+    fails = dedupe_records([r for r in records if r.status == "failed"])
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>llampc reproduce</title>"
              f"<style>{_CSS}</style></head><body>",
              "<h1>LLA-MPC reproduction</h1>",
@@ -627,7 +636,7 @@ def report_html(tables, records, figures: Sequence[Path], man: dict) -> str:
              f" (commit {html.escape(str(man.get('git_commit')))}), {html.escape(str(man.get('date')))}, "
              f"{html.escape(str(man.get('platform')))}</p>",
              f"<p>runs: {c.get('done', 0)} done, {c.get('failed', 0)} failed, {c.get('missing', 0)} missing "
-             f"of {len(records)}.</p>",
+             f"of {sum(c.values())}.</p>",
              "<h2>Tables (ours beside the paper's)</h2>",
              "<p>Each cell: our mean ± sample std over seeds (paper's number). <i>/ Oracle</i>: ratio of the "
              "mean to the Oracle's mean in the row (paper's ratio). × = no finished run, – = no number.</p>",

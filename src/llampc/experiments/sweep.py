@@ -204,12 +204,18 @@ def sweep_w_grid(track: tuple[str, str], seeds: Iterable[int], ws: Sequence[int]
             for w in ws for seed in seeds]
 
 
-def dedupe(grid: Iterable[RunSpec]) -> list[RunSpec]:
-    """The grid without repeated runs (same ``run_id``), in first-seen order."""
+def dedupe(grid: Iterable[RunSpec], across_groups: bool = False) -> list[RunSpec]:
+    """The grid without repeated specs, in first-seen order.
+
+    By default a run shared by two groups (the paper's LLA-MPC N=20000 race on ETHZ, experiment 1,
+    is also a point of the N and W sweeps) is kept once per group, so each group's report finds it;
+    with ``across_groups`` each ``run_id`` is kept once (what is executed).
+    """
     seen, out = set(), []
     for s in grid:
-        if s.run_id not in seen:
-            seen.add(s.run_id)
+        key = s.run_id if across_groups else (s.group, s.run_id)
+        if key not in seen:
+            seen.add(key)
             out.append(s)
     return out
 
@@ -529,7 +535,7 @@ def run_sweep(grid: Sequence[RunSpec], out, *, run_fn: Callable | None = None, w
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out}: exists and is not a folder")
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    grid = dedupe(grid)
+    grid = dedupe(grid, across_groups=True)
     outcome = SweepOutcome(list(grid))
     todo = []
     for spec in grid:
