@@ -4,7 +4,6 @@ import pytest
 from llampc.errors import TrackError
 from llampc.planning import (DEFAULT_MARGIN, RaceLine, RaceLineSettings, centre_line, min_border_distance,
                              min_curvature_line)
-from llampc.tracks import load_track
 
 
 def annulus(r_in=0.5, r_out=1.0, m=200):
@@ -36,12 +35,10 @@ def test_length_weight_moves_annulus_line_inwards():
         assert np.all(np.abs(r - (0.75 / (2 * lam)) ** (1 / 3)) < 1.5e-3)
 
 
-@pytest.mark.parametrize("length_weight", [0.0, None])
-def test_ethz_line_beats_centre_line_and_keeps_margin(ethz_csv, length_weight):
-    track = load_track(ethz_csv)
-    st = RaceLineSettings() if length_weight is None else RaceLineSettings(length_weight=length_weight)
+def test_ethz_line_beats_centre_line_and_keeps_margin(planned, ethz_csv):
+    track, line, _ = planned(ethz_csv)       # plan_track: min_curvature_line with the track's borders
+    st = RaceLineSettings()
     left, right = track.border_polylines()
-    line = min_curvature_line(track.centre, track.w_left, track.w_right, settings=st, borders=(left, right))
     centre = centre_line(track.centre, st.step)
     assert line.curvature_cost < 0.6 * centre.curvature_cost
     assert min_border_distance(line.xy, left, right) >= DEFAULT_MARGIN

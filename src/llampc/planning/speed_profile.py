@@ -19,8 +19,9 @@ bicycle model (:func:`llampc.vehicle.dynamic_bicycle`), see ``shared/reference/t
    ``r = |kappa| / kappa_max(v)``; optionally (``friction_ellipse``) also
    ``<= mu g sqrt(1 - r^2)``.
 3. **Braking** is actuator-limited: ``((Cm1 - Cm2 v) d_min - Cr0 - Cr2 v^2) / m`` (about 2 m/s^2 at
-   ``d = -0.1``), not ``mu g`` (and also ``<= mu g sqrt(1 - r^2)`` with the ellipse). No credit is
-   taken for the cornering drag, so planned decelerations never exceed the straight-line actuator limit.
+   ``d = -0.1``), not ``mu g`` (and also ``<= mu g sqrt(1 - r^2)`` with the ellipse). By default no
+   credit is taken for the cornering drag (``corner_drag_braking``), so planned decelerations never
+   exceed the straight-line actuator limit.
 4. An optional global ``safety_factor`` multiplies the final speeds.
 
 The periodic forward (acceleration) and backward (braking) passes integrate ``d(v^2)/ds = 2 a``
@@ -30,7 +31,6 @@ consistent across the start line. All ``L`` profiles are computed together (vect
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,13 +50,14 @@ class SpeedProfileSettings:
     mu_step: float = setting(0.05, "spacing of the friction grid", check=positive)
     safety_factor: float = setting(1.0, "global factor on all planned speeds (1 = none)",
                                    check=in_range(0.0, 1.0, lo_open=True))
-    friction_ellipse: bool = setting(False, "limit |a_long| <= mu g sqrt(1 - r^2) with the lateral use r "
+    friction_ellipse: bool = setting(True, "limit |a_long| <= mu g sqrt(1 - r^2) with the lateral use r "
                                      "(the model itself has no friction ellipse)")
     sustained: bool = setting(False, "cornering limit also needs d <= d_max to hold the speed (else the "
                               "motor shortfall only shows as a deceleration)")
-    corner_drag_braking: bool = setting(True, "count the steady-state cornering resistance as extra "
+    corner_drag_braking: bool = setting(False, "count the steady-state cornering resistance as extra "
                                         "deceleration when braking (off: straight-line actuator "
-                                        "braking only, conservative)")
+                                        "braking only, conservative; on: ~4-7 % faster laps but "
+                                        "profiles no longer monotone in mu)")
     v_max: float = setting(5.0, "top of the speed grid of the cornering analysis [m/s]", check=positive)
     n_speed: int = setting(100, "points of the speed grid of the cornering analysis", check=positive)
     n_omega: int = setting(160, "yaw-rate grid points per speed when locating the cornering limit",
