@@ -9,10 +9,14 @@ different structures are compared by the same error.
 :func:`sample_bank` draws ``theta`` uniformly and independently per parameter inside
 :class:`BankBounds` (factors of the nominal ORCA values, or absolute values).
 
-Default bounds (justified by ``benchmarks/study_lookback.py``, numbers in its docstring):
-``Df, Dr`` in ``[0.3, 1.3]`` x nominal (the paper scenarios move them between 1.0 and ~0.5 x
-nominal: 0.2 of margin on each side, so the truth is never at the edge of the bank), the other six
-parameters ``+-20 %`` around nominal.
+Default bounds (relative to ORCA), justified by ``benchmarks/study_lookback.py``: ``Df, Dr`` in
+``[0.3, 1.3]`` x nominal -- the paper scenarios move them between 1.0 and ~0.5 x nominal, so the
+truth keeps a margin of 0.2-0.3 to the edges of the bank -- and the other six parameters (nominal in
+those scenarios) within ``+-10 %``. Measured (N = 20000, W = 10, gamma = 0.3, 6 bank seeds, open
+loop, sudden drop to 0.6 then decay): mean |mu error| after settling 0.020 with ``+-10 %``, 0.028
+with ``+-15 %``, 0.039 with ``+-20 %`` and 0.15 with ``+-50 %``: while the tyres are not saturated
+only the cornering stiffness ``B C D`` is identifiable, so wide ``B, C`` bounds let a wrong ``D``
+compensate. Widen with :meth:`BankBounds.uniform` when ``B, C`` are really uncertain.
 """
 
 from __future__ import annotations
@@ -61,14 +65,14 @@ class BankBounds:
     Validated: ``lo <= hi``, both finite and >= 0, and ``lo > 0`` for ``Bf, Br, Cf, Cr, Df, Dr``.
     """
 
-    Bf: tuple[float, float] = _bound((0.8, 1.2), "Bf [1/rad]")
-    Br: tuple[float, float] = _bound((0.8, 1.2), "Br [1/rad]")
-    Cf: tuple[float, float] = _bound((0.8, 1.2), "Cf [-]")
-    Cr: tuple[float, float] = _bound((0.8, 1.2), "Cr [-]")
+    Bf: tuple[float, float] = _bound((0.9, 1.1), "Bf [1/rad]")
+    Br: tuple[float, float] = _bound((0.9, 1.1), "Br [1/rad]")
+    Cf: tuple[float, float] = _bound((0.9, 1.1), "Cf [-]")
+    Cr: tuple[float, float] = _bound((0.9, 1.1), "Cr [-]")
     Df: tuple[float, float] = _bound((0.3, 1.3), "Df [N]")
     Dr: tuple[float, float] = _bound((0.3, 1.3), "Dr [N]")
-    Cr0: tuple[float, float] = _bound((0.8, 1.2), "Cr0 [N]")
-    Cr2: tuple[float, float] = _bound((0.8, 1.2), "Cr2 [N s^2/m^2]")
+    Cr0: tuple[float, float] = _bound((0.9, 1.1), "Cr0 [N]")
+    Cr2: tuple[float, float] = _bound((0.9, 1.1), "Cr2 [N s^2/m^2]")
     mode: str = setting("relative", "'relative' (factors of nominal) or 'absolute'",
                         check=one_of("relative", "absolute"))
 
@@ -86,7 +90,7 @@ class BankBounds:
                                        f"(a {name} of 0 has no physical meaning)")
 
     @classmethod
-    def uniform(cls, tires: tuple[float, float] = (0.3, 1.3), others: float = 0.2) -> "BankBounds":
+    def uniform(cls, tires: tuple[float, float] = (0.3, 1.3), others: float = 0.1) -> "BankBounds":
         """Relative bounds: ``Df, Dr`` in ``tires`` x nominal, the other six ``1 +- others``."""
         o = (1.0 - others, 1.0 + others)
         return cls(Df=tires, Dr=tires, **{n: o for n in THETA_NAMES if n not in ("Df", "Dr")})

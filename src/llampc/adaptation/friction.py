@@ -15,9 +15,11 @@ import numpy as np
 from ..errors import LlampcInputError
 
 DEFAULT_GAMMA = 0.3
-"""Smoothing factor: chosen by ``benchmarks/study_lookback.py`` (time constant ~3 steps = 0.06 s;
-within 0.05 of the truth 0.5 s after the sudden drop, and it halves the step-to-step jitter of the
-raw estimate compared with ``gamma = 1``)."""
+"""Smoothing factor chosen by ``benchmarks/study_lookback.py`` (time constant ~3 steps = 0.06 s).
+With the default bank (N = 20000, 6 seeds): mean |mu error| after settling 0.020 (gamma = 1: 0.026),
+largest error 0.054 (gamma = 1: 0.079), 0.3 s after the sudden drop 0.022 (gamma = 0.1: 0.08-0.12,
+too slow). Averaging the 10 best models (``K = 10``) roughly halves the errors again (0.010 after
+settling); ``K = 1`` stays the default as in the paper."""
 
 
 class FrictionEstimator:

@@ -39,14 +39,17 @@ from .kernels import make_kernel
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
 
-DEFAULT_WEIGHTS = (0.0, 0.0, 0.0, 1.0, 1.0, 0.01)
-"""Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``.
+DEFAULT_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+"""Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``: the
+paper's plain ``||x_k - f(x_{k-1}, u_{k-1})||^2`` (SI units).
 
-Chosen by ``benchmarks/study_lookback.py`` (see the numbers there and in the adaptation report):
-velocities in m/s and the yaw rate scaled by ``0.1 s`` (``0.01`` on its square) so that the
-velocity and yaw-rate channels contribute equally to the error of a wrong tyre model; position
-and heading carry no independent information one step ahead (their one-step errors are
-``dt/2`` times the velocity errors) and are left out."""
+Chosen by ``benchmarks/study_lookback.py``: against ``[0, 0, 0, 1, 1, 0.01]`` (velocities and a
+yaw rate scaled by 0.1 s) and the inverse variance of the bank's one-step errors per component,
+no weighting was better beyond the seed-to-seed spread (mean |mu error| after settling
+0.020 / 0.019 / 0.019, worst over 6 seeds 0.5 s after the drop 0.015 / 0.049 / 0.021 with the
+default bounds), so the simplest one stays. In SI units the yaw-rate error dominates (its one-step
+error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'), which makes
+``[0, 0, 0, 1, 1, 1]`` give the same selections."""
 
 
 class LookBack:
