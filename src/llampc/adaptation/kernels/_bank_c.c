@@ -13,7 +13,7 @@
  * math library (libmvec: atan2f, atanf, sinf, tanhf have SIMD variants under -ffast-math).  cos is
  * written as sin(a + pi/2): gcc would otherwise fuse sin(a) and cos(a) into sincos, whose scalar
  * call stops the loop from vectorising.  On x86-64 with gcc the loop is compiled twice
- * (target_clones: AVX2+FMA and baseline SSE2) and the loader picks one at run time.
+ * (target_clones: x86-64-v3 = AVX2+FMA, and baseline SSE2) and the loader picks one at run time.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -27,7 +27,7 @@
 #define HALF_PI_F 1.57079632679489661923f
 
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && !defined(BANK_NO_CLONES)
-#define BANK_CLONES __attribute__((target_clones("arch=haswell", "default")))
+#define BANK_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define BANK_CLONES
 #endif
@@ -161,7 +161,7 @@ step_dynamic(PyObject *self, PyObject *args)
         if (nchunks < 2) nt = 1;
         Py_BEGIN_ALLOW_THREADS
 #ifdef _OPENMP
-#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
+#pragma omp parallel for num_threads(nt) schedule(dynamic, 1) if (nt > 1)
 #endif
         for (Py_ssize_t k = 0; k < nchunks; ++k) {
             Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
