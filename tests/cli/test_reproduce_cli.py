@@ -37,6 +37,10 @@ def test_quick_only_tiny_real_race_finishes_and_resumes(tmp_path, capsys):
     assert main(TINY + ["--only", "controller=lla50,experiment=2", "--out", str(out), "--no-figures"]) == 0
     assert "0 runs now (0 done, 0 failed), 1 already done" in capsys.readouterr().err
     assert (runs[0] / "summary.json").stat().st_mtime_ns == mtime
+    (out / "tables.md").unlink()
+    assert main(TINY + ["--only", "controller=lla50,experiment=2", "--out", str(out), "--report-only",
+                        "--no-figures"]) == 0
+    assert "runs now" not in capsys.readouterr().err and (out / "tables.md").is_file()
 
 
 def test_list_shows_the_grid_and_status(tmp_path, capsys):

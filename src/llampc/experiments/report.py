@@ -636,7 +636,9 @@ def report_html(tables, records, figures: Sequence[Path], man: dict) -> str:
              f" (commit {html.escape(str(man.get('git_commit')))}), {html.escape(str(man.get('date')))}, "
              f"{html.escape(str(man.get('platform')))}</p>",
              f"<p>runs: {c.get('done', 0)} done, {c.get('failed', 0)} failed, {c.get('missing', 0)} missing "
-             f"of {sum(c.values())}.</p>",
+             f"of {sum(c.values())} (backend {html.escape(str(man.get('backend', '?')))}, "
+             f"{html.escape(str(man.get('workers', '?')))} workers: compute times are measured with that many "
+             f"races in parallel on this machine).</p>",
              "<h2>Tables (ours beside the paper's)</h2>",
              "<p>Each cell: our mean ± sample std over seeds (paper's number). <i>/ Oracle</i>: ratio of the "
              "mean to the Oracle's mean in the row (paper's ratio). × = no finished run, – = no number.</p>",
