@@ -18,8 +18,15 @@ COMMANDS = ("race", "track", "bench", "reproduce")
 """Command modules, in the order ``--help`` lists them."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line ``llampc: error: ...`` (exit 2)."""
+
+    def error(self, message):
+        self.exit(2, f"llampc: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="llampc", description="LLA-MPC: adaptive model-predictive racing under changing grip.")
     parser.add_argument("--version", action="version", version=f"llampc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -36,18 +43,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "func", None) is None:
-        if args.command is None and "race" in parser._subparsers._group_actions[0].choices:
-            # No command: the main job, a race with default settings.
-            args = parser.parse_args(["race"] + (argv or []))
-        else:
-            parser.print_help()
-            return 0
+    try:
+        args = parser.parse_args(argv)
+        if getattr(args, "func", None) is None:
+            if args.command is None and "race" in parser._subparsers._group_actions[0].choices:
+                # No command: the main job, a race with default settings.
+                args = parser.parse_args(["race"] + (argv or []))
+            else:
+                parser.print_help()
+                return 0
+    except SystemExit as e:  # --help, --version, usage errors (already printed on one line)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     try:
         return int(args.func(args) or 0)
     except LlampcInputError as e:
-        print(f"llampc: error: {e}", file=sys.stderr)
+        print(f"llampc: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("llampc: error: out of memory (try a smaller --bank-size or --window)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("llampc: interrupted", file=sys.stderr)

@@ -8,14 +8,14 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, LlampcInputError
 
 # CLI option -> RaceSettings field (the options override the config file)
 _OPTIONS = {
     "track": "track", "controller": "controller", "scenario": "scenario", "laps": "laps",
     "bank_size": "bank_size", "window": "window", "horizon": "horizon", "seed": "seed",
     "speed_scale": "speed_scale", "max_time": "max_time", "state_noise": "state_noise",
-    "bank_backend": "bank_backend", "mpc_solver": "mpc_solver",
+    "bank_backend": "bank_backend", "mpc_solver": "mpc_solver", "mu_top_k": "mu_top_k",
 }
 
 
@@ -36,6 +36,8 @@ def register(sub) -> None:
     p.add_argument("--state-noise", dest="state_noise", type=float, nargs=6,
                    metavar=("SX", "SY", "SPSI", "SVX", "SVY", "SOMEGA"),
                    help="std. dev. of Gaussian noise added to the observed state")
+    p.add_argument("--mu-top-k", dest="mu_top_k", type=int, metavar="K",
+                   help="lla: friction estimate from the mean mu of the K best models of the window")
     p.add_argument("--bank-backend", dest="bank_backend", choices=["auto", "c", "numpy32", "numpy64"])
     p.add_argument("--mpc-solver", dest="mpc_solver", choices=["rti", "sqp", "ipopt"])
     p.add_argument("--config", type=Path, help="TOML file with race settings and [mpc]/[planner]/"
@@ -47,9 +49,20 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _write(result, out, plots: bool) -> None:
+    from ..experiments.runner import write_outputs
+
+    try:
+        write_outputs(result, out, plots=plots)
+    except OSError as e:
+        raise LlampcInputError(f"cannot write the results to {out}/: {e.strerror or e}") from None
+
+
 def run(args) -> int:
-    from ..experiments.runner import RaceSettings, load_config, run_race, write_outputs
-    from ..settings import from_mapping
+    """Run the race. Ctrl-C or an exception mid-race still writes the partial trace and a summary
+    with ``partial: true`` (``end_reason`` ``"interrupted"`` / ``"error: ..."``), then re-raises
+    (the console script exits 130 on Ctrl-C)."""
+    from ..experiments.runner import RaceFailed, RaceInterrupted, RaceSettings, load_config, run_race
 
     if args.list_scenarios:
         from ..simulation import describe_scenarios
@@ -66,19 +79,37 @@ def run(args) -> int:
         settings = dataclasses.replace(base, **overrides)
     except ConfigError as e:
         raise ConfigError(f"command line: {e}") from None
-    result = run_race(settings, tables, progress=True)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise LlampcInputError(f"--out {args.out}: exists and is not a folder")
+
+    def out_dir(s):
+        return args.out or Path("runs") / f"{s['track']}-{s['controller']}-{s['scenario']}-s{s['seed']}"
+
+    try:
+        result = run_race(settings, tables, progress=True)
+    except (RaceInterrupted, RaceFailed) as e:
+        out = out_dir(e.result.summary)
+        _write(e.result, out, plots=False)
+        print(f"llampc: partial results ({e.result.summary['end_reason']}) in {out}/", file=sys.stderr)
+        cause = e.__cause__
+        if isinstance(cause, LlampcInputError):  # bad input found mid-race: one line, exit 2
+            raise cause from None
+        raise
     s = result.summary
-    out = args.out or Path("runs") / f"{s['track']}-{s['controller']}-{s['scenario']}-s{s['seed']}"
-    write_outputs(result, out, plots=not args.no_plots)
+    out = out_dir(s)
+    _write(result, out, plots=not args.no_plots)
     if args.json:
         print(json.dumps(s, indent=2, default=str))
     else:
         laps = ", ".join(f"{t:.2f}" for t in s["lap_times_s"]) or "none"
         st = s["step_time_ms"]
+        med = "n/a" if st["median"] is None else f"{st['median']:.2f}"
+        p99 = "n/a" if st["p99"] is None else f"{st['p99']:.2f}"
         print(f"{s['controller']} on {s['track']} ({s['scenario']}): laps {s['laps_completed']}/"
               f"{s['laps_target']} [{laps}] s, off track {s['violation_time_s']:.2f} s, "
-              f"mean deviation {s['mean_deviation_m']:.3f} m, step {st['median']:.2f} ms median / "
-              f"{st['p99']:.2f} ms p99, mu error {s['mu_abs_error_mean'] or float('nan'):.3f}, "
-              f"solver failures {s['solver_failures']}, end: {s['end_reason']}")
+              f"mean deviation {s['mean_deviation_m'] or float('nan'):.3f} m, step {med} ms median / "
+              f"{p99} ms p99, mu error {s['mu_abs_error_mean'] or float('nan'):.3f}, "
+              f"solver failures {s['solver_failures']}, rejected samples {s['rejected_samples']}, "
+              f"end: {s['end_reason']}")
         print(f"results in {out}/")
     return 0 if s["end_reason"] == "laps_completed" else 1

@@ -137,8 +137,7 @@ class APACRaceController(MPCController):
         if ok and self._x_prev is not None:
             self.learner.update(self._x_prev, obs.u_prev, x)
         diag.sample_rejected = not ok
-        if ok:
-            self._x_prev = x
+        self._x_prev = x if ok else None  # no two-step sample across a rejected observation
         t1 = time.perf_counter()
         if self.learner.collecting:
             self.nmpc = self.nmpc_kinematic  # MPCController.step solves with self.nmpc

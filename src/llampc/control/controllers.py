@@ -54,6 +54,9 @@ class StepDiagnostics:
     mpc_status: str = ""
     fallback: str = "none"
     sample_rejected: bool = False
+    obs_substituted: bool = False
+    """Whether non-finite components of the observed state were replaced by the last plan's prediction
+    (or the last finite observation) before the planner and the NMPC."""
     deviation: float = float("nan")
     """Signed lateral distance of the car to the race line [m] (left > 0)."""
     v_ref: float = float("nan")
@@ -95,6 +98,7 @@ class MPCController(Controller):
         self.planner = planner
         self._diag = StepDiagnostics()
         self.failures = 0
+        self._x_pred = None   # the state the last plan predicts for the next observation
 
     @property
     def diagnostics(self) -> StepDiagnostics:
@@ -104,6 +108,7 @@ class MPCController(Controller):
         self.planner.reset()
         self.nmpc.reset()
         self.failures = 0
+        self._x_pred = np.array(x0, float)
 
     @abstractmethod
     def adapt(self, obs: Observation, diag: StepDiagnostics) -> tuple[np.ndarray, float, int]:
@@ -115,12 +120,19 @@ class MPCController(Controller):
         timings = diag.timings
         p, mu, index = self.adapt(obs, diag)
         t0 = time.perf_counter()
-        ref = self.planner.reference(obs.x, mu)
+        x = np.asarray(obs.x, float)
+        if not np.all(np.isfinite(x)):  # never feed NaN to the planner / NMPC: use the prediction
+            pred = self._x_pred if self._x_pred is not None else np.zeros(6)
+            x = np.where(np.isfinite(x), x, pred)
+            diag.obs_substituted = True
+        ref = self.planner.reference(x, mu)
         c = ref.corridor
         boundary = Boundary(c.c, c.n, c.lo, c.hi)
         t1 = time.perf_counter()
-        res = self.nmpc.solve(obs.x, obs.u_prev, ref.xy, boundary, p)
+        res = self.nmpc.solve(x, obs.u_prev, ref.xy, boundary, p)
         t2 = time.perf_counter()
+        x_next = np.asarray(res.x[1], float) if res.x is not None and len(res.x) > 1 else None
+        self._x_pred = x_next if x_next is not None and np.all(np.isfinite(x_next)) else x
         timings["planner"] = t1 - t0
         timings["mpc"] = t2 - t1
         diag.mu_est, diag.model_index = float(mu), int(index)
@@ -188,11 +200,16 @@ class LLAController(MPCController):
     def adapt(self, obs, diag):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
-        best = self.lookback.update(self._x_prev, obs.u_prev, x) if self._x_prev is not None else None
-        diag.sample_rejected = bool(self.lookback.last_rejected)
+        if self._x_prev is not None:
+            best = self.lookback.update(self._x_prev, obs.u_prev, x)
+            diag.sample_rejected = bool(self.lookback.last_rejected)
+        else:  # the previous observation was rejected: no one-step sample, hold the selection
+            best = self.lookback.best
+            diag.sample_rejected = not bool(np.all(np.isfinite(x)))
         t1 = time.perf_counter()
-        if not diag.sample_rejected:
-            self._x_prev = x
+        # a rejected observation breaks the chain: the next sample starts from the next good one
+        # (pairing the older state with one step's input would be a wrong two-step sample)
+        self._x_prev = None if diag.sample_rejected else x
         mu = self.estimator.update_from(self.lookback)
         if best is None:
             theta, index = self.nominal_theta, -1
