@@ -160,3 +160,24 @@ def test_lookback_input_errors():
     with pytest.raises(LlampcInputError, match="k >= 1"):
         look.best_k(0)
     assert look.best_k(3).size == 0  # not ready yet
+
+
+def test_defaults_track_a_sudden_friction_drop_within_0p05():
+    # the study's scenario, shortened: grip 1.0 for 2 s, drop to 0.6 over 0.2 s, then -2 %/s
+    grip = lambda t: 1.0 if t < 2.0 else (1.0 - 2.0 * (t - 2.0) if t < 2.2 else 0.6 - 0.02 * (t - 2.2))
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(0)))
+    est = FrictionEstimator()
+    x = np.array([0, 0, 0, 1.0, 0, 0])
+    errs = {}
+    for k in range(136):
+        t = 0.02 * k
+        u = np.array([0.55 + 0.25 * np.sin(2 * np.pi * 0.3 * t + 1.0),
+                      (0.2 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.7 * t)])
+        xn = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
+        look.update(x, u, xn)
+        mu = est.update_from(look)
+        errs[k + 1] = abs(mu - ORCA.mu * grip(t + 0.02))
+        x = xn
+    assert errs[5] == pytest.approx(1.0 - ORCA.mu)  # mu0 until W samples
+    assert errs[135] < 0.05  # 0.5 s after the drop ended
+    assert np.mean([errs[k] for k in range(25, 100)]) < 0.05  # 0.5-2 s (single open-loop steps reach ~0.1)
