@@ -43,12 +43,15 @@ The car's half-width is ``ORCA_HALF_WIDTH = 0.023`` m; a good MPC tracks the lin
 ``time_optimal_laps.md`` use 0.025 m, i.e. no tracking allowance)."""
 
 
-DEFAULT_LENGTH_WEIGHT = 0.0
-"""Default weight [1/m^2] of the optional length term (0: the pure minimum-curvature line).
+DEFAULT_LENGTH_WEIGHT = 3.0
+"""Default weight [1/m^2] of the length term (0: the paper's pure minimum-curvature line).
 
-A positive weight pulls the line towards the shortest path (Braghin et al. 2008); on ETHZ
-weight 3 gives 15.9 m and 7.85 s at nominal grip against 16.7 m and 7.84 s for weight 0, so
-the default keeps the paper's pure minimum-curvature line."""
+A small weight pulls the line a little towards the shortest path (Braghin et al. 2008). On ETHZ
+weight 3 gives 15.94 m (curvature integral 46.7 1/m, centre line 112) and plans 8.18 s at
+nominal grip against 16.66 m (44.6 1/m) and 8.19 s for weight 0; ETHZMobil 5.92 s either way.
+The closed-loop Oracle follows it much more closely (mean deviation on the built-in oval 0.3 cm
+against 4.8 cm for weight 0, same lap time), because the pure line runs wide where the MPC's
+horizon prefers to cut. Set 0 for the pure minimum-curvature line."""
 
 
 @dataclass(frozen=True)
