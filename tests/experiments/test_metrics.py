@@ -49,7 +49,10 @@ def test_atomic_outputs_roundtrip(tmp_path):
     np.testing.assert_allclose(back["ok"], [1, 0])
     assert list(back["f"]) == ["none", "brake"]
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
-    assert (tmp_path / "a.json").stat().st_mode & 0o044 == 0o044  # readable by others (umask 022)
+    import os
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~mask  # not mkstemp's 0600
 
 
 def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
