@@ -126,3 +126,14 @@ def test_heading_wrapped_by_the_observer_changes_nothing(backend):
     wrapped = xo.copy()
     wrapped[2] -= 2 * np.pi  # observer reports psi in [-pi, pi)
     np.testing.assert_allclose(k.step(x, u, wrapped, 0.02), k.step(x, u, xo, 0.02), rtol=1e-6, atol=1e-12)
+
+
+def test_without_the_compiled_module_auto_falls_back_to_numpy32(monkeypatch):
+    import llampc.adaptation.kernels as kernels
+
+    monkeypatch.setattr(kernels, "_bank_c", None)
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    assert make_kernel(bank, UNIT, "auto").name == "numpy-float32"
+    assert "c" not in available_backends()
+    with pytest.raises(LlampcInputError, match="not available"):
+        make_kernel(bank, UNIT, "c")
