@@ -12,7 +12,22 @@ selects a model every step; the raw ``mu_bar`` of the selection is smoothed with
 Printed per configuration: |mu error| at 0.3 s / 0.5 s after the drop ends (t = 2.5 s / 2.7 s),
 mean |error| before the drop (0.5-2 s) and after settling (2.7 s - end), max |error| after 2.7 s.
 
-    python benchmarks/study_lookback.py [--n 20000] [--seed 0] [--backend auto] [--quick]
+    python benchmarks/study_lookback.py [--n 20000] [--seed 0] [--seeds 5] [--backend auto]
+        [--bounds 0.3,1.3:0.1 ...] [--weights unit invvar ...] [--noise 0] [--quick]
+
+Results (N = 20000, noise-free observations; means over bank seeds, K = 1 unless said):
+* other six parameters +-10 / +-15 / +-20 / +-50 %  (Df, Dr in [0.3, 1.3], unit weights, gamma 0.3,
+  seeds 10-15 and 0-3): mean |mu err| after 2.7 s 0.020 / 0.028 / 0.039 / 0.15 -- the tyres use
+  ~50 % of their grip in this run, so only B C D is identifiable and loose B, C bounds let D drift.
+* Df, Dr in [0.3, 1.3] vs [0.4, 1.2] vs [0.2, 2.0] (+-20 %): 0.039 / 0.034 / 0.033: the width of the
+  tyre-force range matters much less than that of the other parameters.
+* weights unit / [0,0,0,1,1,0.01] / inverse variance (+-10 %): 0.020 / 0.019 / 0.019 (no winner;
+  unit = the paper's norm). gamma 1 / 0.5 / 0.3 / 0.1: 0.026 / 0.023 / 0.020 / 0.019, but gamma 0.1
+  is 0.08-0.12 off 0.3 s after the drop. K = 10 best models: about half the K = 1 errors.
+* defaults (D [0.3, 1.3], others +-10 %, unit weights, gamma 0.3), fresh seeds 20-25: |err| 0.5 s
+  after the drop 0.005 (worst 0.011), after 2.7 s mean 0.022 (worst 0.029), max 0.069 (worst 0.092).
+* with observation noise (--noise 1: 1 mm, 1 mrad, 1 cm/s, 0.1 rad/s) the default W = 10 is far too
+  short: mean error 0.14 after the drop.
 """
 
 from __future__ import annotations

@@ -174,7 +174,10 @@ class NumpyKernel(BankKernel):
 class CKernel(BankKernel):
     """Compiled float32 kernel for the ``"dynamic"`` structure (OpenMP threads, SIMD math).
 
-    ``threads`` worker threads (OpenMP) for banks of at least 2048 models; below, one thread.
+    ``threads`` worker threads (OpenMP, chunks of 1024 models handed out dynamically) for banks of
+    at least 2048 models; below, one thread. On an oversubscribed machine (more runnable processes
+    than cores) a fork-join step waits for a descheduled worker: ``threads=1`` is then faster
+    (``benchmarks/bench_bank.py`` shows both side by side).
     """
 
     dtype = np.dtype(np.float32)
