@@ -83,6 +83,31 @@ def _segments_intersect(p: np.ndarray, s: np.ndarray | None = None, period: floa
     return int(i[k]), int(j[k])
 
 
+def _surface_overlap(c, wl, wr, s, length, min_sep, normal):
+    """First pair ``(i, j, distance, facing widths)`` of centre points farther apart than ``min_sep``
+    along the track whose track surfaces overlap (the distance between them is less than the sum of
+    the half-widths that face each other), or ``None``."""
+    reach = 2.0 * float(np.max(np.maximum(wl, wr)))
+    pairs = cKDTree(c).query_pairs(reach, output_type="ndarray")
+    if len(pairs) == 0:
+        return None
+    i, j = pairs[:, 0], pairs[:, 1]
+    sep = np.abs(s[i] - s[j])
+    keep = np.minimum(sep, length - sep) > min_sep
+    i, j = i[keep], j[keep]
+    if len(i) == 0:
+        return None
+    d = c[j] - c[i]
+    dist = np.linalg.norm(d, axis=1)
+    wi = np.where(np.einsum("ij,ij->i", d, normal[i]) > 0, wl[i], wr[i])
+    wj = np.where(np.einsum("ij,ij->i", -d, normal[j]) > 0, wl[j], wr[j])
+    bad = np.flatnonzero(dist < wi + wj)
+    if len(bad) == 0:
+        return None
+    k = bad[np.argmin(dist[bad] / (wi + wj)[bad])]
+    return int(min(i[k], j[k])), int(max(i[k], j[k])), float(dist[k]), float(wi[k] + wj[k])
+
+
 def _periodic_spline(points: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Coefficients ``(M, 4, 2)`` of the periodic cubic through ``points (M, 2)`` at knots
     ``u (M+1,)``; on segment ``i`` with ``t = s - u[i]``: ``c = ((a t + b) t + c1) t + d``."""
@@ -209,6 +234,11 @@ class Track:
                 x, y = poly[hit[0]]
                 _fail(where, f"self-intersecting {side} border: segments {hit[0]} and {hit[1]} cross "
                              f"near ({x:.3f}, {y:.3f}): the track overlaps itself")
+        hit = _surface_overlap(points, self.w_left, self.w_right, self.s, self.length, fold, self.normal(self.s))
+        if hit is not None:
+            i, j, d, w = hit
+            _fail(where, f"self-intersecting track surface: centre points {i} and {j} are {d:.3g} m apart but their "
+                         f"facing half-widths add up to {w:.3g} m: the track overlaps itself")
 
     # -- construction helpers -------------------------------------------------------------------
     def _set_arrays(self, centre, w_left, w_right, s):
