@@ -50,6 +50,10 @@ NZ = NX + NU + 1
 """Augmented stage state ``z = [x (6), u_prev (2), slack (1)]``."""
 NV = NU + 1
 """Stage control ``v = [u (2), next slack (1)]``."""
+NZ_INC = NX + NU
+"""Augmented stage state of the ``"increments"`` layout: ``z = [x (6), u_prev (2)]``."""
+NV_INC = NU + 1
+"""Stage control of the ``"increments"`` layout: ``v = [du (2), next slack (1)]``."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,22 @@ class MPCSettings:
     lm_reg: float = setting(1e-3, "Levenberg-Marquardt weight eps ||w - w_lin||^2 / 2 added to each QP "
                             "(damps steps in unweighted states; does not move converged solutions)",
                             check=non_negative)
-    hpipm_warm_start: bool = setting(False, "start HPIPM's interior point from the shifted solution")
+    hpipm_warm_start: bool = setting(True, "'rti' only: start HPIPM's interior point from the shifted "
+                                     "previous solution (primal warm start, about 30 % fewer iterations); "
+                                     "'sqp' always starts its QPs cold (accurate at convergence)")
+    hpipm_iter_max: int = setting(100, "most HPIPM interior-point iterations per QP", check=positive)
+    hpipm_tol: float = setting(0.0, "HPIPM exit tolerance on all residuals (stationarity, equality, "
+                               "inequality, complementarity); 0 = HPIPM's defaults for the mode",
+                               check=non_negative)
+    hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
+                               check=non_negative)
+    qp_layout: str = setting("increments", "stage layout of the QP: 'increments' (z = [x, u_prev], "
+                             "v = [du, slack]: 8 states, 3 controls, boxes for the input and rate "
+                             "bounds) or 'stacked' (z = [x, u_prev, slack], v = [u, slack]: 9 states, "
+                             "3 controls, the earlier layout)", check=one_of("increments", "stacked"))
+    qp_solver: str = setting("hpipm", "QP solver of 'rti'/'sqp': 'hpipm' (structure-exploiting), "
+                             "or CasADi's sparse 'qrqp', 'osqp', dense 'daqp' (for comparisons)",
+                             check=one_of("hpipm", "qrqp", "osqp", "daqp"))
     sqp_max_iter: int = setting(50, "most SQP iterations for solver 'sqp'", check=positive)
     sqp_tol: float = setting(1e-6, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
     sqp_merit_mu: float = setting(1e3, "weight of the constraint violation in the L1 merit function "
@@ -154,11 +173,13 @@ class NMPC:
         self.limits = limits
         self.failures = 0
         self.qp_retries = 0
-        """How often the fast HPIPM mode failed and the robust mode was tried."""
+        """How often the fast QP solve failed and HPIPM's robust mode was tried."""
         self.H = H = s.horizon
         self.n_p = self.model.n_p
-        self.nw = NZ * (H + 1) + NV * H
-        self._prev_w: np.ndarray | None = None   # last accepted solution (for warm start)
+        inc = s.qp_layout == "increments"
+        self._nz, self._nv = nz, nv = (NZ_INC, NV_INC) if inc else (NZ, NV)
+        self.nw = nz * (H + 1) + nv * H
+        self._prev_w = None                       # last accepted solution (casadi DM, warm start)
         self._plan: tuple[np.ndarray, np.ndarray] | None = None  # (u, x) of the last success
         self._plan_offset = 0                    # how many steps the plan has been shifted by
 
@@ -170,113 +191,137 @@ class NMPC:
         nn = ca.reshape(P[4 * H:6 * H], 2, H)
         lo, hi = P[6 * H:7 * H], P[7 * H:8 * H]
         p = P[8 * H:]
-        zi = [slice(k * (NZ + NV), k * (NZ + NV) + NZ) for k in range(H + 1)]
-        vi = [slice(k * (NZ + NV) + NZ, (k + 1) * (NZ + NV)) for k in range(H)]
+        zi = [slice(k * (nz + nv), k * (nz + nv) + nz) for k in range(H + 1)]
+        vi = [slice(k * (nz + nv) + nz, (k + 1) * (nz + nv)) for k in range(H)]
         self._zi, self._vi = zi, vi
         Z = [w[sl] for sl in zi]
         V = [w[sl] for sl in vi]
-
-        # ---- cost (quadratic in w) -----------------------------------------------------------
+        xu = ca.SX.sym("xu", NX + NU)                  # [x0, u_prev]
+        rate = limits.delta_rate_max * s.Ts
         R = ca.diag(ca.DM([s.r_d, s.r_delta]))
+        qk = [s.q + (s.q_terminal if k == H else 0.0) for k in range(H + 1)]
+        lbx = np.full(self.nw, -np.inf)
+        ubx = np.full(self.nw, np.inf)
+        g, lbg_sym, ubg_sym = [], [], []
+
+        def boundary_rows(pos, sk, k):            # lo - s <= (pos - c) . n <= hi + s, stage k+1
+            proj = ca.dot(pos - cc[:, k], nn[:, k])
+            g.append(ca.vertcat(proj + sk, proj - sk))
+            lbg_sym.append(ca.vertcat(lo[k], -ca.inf))
+            ubg_sym.append(ca.vertcat(ca.inf, hi[k]))
+
         J = 0
-        for k in range(H):
-            du = V[k][0:NU] - Z[k][NX:NX + NU]
-            J += ca.mtimes([du.T, R, du])
         for k in range(1, H + 1):
             e = Z[k][0:2] - ref[:, k - 1]
-            qk = s.q + (s.q_terminal if k == H else 0.0)
-            J += qk * ca.dot(e, e)
-            sk = Z[k][NZ - 1]
-            J += s.w_slack2 * sk ** 2 + s.w_slack1 * sk
-
-        # ---- constraints in HPIPM order [gap0, con0, gap1, con1, ..., conH] ------------------
-        rate = limits.delta_rate_max * s.Ts
-        g, lbg, ubg = [], [], []
-        lbg_sym, ubg_sym = [], []
-        for k in range(H + 1):
-            if k < H:
-                xk, uk = Z[k][0:NX], V[k][0:NU]
-                xnext = self.model.discrete(xk, uk, p, s.Ts)
-                g.append(ca.vertcat(xnext, uk, V[k][NU]) - Z[k + 1])
-                lbg_sym.append(ca.DM.zeros(NZ))
-                ubg_sym.append(ca.DM.zeros(NZ))
-                g.append(V[k][1] - Z[k][NX + 1])     # steering rate
-                lbg_sym.append(ca.DM(-rate))
-                ubg_sym.append(ca.DM(rate))
-            if k >= 1:
-                proj = ca.dot(Z[k][0:2] - cc[:, k - 1], nn[:, k - 1])
-                sk = Z[k][NZ - 1]
-                g.append(ca.vertcat(proj + sk, proj - sk))
-                lbg_sym.append(ca.vertcat(lo[k - 1], -ca.inf))
-                ubg_sym.append(ca.vertcat(ca.inf, hi[k - 1]))
+            J += qk[k] * ca.dot(e, e)
+        if inc:
+            # z_k = [x_k, u_{k-1}], v_k = [du_k, s_{k+1}]: u_k = u_{k-1} + du_k
+            for k in range(H):
+                du, sk = V[k][0:NU], V[k][NU]
+                J += ca.mtimes([du.T, R, du]) + s.w_slack2 * sk ** 2 + s.w_slack1 * sk
+                uk = Z[k][NX:] + du
+                xnext = self.model.discrete(Z[k][0:NX], uk, p, s.Ts)
+                g.append(ca.vertcat(xnext, uk) - Z[k + 1])
+                lbg_sym.append(ca.DM.zeros(nz))
+                ubg_sym.append(ca.DM.zeros(nz))
+                # boundary of p_{k+1} through the dynamics: inside the QP this row equals the one
+                # on z_{k+1} (the QP's dynamics are the same linearisation), but it is stage-wise
+                boundary_rows(xnext[0:2], sk, k)
+                lbx[vi[k]] = [-np.inf, -rate, 0.0]
+                ubx[vi[k]] = [np.inf, rate, np.inf]
+                lbx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.lower
+                ubx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.upper
+            ng_stage = [2] * H + [0]
+        else:
+            # z_k = [x_k, u_{k-1}, s_k], v_k = [u_k, s_{k+1}]
+            for k in range(H):
+                du = V[k][0:NU] - Z[k][NX:NX + NU]
+                J += ca.mtimes([du.T, R, du])
+            for k in range(1, H + 1):
+                sk = Z[k][nz - 1]
+                J += s.w_slack2 * sk ** 2 + s.w_slack1 * sk
+            for k in range(H + 1):
+                if k < H:
+                    xk, uk = Z[k][0:NX], V[k][0:NU]
+                    xnext = self.model.discrete(xk, uk, p, s.Ts)
+                    g.append(ca.vertcat(xnext, uk, V[k][NU]) - Z[k + 1])
+                    lbg_sym.append(ca.DM.zeros(nz))
+                    ubg_sym.append(ca.DM.zeros(nz))
+                    g.append(V[k][1] - Z[k][NX + 1])     # steering rate
+                    lbg_sym.append(ca.DM(-rate))
+                    ubg_sym.append(ca.DM(rate))
+                if k >= 1:
+                    boundary_rows(Z[k][0:2], Z[k][nz - 1], k - 1)
+            for k in range(H):
+                lbx[vi[k]] = [limits.d_min, -limits.delta_max, 0.0]
+                ubx[vi[k]] = [limits.d_max, limits.delta_max, np.inf]
+            for k in range(1, H + 1):
+                lbx[zi[k].stop - 1] = 0.0
+            ng_stage = [1] + [3] * (H - 1) + [2]
         g = ca.vertcat(*g)
         lbg_e = ca.vertcat(*lbg_sym)
         ubg_e = ca.vertcat(*ubg_sym)
         self.ng = g.shape[0]
 
         # ---- variable bounds (x0, u_prev enter through z_0) ------------------------------------
-        xu = ca.SX.sym("xu", NX + NU)                  # [x0, u_prev]
-        z0 = ca.vertcat(xu, 0.0)
-        lbx = np.full(self.nw, -np.inf)
-        ubx = np.full(self.nw, np.inf)
-        for k in range(H):
-            lbx[vi[k]] = [limits.d_min, -limits.delta_max, 0.0]
-            ubx[vi[k]] = [limits.d_max, limits.delta_max, np.inf]
-        for k in range(1, H + 1):
-            lbx[zi[k].stop - 1] = 0.0
-        lbx_e = ca.vertcat(z0, ca.DM(lbx[NZ:]))
-        ubx_e = ca.vertcat(z0, ca.DM(ubx[NZ:]))
+        z0 = xu if inc else ca.vertcat(xu, 0.0)
+        lbx_e = ca.vertcat(z0, ca.DM(lbx[nz:]))
+        ubx_e = ca.vertcat(z0, ca.DM(ubx[nz:]))
 
         # ---- warm starts: shifted previous solution, or a forward simulation ------------------
         wp = ca.SX.sym("w_prev", self.nw)
         zl, vl = wp[zi[H]], wp[vi[H - 1]]
-        # (stage 0 dropped: z_0 <- measured, v_0..v_{H-2} <- v_1..v_{H-1}, v_{H-1} repeated)
-        w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], vl,
-                             self.model.discrete(zl[0:NX], vl[0:NU], p, s.Ts), vl)
+        # (stage 0 dropped: z_0 <- measured, v_0..v_{H-2} <- v_1..v_{H-1}, last stage repeated)
         u_hold = ca.fmin(ca.fmax(xu[NX:], ca.DM(limits.lower)), ca.DM(limits.upper))
-        parts, xs = [z0], xu[0:NX]
-        for k in range(H):
-            parts.append(ca.vertcat(u_hold, 0.0))
-            xs = self.model.discrete(xs, u_hold, p, s.Ts)
-            parts.append(ca.vertcat(xs, u_hold, 0.0))
+        if inc:
+            u_last = zl[NX:]
+            v_last = ca.vertcat(0.0, 0.0, vl[NU])
+            w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], v_last,
+                                 self.model.discrete(zl[0:NX], u_last, p, s.Ts), u_last)
+            parts, xs = [z0], xu[0:NX]
+            for k in range(H):
+                parts.append(ca.vertcat(u_hold - xu[NX:], 0.0) if k == 0 else ca.DM.zeros(nv))
+                xs = self.model.discrete(xs, u_hold, p, s.Ts)
+                parts.append(ca.vertcat(xs, u_hold))
+        else:
+            w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], vl,
+                                 self.model.discrete(zl[0:NX], vl[0:NU], p, s.Ts), vl)
+            parts, xs = [z0], xu[0:NX]
+            for k in range(H):
+                parts.append(ca.vertcat(u_hold, 0.0))
+                xs = self.model.discrete(xs, u_hold, p, s.Ts)
+                parts.append(ca.vertcat(xs, u_hold, 0.0))
         w_init = ca.vertcat(*parts)
         self._f_shift = ca.Function("w_shift", [wp, xu, P], [w_shift])
         self._f_init = ca.Function("w_init", [xu, P], [w_init])
         self._f_J = ca.Function("J", [w, P], [J])
 
-        const_cost = 0
-        for k in range(1, H + 1):
-            const_cost += (s.q + (s.q_terminal if k == H else 0.0)) * ca.dot(ref[:, k - 1], ref[:, k - 1])
-
         if s.solver in ("rti", "sqp"):
+            const_cost = 0
+            for k in range(1, H + 1):
+                const_cost += qk[k] * ca.dot(ref[:, k - 1], ref[:, k - 1])
             Hs = ca.hessian(J, w)[0]
             Hdm = ca.DM(ca.evalf(ca.substitute(Hs, ca.vertcat(w, P), ca.DM.zeros(w.shape[0] + P.shape[0]))))
             g_lin = ca.substitute(ca.gradient(J, w), w, ca.DM.zeros(self.nw))   # J = w'Hw/2 + g_lin'w + c
             A = ca.jacobian(g, w)
             off = g - ca.mtimes(A, w)                     # g(w) ~ A w + off near the linearisation point
             eps = s.lm_reg                                 # Levenberg-Marquardt term eps ||w - wbar||^2 / 2
-            f_qp = ca.Function("qp_data", [w, xu, P],
-                               [g_lin - eps * w, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e, const_cost])
+            qp_out = [g_lin - eps * w, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e]
+            f_qp = ca.Function("qp_data", [w, xu, P], qp_out)
             ws = f_qp(w_shift, xu, P)
             wi = f_qp(w_init, xu, P)
             self._qp_iter = f_qp
             # L1 merit for the SQP line search: cost + mu * (constraint violation)
-            viol = ca.sum1(ca.fabs(g[:0])) if False else (
-                ca.sum1(ca.fmax(lbg_e - g, 0) + ca.fmax(g - ubg_e, 0)))
+            viol = ca.sum1(ca.fmax(lbg_e - g, 0) + ca.fmax(g - ubg_e, 0))
             self._merit = ca.Function("merit", [w, P], [J + s.sqp_merit_mu * viol])
             self._qp_shift = ca.Function("qp_shift", [wp, xu, P], [w_shift, *ws])
             self._qp_init = ca.Function("qp_init", [xu, P], [w_init, *wi])
-            ng_stage = [1] + [3] * (H - 1) + [2]
-            opts = {"N": H, "nx": [NZ] * (H + 1), "nu": [NV] * H + [0], "ng": ng_stage,
-                    "print_time": False, "error_on_fail": False, "inf": 1e4,
-                    "hpipm": {"mode": s.hpipm_mode, "iter_max": 100, "warm_start": int(s.hpipm_warm_start)}}
             self._Hnp = np.asarray(Hdm.full())
             self._H = Hdm + eps * ca.DM.eye(self.nw)
             qp = {"h": self._H.sparsity(), "a": A.sparsity()}
-            self._conic = ca.conic("qp", "hpipm", qp, opts)
-            # same QP, HPIPM's robust mode: retried once when the fast mode fails
-            self._conic_robust = ca.conic("qp_robust", "hpipm", qp, dict(
-                opts, hpipm={"mode": "robust", "iter_max": 200, "warm_start": 0}))
+            self._conic = self._make_conic("qp", qp, ng_stage, robust=False)
+            # same QP, HPIPM's robust mode: retried once when the fast solve fails
+            self._conic_robust = self._make_conic("qp_robust", qp, ng_stage, robust=True)
             self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
         else:
             nlp = {"x": w, "p": P, "f": J, "g": g}
@@ -285,6 +330,34 @@ class NMPC:
                                                      "bound_relax_factor": 0.0}}
             self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
             self._bounds = ca.Function("bounds", [xu, P], [lbx_e, ubx_e, lbg_e, ubg_e])
+
+    def _make_conic(self, name, qp, ng_stage, robust: bool):
+        """The QP solver of the 'rti'/'sqp' step (HPIPM with the stage structure, or another conic)."""
+        import casadi as ca
+
+        s, H = self.settings, self.H
+        if robust or s.qp_solver == "hpipm":
+            hp = {"mode": "robust", "iter_max": 200, "warm_start": 0} if robust else {
+                "mode": s.hpipm_mode, "iter_max": s.hpipm_iter_max, "warm_start": int(s.hpipm_warm_start and s.solver == "rti")}
+            if s.hpipm_tol > 0 and not robust:
+                hp.update(res_g_max=s.hpipm_tol, res_b_max=s.hpipm_tol, res_d_max=s.hpipm_tol,
+                          res_m_max=s.hpipm_tol)
+            if s.hpipm_mu0 > 0 and not robust:
+                hp["mu0"] = s.hpipm_mu0
+            opts = {"N": H, "nx": [self._nz] * (H + 1), "nu": [self._nv] * H + [0], "ng": ng_stage,
+                    "print_time": False, "error_on_fail": False, "inf": 1e4, "hpipm": hp}
+            return ca.conic(name, "hpipm", qp, opts)
+        opts = {"print_time": False, "error_on_fail": False}
+        if s.qp_solver == "osqp":
+            opts["osqp"] = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000,
+                            "polish": True}
+            opts["warm_start_primal"] = True
+            opts["warm_start_dual"] = True
+        elif s.qp_solver == "qrqp":
+            opts["print_iter"] = False
+            opts["print_header"] = False
+            opts["print_info"] = False
+        return ca.conic(name, s.qp_solver, qp, opts)
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -342,39 +415,49 @@ class NMPC:
             return self._fail(f"exception: {type(e).__name__}: {e}", x0, u_prev, t0)
         if not ok:
             return self._fail(status, x0, u_prev, t0)
+        w = np.asarray(w.full() if hasattr(w, "full") else w, float).reshape(-1)
         if not np.all(np.isfinite(w)):
             return self._fail("non-finite solution", x0, u_prev, t0)
         self._prev_w = w
-        W = w.reshape(-1)
-        Zs = np.concatenate([W, np.zeros(NV)]).reshape(self.H + 1, NZ + NV)
-        U, X = Zs[:-1, NZ:NZ + NU].copy(), Zs[:, :NX].copy()
+        U, X, slack = self._unpack(w)
         self._plan, self._plan_offset = (U, X), 0
-        return MPCResult(True, status, cost, U, X, iters, time.perf_counter() - t0, "none",
-                         slack=Zs[1:, NZ - 1].copy())
+        return MPCResult(True, status, cost, U, X, iters, time.perf_counter() - t0, "none", slack=slack)
+
+    def _unpack(self, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Planned inputs ``(H, 2)``, predicted states ``(H+1, 6)`` and slacks ``(H,)`` of ``w``."""
+        nz, nv = self._nz, self._nv
+        Zs = np.concatenate([np.asarray(w, float).reshape(-1), np.zeros(nv)]).reshape(self.H + 1, nz + nv)
+        X = Zs[:, :NX].copy()
+        if self.settings.qp_layout == "increments":
+            return Zs[1:, NX:nz].copy(), X, Zs[:-1, nz + NU].copy()
+        return Zs[:-1, nz:nz + NU].copy(), X, Zs[1:, nz - 1].copy()
 
     # ------------------------------------------------------------------------------------------
+    def _qp(self, conic, args):
+        """Solve one QP; ``(x, ok, status)``. HPIPM's robust mode is tried once on a failure."""
+        x_new = conic.call(args)[0]
+        st = conic.stats()
+        if not st["success"]:
+            self.qp_retries += 1
+            x_new = self._conic_robust.call(args)[0]
+            st = self._conic_robust.stats()
+        return x_new, bool(st["success"]), st.get("return_status")
+
     def _solve_sqp(self, xu, P):
         s = self.settings
         conic, Hm, lam0 = self._conic, self._H, self._lam0
         if self._prev_w is not None:
-            w, g, A, lba, uba, lbx, ubx, c0 = self._qp_shift.call([self._prev_w, xu, P])
+            w, g, A, lba, uba, lbx, ubx = self._qp_shift.call([self._prev_w, xu, P])
         else:
-            w, g, A, lba, uba, lbx, ubx, c0 = self._qp_init.call([xu, P])
+            w, g, A, lba, uba, lbx, ubx = self._qp_init.call([xu, P])
         n_iter = 1 if s.solver == "rti" else s.sqp_max_iter
-        wbar = w
         status = "max_iter"
         for it in range(1, n_iter + 1):
-            x_new = conic.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[0]
-            st = conic.stats()
-            if not st["success"]:                     # retry once in HPIPM's robust mode
-                x_new = self._conic_robust.call([Hm, g, A, lba, uba, lbx, ubx, w, *lam0])[0]
-                st = self._conic_robust.stats()
-                self.qp_retries += 1
-            if not st["success"]:
-                return w, False, f"qp failed: hpipm status {st.get('return_status')}", it, np.nan
+            x_new, ok, qst = self._qp(conic, [Hm, g, A, lba, uba, lbx, ubx, w, *lam0])
+            if not ok:
+                return w, False, f"qp failed: {s.qp_solver} status {qst}", it, np.nan
             if s.solver == "rti":
-                w = x_new.full().reshape(-1)
-                return w, True, "rti", 1, self._qp_cost(w, g, c0, wbar)
+                return x_new, True, "rti", 1, float(self._f_J.call([x_new, P])[0])
             dw = x_new - w
             step = float(ca_norm_inf(dw))
             if step <= s.sqp_tol:
@@ -390,14 +473,8 @@ class NMPC:
                     break
                 alpha *= 0.5
             w = cand
-            g, A, lba, uba, lbx, ubx, c0 = self._qp_iter.call([w, xu, P])
-        w = w.full().reshape(-1)
+            g, A, lba, uba, lbx, ubx = self._qp_iter.call([w, xu, P])
         return w, True, status, it, float(self._f_J.call([w, P])[0])
-
-    def _qp_cost(self, w, g, c0, wbar) -> float:
-        """``J(w) = w'Hw/2 + g_lin'w + c0`` (the cost is quadratic: exact); ``g = g_lin - eps wbar``."""
-        g_lin = g.full().reshape(-1) + self.settings.lm_reg * wbar.full().reshape(-1)
-        return float(0.5 * w @ (self._Hnp @ w) + g_lin @ w + float(c0))
 
     def _solve_ipopt(self, xu, P):
         if self._prev_w is not None:
@@ -407,7 +484,7 @@ class NMPC:
         lbx, ubx, lbg, ubg = self._bounds.call([xu, P])
         sol = self._nlp(x0=w0, p=P, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         st = self._nlp.stats()
-        return (sol["x"].full().reshape(-1), bool(st["success"]), str(st["return_status"]),
+        return (sol["x"], bool(st["success"]), str(st["return_status"]),
                 int(st.get("iter_count", -1)), float(sol["f"]))
 
     def _fail(self, status: str, x0, u_prev, t0) -> MPCResult:

@@ -1,0 +1,278 @@
+"""Real-time benchmark of the controllers (``llampc bench``): per-step controller time, broken down by
+phase, setup time and peak memory, for several configurations measured side by side.
+
+One process, one run: every configuration drives its own closed loop (plant + controller, the
+pieces of :func:`llampc.experiments.runner.run_race`) on the same track and friction scenario, and
+the loops are stepped *interleaved* (a fresh random order of the configurations each step, from a
+seeded generator), so machine load hits all of them alike. After ``warmup`` steps, ``steps``
+steps are timed (``time.perf_counter`` wall time and ``time.process_time`` CPU time of the
+``controller.step`` call) and split into the phases the controllers report in
+``diagnostics.timings``: ``bank`` (bank prediction), ``window`` (window sum / argmin / mu),
+``planner``, ``mpc`` (NMPC solve), ``other``.
+
+Setup time (bank sampling + solver construction, ``build_controller``) is measured in the main
+process; peak memory (``resource.getrusage`` max RSS) of one configuration needs a process of its
+own, so with ``memory=True`` every configuration is also built and stepped a few times in a
+subprocess that reports its max RSS and its setup time.
+
+Configuration names: ``lla-<N>`` (LLA-MPC with a bank of ``N`` models; ``1e6``-style or plain
+integers), ``oracle``, ``nominal``, ``apacrace``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import LlampcInputError
+
+DEFAULT_CONFIGS = ("lla-1e3", "lla-1e4", "lla-2e4", "lla-1e5", "lla-1e6", "oracle", "nominal", "apacrace")
+"""The configurations of a full ``llampc bench``."""
+QUICK_CONFIGS = ("lla-100", "oracle")
+"""The configurations of ``llampc bench --quick``."""
+PHASES = ("bank", "window", "planner", "mpc", "other")
+"""Phases of a controller step (keys of ``StepDiagnostics.timings``)."""
+SHARED_TRACK = Path(os.environ.get("LLAMPC_SHARED", Path(__file__).resolve().parents[3].parent / "shared")
+                    ) / "tracks" / "ethz.csv"
+"""The paper's ETHZ track when the shared data folder sits beside the repository (or ``$LLAMPC_SHARED``)."""
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One configuration: ``controller`` and, for ``lla``, the bank size ``bank_size``."""
+
+    name: str
+    controller: str
+    bank_size: int = 0
+
+
+def parse_config(name: str) -> BenchConfig:
+    """``"lla-1e6"`` -> ``BenchConfig("lla-1e6", "lla", 1000000)``; ``"oracle"`` etc. as they are."""
+    name = str(name).strip()
+    if name in ("oracle", "nominal", "apacrace"):
+        return BenchConfig(name, name)
+    if name.startswith("lla-"):
+        try:
+            n = float(name[4:])
+        except ValueError:
+            n = float("nan")
+        if not (np.isfinite(n) and n >= 1 and n == int(n) and n <= 1e7):
+            raise LlampcInputError(f"bench configuration {name!r}: bank size must be an integer 1..1e7")
+        return BenchConfig(name, "lla", int(n))
+    raise LlampcInputError(f"unknown bench configuration {name!r}; use lla-<N>, oracle, nominal or apacrace")
+
+
+def default_track() -> str:
+    """``shared/tracks/ethz.csv`` when present, else '' (the default built-in track)."""
+    return str(SHARED_TRACK) if SHARED_TRACK.exists() else ""
+
+
+class _Loop:
+    """One closed loop: plant + controller from the race runner's pieces."""
+
+    def __init__(self, cfg: BenchConfig, base, tables, track, raceline, library):
+        from ..control.factory import build_controller, mpc_settings
+        from ..control.models import PredictionModel
+        from ..control.mpc import NMPC
+        from ..simulation import Simulator, scenario_from_name, start_state
+        from ..vehicle import ORCA, ORCA_LIMITS
+
+        self.cfg = cfg
+        settings = dataclasses.replace(base, controller=cfg.controller,
+                                       **({"bank_size": cfg.bank_size} if cfg.controller == "lla" else {}))
+        self.settings = settings
+        t0 = time.perf_counter()
+        self.controller = build_controller(settings, tables, track, raceline, library)
+        self.setup_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        NMPC(mpc_settings(settings, tables), PredictionModel.from_structure("dynamic", ORCA.fixed), ORCA_LIMITS)
+        self.solver_setup_s = time.perf_counter() - t0
+        self.sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name(settings.scenario, track.name),
+                             track=track, dt=settings.dt, substeps=settings.plant_substeps)
+        x0 = start_state(track)
+        self.x = self.sim.reset(x0)
+        self.controller.reset(x0)
+        self.u_prev = np.zeros(2)
+        self.wall, self.cpu = [], []
+        self.phases = {k: [] for k in PHASES}
+        self.iterations, self.failures, self.ended = [], 0, ""
+        self.mu_est = []
+
+    def step(self, record: bool) -> None:
+        from ..control.controllers import Observation, Truth
+        from ..simulation import SimulationError
+
+        if self.ended:
+            return
+        truth = Truth(self.sim.true_params(), self.sim.true_mu()) if self.controller.needs_truth else None
+        obs = Observation(t=self.sim.t, x=self.x, u_prev=self.u_prev, truth=truth)
+        c0, t0 = time.process_time(), time.perf_counter()
+        u = self.controller.step(obs)
+        t1, c1 = time.perf_counter(), time.process_time()
+        d = self.controller.diagnostics
+        if record:
+            self.wall.append(t1 - t0)
+            self.cpu.append(c1 - c0)
+            for k in PHASES:
+                self.phases[k].append(float(d.timings.get(k, 0.0)))
+            self.failures += int(not d.mpc_success)
+            self.mu_est.append(d.mu_est)
+        try:
+            res = self.sim.step(u)
+        except SimulationError as e:
+            self.ended = f"simulation_error: {e}"
+            return
+        self.x, self.u_prev = res.x, res.u_applied
+
+
+def _stats_ms(a) -> dict:
+    a = np.asarray(a, float) * 1e3
+    if a.size == 0:
+        return {"median": float("nan"), "p99": float("nan"), "max": float("nan"), "mean": float("nan")}
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "mean": float(a.mean())}
+
+
+def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, track: str | None = None,
+              scenario: str = "paper-exp2", seed: int = 0, mpc: dict | None = None,
+              bank_backend: str = "auto", memory: bool = True, progress=None) -> dict:
+    """Measure ``configs`` side by side; returns a JSON-able dict (see :func:`format_table`).
+
+    ``steps`` timed steps after ``warmup`` untimed ones; ``track`` a track name or CSV path
+    (None: :func:`default_track`); ``mpc`` a ``[mpc]`` settings table (e.g. ``{"solver": "sqp"}``);
+    ``memory`` also measures each configuration's peak RSS and setup time in a subprocess.
+    """
+    from ..planning import plan_track
+    from ..tracks import DEFAULT_TRACK, load_track
+    from .runner import RaceSettings
+
+    if isinstance(steps, bool) or int(steps) < 1 or int(warmup) < 0:
+        raise LlampcInputError(f"bench: steps must be >= 1 and warmup >= 0, got {steps}, {warmup}")
+    cfgs = [c if isinstance(c, BenchConfig) else parse_config(c) for c in configs]
+    if not cfgs:
+        raise LlampcInputError("bench: no configuration given")
+    track = default_track() if track is None else track
+    tables = {"mpc": dict(mpc)} if mpc else {}
+    base = RaceSettings(track=track, scenario=scenario, seed=seed, bank_backend=bank_backend,
+                        max_time=1e3, laps=100)
+    trk = load_track(track or DEFAULT_TRACK)
+    raceline, library = plan_track(trk)
+    loops = []
+    for c in cfgs:
+        if progress:
+            progress(f"setting up {c.name}")
+        loops.append(_Loop(c, base, tables, trk, raceline, library))
+    rng = np.random.default_rng([seed, 11])
+    t_run = time.perf_counter()
+    for k in range(warmup + steps):
+        for i in rng.permutation(len(loops)):
+            loops[i].step(record=k >= warmup)
+        if progress and (k + 1) % 50 == 0:
+            progress(f"step {k + 1}/{warmup + steps}")
+    results = []
+    for lp in loops:
+        c = lp.controller
+        r = {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
+             "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
+             "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()},
+             "setup_s": lp.setup_s, "solver_setup_s": lp.solver_setup_s,
+             "mpc_failures": lp.failures, "ended": lp.ended or "ok",
+             "bank_backend": getattr(c, "info", {}).get("bank_backend")}
+        results.append(r)
+    if memory:
+        for r, c in zip(results, cfgs):
+            if progress:
+                progress(f"memory of {c.name}")
+            r.update(_memory_subprocess(c, track, scenario, seed, tables, bank_backend))
+    oracle = next((r for r in results if r["name"] == "oracle"), None)
+    if oracle:
+        for r in results:
+            r["ratio_to_oracle"] = r["step_ms"]["median"] / oracle["step_ms"]["median"]
+    from ..control.mpc import MPCSettings
+    from ..settings import from_mapping, to_dict
+
+    ms = from_mapping(MPCSettings, dict(tables.get("mpc", {})), where="[mpc]")
+    return {"track": trk.name, "scenario": scenario, "steps": steps, "warmup": warmup, "seed": seed,
+            "mpc": to_dict(ms), "run_wall_s": time.perf_counter() - t_run, "results": results}
+
+
+def _memory_subprocess(cfg: BenchConfig, track, scenario, seed, tables, bank_backend) -> dict:
+    arg = json.dumps({"name": cfg.name, "track": track, "scenario": scenario, "seed": seed, "tables": tables,
+                      "bank_backend": bank_backend})
+    code = "import sys; from llampc.experiments.bench import _memory_probe; _memory_probe(sys.argv[1])"
+    try:
+        out = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True, timeout=600)
+        line = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
+        return json.loads(line) if out.returncode == 0 and line else {"memory_error": out.stderr.strip()[-300:]}
+    except (subprocess.TimeoutExpired, json.JSONDecodeError) as e:
+        return {"memory_error": str(e)[:300]}
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process [MB]: ``VmHWM`` (reset by ``exec``, unlike
+    ``getrusage``'s max RSS, which a child started by fork + exec inherits from its parent)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _memory_probe(arg: str) -> None:
+    """Subprocess entry: build one configuration, step it 20 times, print setup time and peak RSS
+    (``peak_rss_mb``; ``setup_rss_mb`` = the part above the process after imports and planning)."""
+    from ..planning import plan_track
+    from ..tracks import DEFAULT_TRACK, load_track
+    from .runner import RaceSettings
+
+    a = json.loads(arg)
+    trk = load_track(a["track"] or DEFAULT_TRACK)
+    raceline, library = plan_track(trk)
+    base = RaceSettings(track=a["track"], scenario=a["scenario"], seed=a["seed"],
+                        bank_backend=a["bank_backend"], max_time=1e3, laps=100)
+    import casadi  # noqa: F401 - count the library itself in the baseline
+
+    from ..control import factory  # noqa: F401
+    rss0 = _peak_rss_mb()
+    lp = _Loop(parse_config(a["name"]), base, a["tables"], trk, raceline, library)
+    for _ in range(20):
+        lp.step(record=True)
+    rss = _peak_rss_mb()
+    print(json.dumps({"peak_rss_mb": rss, "setup_rss_mb": rss - rss0, "setup_s_subprocess": lp.setup_s}))
+
+
+def format_table(report: dict) -> str:
+    """A readable table of :func:`run_bench`'s report."""
+    lines = [f"{report['track']} / {report['scenario']}: {report['steps']} timed steps after "
+             f"{report['warmup']} warm-up steps, interleaved; mpc solver {report['mpc']['solver']}"]
+    hdr = (f"{'config':10s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
+           + " ".join(f"{k:>7s}" for k in PHASES) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
+    lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]); setup s = bank "
+              "sampling + solver construction; RSS MB = peak RSS of the configuration in its own process, "
+              "+MB = above the process after imports", hdr, "-" * len(hdr)]
+    for r in report["results"]:
+        s, ph = r["step_ms"], r["phases_ms"]
+        rss, drss = r.get("peak_rss_mb"), r.get("setup_rss_mb")
+        lines.append(f"{r['name']:10s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
+                     f"{r['cpu_ms']['median']:7.3f} | " + " ".join(f"{ph[k]['median']:7.3f}" for k in PHASES)
+                     + f" | {r.get('ratio_to_oracle', float('nan')):7.2f} {r['setup_s']:7.2f} "
+                     + (f"{rss:7.0f} {drss:6.0f}" if rss is not None else f"{'-':>7s} {'-':>6s}")
+                     + f" {r['mpc_failures']:4d}"
+                     + ("" if r["ended"] == "ok" else f"  ({r['ended']})"))
+    return "\n".join(lines)
+
+
+__all__ = ["BenchConfig", "DEFAULT_CONFIGS", "PHASES", "QUICK_CONFIGS", "default_track", "format_table",
+           "parse_config", "run_bench"]
