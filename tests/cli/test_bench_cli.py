@@ -15,7 +15,7 @@ def test_parse_config():
     assert (c.controller, c.bank_size) == ("lla", 20000)
     assert parse_config("lla-100").bank_size == 100
     assert parse_config("apacrace").controller == "apacrace"
-    for bad in ("lla-0", "lla-1.5", "lla-x", "mpc", "lla-1e9"):
+    for bad in ("lla-0", "lla-1.5", "lla-x", "mpc", "lla-1e9", "oracle/solver"):
         with pytest.raises(LlampcInputError):
             parse_config(bad)
 
@@ -44,11 +44,15 @@ def test_bench_quick_json(capsys):
 
 
 def test_bench_table_and_mpc_option(capsys):
-    rc = main(["bench", "--quick", "--track", "switchback", "--configs", "nominal", "--steps", "3",
-               "--warmup", "1", "--mpc", "qp_layout=stacked", "--mpc", "hpipm_warm_start=false"])
+    legacy = "nominal/qp_layout=stacked,hpipm_warm_start=false"
+    rc = main(["bench", "--quick", "--track", "switchback", "--configs", "nominal", legacy, "--steps", "3",
+               "--warmup", "1", "--mpc", "hpipm_mode=speed_abs"])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "nominal" in out and "3 timed steps" in out and "median" in out
+    assert "3 timed steps" in out and "median" in out
+    assert sum(line.startswith("nominal ") for line in out.splitlines()) == 1 and legacy in out
+    c = parse_config(legacy)
+    assert c.name == legacy and c.mpc == (("qp_layout", "stacked"), ("hpipm_warm_start", False))
 
 
 def test_bench_bad_input_is_one_line(capsys):

@@ -306,3 +306,55 @@ def test_bad_inputs_raise_clear_errors(rti):
         MPCSettings(horizon=0)
     with pytest.raises(LlampcInputError, match="unknown model structure"):
         PredictionModel.from_structure("unicycle")
+
+
+# -- QP layouts, warm start, QP solvers -----------------------------------------------------------
+def test_both_layouts_converge_to_the_ipopt_solution():
+    x0, u_prev, ref, bnd = fixed_problem()
+    b = NMPC(MPCSettings(solver="ipopt")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert b.success
+    for layout in ("increments", "stacked"):
+        nmpc = NMPC(MPCSettings(solver="sqp", qp_layout=layout, hpipm_mode="balance"))
+        assert nmpc.nw == (8 if layout == "increments" else 9) * (H + 1) + 3 * H
+        a = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
+        assert a.status == "converged"
+        np.testing.assert_allclose(a.u[0], b.u[0], atol=1e-5)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-4)       # the late, weakly weighted inputs
+        np.testing.assert_allclose(a.x, b.x, atol=1e-5)
+        np.testing.assert_allclose(a.slack, b.slack, atol=1e-5)
+        assert a.cost == pytest.approx(b.cost, rel=1e-6)
+
+
+def _rti_loop_iterations(settings, steps=80):
+    nmpc = NMPC(settings)
+    R, v = 0.8, 1.5
+    x, u = np.array([R + 0.03, 0.0, np.pi / 2, v, 0.0, 0.0]), np.zeros(2)
+    ref = circle_ref(R, v)
+    its, xs = [], []
+    for t in range(steps):
+        r = nmpc.solve(x, u, ref(t), None, ORCA.theta)
+        assert r.success
+        its.append(nmpc._conic.stats()["iter_count"])
+        u = r.u[0]
+        x = plant(x, u)
+        xs.append(x)
+    return np.array(its), np.array(xs)
+
+
+def test_rti_warm_start_saves_interior_point_iterations_not_accuracy():
+    it_ws, xs_ws = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=True))
+    it_cold, xs_cold = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=False))
+    it_old, xs_old = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=False, qp_layout="stacked"))
+    assert np.mean(it_ws[10:]) < 0.85 * np.mean(it_cold[10:])
+    # the same closed loop to well under a millimetre, in both layouts
+    assert np.max(np.abs(xs_ws[:, :2] - xs_cold[:, :2])) < 5e-4
+    assert np.max(np.abs(xs_ws[:, :2] - xs_old[:, :2])) < 5e-4
+
+
+def test_other_qp_solvers_give_the_same_rti_step():
+    x0, u_prev, ref, bnd = fixed_problem()
+    a = NMPC(MPCSettings(solver="rti")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    b = NMPC(MPCSettings(solver="rti", qp_solver="osqp")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert a.success and b.success
+    np.testing.assert_allclose(b.u, a.u, atol=2e-3)
+    assert b.cost == pytest.approx(a.cost, rel=1e-3)

@@ -13,16 +13,10 @@ from ..errors import LlampcInputError
 def _mpc_option(text: str) -> tuple[str, object]:
     if "=" not in text:
         raise LlampcInputError(f"--mpc {text!r}: expected KEY=VALUE (e.g. solver=sqp)")
+    from ..experiments.bench import parse_value
+
     key, val = text.split("=", 1)
-    low = val.strip().lower()
-    if low in ("true", "false"):
-        return key.strip(), low == "true"
-    for conv in (int, float):
-        try:
-            return key.strip(), conv(val)
-        except ValueError:
-            pass
-    return key.strip(), val.strip()
+    return key.strip(), parse_value(val)
 
 
 def register(sub) -> None:
@@ -32,7 +26,9 @@ def register(sub) -> None:
                                    "peak memory (one subprocess per configuration).")
     p.add_argument("--configs", nargs="+", metavar="CONFIG",
                    help="configurations: lla-<N> (e.g. lla-2e4), oracle, nominal, apacrace "
-                        "(default: lla-1e3 lla-1e4 lla-2e4 lla-1e5 lla-1e6 oracle nominal apacrace)")
+                        "(default: lla-1e3 lla-1e4 lla-2e4 lla-1e5 lla-1e6 oracle nominal apacrace); "
+                        "a suffix /key=value,... sets [mpc] settings of that configuration only, e.g. "
+                        "oracle/qp_layout=stacked,hpipm_warm_start=false (the earlier RTI path)")
     p.add_argument("--steps", type=int, help="timed steps (default 300; --quick: 20)")
     p.add_argument("--warmup", type=int, help="untimed steps first (default 50; --quick: 5)")
     p.add_argument("--quick", action="store_true", help="small run: lla-100 and oracle, 20 steps, no memory probe")

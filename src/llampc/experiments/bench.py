@@ -52,11 +52,40 @@ class BenchConfig:
     name: str
     controller: str
     bank_size: int = 0
+    mpc: tuple = ()
+    """``[mpc]`` settings of this configuration only, ``((key, value), ...)``."""
+
+
+def parse_value(text: str):
+    """``"true"``/``"false"`` -> bool, then int, float, else the string."""
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text.strip()
 
 
 def parse_config(name: str) -> BenchConfig:
-    """``"lla-1e6"`` -> ``BenchConfig("lla-1e6", "lla", 1000000)``; ``"oracle"`` etc. as they are."""
-    name = str(name).strip()
+    """``"lla-1e6"`` -> ``BenchConfig("lla-1e6", "lla", 1000000)``; ``"oracle"`` etc. as they are;
+    a suffix ``/key=value,key=value`` sets ``[mpc]`` settings for this configuration only
+    (``"lla-2e4/qp_layout=stacked,hpipm_warm_start=false"``: the earlier RTI path)."""
+    full = str(name).strip()
+    name, _, extra = full.partition("/")
+    mpc = []
+    for item in filter(None, (t.strip() for t in extra.split(","))):
+        if "=" not in item:
+            raise LlampcInputError(f"bench configuration {full!r}: expected key=value after '/', got {item!r}")
+        k, v = item.split("=", 1)
+        mpc.append((k.strip(), parse_value(v)))
+    c = _parse_base(name)
+    return dataclasses.replace(c, name=full, mpc=tuple(mpc)) if mpc else c
+
+
+def _parse_base(name: str) -> BenchConfig:
     if name in ("oracle", "nominal", "apacrace"):
         return BenchConfig(name, name)
     if name.startswith("lla-"):
@@ -86,6 +115,9 @@ class _Loop:
         from ..vehicle import ORCA, ORCA_LIMITS
 
         self.cfg = cfg
+        if cfg.mpc:
+            tables = dict(tables, mpc=dict(tables.get("mpc", {}), **dict(cfg.mpc)))
+        self.tables = tables
         settings = dataclasses.replace(base, controller=cfg.controller,
                                        **({"bank_size": cfg.bank_size} if cfg.controller == "lla" else {}))
         self.settings = settings
@@ -185,7 +217,7 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
              "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()},
              "setup_s": lp.setup_s, "solver_setup_s": lp.solver_setup_s,
              "mpc_failures": lp.failures, "ended": lp.ended or "ok",
-             "bank_backend": getattr(c, "info", {}).get("bank_backend")}
+             "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc)}
         results.append(r)
     if memory:
         for r, c in zip(results, cfgs):
@@ -257,7 +289,8 @@ def format_table(report: dict) -> str:
     """A readable table of :func:`run_bench`'s report."""
     lines = [f"{report['track']} / {report['scenario']}: {report['steps']} timed steps after "
              f"{report['warmup']} warm-up steps, interleaved; mpc solver {report['mpc']['solver']}"]
-    hdr = (f"{'config':10s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
+    wn = max([10] + [len(r["name"]) for r in report["results"]])
+    hdr = (f"{'config':{wn}s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
            + " ".join(f"{k:>7s}" for k in PHASES) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
     lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]); setup s = bank "
               "sampling + solver construction; RSS MB = peak RSS of the configuration in its own process, "
@@ -265,7 +298,7 @@ def format_table(report: dict) -> str:
     for r in report["results"]:
         s, ph = r["step_ms"], r["phases_ms"]
         rss, drss = r.get("peak_rss_mb"), r.get("setup_rss_mb")
-        lines.append(f"{r['name']:10s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
+        lines.append(f"{r['name']:{wn}s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
                      f"{r['cpu_ms']['median']:7.3f} | " + " ".join(f"{ph[k]['median']:7.3f}" for k in PHASES)
                      + f" | {r.get('ratio_to_oracle', float('nan')):7.2f} {r['setup_s']:7.2f} "
                      + (f"{rss:7.0f} {drss:6.0f}" if rss is not None else f"{'-':>7s} {'-':>6s}")
