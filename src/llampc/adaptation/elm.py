@@ -80,7 +80,7 @@ from scipy.linalg import cho_factor, cho_solve
 
 from ..errors import LlampcInputError
 from ..settings import from_mapping, in_range, non_negative, one_of, positive, setting, validate
-from ..vehicle.dynamics import NUMPY_OPS, V_ROLL, V_SLIP_MIN, _casadi_ops
+from ..vehicle.dynamics import NUMPY_OPS, V_ROLL, V_SLIP_MIN, _casadi_ops, bicycle_rhs
 from ..vehicle.params import NU, NX, ORCA, VehicleParams, friction_coefficient
 
 __all__ = ["ELMSettings", "ELMTireModel", "OnlineELM", "bicycle_rhs_from_forces"]
@@ -142,24 +142,8 @@ class ELMSettings:
         return from_mapping(cls, mapping, where)
 
 
-def bicycle_rhs_from_forces(x, u, Frx, Ffy, Fry, consts, ops=NUMPY_OPS):
-    """The six dynamic-bicycle equations given the forces (same as ``dynamic_bicycle``).
-
-    ``x (..., 6)``, ``u (..., 2)``, forces ``(...)`` [N], ``consts = [lf, lr, m, Iz, Cm1, Cm2]``.
-    """
-    psi, vx, vy, omega = (x[..., 2], x[..., 3], x[..., 4], x[..., 5]) if isinstance(x, np.ndarray) \
-        else (x[2], x[3], x[4], x[5])
-    delta = u[..., 1] if isinstance(u, np.ndarray) else u[1]
-    lf, lr, m, Iz = consts[0], consts[1], consts[2], consts[3]
-    cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
-    return ops.stack([
-        vx * cpsi - vy * spsi,
-        vx * spsi + vy * cpsi,
-        omega,
-        (Frx - Ffy * sdel) / m + vy * omega,
-        (Fry + Ffy * cdel) / m - vx * omega,
-        (Ffy * lf * cdel - Fry * lr) / Iz,
-    ])
+bicycle_rhs_from_forces = bicycle_rhs
+"""The bicycle equations given the forces (:func:`llampc.vehicle.dynamics.bicycle_rhs`)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,11 +13,12 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..fileio import atomic_write
 
 from .. import __version__
 from ..settings import setting, to_dict, validate
@@ -78,17 +79,7 @@ def _save(path: Path, key: str, raceline: RaceLine, library: SpeedProfileLibrary
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"rl_{k}": getattr(raceline, k) for k in _RL_FIELDS}
     arrays.update({f"lib_{k}": getattr(library, k) for k in _LIB_FIELDS})
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, key=np.array(key), rl_length=np.array(raceline.length), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write(path, lambda f: np.savez(f, key=np.array(key), rl_length=np.array(raceline.length), **arrays))
 
 
 def _load(path: Path, key: str):

@@ -86,17 +86,16 @@ def dynamic_bicycle_forces(x, u, theta, consts, ops=NUMPY_OPS):
     return Frx, Ffy, Fry, alpha_f, alpha_r
 
 
-def dynamic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
-    """Dynamic bicycle model with Pacejka lateral tires and a PWM motor (paper, Sec. III-A).
+def bicycle_rhs(x, u, Frx, Ffy, Fry, consts, ops=NUMPY_OPS):
+    """The six rigid-body equations of the bicycle model given the forces ``Frx, Ffy, Fry`` [N].
 
     ``xdot = [vx cos psi - vy sin psi, vx sin psi + vy cos psi, omega,
     (Frx - Ffy sin delta)/m + vy omega, (Fry + Ffy cos delta)/m - vx omega,
-    (Ffy lf cos delta - Fry lr)/Iz]`` with the forces of :func:`dynamic_bicycle_forces`.
+    (Ffy lf cos delta - Fry lr)/Iz]``. Any tire model (Pacejka, a learned one) plugs in here.
     """
     _, _, psi, vx, vy, omega = _split(x, NX)
     _, delta = _split(u, NU)
     lf, lr, m, Iz, _, _ = _split(consts, 6)
-    Frx, Ffy, Fry, _, _ = dynamic_bicycle_forces(x, u, theta, consts, ops)
     cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
     return ops.stack([
         vx * cpsi - vy * spsi,
@@ -106,6 +105,13 @@ def dynamic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
         (Fry + Ffy * cdel) / m - vx * omega,
         (Ffy * lf * cdel - Fry * lr) / Iz,
     ])
+
+
+def dynamic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
+    """Dynamic bicycle model with Pacejka lateral tires and a PWM motor (paper, Sec. III-A):
+    :func:`bicycle_rhs` with the forces of :func:`dynamic_bicycle_forces`."""
+    Frx, Ffy, Fry, _, _ = dynamic_bicycle_forces(x, u, theta, consts, ops)
+    return bicycle_rhs(x, u, Frx, Ffy, Fry, consts, ops)
 
 
 KINEMATIC_TAU = 0.02
