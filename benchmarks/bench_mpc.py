@@ -1,6 +1,11 @@
-"""NMPC solve time: rti, sqp, ipopt side by side on one closed-loop segment (prints figures).
+"""NMPC solve time: RTI variants, sqp, ipopt side by side on one closed-loop segment (prints figures).
 
-The three solvers are stepped in lockstep on the same closed loop (the RTI loop drives the true
+Variants: ``rti`` (default: 'increments' layout, HPIPM primal warm start), ``rti-old`` (the
+earlier path: 'stacked' layout, cold HPIPM start), ``rti-osqp`` (the same QP through OSQP),
+``sqp`` (converged Gauss-Newton SQP), ``ipopt`` (converged, exact Hessian). Besides the wall time
+of ``solve`` the table has its process time and HPIPM's interior-point iterations per step.
+
+The solvers are stepped in lockstep on the same closed loop (the RTI loop drives the true
 plant; sqp and ipopt solve the same state each step with their own warm starts), interleaved so
 machine noise hits them alike. Also reports the tracking error of the RTI loop.
 
@@ -23,10 +28,13 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=400)
     args = ap.parse_args(argv)
     H, Ts = 20, 0.02
+    variants = {"rti": {}, "rti-old": {"qp_layout": "stacked", "hpipm_warm_start": False},
+                "rti-osqp": {"qp_solver": "osqp"}, "sqp": {"solver": "sqp"}, "ipopt": {"solver": "ipopt"}}
     solvers = {}
-    for name in ("rti", "sqp", "ipopt"):
+    for name, kw in variants.items():
         t0 = time.perf_counter()
-        solvers[name] = NMPC(MPCSettings(solver=name), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+        solvers[name] = NMPC(MPCSettings(**{"solver": "rti", **kw}), PredictionModel.from_structure("dynamic"),
+                             ORCA_LIMITS)
         print(f"build {name:6s} {time.perf_counter() - t0:6.2f} s")
     # a figure-eight-like reference: circle R = 0.8 m at 2 m/s with a 20 %-grip-loss plant
     R, v = 0.8, 2.0
@@ -34,7 +42,9 @@ def main(argv=None):
     dyn = get_model("dynamic").numpy
     x, u = np.array([R, 0.0, np.pi / 2, v, 0.0, 0.0]), np.zeros(2)
     times = {k: [] for k in solvers}
+    cpu = {k: [] for k in solvers}
     iters = {k: [] for k in solvers}
+    qp_iters = {k: [] for k in solvers}
     du0 = []
     dev = []
     for t in range(args.steps):
@@ -46,24 +56,31 @@ def main(argv=None):
         np.random.default_rng(t).shuffle(order)
         res = {}
         for name in order:
+            c0 = time.process_time()
             r = solvers[name].solve(x, u, ref, bnd, ORCA.theta)
+            cpu[name].append(time.process_time() - c0)
             res[name] = r
             times[name].append(r.solve_time_s)
             iters[name].append(r.iterations)
+            if name.startswith("rti") and name != "rti-osqp":
+                qp_iters[name].append(solvers[name]._conic.stats().get("iter_count", -1))
         du0.append(np.abs(res["rti"].u[0] - res["ipopt"].u[0]))
         u = res["rti"].u[0]
         x = rk4(dyn, x, u, theta_plant, ORCA.fixed, Ts, 10)
         dev.append(abs(np.hypot(x[0], x[1]) - R))
     skip = 20
     print(f"\n{args.steps} steps (first {skip} skipped), H = {H}, Ts = {Ts}")
-    print(f"{'solver':8s} {'median ms':>10s} {'p99 ms':>8s} {'mean iters':>11s} {'failures':>9s}")
+    print(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>8s} {'cpu med':>8s} {'/rti':>6s} {'SQP it':>7s} "
+          f"{'QP it':>6s} {'failures':>9s}")
     med = {}
     for name in solvers:
+        med[name] = np.median(np.array(cpu[name][skip:]) * 1e3)
+    for name in solvers:
         a = np.array(times[name][skip:]) * 1e3
-        med[name] = np.median(a)
-        print(f"{name:8s} {med[name]:10.3f} {np.percentile(a, 99):8.3f} "
-              f"{np.mean(iters[name][skip:]):11.2f} {solvers[name].failures:9d}")
-    print(f"ratio ipopt/rti = {med['ipopt'] / med['rti']:.1f}, sqp/rti = {med['sqp'] / med['rti']:.2f}")
+        qi = np.mean(qp_iters[name][skip:]) if qp_iters[name] else float("nan")
+        print(f"{name:9s} {np.median(a):10.3f} {np.percentile(a, 99):8.3f} {med[name]:8.3f} "
+              f"{med[name] / med['rti']:6.2f} {np.mean(iters[name][skip:]):7.2f} {qi:6.1f} {solvers[name].failures:9d}")
+    print("(/rti: ratio of the median process times)")
     du0 = np.array(du0[skip:])
     print(f"|u0_rti - u0_ipopt| max: d {du0[:, 0].max():.2e}, delta {du0[:, 1].max():.2e} rad")
     print(f"RTI loop on the 0.8-grip plant: radial deviation mean {1e3 * np.mean(dev[skip:]):.2f} mm, "
