@@ -15,15 +15,26 @@ Problem (stages ``k = 0..H``, ``Ts`` sampling period)::
 where ``p_k = x_k[0:2]`` is the predicted position. The cost is quadratic in the decision
 variables, so its Gauss-Newton Hessian is exact and constant; only the dynamics are linearised.
 
-Decision variables are laid out for the structure-exploiting QP solver HPIPM: augmented stage
-states ``z_k = [x_k (6), u_{k-1} (2), s_k (1)]`` and stage controls ``v_k = [u_k (2), sigma_k (1)]``
-with ``z_{k+1} = [f(x_k, u_k), u_k, sigma_k]``, so the input-increment cost, the steering-rate
-bound and the soft boundary are all stage-wise (``w = [z_0, v_0, z_1, ..., v_{H-1}, z_H]``).
+Decision variables are laid out for the structure-exploiting QP solver HPIPM, all constraints
+stage-wise (``w = [z_0, v_0, z_1, ..., v_{H-1}, z_H]``), in one of two layouts
+(:attr:`MPCSettings.qp_layout`):
+
+* ``"increments"`` (default): stage states ``z_k = [x_k (6), u_{k-1} (2)]``, stage controls
+  ``v_k = [du_k (2), s_{k+1} (1)]`` with ``u_k = u_{k-1} + du_k``, ``z_{k+1} = [f(x_k, u_k), u_k]``.
+  Input bounds are boxes on ``z_{k+1}``, the steering-rate bound a box on ``du_k``; the boundary of
+  stage ``k+1`` is written through the dynamics, ``(f(x_k, u_k)_{xy} - c) . n``, which inside the QP
+  is the same row as on ``z_{k+1}`` (same linearisation) but belongs to stage ``k``. 8 states,
+  3 controls, 2 general constraints per stage.
+* ``"stacked"`` (the earlier layout): ``z_k = [x_k, u_{k-1}, s_k]``, ``v_k = [u_k, s_{k+1}]``,
+  ``z_{k+1} = [f(x_k, u_k), u_k, s_{k+1}]``; 9 states, 3 controls, rate and boundary as general
+  constraints.
 
 Solvers (:attr:`MPCSettings.solver`):
 
 * ``"rti"``: real-time iteration, one Gauss-Newton SQP step per call: one CasADi function builds
-  the QP (linearisation at the shifted previous solution) and calls HPIPM through ``casadi.conic``;
+  the QP (linearisation at the shifted previous solution) and HPIPM (``casadi.conic``) solves it,
+  its interior point started from that shifted solution (:attr:`MPCSettings.hpipm_warm_start`:
+  about 30 % fewer iterations); ``benchmarks/README.md`` lists what else was tried;
 * ``"sqp"``: the same step iterated until the step is below :attr:`MPCSettings.sqp_tol`;
 * ``"ipopt"``: reference path, IPOPT with the exact Hessian, converged.
 """
