@@ -301,7 +301,7 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['name']:{wn}s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
                      f"{r['cpu_ms']['median']:7.3f} | " + " ".join(f"{ph[k]['median']:7.3f}" for k in PHASES)
                      + f" | {r.get('ratio_to_oracle', float('nan')):7.2f} {r['setup_s']:7.2f} "
-                     + (f"{rss:7.0f} {drss:6.0f}" if rss is not None else f"{'-':>7s} {'-':>6s}")
+                     + (f"{rss:7.0f} " if rss is not None else f"{'-':>7s} ") + (f"{drss:6.0f}" if drss is not None else f"{'-':>6s}")
                      + f" {r['mpc_failures']:4d}"
                      + ("" if r["ended"] == "ok" else f"  ({r['ended']})"))
     return "\n".join(lines)
