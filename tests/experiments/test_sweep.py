@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from llampc.errors import LlampcInputError
-from llampc.experiments import outputs
 from llampc.experiments import sweep as sw
 from llampc.experiments.outputs import read_csv
 
@@ -148,7 +147,7 @@ def test_no_partial_summary_when_writing_fails(tmp_path, monkeypatch):
             raise OSError(28, "No space left on device")
         return real_replace(src, dst)
 
-    monkeypatch.setattr(outputs.os, "replace", failing_replace)
+    monkeypatch.setattr(os, "replace", failing_replace)
     spec = tiny_grid((0,))[0]
     r = sw.execute_run(spec, tmp_path, fake_race)
     d = tmp_path / "runs" / spec.run_id
@@ -156,7 +155,7 @@ def test_no_partial_summary_when_writing_fails(tmp_path, monkeypatch):
     assert not (d / "summary.json").exists()
     assert not [p for p in d.iterdir() if p.name.startswith(".")]  # temp files removed
     assert sw.run_status(tmp_path, spec) == "failed"
-    monkeypatch.setattr(outputs.os, "replace", real_replace)
+    monkeypatch.setattr(os, "replace", real_replace)
     assert sw.run_sweep([spec], tmp_path, run_fn=fake_race).ran == [spec.run_id]  # retried
     assert sw.run_status(tmp_path, spec) == "done"
 
