@@ -3,9 +3,11 @@ current friction estimate, plus the local track corridor for the boundary constr
 
 Per step (the hot path) the planner does a local projection of the car onto the race line (a
 window of race-line points around the previous match, so a step costs tens of microseconds and
-wraps across the start line), then walks ``H`` steps of ``v(s) * Ts`` along the line, where
-``v`` is the library's profile interpolated at the estimated ``mu`` and scaled by
-``speed_scale``. The corridor of each reference point comes from the track point the race-line
+wraps across the start line), then places the ``H`` reference points where a car driving the
+speed profile from there would be after ``Ts, 2 Ts, ..., H Ts``: with the profile's travel time
+``T(s) = int ds / v`` (trapezoidal in ``1/v``, cached per ``mu``), ``s_k = T^-1(T(s0) + k Ts)``,
+vectorised, exact for the piecewise profile and wrapping across the start line. ``v`` is the
+library's profile interpolated at the estimated ``mu`` and scaled by ``speed_scale``. The corridor of each reference point comes from the track point the race-line
 point projects to (precomputed once).
 """
 
@@ -110,6 +112,8 @@ class Planner:
             v = np.asarray(self.library.speed(mu), float) * self.settings.speed_scale
             self._v_cached = np.maximum(v, self.settings.min_speed)
             self._v_ext = np.append(self._v_cached, self._v_cached[0])
+            inv = 1.0 / self._v_ext
+            self._T_ext = np.concatenate([[0.0], np.cumsum(np.diff(self._s_ext) * 0.5 * (inv[1:] + inv[:-1]))])
             self._mu_cached = mu
         return self._v_cached
 
@@ -146,15 +150,13 @@ class Planner:
         """Reference for the car in state ``x`` (6,) at friction estimate ``mu``."""
         self.speed_profile(mu)
         s0, e0 = self.project(x[:2])
-        s = np.empty(self.H)
-        v = np.empty(self.H)
-        sk = s0
-        L = self.length
-        for k in range(self.H):
-            vk = np.interp(sk % L, self._s_ext, self._v_ext)
-            sk = sk + vk * self.dt
-            s[k], v[k] = sk, vk
-        sw = s % L
+        L, T_lap = self.length, self._T_ext[-1]
+        t = np.interp(s0, self._s_ext, self._T_ext) + self.dt * np.arange(1, self.H + 1)
+        laps = np.floor(t / T_lap)
+        sw = np.interp(t - laps * T_lap, self._T_ext, self._s_ext)
+        s = sw + laps * L
+        sw = np.where(sw >= L, sw - L, sw)
+        v = np.interp(sw, self._s_ext, self._v_ext)
         xy = np.column_stack([np.interp(sw, self._s_ext, self._xy_ext[:, 0]),
                               np.interp(sw, self._s_ext, self._xy_ext[:, 1])])
         idx = np.searchsorted(self._s_ext, sw, side="right") - 1
