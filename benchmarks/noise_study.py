@@ -10,6 +10,29 @@ laps completed, off-track (violation) time, mean |mu_est - mu_true|, mean |devia
 line, laps completed. Variants: ``W`` (look-back window [steps]) and ``K`` (``mu_top_k``: the
 friction estimate is the mean mu of the K best models of the window).
 
+Results (default track ``switchback``, ``sudden``, 2 laps, N = 20000, commit b460b1e + this change;
+mean over seeds 0-2 (levels 0.5, 2) or 0-4 (levels 0, 1); race = both laps [s], off = off-track time):
+
+    variant  level  race [s]  off [s]  mu err  dev [m]  laps
+    W10K1     0.00    11.848    0.000  0.0237   0.0082  2.00   (paper: K = 1)
+    W10K1     0.50    12.079    0.000  0.0348   0.0158  2.00
+    W10K1     1.00    12.248    0.048  0.0519   0.0264  2.00
+    W10K1     2.00    12.685    0.160  0.0943   0.0519  1.67   (1 of 3 seeds spun)
+    W10K100   0.00    11.836    0.000  0.0127   0.0075  2.00   (new default mu_top_k = 100)
+    W10K100   0.50    12.050    0.000  0.0288   0.0144  2.00
+    W10K100   1.00    12.233    0.028  0.0423   0.0233  2.00
+    W10K100   2.00    12.619    0.320  0.0776   0.0401  1.67   (1 of 3 seeds spun)
+    W10K300   0.00    11.832    0.000  0.0132   0.0074  2.00
+    W10K300   1.00    12.243    0.016  0.0408   0.0259  2.00
+    W15K100   0.00    11.835    0.000  0.0127   0.0074  2.00
+    W15K100   1.00    12.232    0.008  0.0385   0.0269  2.00
+
+Averaging the mu of the 100 best models halves the mu error without noise and cuts it by ~20 %
+with noise, at equal lap times; a longer window (W = 25, an earlier run of this script on older
+code) adapts too slowly to the sudden drop (cars spun or got stuck at every level), W = 15 is within
+the seed spread of W = 10. Realistic noise (1x) costs ~0.4 s over two laps (+3 %) and ~0.03 s off
+track.
+
 Usage::
 
     python benchmarks/noise_study.py                      # the full study (2 processes)

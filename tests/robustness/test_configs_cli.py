@@ -28,7 +28,6 @@ BAD_OPTIONS = [
     (["--state-noise", "0", "0", "0", "0", "0", "-1"], "state_noise"),
     (["--state-noise", "nan", "0", "0", "0", "0", "0"], "state_noise"),
     (["--mu-top-k", "0"], "mu_top_k = 0"),
-    (["--bank-size", "10", "--mu-top-k", "20"], "mu_top_k = 20"),
     (["--scenario", "nosuch"], "unknown scenario 'nosuch'"),
     (["--scenario", "suden"], "did you mean 'sudden'"),
     (["--laps", "three"], "--laps: invalid int value"),

@@ -47,7 +47,7 @@ def test_noise_is_seeded():
     assert not np.array_equal(a["delta"], c["delta"])
 
 
-@pytest.mark.parametrize("top_k", [1, 50])
+@pytest.mark.parametrize("top_k", [1, 100])
 def test_lla_races_with_realistic_noise(top_k):
     clean = run_race(dataclasses.replace(FAST, controller="lla", mu_top_k=top_k)).summary
     noisy = run_race(dataclasses.replace(FAST, controller="lla", mu_top_k=top_k, state_noise=REALISTIC)).summary

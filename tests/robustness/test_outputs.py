@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from llampc.control.controllers import MPCController
+from llampc import fileio
 from llampc.experiments import outputs
 from llampc.experiments.outputs import read_csv, write_json
 from llampc.experiments.runner import RaceFailed, RaceInterrupted, RaceSettings, run_race, write_outputs
@@ -81,7 +82,7 @@ def test_interrupted_write_leaves_the_old_file_or_none(tmp_path, monkeypatch):
     def boom(fd):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(outputs.os, "fsync", boom)
+    monkeypatch.setattr(fileio.os, "fsync", boom)
     with pytest.raises(KeyboardInterrupt):
         write_json(p, {"a": 2, "b": [float("nan")] * 1000})
     assert json.loads(p.read_text()) == {"a": 1}             # the old complete file

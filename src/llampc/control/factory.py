@@ -57,7 +57,7 @@ def build_controller(settings, tables, track, raceline, library):
         lb_table = dict(tables.get("lookback", {}))
         lookback = LookBack(bank, window=settings.window, backend=settings.bank_backend, dt=settings.dt,
                             **lb_table)
-        estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=getattr(settings, "mu_top_k", 1))
+        estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(getattr(settings, "mu_top_k", 1), settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA)
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl

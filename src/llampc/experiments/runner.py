@@ -58,8 +58,10 @@ class RaceSettings:
     bank_backend: str = setting("auto", "bank kernel backend: auto | c | numpy32 | numpy64", check=one_of("auto", "c", "numpy32", "numpy64"))
     mpc_solver: str = setting("rti", "NMPC solver: rti | sqp | ipopt")
     plant_substeps: int = setting(10, "RK4 sub-steps of the plant per period", check=in_range(1, 1000))
-    mu_top_k: int = setting(1, "lla: friction estimate from the mean mu of the K best models of the window "
-                               "(1 = the selected model, paper)", check=in_range(1, 10_000_000))
+    mu_top_k: int = setting(100, "lla: friction estimate from the mean mu of the K best models of the window "
+                                 "(1 = the selected model only, as in the paper; at most bank_size are used). "
+                                 "100 halves the mu error without noise and cuts it by ~20 % with realistic "
+                                 "noise (benchmarks/noise_study.py)", check=in_range(1, 10_000_000))
 
     max_off_track_time: float = setting(5.0, "end the race ('off_track') when the car has been off the track for "
                                              "longer than this without a break [s] (0 = never)", check=non_negative)
@@ -74,8 +76,6 @@ class RaceSettings:
             if self.window > steps:
                 raise ConfigError(f"RaceSettings.window = {self.window}: must be <= the run length "
                                   f"max_time / dt = {steps} steps (otherwise no model is ever selected)")
-            if self.mu_top_k > self.bank_size:
-                raise ConfigError(f"RaceSettings.mu_top_k = {self.mu_top_k}: must be <= bank_size = {self.bank_size}")
 
     @property
     def time_limit(self) -> float:
