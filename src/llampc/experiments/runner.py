@@ -177,7 +177,8 @@ def validate_tables(tables: dict, where: str = "") -> None:
     pre = f"{where}: " if where else ""
     for name, table in tables.items():
         if name not in TABLES:
-            raise ConfigError(f"{pre}unknown table [{name}]{suggest(name, TABLES)}; known: {', '.join(sorted(TABLES))}")
+            shown = name if name.isprintable() else repr(name)
+            raise ConfigError(f"{pre}unknown table [{shown}]{suggest(name, TABLES)}; known: {', '.join(sorted(TABLES))}")
         if not isinstance(table, dict):
             raise ConfigError(f"{pre}[{name}] must be a table, got {type(table).__name__}")
         label = f"{pre}[{name}]"
