@@ -56,8 +56,10 @@ def race_plots(result, out_dir) -> list[Path]:
     tr, s = result.trace, result.summary
     paths = []
     fig, ax = plt.subplots(figsize=(7, 6))
+    laps = ", ".join(f"{t:.2f}" for t in s["lap_times_s"]) or "none"
     lc = trajectory_plot(ax, result.track, result.raceline, tr,
-                         f"{s['controller']} on {s['track']} ({s['scenario']}), laps {s['lap_times_s']}")
+                         f"{s['controller']} on {s['track']} ({s['scenario']}): laps [{laps}] s, "
+                         f"off track {s['violation_time_s']:.2f} s")
     ax.title.set_fontsize(8)
     fig.colorbar(lc, ax=ax, label="speed [m/s]")
     paths.append(out / "trajectory.png")
