@@ -358,3 +358,24 @@ def test_other_qp_solvers_give_the_same_rti_step():
     assert a.success and b.success
     np.testing.assert_allclose(b.u, a.u, atol=2e-3)
     assert b.cost == pytest.approx(a.cost, rel=1e-3)
+
+
+# -- JIT-compiled QP builder --------------------------------------------------------------------
+def test_jit_gives_the_same_rti_step_and_cost_as_the_interpreted_builder():
+    x0, u_prev, ref, bnd = fixed_problem()
+    a, b = NMPC(MPCSettings(solver="rti", jit=True)), NMPC(MPCSettings(solver="rti", jit=False))
+    assert b.jit_status == "off"
+    for _ in range(3):                                   # the later steps use the (compiled) shift
+        ra, rb = a.solve(x0, u_prev, ref, bnd, ORCA.theta), b.solve(x0, u_prev, ref, bnd, ORCA.theta)
+        np.testing.assert_array_equal(ra.u, rb.u)
+        assert ra.cost == pytest.approx(float(a._f_J(a._prev_w, a._pack(ref, bnd, ORCA.theta))), rel=1e-9)
+    if a.jit_status in ("compiled", "cached"):           # a second build loads the cached library
+        assert NMPC(MPCSettings(solver="rti", jit=True)).jit_status == "cached"
+
+
+def test_jit_falls_back_without_a_compiler(monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    nmpc = NMPC(MPCSettings(solver="rti", jit=True))
+    assert nmpc.jit_status == "no C compiler"
+    x0, u_prev, ref, bnd = fixed_problem()
+    assert nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta).success

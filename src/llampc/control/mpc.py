@@ -41,8 +41,14 @@ Solvers (:attr:`MPCSettings.solver`):
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -56,6 +62,52 @@ def ca_norm_inf(v) -> float:
     import casadi as ca
 
     return float(ca.norm_inf(v))
+
+JIT_CFLAGS = ("-O1", "-shared", "-fPIC")
+"""Flags of the JIT compile (-O1: 0.13 ms per QP build vs 0.18 ms at -O0, 10 s vs 3.5 s to compile)."""
+
+
+def jit_compile(f, cflags=JIT_CFLAGS, compiler: str | None = None):
+    """``(g, status)``: ``g`` is ``f`` (a ``casadi.Function``) compiled to a shared library and loaded
+    with ``casadi.external``, or None when that is impossible (``status`` says why).
+
+    The C source comes from CasADi's code generator; the library is cached at
+    ``cache_dir()/jit/<name>-<sha256 of source, flags, compiler>.so`` (written atomically), so a
+    second construction of the same function only generates and hashes the source (~0.2 s).
+    The compiler is ``$CC`` or ``gcc`` / ``cc`` on the PATH."""
+    import casadi as ca
+
+    from ..fileio import atomic_write_bytes
+    from ..planning.cache import cache_dir
+
+    cc = compiler or os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if not cc or not shutil.which(cc):
+        return None, "no C compiler"
+    name = f.name()
+    try:
+        with tempfile.TemporaryDirectory(prefix="llampc-jit-") as tmp:
+            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            cg.add(f)
+            cg.generate(tmp + os.sep)
+            src = Path(tmp, f"{name}.c")
+            h = hashlib.sha256()
+            for part in (src.read_bytes(), repr(tuple(cflags)).encode(), os.path.basename(cc).encode(),
+                         ca.__version__.encode()):
+                h.update(part)
+                h.update(b"|")
+            lib = cache_dir() / "jit" / f"{name}-{h.hexdigest()[:32]}.so"
+            status = "cached"
+            if not lib.is_file():
+                out = Path(tmp, f"{name}.so")
+                r = subprocess.run([cc, *cflags, str(src), "-o", str(out)], capture_output=True, timeout=600)
+                if r.returncode != 0:
+                    return None, f"compile failed: {r.stderr.decode(errors='replace').strip()[:200]}"
+                atomic_write_bytes(lib, out.read_bytes())
+                status = "compiled"
+        return ca.external(name, str(lib)), status
+    except Exception as e:  # noqa: BLE001 - any failure: the caller keeps the interpreted function
+        return None, f"{type(e).__name__}: {e}"
+
 
 NZ = NX + NU + 1
 """Augmented stage state ``z = [x (6), u_prev (2), slack (1)]``."""
@@ -111,6 +163,11 @@ class MPCSettings:
                                   "of the 'sqp' line search", check=positive)
     ipopt_max_iter: int = setting(200, "most IPOPT iterations for solver 'ipopt'", check=positive)
     ipopt_tol: float = setting(1e-8, "IPOPT convergence tolerance", check=positive)
+    jit: bool = setting(True, "'rti' only: compile the QP builder to C (CasADi codegen + the system C "
+                        "compiler, -O1) and load it (~3x faster QP build); the library is cached "
+                        "under the plan cache folder, keyed by a hash of the C source, so only the "
+                        "first run pays the compile (~10 s); falls back to the interpreted function "
+                        "when no compiler is found or compiling fails")
 
     def __post_init__(self):
         validate(self)
@@ -317,10 +374,13 @@ class NMPC:
             A = ca.jacobian(g, w)
             off = g - ca.mtimes(A, w)                     # g(w) ~ A w + off near the linearisation point
             eps = s.lm_reg                                 # Levenberg-Marquardt term eps ||w - wbar||^2 / 2
-            qp_out = [g_lin - eps * w, A, lbg_e - off, ubg_e - off, lbx_e, ubx_e]
+            qp_out = [ca.densify(g_lin - eps * w), A, ca.densify(lbg_e - off), ca.densify(ubg_e - off),
+                      ca.densify(lbx_e), ca.densify(ubx_e)]
             f_qp = ca.Function("qp_data", [w, xu, P], qp_out)
             ws = f_qp(w_shift, xu, P)
             wi = f_qp(w_init, xu, P)
+            w_shift = ca.densify(w_shift)
+            w_init = ca.densify(w_init)
             self._qp_iter = f_qp
             # L1 merit for the SQP line search: cost + mu * (constraint violation)
             viol = ca.sum1(ca.fmax(lbg_e - g, 0) + ca.fmax(g - ubg_e, 0))
@@ -334,6 +394,12 @@ class NMPC:
             # same QP, HPIPM's robust mode: retried once when the fast solve fails
             self._conic_robust = self._make_conic("qp_robust", qp, ng_stage, robust=True)
             self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
+            # RTI cost of the new iterate in numpy: J = w'H0 w / 2 + (g + eps wbar)'w + sum q_k |ref_k|^2
+            self._qk = np.repeat(np.asarray(qk[1:], float), 2)
+            self.jit_status = "off"
+            """'off' | 'compiled' | 'cached' (the QP builder runs compiled) | why it fell back."""
+            if s.jit and s.solver == "rti":
+                self._qp_shift, self.jit_status = self._jit(self._qp_shift)
         else:
             nlp = {"x": w, "p": P, "f": J, "g": g}
             opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
@@ -341,6 +407,26 @@ class NMPC:
                                                      "bound_relax_factor": 0.0}}
             self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
             self._bounds = ca.Function("bounds", [xu, P], [lbx_e, ubx_e, lbg_e, ubg_e])
+
+    def _rti_cost(self, xn, g, w, P) -> float:
+        """Objective at ``xn`` from the QP data built at ``w``: ``xn'H0 xn / 2 + (g + eps w)'xn + const``."""
+        ref = P[0:2 * self.H]
+        return float(0.5 * xn @ (self._Hnp @ xn) + (g + self.settings.lm_reg * w) @ xn + self._qk @ (ref * ref))
+
+    def _jit(self, f):
+        """``(function, status)``: ``f`` compiled (checked against ``f`` at a seeded random point),
+        else ``f`` itself and the reason."""
+        g, status = jit_compile(f)
+        if g is None:
+            return f, status
+        rng = np.random.default_rng(0)
+        args = [rng.uniform(-1.0, 1.0, f.size1_in(i)) for i in range(f.n_in())]
+        try:
+            same = all(np.array_equal(np.asarray(a.full()), np.asarray(b.full()), equal_nan=True)
+                       for a, b in zip(f.call(args), g.call(args)))
+        except Exception:  # noqa: BLE001
+            same = False
+        return (g, status) if same else (f, "compiled function differs from the interpreted one")
 
     def _make_conic(self, name, qp, ng_stage, robust: bool):
         """The QP solver of the 'rti'/'sqp' step (HPIPM with the stage structure, or another conic)."""
@@ -468,7 +554,9 @@ class NMPC:
             if not ok:
                 return w, False, f"qp failed: {s.qp_solver} status {qst}", it, np.nan
             if s.solver == "rti":
-                return x_new, True, "rti", 1, float(self._f_J.call([x_new, P])[0])
+                xn = np.asarray(x_new.full()).reshape(-1)
+                return xn, True, "rti", 1, self._rti_cost(xn, np.asarray(g.full()).reshape(-1),
+                                                          np.asarray(w.full()).reshape(-1), P)
             dw = x_new - w
             step = float(ca_norm_inf(dw))
             if step <= s.sqp_tol:
