@@ -1,6 +1,7 @@
 """NMPC solve time: RTI variants, sqp, ipopt side by side on one closed-loop segment (prints figures).
 
-Variants: ``rti`` (default: 'increments' layout, HPIPM primal warm start), ``rti-old`` (the
+Variants: ``rti`` (default: 'increments' layout, HPIPM primal warm start, JIT-compiled QP builder),
+``rti-interp`` (the same, QP builder interpreted), ``rti-old`` (the
 earlier path: 'stacked' layout, cold HPIPM start), ``rti-osqp`` (the same QP through OSQP),
 ``sqp`` (converged Gauss-Newton SQP), ``ipopt`` (converged, exact Hessian). Besides the wall time
 of ``solve`` the table has its process time and HPIPM's interior-point iterations per step.
@@ -28,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=400)
     args = ap.parse_args(argv)
     H, Ts = 20, 0.02
-    variants = {"rti": {}, "rti-old": {"qp_layout": "stacked", "hpipm_warm_start": False},
+    variants = {"rti": {}, "rti-interp": {"jit": False}, "rti-old": {"qp_layout": "stacked", "hpipm_warm_start": False},
                 "rti-osqp": {"qp_solver": "osqp"}, "sqp": {"solver": "sqp"}, "ipopt": {"solver": "ipopt"}}
     solvers = {}
     for name, kw in variants.items():
