@@ -91,9 +91,12 @@ def main(argv=None):
             cols["c 2thr"] = make_kernel(bank, backend="c", threads=2)
             if base is not None:
                 cols["c sse2 2thr"] = BaselineCKernel(base, bank.theta, "dynamic", bank.consts, np.ones(6), 1, 2)
-        look = LookBack(bank, window=10)
+        looks = {"lookback": LookBack(bank, window=10)}
+        if c_available():
+            looks["lookback 1thr"] = LookBack(bank, window=10, threads=1)
+        look = looks["lookback"]
         outs = {k: np.empty(n, v.dtype) for k, v in cols.items()}
-        times = {k: [] for k in list(cols) + ["lookback"]}
+        times = {k: [] for k in list(cols) + list(looks)}
         t_start, i = time.perf_counter(), 0
         while True:
             s = data[i % len(data)]
@@ -101,9 +104,10 @@ def main(argv=None):
                 t = time.perf_counter()
                 kern.step(*s, 0.02, out=outs[k])
                 times[k].append(time.perf_counter() - t)
-            t = time.perf_counter()
-            look.update(*s)
-            times["lookback"].append(time.perf_counter() - t)
+            for k, lb in looks.items():
+                t = time.perf_counter()
+                lb.update(*s)
+                times[k].append(time.perf_counter() - t)
             i += 1
             if i >= 3 and (time.perf_counter() - t_start > a.budget or i >= 2000):
                 break

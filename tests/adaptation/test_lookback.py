@@ -181,3 +181,31 @@ def test_defaults_track_a_sudden_friction_drop_within_0p05():
     assert errs[5] == pytest.approx(1.0 - ORCA.mu)  # mu0 until W samples
     assert errs[135] < 0.05  # 0.5 s after the drop ended
     assert np.mean([errs[k] for k in range(25, 100)]) < 0.05  # 0.5-2 s (single open-loop steps reach ~0.1)
+
+
+@pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
+@pytest.mark.parametrize("threads", [1, 2])
+def test_fused_c_window_equals_the_numpy_bookkeeping(threads):
+    # the compiled one-pass window (errors + sum + non-finite counts + argmin) against the numpy path
+    # on the same kernel, with a diverging model (NaN/inf errors) entering and leaving the window
+    rng = np.random.default_rng(11)
+    bank = sample_bank(2600, None, rng)  # > 2 chunks: threads, the tail chunk and the tie rule across chunks
+    theta = bank.theta.copy()
+    theta[[5, 2000]] = theta[[1234, 1234]]  # exact ties with a model in another chunk
+    theta[77, 4] = 1e20  # a huge (float32-representable) D_f: its float32 errors overflow to inf
+    bank = ModelBank(theta, bank.structure, bank.structures, bank.consts)
+    fused = LookBack(bank, window=3, backend="c", threads=threads, resync_every=7)
+    plain = LookBack(bank, window=3, backend="c", threads=threads, resync_every=7)
+    assert fused._fused is not None
+    plain._fused = None
+    x = np.array([0.0, 0.0, 0.3, 1.5, 0.05, 0.8])
+    for i in range(20):
+        u = np.array([0.5, 0.2 * np.sin(i)])
+        xo = rk4(get_model("dynamic").numpy, x, u, bank.theta[1234], bank.consts, 0.02, 1)
+        assert fused.update(x, u, xo) == plain.update(x, u, xo)
+        np.testing.assert_array_equal(fused._ring, plain._ring)
+        np.testing.assert_array_equal(fused._sum, plain._sum)
+        np.testing.assert_array_equal(fused._bad, plain._bad)
+        np.testing.assert_array_equal(fused.window_errors, plain.window_errors)
+        x = xo
+    assert fused.best == 5 and np.isinf(fused.window_errors[77])

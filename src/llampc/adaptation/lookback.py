@@ -90,6 +90,10 @@ class LookBack:
         self._row_bad = np.zeros(self.window, bool)
         self._sum = np.zeros(n, np.float64)
         self._bad = np.zeros(n, np.int32)
+        parts = getattr(self.kernel, "parts", ())
+        ck = parts[0][1] if len(parts) == 1 else None
+        # one compiled pass for errors + window bookkeeping + argmin when the whole bank is one C kernel
+        self._fused = ck if getattr(ck, "fused_window", False) else None
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -142,6 +146,8 @@ class LookBack:
         self.last_rejected = False
         slot = self._pos
         row = self._ring[slot]
+        if self._fused is not None:
+            return self._update_fused(x_prev, u_prev, x_obs, slot, row)
         if self.count >= self.window:  # the oldest sample leaves the window
             if self._row_bad[slot]:
                 fin = np.isfinite(row)
@@ -165,6 +171,19 @@ class LookBack:
         if self.count % self.resync_every == 0:
             self._resync()
         self.best = self._select() if self.count >= self.window else None
+        return self.best
+
+    def _update_fused(self, x_prev, u_prev, x_obs, slot, row) -> int | None:
+        idx, nbad = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
+                                            self.count >= self.window)
+        self._row_bad[slot] = nbad > 0
+        self._pos = (slot + 1) % self.window
+        self.count += 1
+        if self.count % self.resync_every == 0:
+            self._resync()
+            idx = self._select()
+            idx = -1 if idx is None else idx
+        self.best = (idx if idx >= 0 else None) if self.count >= self.window else None
         return self.best
 
     def _resync(self) -> None:

@@ -174,8 +174,8 @@ class NumpyKernel(BankKernel):
 class CKernel(BankKernel):
     """Compiled float32 kernel for the ``"dynamic"`` structure (OpenMP threads, SIMD math).
 
-    ``threads`` worker threads (OpenMP, chunks of 1024 models handed out dynamically) for banks of
-    at least 2048 models; below, one thread. On an oversubscribed machine (more runnable processes
+    ``threads`` worker threads (OpenMP, chunks of 1024 models split statically) for banks of at
+    least 2048 models; below, one thread. On an oversubscribed machine (more runnable processes
     than cores) a fork-join step waits for a descheduled worker: ``threads=1`` is then faster
     (``benchmarks/bench_bank.py`` shows both side by side).
     """
@@ -198,14 +198,38 @@ class CKernel(BankKernel):
         self._consts = tuple(float(v) for v in self.consts)
         self._w = tuple(float(v) for v in self.weights)
 
+        self._any_bad = bool(self._bad.any())
+
+    def _args(self, x_prev, u_prev, dobs, dt):
+        return (self._soa, self.n, self._consts, tuple(x_prev[2:].tolist()), tuple(u_prev.tolist()),
+                tuple(dobs.tolist()), self._w, dt, self.substeps, self.threads)
+
     def errors(self, x_prev, u_prev, dobs, dt, out):
         if out.dtype != np.float32 or not out.flags.c_contiguous or out.shape != (self.n,):
             raise LlampcInputError(f"C kernel output must be a contiguous float32 ({self.n},) array")
-        _bank_c.step_dynamic(self._soa, self.n, self._consts, tuple(float(v) for v in x_prev[2:]),
-                             (float(u_prev[0]), float(u_prev[1])), tuple(float(v) for v in dobs), self._w,
-                             dt, self.substeps, self.threads, out)
-        if self._bad.any():
+        _bank_c.step_dynamic(*self._args(x_prev, u_prev, dobs, dt), out)
+        if self._any_bad:
             out[self._bad] = np.inf
+
+    @property
+    def fused_window(self) -> bool:
+        """Whether :meth:`window_step` can run (no parameter overflowed float32)."""
+        return not self._any_bad
+
+    def window_step(self, x_prev, u_prev, x_obs, dt, row, wsum, bad, subtract_old: bool) -> tuple[int, int]:
+        """Errors and look-back window bookkeeping in one pass (used by :class:`~llampc.adaptation.LookBack`).
+
+        ``row`` (n,) float32: the ring row, on entry the errors leaving the window (subtracted from
+        ``wsum`` when ``subtract_old``; ``+inf`` ones decrement ``bad`` instead), on return the new
+        errors (non-finite -> ``+inf``, counted in ``bad``, not added to ``wsum``). ``wsum`` (n,)
+        float64 running sum, ``bad`` (n,) int32 non-finite counts, both updated in place. Inputs
+        validated and finite (float64). Returns ``(argmin of wsum over models with bad == 0, or -1;
+        number of non-finite new errors)``.
+        """
+        dobs = x_obs - x_prev
+        dobs[2] = math.remainder(dobs[2], TWO_PI)
+        return _bank_c.lookback_dynamic(*self._args(x_prev, u_prev, dobs, float(dt)), row, wsum, bad,
+                                        bool(subtract_old))
 
 
 class GroupedKernel(BankKernel):

@@ -39,20 +39,28 @@ typedef struct {
 
 static inline __attribute__((always_inline)) void
 rhs(const consts_t *c, float bf, float br, float cf, float cr, float df, float dr, float cr0, float cr2,
-    float psi, float vx, float vy, float om,
+    float psi, float vx, float vy, float om, const int with_xy,
     float *dx, float *dy, float *dpsi, float *dvx, float *dvy, float *dom)
 {
     float vx_s = fmaxf(vx, V_SLIP_MIN);
+    float inv_vx = 1.0f / vx_s;  /* vx_s > 0: atan2(y, vx_s) = atan(y / vx_s), one atan cheaper than atan2 */
     float steer = c->delta * fminf(fmaxf(vx * (1.0f / V_SLIP_MIN), 0.0f), 1.0f);
-    float af = steer - atan2f(om * c->lf + vy, vx_s);
-    float ar = atan2f(om * c->lr - vy, vx_s);
+    float af = steer - atanf((om * c->lf + vy) * inv_vx);
+    float ar = atanf((om * c->lr - vy) * inv_vx);
     float ffy = df * sinf(cf * atanf(bf * af));
     float fry = dr * sinf(cr * atanf(br * ar));
-    float frx = (c->cm1 - c->cm2 * vx) * c->d - cr0 * tanhf(vx * (1.0f / V_ROLL)) - cr2 * vx * fabsf(vx);
-    float spsi = sinf(psi);
-    float cpsi = sinf(psi + HALF_PI_F);  /* not cosf: keeps gcc from emitting scalar sincos */
-    *dx = vx * cpsi - vy * spsi;
-    *dy = vx * spsi + vy * cpsi;
+    /* tanh(t) rounds to +-1 in float32 for |t| >= 9.1: clamping at 10 changes nothing */
+    float frx = (c->cm1 - c->cm2 * vx) * c->d
+                - cr0 * tanhf(fminf(fmaxf(vx * (1.0f / V_ROLL), -10.0f), 10.0f)) - cr2 * vx * fabsf(vx);
+    if (with_xy) {  /* compile-time constant after inlining: the sin/cos of psi only when x, y are weighted */
+        float spsi = sinf(psi);
+        float cpsi = sinf(psi + HALF_PI_F);  /* not cosf: keeps gcc from emitting scalar sincos */
+        *dx = vx * cpsi - vy * spsi;
+        *dy = vx * spsi + vy * cpsi;
+    } else {
+        *dx = 0.0f;
+        *dy = 0.0f;
+    }
     *dpsi = om;
     *dvx = (frx - ffy * c->sdel) * c->inv_m + vy * om;
     *dvy = (fry + ffy * c->cdel) * c->inv_m - vx * om;
@@ -62,9 +70,9 @@ rhs(const consts_t *c, float bf, float br, float cf, float cr, float df, float d
 #define CHUNK 1024
 
 /* One RK4 substep for models lo..hi-1 (hi - lo <= CHUNK), accumulating into the increments inc[6][CHUNK]. */
-BANK_CLONES
-static void bank_substep(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
-                         const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK])
+static inline __attribute__((always_inline)) void
+bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
+                  const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK], const int with_xy)
 {
     const consts_t c = *cst;
     const float *restrict Bf = th + lo, *restrict Br = th + n + lo, *restrict Cf = th + 2 * n + lo;
@@ -81,20 +89,37 @@ static void bank_substep(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, 
         const float p = psi0 + ip[j], vx = vx0 + iu[j], vy = vy0 + iv[j], om = om0 + iw[j];
         float k1x, k1y, k1p, k1u, k1v, k1w, k2x, k2y, k2p, k2u, k2v, k2w;
         float k3x, k3y, k3p, k3u, k3v, k3w, k4x, k4y, k4p, k4u, k4v, k4w;
-        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p, vx, vy, om, &k1x, &k1y, &k1p, &k1u, &k1v, &k1w);
+        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p, vx, vy, om, with_xy, &k1x, &k1y, &k1p, &k1u, &k1v, &k1w);
         rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h2 * k1p, vx + h2 * k1u, vy + h2 * k1v, om + h2 * k1w,
-            &k2x, &k2y, &k2p, &k2u, &k2v, &k2w);
+            with_xy, &k2x, &k2y, &k2p, &k2u, &k2v, &k2w);
         rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h2 * k2p, vx + h2 * k2u, vy + h2 * k2v, om + h2 * k2w,
-            &k3x, &k3y, &k3p, &k3u, &k3v, &k3w);
+            with_xy, &k3x, &k3y, &k3p, &k3u, &k3v, &k3w);
         rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h * k3p, vx + h * k3u, vy + h * k3v, om + h * k3w,
-            &k4x, &k4y, &k4p, &k4u, &k4v, &k4w);
-        ix[j] += h6 * (k1x + 2.f * k2x + 2.f * k3x + k4x);
-        iy[j] += h6 * (k1y + 2.f * k2y + 2.f * k3y + k4y);
+            with_xy, &k4x, &k4y, &k4p, &k4u, &k4v, &k4w);
+        if (with_xy) {
+            ix[j] += h6 * (k1x + 2.f * k2x + 2.f * k3x + k4x);
+            iy[j] += h6 * (k1y + 2.f * k2y + 2.f * k3y + k4y);
+        }
         ip[j] += h6 * (k1p + 2.f * k2p + 2.f * k3p + k4p);
         iu[j] += h6 * (k1u + 2.f * k2u + 2.f * k3u + k4u);
         iv[j] += h6 * (k1v + 2.f * k2v + 2.f * k3v + k4v);
         iw[j] += h6 * (k1w + 2.f * k2w + 2.f * k3w + k4w);
     }
+}
+
+BANK_CLONES
+static void bank_substep_xy(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
+                            const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK])
+{
+    bank_substep_impl(th, n, lo, hi, cst, s0, h, inc, 1);
+}
+
+/* The same without x and y (their weights are 0: their increments stay 0 and are not compared). */
+BANK_CLONES
+static void bank_substep_noxy(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
+                              const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK])
+{
+    bank_substep_impl(th, n, lo, hi, cst, s0, h, inc, 0);
 }
 
 /* Weighted squared error of the increments against the observed increment. */
@@ -110,17 +135,94 @@ static void bank_error(Py_ssize_t m, float (*restrict inc)[CHUNK], const float o
     }
 }
 
+/* Look-back window bookkeeping of one chunk, fused with the kernel (LookBack.update, see lookback.py):
+ * the leaving row's finite values are subtracted from the float64 running sum (non-finite ones decrement
+ * the per-model count `bad`), the new errors are stored in the ring row (non-finite -> +inf, counted in
+ * `bad`, kept out of the sum), and the argmin of the sum over models with bad == 0 is tracked (ties: the
+ * lowest index).  Compiled without fast math: the operations, their order and their rounding are those
+ * of the numpy code it replaces (sum - old, then + new), and the inf/NaN tests are real. */
+typedef struct { double best; Py_ssize_t idx; Py_ssize_t nbad; } chunk_res_t;
+
+#if defined(__GNUC__) && !defined(__clang__)
+#define NO_FAST_MATH __attribute__((optimize("no-fast-math")))
+#else
+#define NO_FAST_MATH
+#endif
+
+NO_FAST_MATH static void
+window_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restrict row, double *restrict sum,
+             int *restrict bad, int subtract_old, chunk_res_t *res)
+{
+    double best = INFINITY;
+    Py_ssize_t idx = -1, nbad = 0;
+    float *r = row + lo;
+    double *sm = sum + lo;
+    int *bd = bad + lo;
+    for (Py_ssize_t j = 0; j < m; ++j) {
+        if (subtract_old) {
+            float o = r[j];
+            if (isfinite(o)) sm[j] -= (double)o;
+            else bd[j] -= 1;
+        }
+        float v = e[j];
+        if (isfinite(v)) sm[j] += (double)v;
+        else { v = INFINITY; bd[j] += 1; ++nbad; }
+        r[j] = v;
+        if (bd[j] == 0 && sm[j] < best) { best = sm[j]; idx = lo + j; }
+    }
+    res->best = best; res->idx = idx; res->nbad = nbad;
+}
+
 static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
-                       const float s0[4], const float ob[6], const float wf[6], float h, int substeps, float *out)
+                       const float s0[4], const float ob[6], const float wf[6], float h, int substeps, int with_xy,
+                       float *out)
 {
     float inc[6][CHUNK];
     const Py_ssize_t m = hi - lo;
     for (int i = 0; i < 6; ++i)
         for (Py_ssize_t j = 0; j < m; ++j) inc[i][j] = 0.0f;
-    for (int s = 0; s < substeps; ++s) bank_substep(th, n, lo, hi, c, s0, h, inc);
-    bank_error(m, inc, ob, wf, out + lo);
+    for (int s = 0; s < substeps; ++s) {
+        if (with_xy) bank_substep_xy(th, n, lo, hi, c, s0, h, inc);
+        else bank_substep_noxy(th, n, lo, hi, c, s0, h, inc);
+    }
+    bank_error(m, inc, ob, wf, out);
 }
 
+/* Shared argument parsing of step_dynamic and lookback_dynamic. */
+typedef struct {
+    consts_t c;
+    float s0[4], ob[6], wf[6], h;
+    int substeps, nthreads, with_xy;
+} job_t;
+
+static int make_job(job_t *jb, const double cs[6], const double st[4], const double u[2], const double dobs[6],
+                    const double w[6], double dt, int substeps, int nthreads)
+{
+    if (substeps < 1) {
+        PyErr_SetString(PyExc_ValueError, "bank kernel: substeps must be >= 1");
+        return -1;
+    }
+    consts_t *c = &jb->c;
+    c->lf = (float)cs[0]; c->lr = (float)cs[1]; c->inv_m = (float)(1.0 / cs[2]); c->inv_iz = (float)(1.0 / cs[3]);
+    c->cm1 = (float)cs[4]; c->cm2 = (float)cs[5];
+    c->d = (float)u[0]; c->delta = (float)u[1];
+    c->cdel = (float)cos(u[1]); c->sdel = (float)sin(u[1]);
+    /* psi only enters through sin/cos: wrap it so float32 keeps its resolution */
+    jb->s0[0] = (float)remainder(st[0], 6.283185307179586476925);
+    jb->s0[1] = (float)st[1]; jb->s0[2] = (float)st[2]; jb->s0[3] = (float)st[3];
+    for (int i = 0; i < 6; ++i) { jb->ob[i] = (float)dobs[i]; jb->wf[i] = (float)w[i]; }
+    jb->h = (float)(dt / substeps);
+    jb->substeps = substeps;
+    jb->nthreads = nthreads < 1 ? 1 : nthreads;
+    /* x, y never feed back into the dynamics: with both weights 0 their integration is skipped exactly */
+    jb->with_xy = (w[0] != 0.0 || w[1] != 0.0);
+    return 0;
+}
+
+#define PARSE_FMT "y*n(dddddd)(dddd)(dd)(dddddd)(dddddd)dii"
+#define PARSE_ARGS &theta, &n, &cs[0], &cs[1], &cs[2], &cs[3], &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3], \
+                   &u[0], &u[1], &dobs[0], &dobs[1], &dobs[2], &dobs[3], &dobs[4], &dobs[5], \
+                   &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &dt, &substeps, &nthreads
 
 static PyObject *
 step_dynamic(PyObject *self, PyObject *args)
@@ -129,43 +231,27 @@ step_dynamic(PyObject *self, PyObject *args)
     Py_ssize_t n;
     double cs[6], st[4], u[2], dobs[6], w[6], dt;
     int substeps, nthreads;
-    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddd)(dd)(dddddd)(dddddd)diiw*", &theta, &n,
-                          &cs[0], &cs[1], &cs[2], &cs[3], &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3],
-                          &u[0], &u[1], &dobs[0], &dobs[1], &dobs[2], &dobs[3], &dobs[4], &dobs[5],
-                          &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &dt, &substeps, &nthreads, &out))
+    if (!PyArg_ParseTuple(args, PARSE_FMT "w*", PARSE_ARGS, &out))
         return NULL;
     PyObject *ret = NULL;
+    job_t jb;
     if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || out.len != (Py_ssize_t)(n * sizeof(float))) {
         PyErr_SetString(PyExc_ValueError, "step_dynamic: theta must hold 8*n float32, out n float32");
         goto done;
     }
-    if (substeps < 1) {
-        PyErr_SetString(PyExc_ValueError, "step_dynamic: substeps must be >= 1");
-        goto done;
-    }
+    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
     {
-        consts_t c;
-        c.lf = (float)cs[0]; c.lr = (float)cs[1]; c.inv_m = (float)(1.0 / cs[2]); c.inv_iz = (float)(1.0 / cs[3]);
-        c.cm1 = (float)cs[4]; c.cm2 = (float)cs[5];
-        c.d = (float)u[0]; c.delta = (float)u[1];
-        c.cdel = (float)cos(u[1]); c.sdel = (float)sin(u[1]);
-        /* psi only enters through sin/cos: wrap it so float32 keeps its resolution */
-        float s0[4] = {(float)remainder(st[0], 6.283185307179586476925), (float)st[1], (float)st[2], (float)st[3]};
-        float ob[6], wf[6];
-        for (int i = 0; i < 6; ++i) { ob[i] = (float)dobs[i]; wf[i] = (float)w[i]; }
-        float h = (float)(dt / substeps);
         const float *th = (const float *)theta.buf;
         float *o = (float *)out.buf;
-        Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        int nt = nthreads < 1 ? 1 : nthreads;
-        if (nchunks < 2) nt = 1;
+        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
         Py_BEGIN_ALLOW_THREADS
 #ifdef _OPENMP
-#pragma omp parallel for num_threads(nt) schedule(dynamic, 1) if (nt > 1)
+#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
 #endif
         for (Py_ssize_t k = 0; k < nchunks; ++k) {
             Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_chunk(th, n, lo, hi, &c, s0, ob, wf, h, substeps, o);
+            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy, o + lo);
         }
         Py_END_ALLOW_THREADS
         (void)nt;
@@ -175,6 +261,63 @@ step_dynamic(PyObject *self, PyObject *args)
 done:
     PyBuffer_Release(&theta);
     PyBuffer_Release(&out);
+    return ret;
+}
+
+static PyObject *
+lookback_dynamic(PyObject *self, PyObject *args)
+{
+    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0};
+    Py_ssize_t n;
+    double cs[6], st[4], u[2], dobs[6], w[6], dt;
+    int substeps, nthreads, subtract_old;
+    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p", PARSE_ARGS, &row, &sum, &bad, &subtract_old))
+        return NULL;
+    PyObject *ret = NULL;
+    chunk_res_t *res = NULL;
+    job_t jb;
+    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || row.len != (Py_ssize_t)(n * sizeof(float))
+        || sum.len != (Py_ssize_t)(n * sizeof(double)) || bad.len != (Py_ssize_t)(n * sizeof(int))) {
+        PyErr_SetString(PyExc_ValueError,
+                        "lookback_dynamic: theta must hold 8*n float32, row n float32, sum n float64, bad n int32");
+        goto done;
+    }
+    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
+    {
+        const float *th = (const float *)theta.buf;
+        float *rw = (float *)row.buf;
+        double *sm = (double *)sum.buf;
+        int *bd = (int *)bad.buf;
+        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+        res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
+        if (res == NULL) { PyErr_NoMemory(); goto done; }
+        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
+        Py_BEGIN_ALLOW_THREADS
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
+#endif
+        for (Py_ssize_t k = 0; k < nchunks; ++k) {
+            float e[CHUNK];
+            Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy, e);
+            window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[k]);
+        }
+        Py_END_ALLOW_THREADS
+        (void)nt;
+        double best = INFINITY;
+        Py_ssize_t idx = -1, nbad = 0;
+        for (Py_ssize_t k = 0; k < nchunks; ++k) {  /* chunks in index order: ties keep the lowest index */
+            nbad += res[k].nbad;
+            if (res[k].idx >= 0 && res[k].best < best) { best = res[k].best; idx = res[k].idx; }
+        }
+        ret = Py_BuildValue("nn", idx, nbad);
+    }
+done:
+    PyMem_RawFree(res);
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&row);
+    PyBuffer_Release(&sum);
+    PyBuffer_Release(&bad);
     return ret;
 }
 
@@ -203,6 +346,10 @@ static PyMethodDef methods[] = {
     {"step_dynamic", step_dynamic, METH_VARARGS,
      "step_dynamic(theta_soa, n, consts6, (psi, vx, vy, omega), (d, delta), dobs6, weights6, dt, substeps, "
      "nthreads, out) -> None: weighted squared one-step errors of n dynamic-bicycle models (float32)."},
+    {"lookback_dynamic", lookback_dynamic, METH_VARARGS,
+     "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
+     "subtract_old) -> (argmin or -1, n_nonfinite): the errors of step_dynamic written into the ring row "
+     "(non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated in place."},
     {"build_info", build_info, METH_NOARGS, "How the module was compiled (OpenMP, target clones, fast math)."},
     {NULL, NULL, 0, NULL}};
 
