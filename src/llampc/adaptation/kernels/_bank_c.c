@@ -13,7 +13,8 @@
  * math library (libmvec: atan2f, atanf, sinf, tanhf have SIMD variants under -ffast-math).  cos is
  * written as sin(a + pi/2): gcc would otherwise fuse sin(a) and cos(a) into sincos, whose scalar
  * call stops the loop from vectorising.  On x86-64 with gcc the loop is compiled twice
- * (target_clones: x86-64-v3 = AVX2+FMA, and baseline SSE2) and the loader picks one at run time.
+ * (target_clones: x86-64-v4 = AVX-512, x86-64-v3 = AVX2+FMA, and baseline SSE2) and the loader
+ * picks one at run time (AVX-512 vs AVX2: 1.4x at N = 2e4, 1.6x at N = 1e6 on this machine class).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -27,7 +28,11 @@
 #define HALF_PI_F 1.57079632679489661923f
 
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && !defined(BANK_NO_CLONES)
-#define BANK_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#if __GNUC__ >= 11 /* the x86-64-vN names */
+#define BANK_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define BANK_CLONES __attribute__((target_clones("avx2", "default")))
+#endif
 #else
 #define BANK_CLONES
 #endif
