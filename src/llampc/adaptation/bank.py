@@ -21,6 +21,7 @@ compensate. Widen with :meth:`BankBounds.uniform` when ``B, C`` are really uncer
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -168,10 +169,13 @@ class ModelBank:
         """Number of models ``N``."""
         return self.theta.shape[0]
 
-    @property
+    @functools.cached_property
     def mu(self) -> np.ndarray:
-        """Friction coefficient ``(Df + Dr) / (m g)`` of every model, shape ``(N,)``."""
-        return friction_coefficient(self.theta[:, 4], self.theta[:, 5], self.consts[2])
+        """Friction coefficient ``(Df + Dr) / (m g)`` of every model, shape ``(N,)`` (read-only,
+        computed once: the friction estimator reads it every step)."""
+        mu = friction_coefficient(self.theta[:, 4], self.theta[:, 5], self.consts[2])
+        mu.flags.writeable = False
+        return mu
 
     def groups(self) -> list[tuple[str, np.ndarray]]:
         """``(structure name, indices (n_s,))`` for every structure present in the bank."""

@@ -209,7 +209,7 @@ class LookBack:
             raise LlampcInputError(f"best_k needs an integer k >= 1, got {k!r}")
         if self.count < self.window:
             return np.zeros(0, np.int64)
-        e = self.window_errors
+        e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded
         k = min(int(k), e.size)
         idx = np.argpartition(e, k - 1)[:k] if k < e.size else np.arange(e.size)
         idx = idx[np.lexsort((idx, e[idx]))]
