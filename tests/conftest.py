@@ -28,3 +28,9 @@ def ethz_csv() -> Path:
 @pytest.fixture
 def ethzmobil_csv() -> Path:
     return shared_path("tracks", "ethzmobil.csv")
+
+
+@pytest.fixture
+def shared():
+    """``shared(*parts) -> Path`` inside ``../shared`` (an error in CI when missing, else a skip)."""
+    return shared_path
