@@ -49,6 +49,20 @@ def trajectory_plot(ax, track, raceline, trace, title=""):
     return lc
 
 
+def _time_plot(plt, path, t, ylabel, series) -> Path:
+    """One figure of several time series ``[(values, plot kwargs), ...]`` against ``t``, saved to ``path``."""
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for values, kw in series:
+        ax.plot(t, values, **kw)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def race_plots(result, out_dir) -> list[Path]:
     """Write trajectory.png, mu.png and speed.png into ``out_dir``; return their paths."""
     plt = _plt()
@@ -66,25 +80,10 @@ def race_plots(result, out_dir) -> list[Path]:
     fig.savefig(paths[-1], dpi=130, bbox_inches="tight")
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 3.2))
-    ax.plot(tr["t"], tr["mu_true"], color="k", lw=1.5, label="true")
-    ax.plot(tr["t"], tr["mu_est"], color="tab:orange", lw=1.2, label="estimate")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("friction coefficient mu")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    paths.append(out / "mu.png")
-    fig.savefig(paths[-1], dpi=130, bbox_inches="tight")
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 3.2))
-    ax.plot(tr["t"], np.hypot(tr["vx"], tr["vy"]), lw=1.2, label="speed")
-    ax.plot(tr["t"], tr["v_ref"], lw=1.0, ls="--", label="reference speed")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("[m/s]")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    paths.append(out / "speed.png")
-    fig.savefig(paths[-1], dpi=130, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_time_plot(plt, out / "mu.png", tr["t"], "friction coefficient mu",
+                            [(tr["mu_true"], dict(color="k", lw=1.5, label="true")),
+                             (tr["mu_est"], dict(color="tab:orange", lw=1.2, label="estimate"))]))
+    paths.append(_time_plot(plt, out / "speed.png", tr["t"], "[m/s]",
+                            [(np.hypot(tr["vx"], tr["vy"]), dict(lw=1.2, label="speed")),
+                             (tr["v_ref"], dict(lw=1.0, ls="--", label="reference speed"))]))
     return paths

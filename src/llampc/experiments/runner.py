@@ -7,7 +7,6 @@ the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, `
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..errors import ConfigError, LlampcInputError
+from ..errors import ConfigError
 from ..settings import from_mapping, in_range, non_negative, one_of, positive, setting, to_dict, validate
 from .metrics import summarize
 from .outputs import write_csv, write_json
@@ -355,7 +354,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
     from ..control.controllers import Observation, Truth
 
     x, u_prev = x0.copy(), np.zeros(2)
-    truth = Truth(sim.true_params(), sim.true_mu())
+    truth = Truth(sim.true_params(), sim.true_mu()) if controller.needs_truth else None
     end_reason = "time_limit"
     last_progress_t, last_progress_s = 0.0, 0.0
     off_since = spin_since = None
@@ -367,7 +366,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
             if observe is not None:
                 x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
             obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev,
-                              truth=truth if controller.needs_truth else None)
+                              truth=truth)
             t0 = time.perf_counter()
             u = controller.step(obs)
             step_time = time.perf_counter() - t0
@@ -378,7 +377,8 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
                 end_reason = f"simulation_error: {e}"
                 break
             x, u_prev = res.x, res.u_applied
-            truth = Truth(sim.true_params(), sim.true_mu())
+            if controller.needs_truth:  # only the Oracle may read the plant's truth
+                truth = Truth(sim.true_params(), sim.true_mu())
             for key, val in (("t", res.t), ("x", x[0]), ("y", x[1]), ("psi", x[2]), ("vx", x[3]), ("vy", x[4]),
                              ("omega", x[5]), ("d", u_prev[0]), ("delta", u_prev[1]), ("mu_true", res.mu_true),
                              ("mu_est", diag.mu_est), ("model_index", diag.model_index), ("on_track", res.on_track),
