@@ -42,7 +42,9 @@ def build_controller(settings, tables, track, raceline, library):
         from .apacrace import build_apacrace
 
         return build_apacrace(settings, tables, planner, ms)
-    nmpc = NMPC(ms, PredictionModel.from_structure("dynamic", ORCA.fixed), ORCA_LIMITS)
+    # the bank and the NMPC must predict with the same integrator: one substeps setting for both
+    substeps = int(tables.get("lookback", {}).get("substeps", 1))
+    nmpc = NMPC(ms, PredictionModel.from_structure("dynamic", ORCA.fixed, substeps=substeps), ORCA_LIMITS)
     if name == "nominal":
         return NominalController(nmpc, planner, ORCA)
     if name == "oracle":
@@ -57,7 +59,7 @@ def build_controller(settings, tables, track, raceline, library):
         lb_table = dict(tables.get("lookback", {}))
         lookback = LookBack(bank, window=settings.window, backend=settings.bank_backend, dt=settings.dt,
                             **lb_table)
-        estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(getattr(settings, "mu_top_k", 1), settings.bank_size))
+        estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA)
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl
