@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import LlampcInputError
 from .bank import ModelBank
-from .kernels import make_kernel
+from .kernels import make_kernel, topk, topk_numpy
 
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
@@ -94,6 +94,9 @@ class LookBack:
         ck = parts[0][1] if len(parts) == 1 else None
         # one compiled pass for errors + window bookkeeping + argmin when the whole bank is one C kernel
         self._fused = ck if getattr(ck, "fused_window", False) else None
+        # best_k in C (bounded heaps, exact same result as the numpy path) with the C backend
+        self._c_topk = self.kernel.backend == "c"
+        self._threads = int(threads)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -204,13 +207,15 @@ class LookBack:
         """Indices of the ``k`` models with the smallest window error, best first (ties: lower index).
 
         Excluded models never appear, so fewer than ``k`` may come back; empty before ``W`` samples.
+        With the C backend a compiled bounded-heap top-K (:func:`~llampc.adaptation.kernels.topk`),
+        else :func:`~llampc.adaptation.kernels.topk_numpy`: the same indices in the same order.
+        Returns int64 ``(m,)``.
         """
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise LlampcInputError(f"best_k needs an integer k >= 1, got {k!r}")
         if self.count < self.window:
             return np.zeros(0, np.int64)
+        if self._c_topk:
+            return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self._threads)
         e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded
-        k = min(int(k), e.size)
-        idx = np.argpartition(e, k - 1)[:k] if k < e.size else np.arange(e.size)
-        idx = idx[np.lexsort((idx, e[idx]))]
-        return idx[np.isfinite(e[idx])]
+        return topk_numpy(e, int(k))

@@ -269,6 +269,53 @@ class GroupedKernel(BankKernel):
                 out[sel] = tmp
 
 
+def topk_numpy(e: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` smallest finite values of ``e`` ``(n,)``, in the order (value, index).
+
+    Non-finite values never appear (fewer than ``k`` come back when fewer are finite). Ties at the
+    ``k``-th value keep the lowest indices (``np.argpartition`` alone picks arbitrary ones). The
+    reference of :func:`topk` and its fallback without the compiled module. Returns int64.
+    """
+    n = e.size
+    k = min(int(k), n)
+    if k <= 0:
+        return np.zeros(0, np.int64)
+    if k < n:
+        idx = np.argpartition(e, k - 1)[:k]
+        v = e[idx].max()
+        if math.isfinite(v) and np.count_nonzero(e <= v) > k:  # ties beyond the k-th: lowest indices
+            lt = np.flatnonzero(e < v)
+            idx = np.concatenate((lt, np.flatnonzero(e == v)[: k - lt.size]))
+    else:
+        idx = np.arange(n)
+    idx = idx[np.lexsort((idx, e[idx]))]
+    return idx[np.isfinite(e[idx])].astype(np.int64, copy=False)
+
+
+def topk(e: np.ndarray, k: int, bad: np.ndarray | None = None, threads: int = 1) -> np.ndarray:
+    """The compiled top-K of :func:`topk_numpy` (exactly the same indices, same order).
+
+    ``e`` ``(n,)`` contiguous float64; ``bad`` optional ``(n,)`` contiguous int32: models with
+    ``bad != 0`` are left out as if their value were ``+inf``; ``threads`` OpenMP threads (chunks of
+    1024 models, one bounded heap of ``k`` per thread). Falls back to :func:`topk_numpy` when the
+    compiled module is missing. Returns int64 ``(m,)``, ``m <= min(k, n)``.
+    """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise LlampcInputError(f"topk needs an integer k >= 1, got {k!r}")
+    if (not isinstance(e, np.ndarray) or e.dtype != np.float64 or e.ndim != 1 or not e.flags.c_contiguous):
+        raise LlampcInputError("topk needs e as a contiguous 1-D float64 array")
+    if bad is not None and (not isinstance(bad, np.ndarray) or bad.dtype != np.int32 or bad.shape != e.shape
+                            or not bad.flags.c_contiguous):
+        raise LlampcInputError(f"topk needs bad as a contiguous int32 array of shape {e.shape}")
+    if _bank_c is None:
+        if bad is not None:
+            e = np.where(bad != 0, np.inf, e)
+        return topk_numpy(e, k)
+    out = np.empty(min(int(k), e.size), np.int64)
+    m = _bank_c.topk_f64(e, bad, int(k), int(threads), out)
+    return out[:m]
+
+
 def make_kernel(bank, weights=(1, 1, 1, 1, 1, 1), backend: str = "auto", substeps: int = 1,
                 threads: int = 2) -> GroupedKernel:
     """The kernel computing the errors of all models of ``bank`` (see the module docstring)."""
@@ -276,4 +323,4 @@ def make_kernel(bank, weights=(1, 1, 1, 1, 1, 1), backend: str = "auto", substep
 
 
 __all__ = ["BACKENDS", "BankKernel", "CKernel", "GroupedKernel", "NumpyKernel", "available_backends",
-           "c_available", "c_build_info", "make_kernel", "resolve_backend"]
+           "c_available", "c_build_info", "make_kernel", "resolve_backend", "topk", "topk_numpy"]

@@ -19,6 +19,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdlib.h>
+#include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -326,6 +328,168 @@ done:
     return ret;
 }
 
+/* Exact top-K of a float64 array (LookBack.best_k): the k smallest keys in the order (key, index), where
+ * a model is left out when its key is not finite or (when `bad` is given) bad[j] != 0.  Parallel over
+ * chunks of CHUNK models: each thread keeps a bounded max-heap of its k best (key, index) pairs, the
+ * heaps are merged and sorted at the end.  The order (key, index) is total on the kept (finite) keys,
+ * so the result does not depend on the thread count.  Finiteness is tested on the bits (fast math
+ * cannot drop it). */
+typedef struct { double key; Py_ssize_t idx; } kv_t;
+
+static inline int kv_less(const kv_t *a, const kv_t *b)
+{
+    return a->key < b->key || (a->key == b->key && a->idx < b->idx);
+}
+
+static inline int finite_bits(double v)
+{
+    unsigned long long b;
+    memcpy(&b, &v, sizeof b);
+    return ((b >> 52) & 0x7ffULL) != 0x7ffULL;
+}
+
+static void heap_sift_down(kv_t *h, Py_ssize_t size, Py_ssize_t i)
+{
+    kv_t x = h[i];
+    for (;;) {
+        Py_ssize_t c = 2 * i + 1;
+        if (c >= size) break;
+        if (c + 1 < size && kv_less(&h[c], &h[c + 1])) ++c;  /* the larger child */
+        if (!kv_less(&x, &h[c])) break;
+        h[i] = h[c];
+        i = c;
+    }
+    h[i] = x;
+}
+
+static void heap_sift_up(kv_t *h, Py_ssize_t i)
+{
+    kv_t x = h[i];
+    while (i > 0) {
+        Py_ssize_t p = (i - 1) / 2;
+        if (!kv_less(&h[p], &x)) break;
+        h[i] = h[p];
+        i = p;
+    }
+    h[i] = x;
+}
+
+/* Push the models lo..hi-1 into the bounded max-heap h (capacity k, current size *size). */
+static void topk_range(const double *restrict e, const int *restrict bad, Py_ssize_t lo, Py_ssize_t hi,
+                       Py_ssize_t k, kv_t *h, Py_ssize_t *size)
+{
+    Py_ssize_t sz = *size;
+    Py_ssize_t j = lo;
+    for (; j < hi && sz < k; ++j) {  /* fill the heap */
+        double v = e[j];
+        if (!finite_bits(v) || (bad != NULL && bad[j] != 0)) continue;
+        h[sz].key = v; h[sz].idx = j;
+        heap_sift_up(h, sz);
+        ++sz;
+    }
+    double thr = sz > 0 ? h[0].key : 0.0;  /* the worst kept key (finite) */
+    for (; j < hi; ++j) {
+        double v = e[j];
+        if (!(v <= thr)) continue;  /* the common case; +inf and larger keys (and NaN) leave here */
+        if (!finite_bits(v) || (bad != NULL && bad[j] != 0)) continue;
+        if (v < thr || j < h[0].idx) {  /* j > every kept index of this range, but not of earlier ones */
+            h[0].key = v; h[0].idx = j;
+            heap_sift_down(h, sz, 0);
+            thr = h[0].key;
+        }
+    }
+    *size = sz;
+}
+
+static int kv_cmp(const void *a, const void *b)
+{
+    const kv_t *x = (const kv_t *)a, *y = (const kv_t *)b;
+    return kv_less(x, y) ? -1 : (kv_less(y, x) ? 1 : 0);
+}
+
+static PyObject *
+topk_f64(PyObject *self, PyObject *args)
+{
+    Py_buffer e = {0}, out = {0};
+    PyObject *bad_obj;
+    Py_buffer bad = {0};
+    int have_bad = 0;
+    Py_ssize_t k;
+    int nthreads;
+    if (!PyArg_ParseTuple(args, "y*Oniw*", &e, &bad_obj, &k, &nthreads, &out))
+        return NULL;
+    PyObject *ret = NULL;
+    kv_t *heaps = NULL;
+    Py_ssize_t *sizes = NULL;
+    const Py_ssize_t n = e.len / (Py_ssize_t)sizeof(double);
+    if (bad_obj != Py_None) {
+        if (PyObject_GetBuffer(bad_obj, &bad, PyBUF_SIMPLE) < 0) goto done;
+        have_bad = 1;
+    }
+    if (e.len != n * (Py_ssize_t)sizeof(double) || (have_bad && bad.len != n * (Py_ssize_t)sizeof(int))) {
+        PyErr_SetString(PyExc_ValueError, "topk_f64: e must hold n float64 and bad n int32");
+        goto done;
+    }
+    if (k < 1) {
+        PyErr_SetString(PyExc_ValueError, "topk_f64: k must be >= 1");
+        goto done;
+    }
+    if (k > n) k = n;
+    if (out.len < k * (Py_ssize_t)sizeof(long long)) {
+        PyErr_SetString(PyExc_ValueError, "topk_f64: out must hold at least min(k, n) int64");
+        goto done;
+    }
+    if (n == 0) { ret = PyLong_FromLong(0); goto done; }
+    {
+        const double *ev = (const double *)e.buf;
+        const int *bd = have_bad ? (const int *)bad.buf : NULL;
+        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+        int nt = nthreads < 1 ? 1 : nthreads;
+        if (nchunks < 2 * (Py_ssize_t)nt) nt = 1;  /* small arrays: one thread */
+#ifndef _OPENMP
+        nt = 1;
+#endif
+        heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
+        sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
+        if (heaps == NULL || sizes == NULL) { PyErr_NoMemory(); goto done; }
+        Py_ssize_t m = 0;
+        Py_BEGIN_ALLOW_THREADS
+        if (nt == 1) {
+            topk_range(ev, bd, 0, n, k, heaps, &sizes[0]);
+        } else {
+#ifdef _OPENMP
+#pragma omp parallel num_threads(nt)
+            {
+                int t = omp_get_thread_num();
+#pragma omp for schedule(static)
+                for (Py_ssize_t c = 0; c < nchunks; ++c) {
+                    Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+                    topk_range(ev, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
+                }
+            }
+#endif
+        }
+        /* merge: pack the heaps, sort by (key, index), keep the first k */
+        for (int t = 0; t < nt; ++t) {
+            for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
+            m += sizes[t];
+        }
+        qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
+        if (m > k) m = k;
+        long long *o = (long long *)out.buf;
+        for (Py_ssize_t i = 0; i < m; ++i) o[i] = (long long)heaps[i].idx;
+        Py_END_ALLOW_THREADS
+        ret = PyLong_FromSsize_t(m);
+    }
+done:
+    PyMem_RawFree(heaps);
+    PyMem_RawFree(sizes);
+    if (have_bad) PyBuffer_Release(&bad);
+    PyBuffer_Release(&e);
+    PyBuffer_Release(&out);
+    return ret;
+}
+
 static PyObject *
 build_info(PyObject *self, PyObject *noargs)
 {
@@ -355,6 +519,9 @@ static PyMethodDef methods[] = {
      "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
      "subtract_old) -> (argmin or -1, n_nonfinite): the errors of step_dynamic written into the ring row "
      "(non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated in place."},
+    {"topk_f64", topk_f64, METH_VARARGS,
+     "topk_f64(e float64 (n,), bad int32 (n,) or None, k, nthreads, out int64 (>= min(k, n),)) -> m: the indices "
+     "of the m <= k smallest finite e (bad == 0) written to out in the order (e, index)."},
     {"build_info", build_info, METH_NOARGS, "How the module was compiled (OpenMP, target clones, fast math)."},
     {NULL, NULL, 0, NULL}};
 
