@@ -12,7 +12,7 @@ from llampc.control.apacrace import APACRaceController, build_apacrace
 from llampc.control.controllers import Observation
 from llampc.control.mpc import MPCResult, MPCSettings
 from llampc.errors import ConfigError
-from llampc.planning.reference import Corridor, Reference
+from llampc.planning.reference import Boundary, Reference
 from llampc.vehicle import G, ORCA, ORCA_LIMITS, get_model, rk4
 
 DT, H, R = 0.02, 20, 1.0
@@ -40,7 +40,7 @@ class CirclePlanner:
         v = np.sqrt(self.frac * mu * G * R)
         phi = np.arctan2(x[1], x[0]) + v * DT * np.arange(1, H + 1) / R
         xy = np.column_stack([R * np.cos(phi), R * np.sin(phi)])
-        corridor = Corridor(xy, -xy / R, -0.1 * np.ones(H), 0.1 * np.ones(H))
+        corridor = Boundary(xy, -xy / R, -0.1 * np.ones(H), 0.1 * np.ones(H))
         return Reference(xy, phi * R, np.full(H, v), phi[0] * R, float(R - np.hypot(*x[:2])), corridor)
 
 

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..vehicle import ORCA, VehicleParams
-from .mpc import Boundary
 
 
 @dataclass(frozen=True)
@@ -126,10 +125,8 @@ class MPCController(Controller):
             x = np.where(np.isfinite(x), x, pred)
             diag.obs_substituted = True
         ref = self.planner.reference(x, mu)
-        c = ref.corridor
-        boundary = Boundary(c.c, c.n, c.lo, c.hi)
         t1 = time.perf_counter()
-        res = self.nmpc.solve(x, obs.u_prev, ref.xy, boundary, p)
+        res = self.nmpc.solve(x, obs.u_prev, ref.xy, ref.corridor, p)
         t2 = time.perf_counter()
         x_next = np.asarray(res.x[1], float) if res.x is not None and len(res.x) > 1 else None
         self._x_pred = x_next if x_next is not None and np.all(np.isfinite(x_next)) else x

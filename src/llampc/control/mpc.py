@@ -55,6 +55,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
+from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from .models import PredictionModel
 
 
@@ -171,36 +172,6 @@ class MPCSettings:
 
     def __post_init__(self):
         validate(self)
-
-
-@dataclass(frozen=True)
-class Boundary:
-    """Local track geometry of the soft boundary constraint, stages ``k = 1..H``.
-
-    ``lo_k - s_k <= (p_k - c_k) . n_k <= hi_k + s_k`` with ``c`` points (H, 2) [m], unit normals
-    ``n`` (H, 2), bounds ``lo``, ``hi`` (H,) [m] (``lo <= hi``).
-    """
-
-    c: np.ndarray
-    n: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-
-    def __post_init__(self):
-        for name in ("c", "n", "lo", "hi"):
-            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
-        H = self.lo.shape[0] if self.lo.ndim == 1 else -1
-        if not (self.c.shape == (H, 2) and self.n.shape == (H, 2) and self.lo.shape == (H,)
-                and self.hi.shape == (H,)):
-            raise LlampcInputError(f"Boundary: need c (H,2), n (H,2), lo (H,), hi (H,); got {self.c.shape}, "
-                                   f"{self.n.shape}, {self.lo.shape}, {self.hi.shape}")
-        if np.any(self.lo > self.hi):
-            raise LlampcInputError("Boundary: lo must be <= hi at every stage")
-
-    @classmethod
-    def free(cls, horizon: int) -> "Boundary":
-        """No boundary (a constraint ``-1 <= 0 <= 1`` that never binds)."""
-        return cls(np.zeros((horizon, 2)), np.zeros((horizon, 2)), -np.ones(horizon), np.ones(horizon))
 
 
 @dataclass(frozen=True)

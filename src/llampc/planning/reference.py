@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import LlampcInputError
 from ..settings import in_range, non_negative, positive, setting, validate
 
 
@@ -38,10 +39,12 @@ class PlannerSettings:
 
 
 @dataclass(frozen=True)
-class Corridor:
-    """Track corridor of each MPC stage: ``lo <= (p_k - c_k) . n_k <= hi`` (metres).
+class Boundary:
+    """Track corridor of the MPC stages ``k = 1..H``: the planner makes it, the NMPC's soft
+    boundary constraint uses it.
 
-    ``c (H,2)`` centre-line points, ``n (H,2)`` unit left normals, ``lo (H,)``, ``hi (H,)``.
+    ``lo_k - s_k <= (p_k - c_k) . n_k <= hi_k + s_k`` with ``c`` points (H, 2) [m], unit normals
+    ``n`` (H, 2), bounds ``lo``, ``hi`` (H,) [m] (``lo <= hi``).
     """
 
     c: np.ndarray
@@ -49,19 +52,35 @@ class Corridor:
     lo: np.ndarray
     hi: np.ndarray
 
+    def __post_init__(self):
+        for name in ("c", "n", "lo", "hi"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
+        H = self.lo.shape[0] if self.lo.ndim == 1 else -1
+        if not (self.c.shape == (H, 2) and self.n.shape == (H, 2) and self.lo.shape == (H,)
+                and self.hi.shape == (H,)):
+            raise LlampcInputError(f"Boundary: need c (H,2), n (H,2), lo (H,), hi (H,); got {self.c.shape}, "
+                                   f"{self.n.shape}, {self.lo.shape}, {self.hi.shape}")
+        if np.any(self.lo > self.hi):
+            raise LlampcInputError("Boundary: lo must be <= hi at every stage")
+
+    @classmethod
+    def free(cls, horizon: int) -> "Boundary":
+        """No boundary (a constraint ``-1 <= 0 <= 1`` that never binds)."""
+        return cls(np.zeros((horizon, 2)), np.zeros((horizon, 2)), -np.ones(horizon), np.ones(horizon))
+
 
 @dataclass(frozen=True)
 class Reference:
     """One step's reference: positions ``xy (H,2)``, their race-line arc lengths ``s (H,)``,
     speeds ``v (H,)`` [m/s], the car's race-line arc length ``s0`` and lateral error ``e0`` [m],
-    and the :class:`Corridor`."""
+    and the :class:`Boundary` (corridor)."""
 
     xy: np.ndarray
     s: np.ndarray
     v: np.ndarray
     s0: float
     e0: float
-    corridor: Corridor
+    corridor: Boundary
 
 
 class Planner:
@@ -164,5 +183,5 @@ class Planner:
         # nearest race-line point's corridor (race-line spacing is a few cm)
         nxt = (idx + 1) % self.K
         pick = np.where(sw - self.s[idx] > 0.5 * (self._s_ext[idx + 1] - self.s[idx]), nxt, idx)
-        corridor = Corridor(self._c[pick], self._n[pick], self._lo[pick], self._hi[pick])
+        corridor = Boundary(self._c[pick], self._n[pick], self._lo[pick], self._hi[pick])
         return Reference(xy, s, v, s0, e0, corridor)
