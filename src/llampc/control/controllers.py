@@ -25,10 +25,17 @@ from ..vehicle import ORCA, VehicleParams
 
 @dataclass(frozen=True)
 class Truth:
-    """What the plant knows and only the Oracle may read: the true parameters and mu now."""
+    """What the plant knows and only the Oracle may read: the true ``theta (8,)`` and mu now, and
+    the plant's nominal parameters ``base`` (geometry, mass, motor)."""
 
-    params: VehicleParams
+    theta: np.ndarray
     mu: float
+    base: VehicleParams = ORCA
+
+    @property
+    def params(self) -> VehicleParams:
+        """The true parameters as a :class:`VehicleParams` (built on access, off the hot path)."""
+        return self.base.with_theta(self.theta)
 
 
 @dataclass(frozen=True)
@@ -166,7 +173,7 @@ class OracleController(MPCController):
     def adapt(self, obs, diag):
         if obs.truth is None:
             raise ValueError("the oracle controller needs the plant's truth in each observation")
-        return obs.truth.params.theta, float(obs.truth.mu), -1
+        return obs.truth.theta, float(obs.truth.mu), -1
 
 
 class LLAController(MPCController):

@@ -144,7 +144,7 @@ class _Loop:
 
         if self.ended:
             return
-        truth = Truth(self.sim.true_params(), self.sim.true_mu()) if self.controller.needs_truth else None
+        truth = Truth(self.sim.true_theta(), self.sim.true_mu(), self.sim.params) if self.controller.needs_truth else None
         obs = Observation(t=self.sim.t, x=self.x, u_prev=self.u_prev, truth=truth)
         c0, t0 = time.process_time(), time.perf_counter()
         u = self.controller.step(obs)

@@ -354,7 +354,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
     from ..control.controllers import Observation, Truth
 
     x, u_prev = x0.copy(), np.zeros(2)
-    truth = Truth(sim.true_params(), sim.true_mu()) if controller.needs_truth else None
+    truth = Truth(sim.true_theta(), sim.true_mu(), sim.params) if controller.needs_truth else None
     end_reason = "time_limit"
     last_progress_t, last_progress_s = 0.0, 0.0
     off_since = spin_since = None
@@ -378,7 +378,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
                 break
             x, u_prev = res.x, res.u_applied
             if controller.needs_truth:  # only the Oracle may read the plant's truth
-                truth = Truth(sim.true_params(), sim.true_mu())
+                truth = Truth(sim.true_theta(), sim.true_mu(), sim.params)
             for key, val in (("t", res.t), ("x", x[0]), ("y", x[1]), ("psi", x[2]), ("vx", x[3]), ("vy", x[4]),
                              ("omega", x[5]), ("d", u_prev[0]), ("delta", u_prev[1]), ("mu_true", res.mu_true),
                              ("mu_est", diag.mu_est), ("model_index", diag.model_index), ("on_track", res.on_track),
