@@ -199,6 +199,7 @@ class CKernel(BankKernel):
         self._w = tuple(float(v) for v in self.weights)
 
         self._any_bad = bool(self._bad.any())
+        self._mod = _bank_c  # the compiled module (benchmarks swap in another build side by side)
 
     def _args(self, x_prev, u_prev, dobs, dt):
         return (self._soa, self.n, self._consts, tuple(x_prev[2:].tolist()), tuple(u_prev.tolist()),
@@ -207,7 +208,7 @@ class CKernel(BankKernel):
     def errors(self, x_prev, u_prev, dobs, dt, out):
         if out.dtype != np.float32 or not out.flags.c_contiguous or out.shape != (self.n,):
             raise LlampcInputError(f"C kernel output must be a contiguous float32 ({self.n},) array")
-        _bank_c.step_dynamic(*self._args(x_prev, u_prev, dobs, dt), out)
+        self._mod.step_dynamic(*self._args(x_prev, u_prev, dobs, dt), out)
         if self._any_bad:
             out[self._bad] = np.inf
 
@@ -228,7 +229,7 @@ class CKernel(BankKernel):
         """
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
-        return _bank_c.lookback_dynamic(*self._args(x_prev, u_prev, dobs, float(dt)), row, wsum, bad,
+        return self._mod.lookback_dynamic(*self._args(x_prev, u_prev, dobs, float(dt)), row, wsum, bad,
                                         bool(subtract_old))
 
 

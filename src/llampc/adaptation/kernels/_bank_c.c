@@ -44,31 +44,110 @@ typedef struct {
     float d, delta, cdel, sdel;
 } consts_t;
 
+/* Inline float32 approximations (no library calls: the loop vectorises on every clone).  The
+ * coefficients come from benchmarks/fit_kernel_poly.py (minimax on a dense grid, float32 Horner with
+ * fma); max errors against numpy float64 measured by tests/adaptation/test_kernel_math.py through the
+ * test entry point `approx` below:
+ *   atan: relative 1.5e-7 on [0, 1] (script), 1.9e-7 relative incl. the |x| > 1 reduction
+ *         pi/2 - atan(1/x) (test, |x| up to 1e30; +-inf -> +-pi/2, NaN -> NaN);
+ *   sin:  absolute 1.4e-7 on [0, pi/2] (script, odd), 1.8e-7 absolute for |x| <= 8 after the
+ *         reduction to [-pi, pi] (round(x / 2 pi)) and the reflection x -> +-pi - x (test; the
+ *         kernel's arguments: psi wrapped to [-pi, pi] + pi/2, C atan(.) with C < 5); beyond, the
+ *         float32 2 pi (fast math merges its two-part split) adds ~2.7e-8 per period; +-inf, NaN ->
+ *         non-finite. */
+#define ATAN_C1 -0.33333072f
+#define ATAN_C2 0.19992621f
+#define ATAN_C3 -0.14203656f
+#define ATAN_C4 0.1064098f
+#define ATAN_C5 -0.07504399f
+#define ATAN_C6 0.042692836f
+#define ATAN_C7 -0.016069485f
+#define ATAN_C8 0.0028501146f
+#define SIN_C1 -0.16666667f
+#define SIN_C2 0.008333329f
+#define SIN_C3 -0.00019840703f
+#define SIN_C4 2.7518863e-06f
+#define SIN_C5 -2.3794826e-08f
+#define PI_HI 3.140625f                        /* 8 significant bits: k * PI_HI exact */
+#define PI_LO 9.67653589793e-4f                /* pi - PI_HI */
+#define INV_TWO_PI 0.159154943091895335769f
+
+static inline __attribute__((always_inline)) float fast_atan(float x)
+{
+    float a = fabsf(x);
+    int big = a > 1.0f;
+    float z = big ? 1.0f / a : a;  /* inf -> 0 (atan = pi/2); NaN stays NaN */
+    float t = z * z;
+    float p = ATAN_C8;
+    p = p * t + ATAN_C7; p = p * t + ATAN_C6; p = p * t + ATAN_C5; p = p * t + ATAN_C4;
+    p = p * t + ATAN_C3; p = p * t + ATAN_C2; p = p * t + ATAN_C1;
+    p = z + z * t * p;
+    float r = big ? HALF_PI_F - p : p;
+    return copysignf(r, x);
+}
+
+static inline __attribute__((always_inline)) float fast_sin(float x)
+{
+    /* k = round(x / 2 pi) through an int conversion (vectorises on SSE2 too); |x| >= 2^31 pi or
+     * non-finite x gives a garbage k but then r stays huge / non-finite, so does the result */
+    float q = x * INV_TWO_PI;
+    float k = (float)(int)(q + copysignf(0.5f, q));
+    float r = (x - k * (2.0f * PI_HI)) - k * (2.0f * PI_LO);  /* [-pi, pi] */
+    float a = fabsf(r);
+    float ra = a > HALF_PI_F ? (PI_HI - a) + PI_LO : a;       /* sin(pi - a) = sin(a), [0, pi/2] */
+    float t = ra * ra;
+    float p = SIN_C5;
+    p = p * t + SIN_C4; p = p * t + SIN_C3; p = p * t + SIN_C2; p = p * t + SIN_C1;
+    p = ra + ra * t * p;
+    return copysignf(p, r);
+}
+
+/* The part of the right-hand side that does not depend on the model's parameters: slip angles,
+ * sin/cos psi, rolling-resistance sign.  exact_tanh = 0: tanh(vx / V_ROLL) replaced by sign(vx), exact
+ * in float32 for |vx| >= 0.1 (tanh(t) rounds to +-1 for |t| >= 9.1); *slow is set where |vx| < 0.1 and
+ * the caller then recomputes with exact_tanh = 1 (libmvec tanhf, clamped at +-10 as before). */
+typedef struct { float af, ar, tt, spsi, cpsi; } shared_t;
+
 static inline __attribute__((always_inline)) void
-rhs(const consts_t *c, float bf, float br, float cf, float cr, float df, float dr, float cr0, float cr2,
-    float psi, float vx, float vy, float om, const int with_xy,
-    float *dx, float *dy, float *dpsi, float *dvx, float *dvy, float *dom)
+rhs_shared(const consts_t *c, float psi, float vx, float vy, float om, const int with_xy, const int exact_tanh,
+           shared_t *sh, int *slow)
 {
     float vx_s = fmaxf(vx, V_SLIP_MIN);
-    float inv_vx = 1.0f / vx_s;  /* vx_s > 0: atan2(y, vx_s) = atan(y / vx_s), one atan cheaper than atan2 */
+    float inv_vx = 1.0f / vx_s;  /* vx_s > 0: atan2(y, vx_s) = atan(y / vx_s) */
     float steer = c->delta * fminf(fmaxf(vx * (1.0f / V_SLIP_MIN), 0.0f), 1.0f);
-    float af = steer - atanf((om * c->lf + vy) * inv_vx);
-    float ar = atanf((om * c->lr - vy) * inv_vx);
-    float ffy = df * sinf(cf * atanf(bf * af));
-    float fry = dr * sinf(cr * atanf(br * ar));
-    /* tanh(t) rounds to +-1 in float32 for |t| >= 9.1: clamping at 10 changes nothing */
-    float frx = (c->cm1 - c->cm2 * vx) * c->d
-                - cr0 * tanhf(fminf(fmaxf(vx * (1.0f / V_ROLL), -10.0f), 10.0f)) - cr2 * vx * fabsf(vx);
-    if (with_xy) {  /* compile-time constant after inlining: the sin/cos of psi only when x, y are weighted */
-        float spsi = sinf(psi);
-        float cpsi = sinf(psi + HALF_PI_F);  /* not cosf: keeps gcc from emitting scalar sincos */
-        *dx = vx * cpsi - vy * spsi;
-        *dy = vx * spsi + vy * cpsi;
+    sh->af = steer - fast_atan((om * c->lf + vy) * inv_vx);
+    sh->ar = fast_atan((om * c->lr - vy) * inv_vx);
+    if (exact_tanh) {
+        sh->tt = tanhf(fminf(fmaxf(vx * (1.0f / V_ROLL), -10.0f), 10.0f));
     } else {
-        *dx = 0.0f;
-        *dy = 0.0f;
+        sh->tt = copysignf(1.0f, vx);
+        *slow |= fabsf(vx) < V_SLIP_MIN;
     }
-    *dpsi = om;
+    if (with_xy) {  /* compile-time constant after inlining */
+        sh->spsi = fast_sin(psi);
+        sh->cpsi = fast_sin(psi + HALF_PI_F);
+    } else {
+        sh->spsi = 0.0f;
+        sh->cpsi = 0.0f;
+    }
+}
+
+/* The model-dependent part: tire and drive forces and the velocity derivatives (in two halves: the
+ * Pacejka atan arguments, then the forces; the kernel runs them as separate passes). */
+static inline __attribute__((always_inline)) void
+pacejka_args(float bf, float br, float cf, float cr, const shared_t *sh, float *gf, float *gr)
+{
+    *gf = cf * fast_atan(bf * sh->af);
+    *gr = cr * fast_atan(br * sh->ar);
+}
+
+static inline __attribute__((always_inline)) void
+forces(const consts_t *c, float gf, float gr, float df, float dr, float cr0, float cr2, float tt,
+       float vx, float vy, float om, float *dvx, float *dvy, float *dom)
+{
+    float ffy = df * fast_sin(gf);
+    float fry = dr * fast_sin(gr);
+    float frx = (c->cm1 - c->cm2 * vx) * c->d - cr0 * tt - cr2 * vx * fabsf(vx);
     *dvx = (frx - ffy * c->sdel) * c->inv_m + vy * om;
     *dvy = (fry + ffy * c->cdel) * c->inv_m - vx * om;
     *dom = (ffy * c->lf * c->cdel - fry * c->lr) * c->inv_iz;
@@ -76,58 +155,115 @@ rhs(const consts_t *c, float bf, float br, float cf, float cr, float df, float d
 
 #define CHUNK 1024
 
-/* One RK4 substep for models lo..hi-1 (hi - lo <= CHUNK), accumulating into the increments inc[6][CHUNK]. */
-static inline __attribute__((always_inline)) void
+/* One RK4 substep for models lo..hi-1 (hi - lo <= CHUNK), accumulating into the increments inc[6][CHUNK].
+ *
+ * Written as short passes over blocks of BLK models (stage by stage; per stage one pass for the
+ * model-independent part, one for the tire forces) instead of one loop doing all four stages: the
+ * four stages form one long dependency chain (divisions, polynomials), and a loop body of ~1000
+ * vector instructions per model vector is latency-bound (the out-of-order window cannot reach the
+ * next, independent, iteration).  Short passes keep many independent iterations in flight (1.6x
+ * at N = 2e4 on AVX-512).  The operations and their order per model are those of one fused RK4 step.
+ *
+ * first = 1 (first substep: inc is 0, every model starts from s0): the shared part of the first stage
+ * comes precomputed in *sh0.  Returns whether some stage speed had |vx| < 0.1 (only tracked when
+ * exact_tanh = 0; the caller then recomputes the chunk with exact_tanh = 1). */
+#ifndef BLK
+#define BLK 128
+#endif
+
+static inline __attribute__((always_inline)) int
 bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
-                  const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK], const int with_xy)
+                  const consts_t *cst, const float s0[4], const shared_t *sh0, float h,
+                  float (*restrict inc)[CHUNK], const int with_xy, const int first, const int exact_tanh)
 {
     const consts_t c = *cst;
-    const float *restrict Bf = th + lo, *restrict Br = th + n + lo, *restrict Cf = th + 2 * n + lo;
-    const float *restrict Cr = th + 3 * n + lo, *restrict Df = th + 4 * n + lo, *restrict Dr = th + 5 * n + lo;
-    const float *restrict Cr0 = th + 6 * n + lo, *restrict Cr2 = th + 7 * n + lo;
-    float *restrict ix = inc[0], *restrict iy = inc[1], *restrict ip = inc[2];
-    float *restrict iu = inc[3], *restrict iv = inc[4], *restrict iw = inc[5];
+    const shared_t s1 = *sh0;
     const float psi0 = s0[0], vx0 = s0[1], vy0 = s0[2], om0 = s0[3];
+    const float k1x0 = vx0 * s1.cpsi - vy0 * s1.spsi, k1y0 = vx0 * s1.spsi + vy0 * s1.cpsi;
     const float h2 = 0.5f * h, h6 = h / 6.0f;
-    const Py_ssize_t m = hi - lo;
-    for (Py_ssize_t j = 0; j < m; ++j) {
-        const float bf = Bf[j], br = Br[j], cf = Cf[j], cr = Cr[j], df = Df[j], dr = Dr[j];
-        const float cr0 = Cr0[j], cr2 = Cr2[j];
-        const float p = psi0 + ip[j], vx = vx0 + iu[j], vy = vy0 + iv[j], om = om0 + iw[j];
-        float k1x, k1y, k1p, k1u, k1v, k1w, k2x, k2y, k2p, k2u, k2v, k2w;
-        float k3x, k3y, k3p, k3u, k3v, k3w, k4x, k4y, k4p, k4u, k4v, k4w;
-        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p, vx, vy, om, with_xy, &k1x, &k1y, &k1p, &k1u, &k1v, &k1w);
-        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h2 * k1p, vx + h2 * k1u, vy + h2 * k1v, om + h2 * k1w,
-            with_xy, &k2x, &k2y, &k2p, &k2u, &k2v, &k2w);
-        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h2 * k2p, vx + h2 * k2u, vy + h2 * k2v, om + h2 * k2w,
-            with_xy, &k3x, &k3y, &k3p, &k3u, &k3v, &k3w);
-        rhs(&c, bf, br, cf, cr, df, dr, cr0, cr2, p + h * k3p, vx + h * k3u, vy + h * k3v, om + h * k3w,
-            with_xy, &k4x, &k4y, &k4p, &k4u, &k4v, &k4w);
-        if (with_xy) {
-            ix[j] += h6 * (k1x + 2.f * k2x + 2.f * k3x + k4x);
-            iy[j] += h6 * (k1y + 2.f * k2y + 2.f * k3y + k4y);
+    const float cnext[4] = {h2, h2, h, 0.0f}, wst[4] = {1.0f, 2.0f, 2.0f, 1.0f};
+    int slow = 0;
+    float bp[BLK], bu[BLK], bv[BLK], bw[BLK];          /* the substep's start state */
+    float sp[BLK], su[BLK], sv[BLK], sw[BLK];          /* the current stage's state */
+    float ax[BLK], ay[BLK], ap[BLK], au[BLK], av[BLK], aw[BLK];  /* k1 + 2 k2 + 2 k3 + k4 */
+    float AF[BLK], AR[BLK], TT[BLK], GF[BLK], GR[BLK];
+    for (Py_ssize_t b0 = lo; b0 < hi; b0 += BLK) {
+        const Py_ssize_t m = hi - b0 < BLK ? hi - b0 : BLK, o = b0 - lo;
+        const float *restrict Bf = th + b0, *restrict Br = th + n + b0, *restrict Cf = th + 2 * n + b0;
+        const float *restrict Cr = th + 3 * n + b0, *restrict Df = th + 4 * n + b0;
+        const float *restrict Dr = th + 5 * n + b0, *restrict Cr0 = th + 6 * n + b0, *restrict Cr2 = th + 7 * n + b0;
+        float *restrict ix = inc[0] + o, *restrict iy = inc[1] + o, *restrict ip = inc[2] + o;
+        float *restrict iu = inc[3] + o, *restrict iv = inc[4] + o, *restrict iw = inc[5] + o;
+        for (Py_ssize_t j = 0; j < m; ++j) {
+            if (first) { bp[j] = psi0; bu[j] = vx0; bv[j] = vy0; bw[j] = om0; }
+            else { bp[j] = psi0 + ip[j]; bu[j] = vx0 + iu[j]; bv[j] = vy0 + iv[j]; bw[j] = om0 + iw[j]; }
+            sp[j] = bp[j]; su[j] = bu[j]; sv[j] = bv[j]; sw[j] = bw[j];
         }
-        ip[j] += h6 * (k1p + 2.f * k2p + 2.f * k3p + k4p);
-        iu[j] += h6 * (k1u + 2.f * k2u + 2.f * k3u + k4u);
-        iv[j] += h6 * (k1v + 2.f * k2v + 2.f * k3v + k4v);
-        iw[j] += h6 * (k1w + 2.f * k2w + 2.f * k3w + k4w);
+        for (int st = 0; st < 4; ++st) {
+            const float cn = cnext[st], ws = wst[st];
+            const int pre = first && st == 0;  /* the shared part is s1 */
+            if (!pre) {
+                for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 1: slip angles, rolling sign, sin/cos psi */
+                    shared_t sh;
+                    rhs_shared(&c, sp[j], su[j], sv[j], sw[j], with_xy, exact_tanh, &sh, &slow);
+                    AF[j] = sh.af; AR[j] = sh.ar; TT[j] = sh.tt;
+                    const float dx = su[j] * sh.cpsi - sv[j] * sh.spsi, dy = su[j] * sh.spsi + sv[j] * sh.cpsi;
+                    if (st == 0) {
+                        if (with_xy) { ax[j] = dx; ay[j] = dy; }
+                        ap[j] = sw[j];
+                    } else {
+                        if (with_xy) { ax[j] += ws * dx; ay[j] += ws * dy; }
+                        ap[j] += ws * sw[j];
+                    }
+                }
+            } else {
+                for (Py_ssize_t j = 0; j < m; ++j) {
+                    if (with_xy) { ax[j] = k1x0; ay[j] = k1y0; }
+                    ap[j] = om0;
+                }
+            }
+            for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 2: the Pacejka atan */
+                shared_t sh;
+                if (pre) sh = s1;
+                else { sh.af = AF[j]; sh.ar = AR[j]; }
+                pacejka_args(Bf[j], Br[j], Cf[j], Cr[j], &sh, &GF[j], &GR[j]);
+            }
+            for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 3: tire forces, velocity derivatives, next stage */
+                float du, dv, dw;
+                forces(&c, GF[j], GR[j], Df[j], Dr[j], Cr0[j], Cr2[j], pre ? s1.tt : TT[j], su[j], sv[j], sw[j],
+                       &du, &dv, &dw);
+                if (st == 0) { au[j] = du; av[j] = dv; aw[j] = dw; }
+                else { au[j] += ws * du; av[j] += ws * dv; aw[j] += ws * dw; }
+                if (st < 3) {
+                    sp[j] = bp[j] + cn * sw[j];
+                    su[j] = bu[j] + cn * du; sv[j] = bv[j] + cn * dv; sw[j] = bw[j] + cn * dw;
+                }
+            }
+        }
+        for (Py_ssize_t j = 0; j < m; ++j) {
+            if (with_xy) { ix[j] += h6 * ax[j]; iy[j] += h6 * ay[j]; }
+            ip[j] += h6 * ap[j]; iu[j] += h6 * au[j]; iv[j] += h6 * av[j]; iw[j] += h6 * aw[j];
+        }
     }
+    return slow;
 }
 
-BANK_CLONES
-static void bank_substep_xy(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
-                            const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK])
-{
-    bank_substep_impl(th, n, lo, hi, cst, s0, h, inc, 1);
-}
+typedef int (*substep_fn)(const float *restrict, Py_ssize_t, Py_ssize_t, Py_ssize_t, const consts_t *,
+                          const float *, const shared_t *, float, float (*restrict)[CHUNK]);
 
-/* The same without x and y (their weights are 0: their increments stay 0 and are not compared). */
-BANK_CLONES
-static void bank_substep_noxy(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,
-                              const consts_t *cst, const float s0[4], float h, float (*restrict inc)[CHUNK])
-{
-    bank_substep_impl(th, n, lo, hi, cst, s0, h, inc, 0);
-}
+#define DEF_SUBSTEP(NAME, XY, FIRST, EXACT)                                                                   \
+    BANK_CLONES static int NAME(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi,          \
+                                const consts_t *cst, const float *s0, const shared_t *sh0, float h,            \
+                                float (*restrict inc)[CHUNK])                                                  \
+    {                                                                                                          \
+        return bank_substep_impl(th, n, lo, hi, cst, s0, sh0, h, inc, XY, FIRST, EXACT);                     \
+    }
+/* [with_xy][first][exact_tanh]; without x and y their weights are 0: increments stay 0, not compared */
+DEF_SUBSTEP(sub_000, 0, 0, 0) DEF_SUBSTEP(sub_001, 0, 0, 1) DEF_SUBSTEP(sub_010, 0, 1, 0)
+DEF_SUBSTEP(sub_011, 0, 1, 1) DEF_SUBSTEP(sub_100, 1, 0, 0) DEF_SUBSTEP(sub_101, 1, 0, 1)
+DEF_SUBSTEP(sub_110, 1, 1, 0) DEF_SUBSTEP(sub_111, 1, 1, 1)
+static const substep_fn SUBSTEPS[2][2][2] = {{{sub_000, sub_001}, {sub_010, sub_011}},
+                                             {{sub_100, sub_101}, {sub_110, sub_111}}};
 
 /* Weighted squared error of the increments against the observed increment. */
 BANK_CLONES
@@ -181,16 +317,18 @@ window_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restri
 }
 
 static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
-                       const float s0[4], const float ob[6], const float wf[6], float h, int substeps, int with_xy,
-                       float *out)
+                       const float s0[4], const shared_t *sh0, const float ob[6], const float wf[6], float h,
+                       int substeps, int with_xy, int force_exact, float *out)
 {
     float inc[6][CHUNK];
     const Py_ssize_t m = hi - lo;
-    for (int i = 0; i < 6; ++i)
-        for (Py_ssize_t j = 0; j < m; ++j) inc[i][j] = 0.0f;
-    for (int s = 0; s < substeps; ++s) {
-        if (with_xy) bank_substep_xy(th, n, lo, hi, c, s0, h, inc);
-        else bank_substep_noxy(th, n, lo, hi, c, s0, h, inc);
+    for (int exact = force_exact ? 1 : 0; exact < 2; ++exact) {
+        for (int i = 0; i < 6; ++i)
+            for (Py_ssize_t j = 0; j < m; ++j) inc[i][j] = 0.0f;
+        int slow = 0;
+        for (int s = 0; s < substeps; ++s)
+            slow |= SUBSTEPS[with_xy ? 1 : 0][s == 0][exact](th, n, lo, hi, c, s0, sh0, h, inc);
+        if (!slow) break;  /* sign(vx) was tanh(vx / V_ROLL) exactly at every stage of every model */
     }
     bank_error(m, inc, ob, wf, out);
 }
@@ -199,7 +337,8 @@ static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t 
 typedef struct {
     consts_t c;
     float s0[4], ob[6], wf[6], h;
-    int substeps, nthreads, with_xy;
+    shared_t sh0;  /* the shared part of the first RK4 stage (same start state for every model) */
+    int substeps, nthreads, with_xy, force_exact;
 } job_t;
 
 static int make_job(job_t *jb, const double cs[6], const double st[4], const double u[2], const double dobs[6],
@@ -223,6 +362,21 @@ static int make_job(job_t *jb, const double cs[6], const double st[4], const dou
     jb->nthreads = nthreads < 1 ? 1 : nthreads;
     /* x, y never feed back into the dynamics: with both weights 0 their integration is skipped exactly */
     jb->with_xy = (w[0] != 0.0 || w[1] != 0.0);
+    jb->force_exact = 0;
+    {   /* once per call, in double with libm (scalar): the first stage's model-independent terms */
+        double psi = remainder(st[0], 6.283185307179586476925), vx = (float)st[1], vy = (float)st[2];
+        double om = (float)st[3];
+        double vx_s = vx > V_SLIP_MIN ? vx : (double)V_SLIP_MIN;
+        double sc = vx / (double)V_SLIP_MIN;
+        sc = sc < 0.0 ? 0.0 : (sc > 1.0 ? 1.0 : sc);
+        double tv = vx / (double)V_ROLL;
+        tv = tv < -10.0 ? -10.0 : (tv > 10.0 ? 10.0 : tv);
+        jb->sh0.af = (float)((double)c->delta * sc - atan((om * (double)c->lf + vy) / vx_s));
+        jb->sh0.ar = (float)atan((om * (double)c->lr - vy) / vx_s);
+        jb->sh0.tt = (float)tanh(tv);
+        jb->sh0.spsi = jb->with_xy ? (float)sin(psi) : 0.0f;
+        jb->sh0.cpsi = jb->with_xy ? (float)cos(psi) : 0.0f;
+    }
     return 0;
 }
 
@@ -237,8 +391,8 @@ step_dynamic(PyObject *self, PyObject *args)
     Py_buffer theta = {0}, out = {0};
     Py_ssize_t n;
     double cs[6], st[4], u[2], dobs[6], w[6], dt;
-    int substeps, nthreads;
-    if (!PyArg_ParseTuple(args, PARSE_FMT "w*", PARSE_ARGS, &out))
+    int substeps, nthreads, exact_tanh = 0;
+    if (!PyArg_ParseTuple(args, PARSE_FMT "w*|p", PARSE_ARGS, &out, &exact_tanh))
         return NULL;
     PyObject *ret = NULL;
     job_t jb;
@@ -247,6 +401,7 @@ step_dynamic(PyObject *self, PyObject *args)
         goto done;
     }
     if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
+    jb.force_exact = exact_tanh;
     {
         const float *th = (const float *)theta.buf;
         float *o = (float *)out.buf;
@@ -258,7 +413,8 @@ step_dynamic(PyObject *self, PyObject *args)
 #endif
         for (Py_ssize_t k = 0; k < nchunks; ++k) {
             Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy, o + lo);
+            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
+                       jb.force_exact, o + lo);
         }
         Py_END_ALLOW_THREADS
         (void)nt;
@@ -306,7 +462,8 @@ lookback_dynamic(PyObject *self, PyObject *args)
         for (Py_ssize_t k = 0; k < nchunks; ++k) {
             float e[CHUNK];
             Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy, e);
+            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
+                       jb.force_exact, e);
             window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[k]);
         }
         Py_END_ALLOW_THREADS
@@ -490,6 +647,34 @@ done:
     return ret;
 }
 
+/* Test entry point: the kernel's inline approximations on a float32 array (0: atan, 1: sin). */
+BANK_CLONES static void approx_loop(int which, Py_ssize_t n, const float *restrict x, float *restrict y)
+{
+    if (which == 0)
+        for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_atan(x[j]);
+    else
+        for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_sin(x[j]);
+}
+
+static PyObject *
+approx(PyObject *self, PyObject *args)
+{
+    Py_buffer x = {0}, y = {0};
+    int which;
+    if (!PyArg_ParseTuple(args, "iy*w*", &which, &x, &y)) return NULL;
+    PyObject *ret = NULL;
+    if (x.len != y.len || x.len % (Py_ssize_t)sizeof(float) != 0 || which < 0 || which > 1) {
+        PyErr_SetString(PyExc_ValueError, "approx: which in {0, 1}, x and out the same number of float32");
+    } else {
+        approx_loop(which, x.len / (Py_ssize_t)sizeof(float), (const float *)x.buf, (float *)y.buf);
+        Py_INCREF(Py_None);
+        ret = Py_None;
+    }
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&y);
+    return ret;
+}
+
 static PyObject *
 build_info(PyObject *self, PyObject *noargs)
 {
@@ -514,7 +699,10 @@ build_info(PyObject *self, PyObject *noargs)
 static PyMethodDef methods[] = {
     {"step_dynamic", step_dynamic, METH_VARARGS,
      "step_dynamic(theta_soa, n, consts6, (psi, vx, vy, omega), (d, delta), dobs6, weights6, dt, substeps, "
-     "nthreads, out) -> None: weighted squared one-step errors of n dynamic-bicycle models (float32)."},
+     "nthreads, out, exact_tanh=False) -> None: weighted squared one-step errors of n dynamic-bicycle models "
+     "(float32); exact_tanh (tests) forces the tanhf path the kernel otherwise takes only where |vx| < 0.1."},
+    {"approx", approx, METH_VARARGS,
+     "approx(which, x float32, out float32) -> None: the kernel's inline atan (which = 0) or sin (1) (tests)."},
     {"lookback_dynamic", lookback_dynamic, METH_VARARGS,
      "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
      "subtract_old) -> (argmin or -1, n_nonfinite): the errors of step_dynamic written into the ring row "

@@ -1,0 +1,76 @@
+"""The C kernel's inline float32 approximations (atan, sin) and its sign(vx) shortcut for tanh."""
+
+import numpy as np
+import pytest
+
+from llampc.adaptation import c_available, make_kernel, sample_bank
+from llampc.vehicle.dynamics import V_SLIP_MIN
+
+pytestmark = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
+
+
+def _approx(which, x):
+    from llampc.adaptation.kernels import _bank_c
+
+    x = np.ascontiguousarray(x, np.float32)
+    y = np.empty_like(x)
+    _bank_c.approx(which, x, y)
+    return y
+
+
+def test_atan_matches_float64_to_a_few_ulp_incl_large_arguments():
+    x = np.concatenate([np.linspace(-4, 4, 400_001), np.geomspace(1e-30, 1e30, 200_001),
+                        -np.geomspace(1e-30, 1e30, 2001), [0.0, 1.0, -1.0]]).astype(np.float32)
+    ref = np.arctan(x.astype(np.float64))
+    rel = np.abs(_approx(0, x) - ref) / np.maximum(np.abs(ref), 1e-38)
+    assert rel.max() < 2.5e-7, rel.max()  # measured 1.9e-7
+    y = _approx(0, np.array([np.inf, -np.inf, np.nan], np.float32))
+    assert y[0] == np.float32(np.pi / 2) and y[1] == -np.float32(np.pi / 2) and np.isnan(y[2])
+
+
+def test_sin_matches_float64_in_absolute_terms_after_range_reduction():
+    # |x| <= 8 covers the kernel's arguments (psi wrapped to [-pi, pi] plus the stage increments and the
+    # pi/2 of cos; C atan(.) with C < 5): measured 1.8e-7
+    x = np.linspace(-8, 8, 2_000_001).astype(np.float32)
+    err = np.abs(_approx(1, x) - np.sin(x.astype(np.float64)))
+    assert err.max() < 2.5e-7, err.max()
+    # beyond, the 2 pi of the reduction (float32) costs ~2.7e-8 per period: measured 2.7e-6 at |x| = 100
+    x = np.linspace(-100, 100, 2_000_001).astype(np.float32)
+    err = np.abs(_approx(1, x) - np.sin(x.astype(np.float64)))
+    assert np.all(err < 2.5e-7 + 3e-8 * np.abs(x)), np.max(err - 3e-8 * np.abs(x))
+    small = np.geomspace(1e-30, 1.5, 10001).astype(np.float32)  # near 0: relative accuracy kept
+    rel = np.abs(_approx(1, small) - np.sin(small.astype(np.float64))) / np.sin(small.astype(np.float64))
+    assert rel.max() < 2.5e-7, rel.max()
+    y = _approx(1, np.array([np.inf, -np.inf, np.nan], np.float32))
+    assert not np.any(np.isfinite(y))  # a diverged model cannot come back finite
+
+
+@pytest.mark.parametrize("substeps", [1, 2])
+@pytest.mark.parametrize("vx", [3.0, 0.3, 0.12, 0.1, 0.05, 0.0, -0.02])
+def test_sign_shortcut_for_tanh_is_exact(vx, substeps):
+    # the fast path replaces tanh(vx / V_ROLL) by sign(vx) and falls back per chunk where |vx| < 0.1:
+    # bit-identical to forcing the exact tanhf path everywhere
+    from llampc.adaptation.kernels import _bank_c
+
+    rng = np.random.default_rng(3)
+    bank = sample_bank(2500, None, rng)
+    k = make_kernel(bank, np.ones(6), "c", substeps=substeps).parts[0][1]
+    x = np.array([1.0, -2.0, 0.7, vx, 0.05, 1.5])
+    u = np.array([0.3 if vx > V_SLIP_MIN else 0.0, 0.2])
+    dobs = np.array([0.02 * vx, 0.001, 0.03, 0.01, 0.0, 0.02])
+    args = k._args(x, u, dobs, 0.02)
+    fast, exact = np.empty(bank.n, np.float32), np.empty(bank.n, np.float32)
+    _bank_c.step_dynamic(*args, fast)
+    _bank_c.step_dynamic(*args, exact, True)
+    np.testing.assert_array_equal(fast, exact)
+
+
+def test_diverging_models_stay_non_finite():
+    theta = sample_bank(2, None, np.random.default_rng(0)).theta.copy()
+    theta[1, 4] = 1e38  # Df: finite in float32, the forces overflow
+    from llampc.adaptation import ModelBank
+
+    e = make_kernel(ModelBank(theta, 0), np.ones(6), "c").step(np.array([0, 0, 0.3, 2.0, 0.3, 2.0]),
+                                                               [0.5, 0.3], np.array([0.04, 0, 0.3, 2, 0.3, 2.0]),
+                                                               0.02)
+    assert np.isfinite(e[0]) and not np.isfinite(e[1])
