@@ -64,7 +64,7 @@ def main(argv=None):
             times[name].append(r.solve_time_s)
             iters[name].append(r.iterations)
             if name.startswith("rti") and name != "rti-osqp":
-                qp_iters[name].append(solvers[name]._conic.stats().get("iter_count", -1))
+                qp_iters[name].append(solvers[name].qp_iterations)
         du0.append(np.abs(res["rti"].u[0] - res["ipopt"].u[0]))
         u = res["rti"].u[0]
         x = rk4(dyn, x, u, theta_plant, ORCA.fixed, Ts, 10)

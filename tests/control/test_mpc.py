@@ -334,7 +334,7 @@ def _rti_loop_iterations(settings, steps=80):
     for t in range(steps):
         r = nmpc.solve(x, u, ref(t), None, ORCA.theta)
         assert r.success
-        its.append(nmpc._conic.stats()["iter_count"])
+        its.append(nmpc.qp_iterations)
         u = r.u[0]
         x = plant(x, u)
         xs.append(x)
@@ -379,3 +379,64 @@ def test_jit_falls_back_without_a_compiler(monkeypatch):
     assert nmpc.jit_status == "no C compiler"
     x0, u_prev, ref, bnd = fixed_problem()
     assert nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta).success
+
+
+def _circle_steps(nmpc, steps, hook=None):
+    R, v = 0.8, 1.5
+    x, u = np.array([R + 0.03, 0.0, np.pi / 2, v, 0.0, 0.0]), np.zeros(2)
+    ref = circle_ref(R, v)
+    out = []
+    for t in range(steps):
+        if hook is not None:
+            hook(nmpc, x, u, ref(t))
+        r = nmpc.solve(x, u, ref(t), None, ORCA.theta)
+        out.append(r)
+        u = r.u[0]
+        x = plant(x, u)
+    return out
+
+
+def test_rti_buffers_give_the_call_path_solution_step_after_step():
+    """The warm-started RTI step runs on numpy buffers bound to the QP builder and HPIPM; it must
+    return exactly what CasADi's DM ``call`` path returns on the same data, every step (a reused
+    HPIPM buffer once kept work memory between solves and drifted from the second step on)."""
+    expected = []
+
+    def hook(nmpc, x, u, ref):
+        if nmpc._prev_w is None:
+            expected.append(None)
+            return
+        P = nmpc._pack(ref, Boundary.free(nmpc.H), ORCA.theta)
+        w, g, A, lba, uba, lbx, ubx = nmpc._qp_shift.call([nmpc._prev_w, np.concatenate([x, u]), P])
+        xn = nmpc._conic.call([nmpc._H, g, A, lba, uba, lbx, ubx, w, *nmpc._lam0])[0]
+        expected.append(np.asarray(xn.full()).reshape(-1))
+
+    nmpc = NMPC(MPCSettings(solver="rti"))
+    results = _circle_steps(nmpc, 25, hook)
+    assert expected[0] is None and all(e is not None for e in expected[1:])
+    for r, e in zip(results[1:], expected[1:]):
+        assert r.success
+        U, X, _ = nmpc._unpack(e)
+        np.testing.assert_array_equal(r.x, X)
+        np.testing.assert_array_equal(r.u, U)
+
+
+def test_rti_fast_qp_failure_is_retried_in_robust_mode_on_the_buffer_path():
+    """With one interior-point iteration allowed the fast QP solve fails every step; the robust
+    retry must then give what HPIPM's robust mode gives as the fast solver (same data, fresh memory)."""
+    weak = NMPC(MPCSettings(solver="rti", hpipm_iter_max=1))
+    robust = NMPC(MPCSettings(solver="rti", hpipm_mode="robust", hpipm_iter_max=200, hpipm_warm_start=False))
+    a = _circle_steps(weak, 6)
+    b = []   # `robust` driven along exactly the states `weak` saw
+    R, v = 0.8, 1.5
+    x, u = np.array([R + 0.03, 0.0, np.pi / 2, v, 0.0, 0.0]), np.zeros(2)
+    ref = circle_ref(R, v)
+    for t in range(6):
+        b.append(robust.solve(x, u, ref(t), None, ORCA.theta))
+        u = a[t].u[0]
+        x = plant(x, u)
+    assert weak.qp_retries == 6 and weak.failures == 0
+    for ra, rb in zip(a, b):
+        assert ra.success and rb.success
+        np.testing.assert_allclose(ra.u, rb.u, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ra.x, rb.x, rtol=0, atol=1e-12)
