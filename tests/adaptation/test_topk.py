@@ -99,3 +99,28 @@ def test_lookback_best_k_c_equals_numpy_path(nan_rows):
             assert look.best_k(1)[0] == look.best
     if nan_rows:
         assert look._row_bad.any()  # the excluded path was exercised
+
+
+@needs_c
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("k", [1, 100, 2999, 3000])
+def test_lookback_best_k_fused_into_the_window_pass_equals_numpy(threads, k):
+    rng = np.random.default_rng(4)
+    n = 3000
+    theta = sample_bank(n, None, rng).theta.copy()
+    theta[::5] = theta[1]  # ties across chunks and threads
+    look = LookBack(ModelBank(theta, 0), window=3, backend="c", threads=threads, resync_every=7)
+    x = np.array([0.0, 0.0, 0.1, 1.5, 0.05, 0.3])
+    u = np.array([0.3, 0.1])
+    fused = 0
+    for step in range(16):
+        x_obs = x + rng.normal(0, 1e-3, 6)
+        if step == 5:
+            x_obs[3] = 1e30  # a row of +inf: every model excluded for 3 steps
+        if step == 9:
+            x_obs[4] = 3.0  # some models diverge less than others
+        look.update(x, u, x_obs)
+        fused += look._topk_cache is not None
+        expect = topk_numpy(look.window_errors, k) if look.ready else np.zeros(0, np.int64)
+        np.testing.assert_array_equal(look.best_k(k), expect)
+    assert fused >= 10  # the fused path ran (not after a resync, nor before the first call)

@@ -97,6 +97,10 @@ class LookBack:
         # best_k in C (bounded heaps, exact same result as the numpy path) with the C backend
         self._c_topk = self.kernel.backend == "c"
         self._threads = int(threads)
+        # best_k fused into the window pass: after a first best_k(k), each fused update also computes the
+        # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
+        self._k_hint: int | None = None
+        self._topk_buf: np.ndarray | None = None
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
@@ -115,6 +119,7 @@ class LookBack:
         """Whether the last ``update`` rejected its sample."""
         self.best: int | None = None
         """Index of the selected model (``None`` before ``W`` samples or when all are excluded)."""
+        self._topk_cache: np.ndarray | None = None  # the fused top-k of the current sums (or None)
 
     @property
     def backend_name(self) -> str:
@@ -177,15 +182,26 @@ class LookBack:
         return self.best
 
     def _update_fused(self, x_prev, u_prev, x_obs, slot, row) -> int | None:
-        idx, nbad = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
-                                            self.count >= self.window)
+        self._topk_cache = None
+        ready_after = self.count + 1 >= self.window
+        if self._k_hint is not None and ready_after:
+            r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
+                                        self.count >= self.window, self._topk_buf)
+            idx, nbad, m = r
+            cache = self._topk_buf[:m].copy()
+        else:
+            idx, nbad = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
+                                                self.count >= self.window)
+            cache = None
         self._row_bad[slot] = nbad > 0
         self._pos = (slot + 1) % self.window
         self.count += 1
         if self.count % self.resync_every == 0:
-            self._resync()
+            self._resync()  # the sums change at rounding level: the fused top-k no longer applies
             idx = self._select()
             idx = -1 if idx is None else idx
+            cache = None
+        self._topk_cache = cache
         self.best = (idx if idx >= 0 else None) if self.count >= self.window else None
         return self.best
 
@@ -209,12 +225,19 @@ class LookBack:
         Excluded models never appear, so fewer than ``k`` may come back; empty before ``W`` samples.
         With the C backend a compiled bounded-heap top-K (:func:`~llampc.adaptation.kernels.topk`),
         else :func:`~llampc.adaptation.kernels.topk_numpy`: the same indices in the same order.
-        Returns int64 ``(m,)``.
+        With the fused C window, the first call with a given ``k`` makes the following updates compute
+        the top-``k`` inside their window pass (no second pass over ``N``); ``best_k(k)`` then returns
+        that. Returns int64 ``(m,)``.
         """
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise LlampcInputError(f"best_k needs an integer k >= 1, got {k!r}")
         if self.count < self.window:
             return np.zeros(0, np.int64)
+        if self._topk_cache is not None and k == self._k_hint:
+            return self._topk_cache.copy()
+        if self._fused is not None and k <= self.bank.n and k != self._k_hint:
+            self._k_hint = int(k)
+            self._topk_buf = np.empty(int(k), np.int64)
         if self._c_topk:
             return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self._threads)
         e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded

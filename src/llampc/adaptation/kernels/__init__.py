@@ -217,7 +217,8 @@ class CKernel(BankKernel):
         """Whether :meth:`window_step` can run (no parameter overflowed float32)."""
         return not self._any_bad
 
-    def window_step(self, x_prev, u_prev, x_obs, dt, row, wsum, bad, subtract_old: bool) -> tuple[int, int]:
+    def window_step(self, x_prev, u_prev, x_obs, dt, row, wsum, bad, subtract_old: bool,
+                    topk_out: np.ndarray | None = None) -> tuple:
         """Errors and look-back window bookkeeping in one pass (used by :class:`~llampc.adaptation.LookBack`).
 
         ``row`` (n,) float32: the ring row, on entry the errors leaving the window (subtracted from
@@ -225,12 +226,16 @@ class CKernel(BankKernel):
         errors (non-finite -> ``+inf``, counted in ``bad``, not added to ``wsum``). ``wsum`` (n,)
         float64 running sum, ``bad`` (n,) int32 non-finite counts, both updated in place. Inputs
         validated and finite (float64). Returns ``(argmin of wsum over models with bad == 0, or -1;
-        number of non-finite new errors)``.
+        number of non-finite new errors)``. With ``topk_out`` (contiguous int64 ``(k,)``, ``1 <= k <= n``)
+        the same pass also writes :func:`topk` ``(wsum, k, bad)`` of the updated sums there and a third
+        value, how many of them are valid.
         """
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
-        return self._mod.lookback_dynamic(*self._args(x_prev, u_prev, dobs, float(dt)), row, wsum, bad,
-                                        bool(subtract_old))
+        a = self._args(x_prev, u_prev, dobs, float(dt))
+        if topk_out is None:
+            return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old))
+        return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old), topk_out)
 
 
 class GroupedKernel(BankKernel):

@@ -427,64 +427,6 @@ done:
     return ret;
 }
 
-static PyObject *
-lookback_dynamic(PyObject *self, PyObject *args)
-{
-    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0};
-    Py_ssize_t n;
-    double cs[6], st[4], u[2], dobs[6], w[6], dt;
-    int substeps, nthreads, subtract_old;
-    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p", PARSE_ARGS, &row, &sum, &bad, &subtract_old))
-        return NULL;
-    PyObject *ret = NULL;
-    chunk_res_t *res = NULL;
-    job_t jb;
-    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || row.len != (Py_ssize_t)(n * sizeof(float))
-        || sum.len != (Py_ssize_t)(n * sizeof(double)) || bad.len != (Py_ssize_t)(n * sizeof(int))) {
-        PyErr_SetString(PyExc_ValueError,
-                        "lookback_dynamic: theta must hold 8*n float32, row n float32, sum n float64, bad n int32");
-        goto done;
-    }
-    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
-    {
-        const float *th = (const float *)theta.buf;
-        float *rw = (float *)row.buf;
-        double *sm = (double *)sum.buf;
-        int *bd = (int *)bad.buf;
-        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
-        if (res == NULL) { PyErr_NoMemory(); goto done; }
-        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
-        Py_BEGIN_ALLOW_THREADS
-#ifdef _OPENMP
-#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
-#endif
-        for (Py_ssize_t k = 0; k < nchunks; ++k) {
-            float e[CHUNK];
-            Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
-                       jb.force_exact, e);
-            window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[k]);
-        }
-        Py_END_ALLOW_THREADS
-        (void)nt;
-        double best = INFINITY;
-        Py_ssize_t idx = -1, nbad = 0;
-        for (Py_ssize_t k = 0; k < nchunks; ++k) {  /* chunks in index order: ties keep the lowest index */
-            nbad += res[k].nbad;
-            if (res[k].idx >= 0 && res[k].best < best) { best = res[k].best; idx = res[k].idx; }
-        }
-        ret = Py_BuildValue("nn", idx, nbad);
-    }
-done:
-    PyMem_RawFree(res);
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&row);
-    PyBuffer_Release(&sum);
-    PyBuffer_Release(&bad);
-    return ret;
-}
-
 /* Exact top-K of a float64 array (LookBack.best_k): the k smallest keys in the order (key, index), where
  * a model is left out when its key is not finite or (when `bad` is given) bad[j] != 0.  Parallel over
  * chunks of CHUNK models: each thread keeps a bounded max-heap of its k best (key, index) pairs, the
@@ -562,6 +504,107 @@ static int kv_cmp(const void *a, const void *b)
 {
     const kv_t *x = (const kv_t *)a, *y = (const kv_t *)b;
     return kv_less(x, y) ? -1 : (kv_less(y, x) ? 1 : 0);
+}
+
+static PyObject *
+lookback_dynamic(PyObject *self, PyObject *args)
+{
+    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
+    PyObject *tk_obj = Py_None;
+    int have_tk = 0;
+    Py_ssize_t n;
+    double cs[6], st[4], u[2], dobs[6], w[6], dt;
+    int substeps, nthreads, subtract_old;
+    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p|O", PARSE_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
+        return NULL;
+    PyObject *ret = NULL;
+    chunk_res_t *res = NULL;
+    kv_t *heaps = NULL;
+    Py_ssize_t *sizes = NULL, k = 0;
+    job_t jb;
+    if (tk_obj != Py_None) {
+        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
+        have_tk = 1;
+        k = tko.len / (Py_ssize_t)sizeof(long long);
+    }
+    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || row.len != (Py_ssize_t)(n * sizeof(float))
+        || sum.len != (Py_ssize_t)(n * sizeof(double)) || bad.len != (Py_ssize_t)(n * sizeof(int))
+        || (have_tk && (k < 1 || k > n || tko.len != k * (Py_ssize_t)sizeof(long long)))) {
+        PyErr_SetString(PyExc_ValueError,
+                        "lookback_dynamic: theta must hold 8*n float32, row n float32, sum n float64, bad n int32, "
+                        "topk_out 1..n int64");
+        goto done;
+    }
+    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
+    {
+        const float *th = (const float *)theta.buf;
+        float *rw = (float *)row.buf;
+        double *sm = (double *)sum.buf;
+        int *bd = (int *)bad.buf;
+        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
+#ifndef _OPENMP
+        nt = 1;
+#endif
+        if (nt < 1) nt = 1;
+        res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
+        if (have_tk) {
+            heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
+            sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
+        }
+        if (res == NULL || (have_tk && (heaps == NULL || sizes == NULL))) { PyErr_NoMemory(); goto done; }
+        Py_ssize_t m = 0;
+        Py_BEGIN_ALLOW_THREADS
+#ifdef _OPENMP
+#pragma omp parallel num_threads(nt) if (nt > 1)
+#endif
+        {
+#ifdef _OPENMP
+            const int t = omp_get_thread_num();
+#pragma omp for schedule(static)
+#else
+            const int t = 0;
+#endif
+            for (Py_ssize_t c = 0; c < nchunks; ++c) {
+                float e[CHUNK];
+                Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+                bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
+                           jb.force_exact, e);
+                window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
+                /* top-K of the updated window sums while they are in cache (static schedule: each thread
+                 * sees its chunks in increasing order, as topk_range expects) */
+                if (have_tk) topk_range(sm, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
+            }
+        }
+        if (have_tk) {  /* merge as topk_f64 does */
+            for (int t = 0; t < nt; ++t) {
+                for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
+                m += sizes[t];
+            }
+            qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
+            if (m > k) m = k;
+            long long *o = (long long *)tko.buf;
+            for (Py_ssize_t i = 0; i < m; ++i) o[i] = (long long)heaps[i].idx;
+        }
+        Py_END_ALLOW_THREADS
+        double best = INFINITY;
+        Py_ssize_t idx = -1, nbad = 0;
+        for (Py_ssize_t c = 0; c < nchunks; ++c) {  /* chunks in index order: ties keep the lowest index */
+            nbad += res[c].nbad;
+            if (res[c].idx >= 0 && res[c].best < best) { best = res[c].best; idx = res[c].idx; }
+        }
+        ret = have_tk ? Py_BuildValue("nnn", idx, nbad, m) : Py_BuildValue("nn", idx, nbad);
+    }
+done:
+    PyMem_RawFree(res);
+    PyMem_RawFree(heaps);
+    PyMem_RawFree(sizes);
+    if (have_tk) PyBuffer_Release(&tko);
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&row);
+    PyBuffer_Release(&sum);
+    PyBuffer_Release(&bad);
+    return ret;
 }
 
 static PyObject *
@@ -705,8 +748,9 @@ static PyMethodDef methods[] = {
      "approx(which, x float32, out float32) -> None: the kernel's inline atan (which = 0) or sin (1) (tests)."},
     {"lookback_dynamic", lookback_dynamic, METH_VARARGS,
      "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
-     "subtract_old) -> (argmin or -1, n_nonfinite): the errors of step_dynamic written into the ring row "
-     "(non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated in place."},
+     "subtract_old, topk_out=None) -> (argmin or -1, n_nonfinite[, m]): the errors of step_dynamic written into "
+     "the ring row (non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated "
+     "in place; with topk_out (int64 (k,)) also the top-k of topk_f64(sum, bad, k) written there (m of them)."},
     {"topk_f64", topk_f64, METH_VARARGS,
      "topk_f64(e float64 (n,), bad int32 (n,) or None, k, nthreads, out int64 (>= min(k, n),)) -> m: the indices "
      "of the m <= k smallest finite e (bad == 0) written to out in the order (e, index)."},
