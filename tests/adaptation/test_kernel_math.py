@@ -23,7 +23,7 @@ def test_atan_matches_float64_to_a_few_ulp_incl_large_arguments():
                         -np.geomspace(1e-30, 1e30, 2001), [0.0, 1.0, -1.0]]).astype(np.float32)
     ref = np.arctan(x.astype(np.float64))
     rel = np.abs(_approx(0, x) - ref) / np.maximum(np.abs(ref), 1e-38)
-    assert rel.max() < 2.5e-7, rel.max()  # measured 1.9e-7
+    assert rel.max() < 2.5e-7, rel.max()  # measured 1.5e-7
     y = _approx(0, np.array([np.inf, -np.inf, np.nan], np.float32))
     assert y[0] == np.float32(np.pi / 2) and y[1] == -np.float32(np.pi / 2) and np.isnan(y[2])
 

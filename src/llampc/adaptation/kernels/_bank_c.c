@@ -48,7 +48,7 @@ typedef struct {
  * coefficients come from benchmarks/fit_kernel_poly.py (minimax on a dense grid, float32 Horner with
  * fma); max errors against numpy float64 measured by tests/adaptation/test_kernel_math.py through the
  * test entry point `approx` below:
- *   atan: relative 1.5e-7 on [0, 1] (script), 1.9e-7 relative incl. the |x| > 1 reduction
+ *   atan: relative 1.5e-7 on [0, 1] (script), 1.5e-7 relative incl. the |x| > 1 reduction
  *         pi/2 - atan(1/x) (test, |x| up to 1e30; +-inf -> +-pi/2, NaN -> NaN);
  *   sin:  absolute 1.4e-7 on [0, pi/2] (script, odd), 1.8e-7 absolute for |x| <= 8 after the
  *         reduction to [-pi, pi] (round(x / 2 pi)) and the reflection x -> +-pi - x (test; the
