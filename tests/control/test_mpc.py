@@ -365,12 +365,36 @@ def test_jit_gives_the_same_rti_step_and_cost_as_the_interpreted_builder():
     x0, u_prev, ref, bnd = fixed_problem()
     a, b = NMPC(MPCSettings(solver="rti", jit=True)), NMPC(MPCSettings(solver="rti", jit=False))
     assert b.jit_status == "off"
-    for _ in range(3):                                   # the later steps use the (compiled) shift
+    for k in range(4):                                   # the later steps use the (compiled) shift
+        if k == 2:
+            assert a.wait_jit() in ("compiled", "cached")
         ra, rb = a.solve(x0, u_prev, ref, bnd, ORCA.theta), b.solve(x0, u_prev, ref, bnd, ORCA.theta)
         np.testing.assert_array_equal(ra.u, rb.u)
+        np.testing.assert_array_equal(ra.x, rb.x)
         assert ra.cost == pytest.approx(float(a._f_J(a._prev_w, a._pack(ref, bnd, ORCA.theta))), rel=1e-9)
-    if a.jit_status in ("compiled", "cached"):           # a second build loads the cached library
-        assert NMPC(MPCSettings(solver="rti", jit=True)).jit_status == "cached"
+    assert NMPC(MPCSettings(solver="rti", jit=True)).jit_status == "cached"   # a second build loads it
+
+
+def test_jit_compiles_in_the_background_and_swaps_in_mid_race(tmp_path, monkeypatch):
+    """Empty cache: the constructor returns at once with the interpreted builder, the compile runs
+    on the JIT thread, and the compiled builder replaces it without changing any result."""
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    x0, u_prev, ref, bnd = fixed_problem()
+    a = NMPC(MPCSettings(solver="rti", jit=True))
+    b = NMPC(MPCSettings(solver="rti", jit=False))
+    assert a.jit_status == "compiling"
+    builders = []
+    for k in range(6):
+        if k == 3:
+            assert a.wait_jit(timeout=300) == "compiled"
+        ra, rb = a.solve(x0, u_prev, ref, bnd, ORCA.theta), b.solve(x0, u_prev, ref, bnd, ORCA.theta)
+        builders.append(a._qp_shift.class_name())
+        np.testing.assert_array_equal(ra.u, rb.u)
+        assert ra.cost == rb.cost
+    assert builders[0] == "SXFunction" and builders[-1] != "SXFunction"
+    assert len(list((tmp_path / "jit").glob("qp_shift-*.so"))) == 1
+    c = NMPC(MPCSettings(solver="rti", jit=True, jit_background=False))
+    assert c.jit_status == "cached" and c._qp_shift.class_name() != "SXFunction"
 
 
 def test_jit_falls_back_without_a_compiler(monkeypatch):

@@ -116,6 +116,9 @@ class APACRaceController(MPCController):
         self.info = {"elm_n_hidden": learner.settings.n_hidden, "elm_window": learner.settings.window,
                      "collect_time_s": learner.settings.collect_time, "collect_mu": self.collect_mu}
 
+    def nmpcs(self) -> list:
+        return [self.nmpc_kinematic, self.nmpc_elm]
+
     @property
     def phase(self) -> str:
         """``"collect"`` (kinematic model) or ``"learned"`` (ELM model)."""

@@ -90,6 +90,11 @@ class Controller(ABC):
     def diagnostics(self) -> StepDiagnostics:
         """Diagnostics of the last step."""
 
+    def wait_ready(self, timeout: float | None = None) -> None:
+        """Block until background set-up work (a JIT compile of the NMPC's QP builder) is done.
+        Never needed for correct results (the interpreted builder gives the same ones); benchmarks
+        call it so that every timed step runs compiled."""
+
 
 class MPCController(Controller):
     """A controller made of a parameter/friction source, the planner and the NMPC.
@@ -109,6 +114,14 @@ class MPCController(Controller):
     @property
     def diagnostics(self) -> StepDiagnostics:
         return self._diag
+
+    def wait_ready(self, timeout: float | None = None) -> None:
+        for nmpc in {id(n): n for n in self.nmpcs()}.values():
+            nmpc.wait_jit(timeout)
+
+    def nmpcs(self) -> list:
+        """The NMPC solvers this controller may use."""
+        return [self.nmpc]
 
     def reset(self, x0: np.ndarray) -> None:
         self.planner.reset()

@@ -43,14 +43,8 @@ Solvers (:attr:`MPCSettings.solver`):
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -58,6 +52,7 @@ from ..errors import LlampcInputError
 from ..settings import non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
+from .jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from .models import PredictionModel
 
 
@@ -65,52 +60,6 @@ def ca_norm_inf(v) -> float:
     import casadi as ca
 
     return float(ca.norm_inf(v))
-
-JIT_CFLAGS = ("-O1", "-shared", "-fPIC")
-"""Flags of the JIT compile (-O1: 0.13 ms per QP build vs 0.18 ms at -O0, 10 s vs 3.5 s to compile)."""
-
-
-def jit_compile(f, cflags=JIT_CFLAGS, compiler: str | None = None):
-    """``(g, status)``: ``g`` is ``f`` (a ``casadi.Function``) compiled to a shared library and loaded
-    with ``casadi.external``, or None when that is impossible (``status`` says why).
-
-    The C source comes from CasADi's code generator; the library is cached at
-    ``cache_dir()/jit/<name>-<sha256 of source, flags, compiler>.so`` (written atomically), so a
-    second construction of the same function only generates and hashes the source (~0.2 s).
-    The compiler is ``$CC`` or ``gcc`` / ``cc`` on the PATH."""
-    import casadi as ca
-
-    from ..fileio import atomic_write_bytes
-    from ..planning.cache import cache_dir
-
-    cc = compiler or os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if not cc or not shutil.which(cc):
-        return None, "no C compiler"
-    name = f.name()
-    try:
-        with tempfile.TemporaryDirectory(prefix="llampc-jit-") as tmp:
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(f)
-            cg.generate(tmp + os.sep)
-            src = Path(tmp, f"{name}.c")
-            h = hashlib.sha256()
-            for part in (src.read_bytes(), repr(tuple(cflags)).encode(), os.path.basename(cc).encode(),
-                         ca.__version__.encode()):
-                h.update(part)
-                h.update(b"|")
-            lib = cache_dir() / "jit" / f"{name}-{h.hexdigest()[:32]}.so"
-            status = "cached"
-            if not lib.is_file():
-                out = Path(tmp, f"{name}.so")
-                r = subprocess.run([cc, *cflags, str(src), "-o", str(out)], capture_output=True, timeout=600)
-                if r.returncode != 0:
-                    return None, f"compile failed: {r.stderr.decode(errors='replace').strip()[:200]}"
-                atomic_write_bytes(lib, out.read_bytes())
-                status = "compiled"
-        return ca.external(name, str(lib)), status
-    except Exception as e:  # noqa: BLE001 - any failure: the caller keeps the interpreted function
-        return None, f"{type(e).__name__}: {e}"
-
 
 NZ = NX + NU + 1
 """Augmented stage state ``z = [x (6), u_prev (2), slack (1)]``."""
@@ -171,6 +120,10 @@ class MPCSettings:
                         "under the plan cache folder, keyed by a hash of the C source, so only the "
                         "first run pays the compile (~10 s); falls back to the interpreted function "
                         "when no compiler is found or compiling fails")
+    jit_background: bool = setting(True, "compile the QP builder on a background thread when it is not "
+                                   "cached (the interpreted builder, same results bit for bit, runs "
+                                   "until it is ready: setup stays ~1 s on a first run); false: "
+                                   "compile before the constructor returns")
 
     def __post_init__(self):
         validate(self)
@@ -215,6 +168,7 @@ class NMPC:
         self.failures = 0
         self.qp_retries = 0
         """How often the fast QP solve failed and HPIPM's robust mode was tried."""
+        self._jit_job = None                     # a background compile of the QP builder, if any
         self.qp_iterations = 0
         """Interior-point (or active-set) iterations of the last QP solve ('rti'/'sqp'; 0 before)."""
         self.H = H = s.horizon
@@ -366,9 +320,12 @@ class NMPC:
             self._conic_robust = self._make_conic("qp_robust", qp, ng_stage, robust=True)
             self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
             self.jit_status = "off"
-            """'off' | 'compiled' | 'cached' (the QP builder runs compiled) | why it fell back."""
+            """'off' | 'compiling' (on the JIT thread; interpreted until then) | 'compiled' | 'cached'
+            (the QP builder runs compiled) | why it fell back to the interpreted builder."""
             if s.jit and s.solver == "rti":
-                self._qp_shift, self.jit_status = self._jit(self._qp_shift)
+                self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
+                self.jit_status = "compiling"
+                self._poll_jit()
             self._qk = np.repeat(np.asarray(qk[1:], float), 2)   # weights of |ref_k|^2 in the constant
             self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
         else:
@@ -421,6 +378,8 @@ class NMPC:
 
     def _solve_rti(self, xu, P):
         """One RTI step on the bound buffers (warm start from the previous solution)."""
+        if self._jit_job is not None:
+            self._poll_jit()
         if self._in_shift is None:
             self._bind_rti_buffers()
         np.copyto(self._in_shift[0], self._prev_w)
@@ -449,12 +408,32 @@ class NMPC:
         x = np.asarray(out[0].full(), float).reshape(-1)
         return x, True, "rti", 1, self._rti_cost(x, float(out[1]), w, P)
 
-    def _jit(self, f):
-        """``(function, status)``: ``f`` compiled (checked against ``f`` at a seeded random point),
-        else ``f`` itself and the reason."""
-        g, status = jit_compile(f)
-        if g is None:
-            return f, status
+    def wait_jit(self, timeout: float | None = None) -> str:
+        """Block until a background compile of the QP builder has finished (or ``timeout`` [s]) and
+        swap the compiled builder in; returns :attr:`jit_status`."""
+        if self._jit_job is not None:
+            self._jit_job.wait(timeout)
+            self._poll_jit()
+        return self.jit_status
+
+    def _poll_jit(self) -> None:
+        """Swap in the compiled QP builder once its compile is done (never blocks)."""
+        job = self._jit_job
+        if job is None or not job.done():
+            return
+        self._jit_job = None
+        g, status = job.load()
+        if g is not None:
+            g, status = self._verified(self._qp_shift, g, status)
+        if g is not None:
+            self._qp_shift = g
+            self._in_shift = None        # rebind the buffers to the compiled function
+        self.jit_status = status
+
+    @staticmethod
+    def _verified(f, g, status):
+        """``(g, status)`` when ``g`` gives exactly ``f``'s outputs at a seeded random point, else
+        ``(None, reason)``."""
         rng = np.random.default_rng(0)
         args = [rng.uniform(-1.0, 1.0, f.size1_in(i)) for i in range(f.n_in())]
         try:
@@ -462,7 +441,7 @@ class NMPC:
                        for a, b in zip(f.call(args), g.call(args)))
         except Exception:  # noqa: BLE001
             same = False
-        return (g, status) if same else (f, "compiled function differs from the interpreted one")
+        return (g, status) if same else (None, "compiled function differs from the interpreted one")
 
     def _make_conic(self, name, qp, ng_stage, robust: bool):
         """The QP solver of the 'rti'/'sqp' step (HPIPM with the stage structure, or another conic)."""

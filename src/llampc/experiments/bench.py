@@ -125,6 +125,9 @@ class _Loop:
         self.controller = build_controller(settings, tables, track, raceline, library)
         self.setup_s = time.perf_counter() - t0
         t0 = time.perf_counter()
+        self.controller.wait_ready()          # a first run compiles the QP builder in the background
+        self.jit_wait_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
         NMPC(mpc_settings(settings, tables), PredictionModel.from_structure("dynamic", ORCA.fixed), ORCA_LIMITS)
         self.solver_setup_s = time.perf_counter() - t0
         self.sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name(settings.scenario, track.name),
@@ -215,7 +218,7 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
         r = {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
              "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
              "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()},
-             "setup_s": lp.setup_s, "solver_setup_s": lp.solver_setup_s,
+             "setup_s": lp.setup_s, "jit_wait_s": lp.jit_wait_s, "solver_setup_s": lp.solver_setup_s,
              "mpc_failures": lp.failures, "ended": lp.ended or "ok",
              "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc)}
         results.append(r)
@@ -293,7 +296,8 @@ def format_table(report: dict) -> str:
     hdr = (f"{'config':{wn}s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
            + " ".join(f"{k:>7s}" for k in PHASES) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
     lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]); setup s = bank "
-              "sampling + solver construction; RSS MB = peak RSS of the configuration in its own process, "
+              "sampling + solver construction (a QP-builder compile on a first run goes on in the background: "
+              "jit_wait_s in --json; timed steps start after it); RSS MB = peak RSS of the configuration in its own process, "
               "+MB = above the process after imports", hdr, "-" * len(hdr)]
     for r in report["results"]:
         s, ph = r["step_ms"], r["phases_ms"]
