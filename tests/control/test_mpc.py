@@ -353,11 +353,26 @@ def test_rti_warm_start_saves_interior_point_iterations_not_accuracy():
 
 def test_other_qp_solvers_give_the_same_rti_step():
     x0, u_prev, ref, bnd = fixed_problem()
-    a = NMPC(MPCSettings(solver="rti")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    a = NMPC(MPCSettings(solver="rti", hpipm_tol=0)).solve(x0, u_prev, ref, bnd, ORCA.theta)  # tight QP
     b = NMPC(MPCSettings(solver="rti", qp_solver="osqp")).solve(x0, u_prev, ref, bnd, ORCA.theta)
     assert a.success and b.success
     np.testing.assert_allclose(b.u, a.u, atol=2e-3)
     assert b.cost == pytest.approx(a.cost, rel=1e-3)
+
+
+def test_default_hpipm_tolerance_keeps_the_applied_input_and_the_predicted_path():
+    """hpipm_tol = 1e-4 stops the interior point early: the input that is applied (u_0) and the
+    predicted positions must stay those of the tight QP; only weakly weighted late duty cycles move."""
+    x0, u_prev, ref, bnd = fixed_problem()
+    loose = NMPC(MPCSettings(solver="rti"))
+    tight = NMPC(MPCSettings(solver="rti", hpipm_tol=0))
+    assert loose.settings.hpipm_tol == 1e-4
+    a = loose.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    b = tight.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert loose.qp_iterations < tight.qp_iterations
+    np.testing.assert_allclose(a.u[0], b.u[0], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(a.x[:, :2], b.x[:, :2], rtol=0, atol=5e-4)
+    assert a.cost == pytest.approx(b.cost, rel=2e-3)
 
 
 # -- JIT-compiled QP builder --------------------------------------------------------------------
@@ -449,7 +464,8 @@ def test_rti_fast_qp_failure_is_retried_in_robust_mode_on_the_buffer_path():
     """With one interior-point iteration allowed the fast QP solve fails every step; the robust
     retry must then give what HPIPM's robust mode gives as the fast solver (same data, fresh memory)."""
     weak = NMPC(MPCSettings(solver="rti", hpipm_iter_max=1))
-    robust = NMPC(MPCSettings(solver="rti", hpipm_mode="robust", hpipm_iter_max=200, hpipm_warm_start=False))
+    robust = NMPC(MPCSettings(solver="rti", hpipm_mode="robust", hpipm_iter_max=200, hpipm_warm_start=False,
+                              hpipm_tol=0))
     a = _circle_steps(weak, 6)
     b = []   # `robust` driven along exactly the states `weak` saw
     R, v = 0.8, 1.5

@@ -97,9 +97,11 @@ class MPCSettings:
                                      "previous solution (primal warm start, about 30 % fewer iterations); "
                                      "'sqp' always starts its QPs cold (accurate at convergence)")
     hpipm_iter_max: int = setting(100, "most HPIPM interior-point iterations per QP", check=positive)
-    hpipm_tol: float = setting(0.0, "HPIPM exit tolerance on all residuals (stationarity, equality, "
-                               "inequality, complementarity); 0 = HPIPM's defaults for the mode",
-                               check=non_negative)
+    hpipm_tol: float = setting(1e-4, "'rti' only: HPIPM exit tolerance on all residuals (stationarity, "
+                               "equality, inequality, complementarity); 0 = HPIPM's defaults for the mode. "
+                               "1e-4: ~6 instead of ~9 interior-point iterations (the QP step's time "
+                               "-27 %), laps within 0.05 % and the same mu error on ETHZ paper-exp2; "
+                               "'sqp' solves its QPs to HPIPM's default accuracy", check=non_negative)
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)
     qp_layout: str = setting("increments", "stage layout of the QP: 'increments' (z = [x, u_prev], "
@@ -451,7 +453,7 @@ class NMPC:
         if robust or s.qp_solver == "hpipm":
             hp = {"mode": "robust", "iter_max": 200, "warm_start": 0} if robust else {
                 "mode": s.hpipm_mode, "iter_max": s.hpipm_iter_max, "warm_start": int(s.hpipm_warm_start and s.solver == "rti")}
-            if s.hpipm_tol > 0 and not robust:
+            if s.hpipm_tol > 0 and s.solver == "rti" and not robust:
                 hp.update(res_g_max=s.hpipm_tol, res_b_max=s.hpipm_tol, res_d_max=s.hpipm_tol,
                           res_m_max=s.hpipm_tol)
             if s.hpipm_mu0 > 0 and not robust:
