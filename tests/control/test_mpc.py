@@ -361,12 +361,12 @@ def test_other_qp_solvers_give_the_same_rti_step():
 
 
 def test_default_hpipm_tolerance_keeps_the_applied_input_and_the_predicted_path():
-    """hpipm_tol = 1e-4 stops the interior point early: the input that is applied (u_0) and the
+    """hpipm_tol = 1e-5 stops the interior point early: the input that is applied (u_0) and the
     predicted positions must stay those of the tight QP; only weakly weighted late duty cycles move."""
     x0, u_prev, ref, bnd = fixed_problem()
     loose = NMPC(MPCSettings(solver="rti"))
     tight = NMPC(MPCSettings(solver="rti", hpipm_tol=0))
-    assert loose.settings.hpipm_tol == 1e-4
+    assert loose.settings.hpipm_tol == 1e-5
     a = loose.solve(x0, u_prev, ref, bnd, ORCA.theta)
     b = tight.solve(x0, u_prev, ref, bnd, ORCA.theta)
     assert loose.qp_iterations < tight.qp_iterations

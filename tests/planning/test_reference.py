@@ -66,3 +66,46 @@ def test_planner_rejects_bad_horizon(setup):
     track, rl = setup
     with pytest.raises(ValueError):
         Planner(rl, ConstantLibrary(len(rl.s), 1.0), track, horizon=0, dt=0.02)
+
+
+def _global_reference(pl, s0, mu):
+    """The definition, over the whole lap: T(s) = int ds / v from the start line (trapezoidal in 1/v),
+    s_k = T^-1(T(s0) + k dt) with whole laps added past the line."""
+    v = np.maximum(np.asarray(pl.library.speed(mu), float) * pl.settings.speed_scale, pl.settings.min_speed)
+    s_ext, v_ext = np.append(pl.s, pl.length), np.append(v, v[0])
+    inv = 1.0 / v_ext
+    T = np.concatenate([[0.0], np.cumsum(np.diff(s_ext) * 0.5 * (inv[1:] + inv[:-1]))])
+    t = np.interp(s0, s_ext, T) + pl.dt * np.arange(1, pl.H + 1)
+    laps = np.floor(t / T[-1])
+    sw = np.interp(t - laps * T[-1], T, s_ext)
+    return sw + laps * pl.length, np.interp(sw, s_ext, v_ext)
+
+
+class WavyLibrary:
+    def __init__(self, s, length):
+        self.s, self.length = s, length
+
+    def speed(self, mu):
+        return mu * (2.0 + np.sin(2 * np.pi * 3 * self.s / self.length))
+
+
+def test_local_lookahead_matches_the_whole_lap_definition(setup):
+    """The hot path integrates T(s) only over the segments the horizon reaches; it must give the
+    points of the whole-lap definition everywhere on the lap, across the start line, at any mu."""
+    track, rl = setup
+    rng = np.random.default_rng(3)
+    for H, dt in ((20, 0.02), (60, 0.05)):           # the second needs the slice to grow
+        pl = Planner(rl, WavyLibrary(rl.s, rl.length), track, horizon=H, dt=dt)
+        for k in list(rng.integers(0, len(rl.s), 40)) + [len(rl.s) - 1, len(rl.s) - 2, 0]:
+            mu = rng.uniform(0.3, 1.2)
+            pl.reset()
+            x = np.r_[rl.xy[k] + rng.normal(0, 0.01, 2), 0, 1, 0, 0]
+            ref = pl.reference(x, mu)
+            s_exp, v_exp = _global_reference(pl, ref.s0, mu)
+            np.testing.assert_allclose(ref.s, s_exp, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ref.v, v_exp, rtol=0, atol=1e-9)
+            # positions on the race line at those arc lengths
+            sw = np.mod(s_exp, rl.length)
+            xy = np.column_stack([np.interp(sw, np.append(rl.s, rl.length), np.append(rl.xy[:, c], rl.xy[0, c]))
+                                  for c in (0, 1)])
+            np.testing.assert_allclose(ref.xy, xy, rtol=0, atol=1e-9)

@@ -97,10 +97,11 @@ class MPCSettings:
                                      "previous solution (primal warm start, about 30 % fewer iterations); "
                                      "'sqp' always starts its QPs cold (accurate at convergence)")
     hpipm_iter_max: int = setting(100, "most HPIPM interior-point iterations per QP", check=positive)
-    hpipm_tol: float = setting(1e-4, "'rti' only: HPIPM exit tolerance on all residuals (stationarity, "
+    hpipm_tol: float = setting(1e-5, "'rti' only: HPIPM exit tolerance on all residuals (stationarity, "
                                "equality, inequality, complementarity); 0 = HPIPM's defaults for the mode. "
-                               "1e-4: ~6 instead of ~9 interior-point iterations (the QP step's time "
-                               "-27 %), laps within 0.05 % and the same mu error on ETHZ paper-exp2; "
+                               "1e-5: 6.3 instead of 8.9 interior-point iterations on average (ETHZ, "
+                               "oracle), laps within 0.15 % and the same mu error on paper-exp2; 1e-4 "
+                               "(5.4) made two QPs fail after the fault-injection test's braking burst; "
                                "'sqp' solves its QPs to HPIPM's default accuracy", check=non_negative)
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)

@@ -113,6 +113,15 @@ class Planner:
         seg = np.diff(self._xy_ext, axis=0)
         self._seg = seg
         self._seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+        # three laps end to end (the reference looks ahead from any point of the first): the hot
+        # path works on a short slice of these, never wraps and never touches the whole lap
+        K, L = self.K, self.length
+        self._s3 = np.concatenate([self.s, self.s + L, self.s + 2 * L, [3 * L]])
+        xyc = self.xy[:, 0] + 1j * self.xy[:, 1]
+        self._xy3 = np.concatenate([xyc, xyc, xyc, xyc[:1]])
+        self._ds3 = np.diff(self._s3)
+        self._window = 48
+        """Race-line segments of the first look-ahead slice (doubled while too short)."""
         # corridor of each race-line point, from the track point it projects to
         s_trk, _ = track.project(self.xy)
         c, _, wl, wr = track.interpolate(s_trk)
@@ -129,36 +138,43 @@ class Planner:
         """Scaled speed profile ``(K,)`` at ``mu`` (cached while mu does not change)."""
         if self._mu_cached != mu:
             v = np.asarray(self.library.speed(mu), float) * self.settings.speed_scale
-            self._v_cached = np.maximum(v, self.settings.min_speed)
-            self._v_ext = np.append(self._v_cached, self._v_cached[0])
-            inv = 1.0 / self._v_ext
-            self._T_ext = np.concatenate([[0.0], np.cumsum(np.diff(self._s_ext) * 0.5 * (inv[1:] + inv[:-1]))])
+            self._v_cached = v = np.maximum(v, self.settings.min_speed)
+            self._v3 = np.concatenate([v, v, v, v[:1]])
+            self._inv3 = 1.0 / self._v3
             self._mu_cached = mu
         return self._v_cached
 
     def project(self, xy) -> tuple[float, float]:
         """Arc length on the race line and signed lateral error (left > 0) of a point."""
-        xy = np.asarray(xy, float)
+        s, e, _ = self._project(np.asarray(xy, float))
+        return float(s % self.length), e
+
+    def _project(self, xy) -> tuple[float, float, int]:
+        """``(s, e, i)``: arc length ``s`` in ``[s_i, s_{i+1}]`` of the nearest segment ``i``, error ``e``."""
         K, w = self.K, self.settings.search_window
-        if self._idx is None:
-            cand = np.arange(K)
+        i0 = self._idx
+        if i0 is None or 2 * w + 1 >= K:
+            sl, cand = slice(0, K), None
+        elif w <= i0 < K - w:
+            sl, cand = slice(i0 - w, i0 + w + 1), None
         else:
-            cand = (self._idx + np.arange(-w, w + 1)) % K
-        rel = xy - self._xy_ext[cand]
-        t = np.clip(np.einsum("ij,ij->i", rel, self._seg[cand]) / self._seg_len2[cand], 0.0, 1.0)
-        d = rel - t[:, None] * self._seg[cand]
+            sl, cand = None, (i0 + np.arange(-w, w + 1)) % K
+        pts, seg, sl2 = ((self._xy_ext[sl], self._seg[sl], self._seg_len2[sl]) if cand is None
+                         else (self._xy_ext[cand], self._seg[cand], self._seg_len2[cand]))
+        rel = xy - pts
+        t = np.clip(np.einsum("ij,ij->i", rel, seg) / sl2, 0.0, 1.0)
+        d = rel - t[:, None] * seg
         dist2 = np.einsum("ij,ij->i", d, d)
         j = int(np.argmin(dist2))
-        if self._idx is not None and dist2[j] > 0.25:  # lost (> 0.5 m away): global search
+        if i0 is not None and dist2[j] > 0.25:  # lost (> 0.5 m away): global search
             self._idx = None
-            return self.project(xy)
-        i = int(cand[j])
+            return self._project(xy)
+        i = int(j + sl.start) if cand is None else int(cand[j])
         self._idx = i
         s = self.s[i] + t[j] * np.sqrt(self._seg_len2[i])
-        seg = self._seg[i]
-        cross = seg[0] * rel[j, 1] - seg[1] * rel[j, 0]
-        e = float(np.sign(cross) * np.sqrt(dist2[j]))
-        return float(s % self.length), e
+        g = self._seg[i]
+        cross = g[0] * rel[j, 1] - g[1] * rel[j, 0]
+        return float(s), float(np.sign(cross) * np.sqrt(dist2[j])), i
 
     def reset(self) -> None:
         """Forget the projection hint (call at the start of a race)."""
@@ -166,22 +182,36 @@ class Planner:
 
     # -- the reference ----------------------------------------------------------------------
     def reference(self, x, mu: float) -> Reference:
-        """Reference for the car in state ``x`` (6,) at friction estimate ``mu``."""
+        """Reference for the car in state ``x`` (6,) at friction estimate ``mu``.
+
+        With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
+        segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
+        horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
         self.speed_profile(mu)
-        s0, e0 = self.project(x[:2])
-        L, T_lap = self.length, self._T_ext[-1]
-        t = np.interp(s0, self._s_ext, self._T_ext) + self.dt * np.arange(1, self.H + 1)
-        laps = np.floor(t / T_lap)
-        sw = np.interp(t - laps * T_lap, self._T_ext, self._s_ext)
-        s = sw + laps * L
-        sw = np.where(sw >= L, sw - L, sw)
-        v = np.interp(sw, self._s_ext, self._v_ext)
-        xy = np.column_stack([np.interp(sw, self._s_ext, self._xy_ext[:, 0]),
-                              np.interp(sw, self._s_ext, self._xy_ext[:, 1])])
-        idx = np.searchsorted(self._s_ext, sw, side="right") - 1
-        idx = np.clip(idx, 0, self.K - 1)
+        s0, e0, i = self._project(np.asarray(x[:2], float))
+        K, H = self.K, self.H
+        tk = self.dt * np.arange(1, H + 1)
+        m = self._window
+        while True:
+            hi = min(i + m, 3 * K)
+            s_w = self._s3[i:hi + 1]
+            inv = self._inv3[i:hi + 1]
+            T = np.zeros(hi + 1 - i)
+            np.cumsum(self._ds3[i:hi] * 0.5 * (inv[1:] + inv[:-1]), out=T[1:])
+            t = np.interp(s0, s_w, T) + tk
+            if t[-1] <= T[-1]:
+                break
+            if hi == 3 * K:
+                raise LlampcInputError(f"the horizon ({H} x {self.dt} s) is longer than two laps of the "
+                                       "speed profile")
+            m *= 2
+        s = np.interp(t, T, s_w)
+        v = np.interp(s, s_w, self._v3[i:hi + 1])
+        xyc = np.interp(s, s_w, self._xy3[i:hi + 1])
+        xy = np.column_stack([xyc.real, xyc.imag])
         # nearest race-line point's corridor (race-line spacing is a few cm)
-        nxt = (idx + 1) % self.K
-        pick = np.where(sw - self.s[idx] > 0.5 * (self._s_ext[idx + 1] - self.s[idx]), nxt, idx)
+        j = np.clip(np.searchsorted(s_w, s, side="right") - 1, 0, len(s_w) - 2)
+        j = np.where(s - s_w[j] > 0.5 * (s_w[j + 1] - s_w[j]), j + 1, j)
+        pick = (i + j) % K
         corridor = Boundary(self._c[pick], self._n[pick], self._lo[pick], self._hi[pick])
-        return Reference(xy, s, v, s0, e0, corridor)
+        return Reference(xy, s, v, s0 % self.length, e0, corridor)
