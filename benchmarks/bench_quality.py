@@ -6,7 +6,7 @@ and the float64 numpy bank. Same track, scenario, bank (same seed), 3 laps. Repo
 the mu estimate over the race, and their relative differences (the issue asks <= 0.5 %).
 
     python benchmarks/bench_quality.py [--reference sqp|ipopt] [--bank-size 20000] [--laps 3]
-        [--track ../shared/tracks/ethz.csv] [--scenario paper-exp2] [--json out.json]
+        [--track T [T ...]] [--scenario paper-exp1 paper-exp2 ...] [--json out.json]
 """
 
 from __future__ import annotations
@@ -30,22 +30,14 @@ def race(track, scenario, n, laps, solver, backend, seed):
     return r, time.perf_counter() - t0
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--reference", default="sqp", choices=["sqp", "ipopt"])
-    ap.add_argument("--bank-size", type=int, default=20000)
-    ap.add_argument("--laps", type=int, default=3)
-    ap.add_argument("--track", default=None)
-    ap.add_argument("--scenario", default="paper-exp2")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    track = default_track() if a.track is None else a.track
+def compare(track, scenario, a) -> dict:
+    """Fast and reference race of one (track, scenario) cell; prints and returns the comparison."""
     runs = {"fast (rti, c float32)": ("rti", "c"),
             f"reference ({a.reference}, numpy64)": (a.reference, "numpy64")}
     out = {}
+    print(f"== {Path(track).stem if track else 'default'} / {scenario}")
     for name, (solver, backend) in runs.items():
-        r, wall = race(track, a.scenario, a.bank_size, a.laps, solver, backend, a.seed)
+        r, wall = race(track, scenario, a.bank_size, a.laps, solver, backend, a.seed)
         s, tr = r.summary, r.trace
         out[name] = {"lap_times_s": s["lap_times_s"], "end_reason": s["end_reason"],
                      "violation_time_s": s["violation_time_s"], "mu_est": tr["mu_est"],
@@ -62,8 +54,8 @@ def main(argv=None):
     mf, mr = np.asarray(fast["mu_est"][:n], float), np.asarray(ref["mu_est"][:n], float)
     rel_mu = np.abs(mf - mr) / np.abs(mr)
     mu_true = np.asarray(ref["mu_true"][:n], float)
-    # mu estimate per lap segment: mean over each lap's steps and the final value
     summary = {
+        "track": str(track), "scenario": scenario,
         "lap_time_rel_diff": rel_lap.tolist(),
         "total_time_rel_diff": float((lt_f[:m].sum() - lt_r[:m].sum()) / lt_r[:m].sum()) if m else None,
         "mu_rel_diff_mean": float(np.mean(rel_mu)), "mu_rel_diff_median": float(np.median(rel_mu)),
@@ -79,11 +71,33 @@ def main(argv=None):
           f"race-mean mu {100 * summary['mu_mean_rel_diff']:+.3f} %")
     print(f"mean |mu_est - mu_true|: fast {summary['mu_abs_err_vs_true']['fast']:.4f}, reference "
           f"{summary['mu_abs_err_vs_true']['reference']:.4f}")
+    for v in out.values():
+        for k in ("mu_est", "mu_true", "t"):
+            v[k] = np.asarray(v[k], float).tolist()
+    return {"runs": out, "summary": summary}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reference", default="sqp", choices=["sqp", "ipopt"])
+    ap.add_argument("--bank-size", type=int, default=20000)
+    ap.add_argument("--laps", type=int, default=3)
+    ap.add_argument("--track", nargs="+", default=None, help="one or more tracks (default: ETHZ)")
+    ap.add_argument("--scenario", nargs="+", default=["paper-exp2"], help="one or more scenarios")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    tracks = [default_track()] if a.track is None else a.track
+    cells = [compare(t, sc, a) for t in tracks for sc in a.scenario]
+    print("\ncell                      laps fast vs reference                 total     race-mean mu  mu p95")
+    for c in cells:
+        sm = c["summary"]
+        print(f"{Path(sm['track']).stem + ' / ' + sm['scenario']:25s} "
+              f"{' '.join(f'{100 * d:+.3f}%' for d in sm['lap_time_rel_diff']):38s} "
+              f"{100 * (sm['total_time_rel_diff'] or np.nan):+.3f}%  {100 * sm['mu_mean_rel_diff']:+.3f}%      "
+              f"{100 * sm['mu_rel_diff_p95']:.2f}%")
     if a.json:
-        for v in out.values():
-            for k in ("mu_est", "mu_true", "t"):
-                v[k] = np.asarray(v[k], float).tolist()
-        a.json.write_text(json.dumps({"runs": out, "summary": summary}, indent=1))
+        a.json.write_text(json.dumps(cells if len(cells) > 1 else cells[0], indent=1))
 
 
 if __name__ == "__main__":
