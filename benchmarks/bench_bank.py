@@ -7,6 +7,9 @@ turn) so load changes on a shared machine hit all columns alike; compare ratios,
 
     python benchmarks/bench_bank.py [--sizes 1000 10000 20000 100000 1000000] [--budget 1.5]
                                     [--isa]     # also time a build without the AVX2 clone
+    python benchmarks/bench_bank.py --ab REV [--sizes 20000 100000 1000000] [--budget 3]
+        # LookBack.update with the C kernel of git revision REV vs the working tree, 1 and 2
+        # threads, hot loop and with ~300 KB of numpy work between steps (cold caches), interleaved
 """
 
 from __future__ import annotations
@@ -44,6 +47,64 @@ def baseline_module():
     return mod
 
 
+def build_module(src_text: str, name: str, extra=()):
+    """Compile C source text into a temporary extension module (setup.py's flags) and import it."""
+    tmp = Path(tempfile.mkdtemp())
+    c = tmp / f"{name}.c"
+    c.write_text(src_text.replace("PyInit__bank_c", f"PyInit_{name}").replace('"_bank_c"', f'"{name}"'))
+    so = tmp / (name + sysconfig.get_config_var("EXT_SUFFIX"))
+    cmd = ["gcc", "-O3", "-ffast-math", "-fno-strict-aliasing", "-std=c99", "-fopenmp", "-fPIC", "-shared",
+           *extra, f"-I{sysconfig.get_paths()['include']}", str(c), "-o", str(so), "-lm"]
+    subprocess.run(cmd, check=True)
+    spec = importlib.util.spec_from_file_location(name, so)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def ab_lookback(rev: str, sizes, budget: float):
+    """LookBack.update, kernel of `rev` vs the working tree, side by side (see the module docstring)."""
+    old_src = subprocess.run(["git", "show", f"{rev}:src/llampc/adaptation/kernels/_bank_c.c"], check=True,
+                             capture_output=True, text=True, cwd=SRC.parents[4]).stdout
+    mods = {"old": build_module(old_src, "_bank_c_old"), "new": build_module(SRC.read_text(), "_bank_c_new")}
+    data = samples(64)
+    junk = np.random.default_rng(1).standard_normal(40_000)  # 320 KB
+    print(f"LookBack.update [ms] median (p90), old = {rev}, new = working tree; 'cold' = ~300 KB numpy work between steps")
+    for n in sizes:
+        bank = sample_bank(n, None, np.random.default_rng(0))
+        looks = {}
+        for thr in (1, 2):
+            for tag, mod in mods.items():
+                lb = LookBack(bank, window=10, threads=thr)
+                lb._fused._mod = mod
+                looks[(tag, thr)] = lb
+        times = {(k, cold): [] for k in looks for cold in (0, 1)}
+        t0, i = time.perf_counter(), 0
+        while True:
+            s = data[i % len(data)]
+            for cold in (0, 1):
+                for k, lb in looks.items():
+                    if cold:
+                        junk.sort()
+                        junk[:] = junk[::-1] * 1.0001
+                    else:
+                        lb.update(*s)  # warm the same loop once
+                    t = time.perf_counter()
+                    lb.update(*s)
+                    times[(k, cold)].append(time.perf_counter() - t)
+            i += 1
+            if i >= 5 and (time.perf_counter() - t0 > budget or i >= 3000):
+                break
+        line = []
+        for cold in (0, 1):
+            for thr in (1, 2):
+                o = np.array(times[(("old", thr), cold)][2:]) * 1e3
+                nw = np.array(times[(("new", thr), cold)][2:]) * 1e3
+                line.append(f"{'cold' if cold else 'hot '} {thr}thr old {np.median(o):.3f} ({np.percentile(o, 90):.3f}) "
+                            f"new {np.median(nw):.3f} ({np.percentile(nw, 90):.3f}) ratio {np.median(o) / np.median(nw):.2f}x")
+        print(f"N={n} ({i} rounds):\n  " + "\n  ".join(line))
+
+
 class BaselineCKernel(CKernel):
     def __init__(self, mod, *a, **kw):
         super().__init__(*a, **kw)
@@ -74,7 +135,11 @@ def main(argv=None):
     ap.add_argument("--budget", type=float, default=1.5, help="seconds of timing per N")
     ap.add_argument("--isa", action="store_true", help="also time the C kernel built without the AVX2 clone")
     ap.add_argument("--no-numpy64", action="store_true")
+    ap.add_argument("--ab", metavar="REV", help="A/B of LookBack.update: C kernel at git REV vs working tree")
     a = ap.parse_args(argv)
+    if a.ab:
+        ab_lookback(a.ab, a.sizes, a.budget)
+        return
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} CPUs, C kernel: "
           f"{c_build_info() if c_available() else 'not built'}")
     base = baseline_module() if (a.isa and c_available()) else None

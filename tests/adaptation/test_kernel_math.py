@@ -74,3 +74,67 @@ def test_diverging_models_stay_non_finite():
                                                                [0.5, 0.3], np.array([0.04, 0, 0.3, 2, 0.3, 2.0]),
                                                                0.02)
     assert np.isfinite(e[0]) and not np.isfinite(e[1])
+
+
+def _approx2(y, x):
+    from llampc.adaptation.kernels import _bank_c
+
+    y = np.ascontiguousarray(y, np.float32)
+    x = np.ascontiguousarray(x, np.float32)
+    out = np.empty_like(y)
+    _bank_c.approx(2, y, out, x)
+    return out
+
+
+def test_slip_angle_atan_of_a_ratio_with_one_division():
+    # atan(y / x), x = max(vx, V_SLIP_MIN) > 0, y = omega * l +- vy: every octant, ratios 1e-30..1e30, |y| = x
+    rng = np.random.default_rng(5)
+    x = np.concatenate([np.full(200_001, 0.1), rng.uniform(0.1, 5, 200_001), np.geomspace(1e-15, 1e15, 200_001)])
+    y = np.concatenate([np.linspace(-5, 5, 200_001), rng.uniform(-1, 1, 200_001) * rng.choice([1e-3, 1, 1e3], 200_001),
+                        np.geomspace(1e15, 1e-15, 200_001) * rng.choice([-1, 1], 200_001)])
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    got = _approx2(y, x)
+    rel = np.abs(got - ref) / np.maximum(np.abs(ref), 1e-38)
+    assert rel.max() < 2.5e-7, rel.max()  # measured 1.6e-7 (one rounding of the ratio + the polynomial's 1.5e-7)
+    eq = _approx2(np.float32([0.3, -0.3, 0.0, -0.0]), np.float32([0.3, 0.3, 0.1, 0.1]))
+    assert abs(eq[0] - np.pi / 4) < 1e-7 and abs(eq[1] + np.pi / 4) < 1e-7 and eq[2] == 0 and eq[3] == 0
+    inf = _approx2(np.float32([np.inf, -np.inf]), np.float32([0.1, 0.1]))
+    assert inf[0] == np.float32(np.pi / 2) and inf[1] == -np.float32(np.pi / 2)
+
+
+def test_small_angle_sin_cos_on_the_range_the_kernel_relies_on():
+    # the heading of RK4 stages 2-4 by angle addition: sin/cos of d = c h omega for |d| <= D_MAX = 0.5
+    from llampc.adaptation.kernels import _bank_c
+
+    d = np.concatenate([np.linspace(-0.5, 0.5, 1_000_001), np.geomspace(1e-30, 0.5, 10001)]).astype(np.float32)
+    s, c = np.empty_like(d), np.empty_like(d)
+    _bank_c.approx(3, d, s)
+    _bank_c.approx(4, d, c)
+    d64 = d.astype(np.float64)
+    assert np.max(np.abs(s - np.sin(d64))) < 6e-8 and np.max(np.abs(c - np.cos(d64))) < 6e-8
+    nz = d64 != 0
+    assert np.max(np.abs(s[nz] - np.sin(d64[nz])) / np.abs(np.sin(d64[nz]))) < 2.5e-7  # relative near 0 too
+
+
+@pytest.mark.parametrize("substeps", [1, 2])
+@pytest.mark.parametrize("omega", [6.0, 24.0, 25.5, 40.0, -120.0])
+def test_heading_by_angle_addition_and_its_fallback_agree_with_float64(omega, substeps):
+    # |d| = h omega at the last stage crosses D_MAX = 0.5 near |omega| = 25 (dt 0.02, one substep): counted
+    # with an instrumented build, 6 and 24 take the angle addition at every stage, 25.5 and 40 fall back
+    # to sin/cos of psi directly at the last stage (one substep), -120 at every stage (one substep) and in
+    # the first substep's stages 3-4 (two)
+    rng = np.random.default_rng(int(abs(omega)) + substeps)
+    bank = sample_bank(2500, None, rng)
+    ref_k = make_kernel(bank, np.ones(6), "numpy64", substeps=substeps)
+    k = make_kernel(bank, np.ones(6), "c", substeps=substeps)
+    for psi in (0.3, -3.1, 2.9):
+        x = np.array([4.0, -3.0, psi, 2.5, 0.3, omega])
+        u = np.array([0.5, 0.2])
+        xo = x + np.array([0.05, 0.01, 0.02 * omega, 0.02, -0.01, 0.3])
+        ref = ref_k.step(x, u, xo, 0.02)
+        got = k.step(x, u, xo, 0.02)
+        fin = np.isfinite(ref)
+        assert np.array_equal(fin, np.isfinite(got))
+        d = np.abs(np.sqrt(got[fin].astype(np.float64)) - np.sqrt(ref[fin]))  # bounds the prediction error
+        assert np.max(d) < 2e-5 * max(1.0, abs(omega) / 10), np.max(d)

@@ -71,6 +71,17 @@ typedef struct {
 #define PI_HI 3.140625f                        /* 8 significant bits: k * PI_HI exact */
 #define PI_LO 9.67653589793e-4f                /* pi - PI_HI */
 #define INV_TWO_PI 0.159154943091895335769f
+/* sin/cos of a small angle d (|d| <= D_MAX) by Taylor polynomials, for the heading of RK4 stages 2-4 by
+ * angle addition from the substep's start heading (see bank_substep_impl): truncation errors
+ * |d|^9 / 9! <= 5.4e-9 (sin) and |d|^10 / 10! <= 2.7e-10 (cos) at |d| = 0.5 */
+#define D_MAX 0.5f
+#define SD_C1 -0.16666667f
+#define SD_C2 0.008333333f
+#define SD_C3 -0.0001984127f
+#define CD_C1 -0.5f
+#define CD_C2 0.041666668f
+#define CD_C3 -0.0013888889f
+#define CD_C4 2.4801588e-05f
 
 static inline __attribute__((always_inline)) float fast_atan(float x)
 {
@@ -84,6 +95,24 @@ static inline __attribute__((always_inline)) float fast_atan(float x)
     p = z + z * t * p;
     float r = big ? HALF_PI_F - p : p;
     return copysignf(r, x);
+}
+
+/* atan(y / x) for x > 0 (the slip angles, x = max(vx, V_SLIP_MIN)) with one division: the atan2-style
+ * reduction z = min(|y|, x) / max(|y|, x) in [0, 1], then pi/2 - atan(z) where |y| > x, and the sign of
+ * y (the same polynomial as fast_atan; z is one rounding of the exact ratio instead of the two of
+ * (y * (1 / x)) and 1 / t).  y = +-inf -> +-pi/2. */
+static inline __attribute__((always_inline)) float fast_atan_ratio(float y, float x)
+{
+    float a = fabsf(y);
+    int big = a > x;
+    float z = (big ? x : a) / (big ? a : x);
+    float t = z * z;
+    float p = ATAN_C8;
+    p = p * t + ATAN_C7; p = p * t + ATAN_C6; p = p * t + ATAN_C5; p = p * t + ATAN_C4;
+    p = p * t + ATAN_C3; p = p * t + ATAN_C2; p = p * t + ATAN_C1;
+    p = z + z * t * p;
+    float r = big ? HALF_PI_F - p : p;
+    return copysignf(r, y);
 }
 
 static inline __attribute__((always_inline)) float fast_sin(float x)
@@ -102,6 +131,17 @@ static inline __attribute__((always_inline)) float fast_sin(float x)
     return copysignf(p, r);
 }
 
+static inline __attribute__((always_inline)) void small_sincos(float d, float *sd, float *cd)
+{
+    float t = d * d;
+    float ps = SD_C3;
+    ps = ps * t + SD_C2; ps = ps * t + SD_C1;
+    *sd = d + d * t * ps;
+    float pc = CD_C4;
+    pc = pc * t + CD_C3; pc = pc * t + CD_C2; pc = pc * t + CD_C1;
+    *cd = 1.0f + t * pc;
+}
+
 /* The part of the right-hand side that does not depend on the model's parameters: slip angles,
  * sin/cos psi, rolling-resistance sign.  exact_tanh = 0: tanh(vx / V_ROLL) replaced by sign(vx), exact
  * in float32 for |vx| >= 0.1 (tanh(t) rounds to +-1 for |t| >= 9.1); *slow is set where |vx| < 0.1 and
@@ -112,11 +152,16 @@ static inline __attribute__((always_inline)) void
 rhs_shared(const consts_t *c, float psi, float vx, float vy, float om, const int with_xy, const int exact_tanh,
            shared_t *sh, int *slow)
 {
-    float vx_s = fmaxf(vx, V_SLIP_MIN);
-    float inv_vx = 1.0f / vx_s;  /* vx_s > 0: atan2(y, vx_s) = atan(y / vx_s) */
+    float vx_s = fmaxf(vx, V_SLIP_MIN);  /* > 0: atan2(y, vx_s) = atan(y / vx_s) */
     float steer = c->delta * fminf(fmaxf(vx * (1.0f / V_SLIP_MIN), 0.0f), 1.0f);
+#ifndef BANK_OLD_SLIP
+    sh->af = steer - fast_atan_ratio(om * c->lf + vy, vx_s);
+    sh->ar = fast_atan_ratio(om * c->lr - vy, vx_s);
+#else
+    float inv_vx = 1.0f / vx_s;
     sh->af = steer - fast_atan((om * c->lf + vy) * inv_vx);
     sh->ar = fast_atan((om * c->lr - vy) * inv_vx);
+#endif
     if (exact_tanh) {
         sh->tt = tanhf(fminf(fmaxf(vx * (1.0f / V_ROLL), -10.0f), 10.0f));
     } else {
@@ -165,7 +210,11 @@ forces(const consts_t *c, float gf, float gr, float df, float dr, float cr0, flo
  * at N = 2e4 on AVX-512).  The operations and their order per model are those of one fused RK4 step.
  *
  * first = 1 (first substep: inc is 0, every model starts from s0): the shared part of the first stage
- * comes precomputed in *sh0.  Returns whether some stage speed had |vx| < 0.1 (only tracked when
+ * comes precomputed in *sh0.  sin/cos psi of the stages: psi = bp + d with bp the substep's start heading
+ * (sin/cos bp shared by all models in the first substep, two fast_sin per model in later ones) and
+ * d = c h omega, by angle addition with small_sincos(d) (6 fast_sin per model and substep fewer:
+ * 1.04-1.06x at N = 2e4); where some |d| of a block exceeds D_MAX at a stage (|omega| > 25 rad/s at
+ * h = 0.02), that block's stage takes sin/cos of psi directly.  Returns whether some stage speed had |vx| < 0.1 (only tracked when
  * exact_tanh = 0; the caller then recomputes the chunk with exact_tanh = 1). */
 #ifndef BLK
 #define BLK 128
@@ -187,6 +236,7 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
     float sp[BLK], su[BLK], sv[BLK], sw[BLK];          /* the current stage's state */
     float ax[BLK], ay[BLK], ap[BLK], au[BLK], av[BLK], aw[BLK];  /* k1 + 2 k2 + 2 k3 + k4 */
     float AF[BLK], AR[BLK], TT[BLK], GF[BLK], GR[BLK];
+    float sb[BLK], cb[BLK], dd[BLK];  /* sin/cos of the start heading bp, the stage's heading step d */
     for (Py_ssize_t b0 = lo; b0 < hi; b0 += BLK) {
         const Py_ssize_t m = hi - b0 < BLK ? hi - b0 : BLK, o = b0 - lo;
         const float *restrict Bf = th + b0, *restrict Br = th + n + b0, *restrict Cf = th + 2 * n + b0;
@@ -199,10 +249,36 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
             else { bp[j] = psi0 + ip[j]; bu[j] = vx0 + iu[j]; bv[j] = vy0 + iv[j]; bw[j] = om0 + iw[j]; }
             sp[j] = bp[j]; su[j] = bu[j]; sv[j] = bv[j]; sw[j] = bw[j];
         }
+#ifndef BANK_OLD_PSI
+        if (with_xy) {  /* the stages' sin/cos psi = sin/cos(bp + d) by angle addition */
+            if (first)
+                for (Py_ssize_t j = 0; j < m; ++j) { sb[j] = s1.spsi; cb[j] = s1.cpsi; }
+            else
+                for (Py_ssize_t j = 0; j < m; ++j) { sb[j] = fast_sin(bp[j]); cb[j] = fast_sin(bp[j] + HALF_PI_F); }
+            for (Py_ssize_t j = 0; j < m; ++j) dd[j] = 0.0f;  /* stage 1: d = 0, sin/cos psi = sb, cb exactly */
+        }
+#endif
+        int far = 0;  /* some |d| > D_MAX in this block at this stage: sin/cos psi directly, as before */
         for (int st = 0; st < 4; ++st) {
             const float cn = cnext[st], ws = wst[st];
             const int pre = first && st == 0;  /* the shared part is s1 */
-            if (!pre) {
+#ifdef BANK_OLD_PSI
+            far = 1;
+#endif
+            if (!pre && with_xy && !far) {
+                for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 1, as below with sin/cos psi by angle addition */
+                    shared_t sh;
+                    rhs_shared(&c, sp[j], su[j], sv[j], sw[j], 0, exact_tanh, &sh, &slow);
+                    float sd, cd;
+                    small_sincos(dd[j], &sd, &cd);
+                    sh.spsi = sb[j] * cd + cb[j] * sd;
+                    sh.cpsi = cb[j] * cd - sb[j] * sd;
+                    AF[j] = sh.af; AR[j] = sh.ar; TT[j] = sh.tt;
+                    const float dx = su[j] * sh.cpsi - sv[j] * sh.spsi, dy = su[j] * sh.spsi + sv[j] * sh.cpsi;
+                    if (st == 0) { ax[j] = dx; ay[j] = dy; ap[j] = sw[j]; }
+                    else { ax[j] += ws * dx; ay[j] += ws * dy; ap[j] += ws * sw[j]; }
+                }
+            } else if (!pre) {
                 for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 1: slip angles, rolling sign, sin/cos psi */
                     shared_t sh;
                     rhs_shared(&c, sp[j], su[j], sv[j], sw[j], with_xy, exact_tanh, &sh, &slow);
@@ -228,17 +304,22 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
                 else { sh.af = AF[j]; sh.ar = AR[j]; }
                 pacejka_args(Bf[j], Br[j], Cf[j], Cr[j], &sh, &GF[j], &GR[j]);
             }
+            float dmax = 0.0f;
             for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 3: tire forces, velocity derivatives, next stage */
                 float du, dv, dw;
                 forces(&c, GF[j], GR[j], Df[j], Dr[j], Cr0[j], Cr2[j], pre ? s1.tt : TT[j], su[j], sv[j], sw[j],
                        &du, &dv, &dw);
                 if (st == 0) { au[j] = du; av[j] = dv; aw[j] = dw; }
                 else { au[j] += ws * du; av[j] += ws * dv; aw[j] += ws * dw; }
+                dd[j] = cn * sw[j];  /* (cn = 0 after the last stage) */
                 if (st < 3) {
-                    sp[j] = bp[j] + cn * sw[j];
+                    sp[j] = bp[j] + dd[j];
                     su[j] = bu[j] + cn * du; sv[j] = bv[j] + cn * dv; sw[j] = bw[j] + cn * dw;
                 }
             }
+            if (with_xy && st < 3)  /* (a separate loop: the max reduction vectorises there) */
+                for (Py_ssize_t j = 0; j < m; ++j) dmax = fmaxf(dmax, fabsf(dd[j]));
+            far = !(dmax <= D_MAX);  /* NaN or inf d: sin/cos directly (non-finite stays non-finite) */
         }
         for (Py_ssize_t j = 0; j < m; ++j) {
             if (with_xy) { ix[j] += h6 * ax[j]; iy[j] += h6 * ay[j]; }
@@ -690,31 +771,41 @@ done:
     return ret;
 }
 
-/* Test entry point: the kernel's inline approximations on a float32 array (0: atan, 1: sin). */
-BANK_CLONES static void approx_loop(int which, Py_ssize_t n, const float *restrict x, float *restrict y)
+/* Test entry point: the kernel's inline approximations on a float32 array (0: atan, 1: sin,
+ * 2: atan(x / x2) for x2 > 0 (slip angles), 3: sin of a small angle, 4: its cos). */
+BANK_CLONES static void approx_loop(int which, Py_ssize_t n, const float *restrict x, const float *restrict x2,
+                                    float *restrict y)
 {
-    if (which == 0)
-        for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_atan(x[j]);
-    else
-        for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_sin(x[j]);
+    float sd, cd;
+    switch (which) {
+    case 0: for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_atan(x[j]); break;
+    case 1: for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_sin(x[j]); break;
+    case 2: for (Py_ssize_t j = 0; j < n; ++j) y[j] = fast_atan_ratio(x[j], x2[j]); break;
+    case 3: for (Py_ssize_t j = 0; j < n; ++j) { small_sincos(x[j], &sd, &cd); y[j] = sd; } break;
+    default: for (Py_ssize_t j = 0; j < n; ++j) { small_sincos(x[j], &sd, &cd); y[j] = cd; } break;
+    }
 }
 
 static PyObject *
 approx(PyObject *self, PyObject *args)
 {
-    Py_buffer x = {0}, y = {0};
+    Py_buffer x = {0}, y = {0}, x2 = {0};
     int which;
-    if (!PyArg_ParseTuple(args, "iy*w*", &which, &x, &y)) return NULL;
+    if (!PyArg_ParseTuple(args, "iy*w*|y*", &which, &x, &y, &x2)) return NULL;
     PyObject *ret = NULL;
-    if (x.len != y.len || x.len % (Py_ssize_t)sizeof(float) != 0 || which < 0 || which > 1) {
-        PyErr_SetString(PyExc_ValueError, "approx: which in {0, 1}, x and out the same number of float32");
+    if (x.len != y.len || x.len % (Py_ssize_t)sizeof(float) != 0 || which < 0 || which > 4
+        || (which == 2) != (x2.buf != NULL) || (which == 2 && x2.len != x.len)) {
+        PyErr_SetString(PyExc_ValueError, "approx: which in 0..4, x, out (and x2 for which = 2 only) the same "
+                                          "number of float32");
     } else {
-        approx_loop(which, x.len / (Py_ssize_t)sizeof(float), (const float *)x.buf, (float *)y.buf);
+        approx_loop(which, x.len / (Py_ssize_t)sizeof(float), (const float *)x.buf, (const float *)x2.buf,
+                    (float *)y.buf);
         Py_INCREF(Py_None);
         ret = Py_None;
     }
     PyBuffer_Release(&x);
     PyBuffer_Release(&y);
+    if (x2.buf != NULL) PyBuffer_Release(&x2);
     return ret;
 }
 
@@ -745,7 +836,8 @@ static PyMethodDef methods[] = {
      "nthreads, out, exact_tanh=False) -> None: weighted squared one-step errors of n dynamic-bicycle models "
      "(float32); exact_tanh (tests) forces the tanhf path the kernel otherwise takes only where |vx| < 0.1."},
     {"approx", approx, METH_VARARGS,
-     "approx(which, x float32, out float32) -> None: the kernel's inline atan (which = 0) or sin (1) (tests)."},
+     "approx(which, x float32, out float32, x2 float32 = None) -> None: the kernel's inline atan (which = 0), "
+     "sin (1), atan(x / x2) for x2 > 0 (2), small-angle sin (3) and cos (4) (tests)."},
     {"lookback_dynamic", lookback_dynamic, METH_VARARGS,
      "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
      "subtract_old, topk_out=None) -> (argmin or -1, n_nonfinite[, m]): the errors of step_dynamic written into "
