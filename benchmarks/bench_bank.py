@@ -62,14 +62,14 @@ def build_module(src_text: str, name: str, extra=()):
     return mod
 
 
-def ab_lookback(rev: str, sizes, budget: float):
+def ab_lookback(rev: str, sizes, budget: float, junk_kb: int = 300):
     """LookBack.update, kernel of `rev` vs the working tree, side by side (see the module docstring)."""
     old_src = subprocess.run(["git", "show", f"{rev}:src/llampc/adaptation/kernels/_bank_c.c"], check=True,
                              capture_output=True, text=True, cwd=SRC.parents[4]).stdout
     mods = {"old": build_module(old_src, "_bank_c_old"), "new": build_module(SRC.read_text(), "_bank_c_new")}
     data = samples(64)
-    junk = np.random.default_rng(1).standard_normal(40_000)  # 320 KB
-    print(f"LookBack.update [ms] median (p90), old = {rev}, new = working tree; 'cold' = ~300 KB numpy work between steps")
+    junk = np.random.default_rng(1).standard_normal(max(1, junk_kb * 128))  # junk_kb KB of float64
+    print(f"LookBack.update [ms] median (p90), old = {rev}, new = working tree; 'cold' = {junk_kb} KB numpy work between steps")
     for n in sizes:
         bank = sample_bank(n, None, np.random.default_rng(0))
         looks = {}
@@ -85,8 +85,8 @@ def ab_lookback(rev: str, sizes, budget: float):
             for cold in (0, 1):
                 for k, lb in looks.items():
                     if cold:
-                        junk.sort()
-                        junk[:] = junk[::-1] * 1.0001
+                        junk[:] = junk[::-1].copy()  # reads and writes all of it, stays bounded
+                        junk *= -1.0
                     else:
                         lb.update(*s)  # warm the same loop once
                     t = time.perf_counter()
@@ -136,9 +136,10 @@ def main(argv=None):
     ap.add_argument("--isa", action="store_true", help="also time the C kernel built without the AVX2 clone")
     ap.add_argument("--no-numpy64", action="store_true")
     ap.add_argument("--ab", metavar="REV", help="A/B of LookBack.update: C kernel at git REV vs working tree")
+    ap.add_argument("--junk-kb", type=int, default=300, help="--ab: KB of numpy work between 'cold' steps")
     a = ap.parse_args(argv)
     if a.ab:
-        ab_lookback(a.ab, a.sizes, a.budget)
+        ab_lookback(a.ab, a.sizes, a.budget, a.junk_kb)
         return
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} CPUs, C kernel: "
           f"{c_build_info() if c_available() else 'not built'}")
