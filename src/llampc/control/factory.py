@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..errors import ConfigError
@@ -10,6 +12,27 @@ from ..vehicle import ORCA, ORCA_LIMITS
 from .controllers import LLAController, NominalController, OracleController
 from .models import PredictionModel
 from .mpc import NMPC, MPCSettings
+
+
+BANK_THREADS_ENV = "LLAMPC_BANK_THREADS"
+"""Environment variable with the bank kernel's thread count for controllers built here (when the
+``[lookback]`` table does not set ``threads``). The reproduction sweep sets it in its worker
+processes to ``cpu_count // workers``: two races with two OpenMP threads each on two cores spin-wait
+for each other (LLA-MPC steps of 7-15 ms instead of ~2 ms); the results do not depend on it."""
+
+
+def bank_threads_from_env() -> int | None:
+    """``$LLAMPC_BANK_THREADS`` as a thread count >= 1, None when unset."""
+    raw = os.environ.get(BANK_THREADS_ENV, "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ConfigError(f"${BANK_THREADS_ENV} must be an integer >= 1, got {raw!r}")
+    return n
 
 
 def mpc_settings(settings, tables) -> MPCSettings:
@@ -57,6 +80,8 @@ def build_controller(settings, tables, track, raceline, library):
         rng = np.random.default_rng(settings.seed)
         bank = sample_bank(settings.bank_size, bounds, rng)
         lb_table = dict(tables.get("lookback", {}))
+        if "threads" not in lb_table and bank_threads_from_env() is not None:
+            lb_table["threads"] = bank_threads_from_env()
         lookback = LookBack(bank, window=settings.window, backend=settings.bank_backend, dt=settings.dt,
                             **lb_table)
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))

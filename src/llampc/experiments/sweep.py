@@ -382,9 +382,22 @@ class Progress:
 
 
 # -- backends ----------------------------------------------------------------------------------------
-def _worker_init() -> None:
+def _worker_init(bank_threads: int | None = None) -> None:
     # Ctrl-C goes to the whole process group: the driver handles it and stops the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if bank_threads is not None:
+        from ..control.factory import BANK_THREADS_ENV
+
+        os.environ.setdefault(BANK_THREADS_ENV, str(bank_threads))
+
+
+def worker_bank_threads(workers: int) -> int:
+    """Bank-kernel threads per worker process: the cores this process may use, shared out."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, workers))
 
 
 def _terminate_pool(ex) -> None:
@@ -415,7 +428,8 @@ def _run_local(todo: list[RunSpec], out, run_fn, workers: int, on_result) -> Non
     attempts: dict[str, int] = {}
     ctx = mp.get_context("spawn")
     while queue:
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(worker_bank_threads(workers),))
         running: dict = {}
         broken = False
         try:
@@ -466,17 +480,22 @@ def _run_ray(todo: list[RunSpec], out, run_fn, workers: int, on_result, address:
             kw["include_dashboard"] = False
         # Local workers inherit the environment of the Ray processes started here: give them the
         # driver's import path (for run functions defined outside the package, e.g. in tests).
-        saved = os.environ.get("PYTHONPATH")
+        # Each task has one CPU: its bank kernel gets one thread (see control.factory.BANK_THREADS_ENV).
+        from ..control.factory import BANK_THREADS_ENV
+
+        saved = {k: os.environ.get(k) for k in ("PYTHONPATH", BANK_THREADS_ENV)}
         if not address:
             os.environ["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+            os.environ.setdefault(BANK_THREADS_ENV, "1")
         try:
             ray.init(**kw)
         finally:
             if not address:
-                if saved is None:
-                    os.environ.pop("PYTHONPATH", None)
-                else:
-                    os.environ["PYTHONPATH"] = saved
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
     remote = ray.remote(num_cpus=1, max_retries=1)(execute_run)
     out_s = str(Path(out).resolve())
     refs = {}
