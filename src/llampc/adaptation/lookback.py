@@ -15,6 +15,21 @@ window instead). Each step costs ``O(N)``: subtract the leaving row, add the new
 float64 sum is re-synchronised from the ring every ``resync_every`` steps (``O(N W)``, amortised
 negligible) so rounding cannot accumulate over a long race.
 
+Preparation phase (latency hiding)
+----------------------------------
+The bank's prediction ``f_j(x_{k-1}, u_{k-1})`` does not need the new observation ``x_k``: with the C
+kernel, :meth:`LookBack.prepare` ``(x_{k-1}, u_{k-1})`` starts it on a background thread (one
+persistent worker per LookBack, started on the first ``prepare``; the C call releases the GIL, OpenMP
+threads inside) as soon as ``u_{k-1}`` is known, while the plant moves. :meth:`LookBack.update` with
+bitwise the same ``x_prev`` and ``u_prev`` then waits for it and only compares the stored increments
+with ``x_k`` (errors, window bookkeeping, argmin, top-K: one memory pass); any other update (no
+prepare, other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused
+path. Both paths give bit-identical results (the same float32 arithmetic). The computation per step is
+the same; only the feedback latency shrinks. Memory: the stored increments, ``6 N`` float32 (24 MB at
+``N = 10^6``), allocated on the first ``prepare``. ``prepare`` returns once the worker has entered the
+C call (so the GIL never delays the start); a pending prediction competes for the cores with whatever
+the caller does meanwhile.
+
 Non-finite values
 -----------------
 * An error that is NaN or inf (a model that diverged) is stored as ``+inf``; the model is excluded
@@ -29,6 +44,9 @@ Non-finite values
 from __future__ import annotations
 
 import math
+import queue
+import threading
+import weakref
 
 import numpy as np
 
@@ -52,6 +70,53 @@ error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
 
 
+class _Job:
+    """One background prediction: ``fn(*args)`` on the worker; ``error`` set when it raised."""
+
+    __slots__ = ("fn", "args", "key", "started", "done", "error")
+
+    def __init__(self, fn, args, key):
+        self.fn, self.args, self.key = fn, args, key
+        self.started = threading.Event()
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+
+def _worker_loop(q: "queue.SimpleQueue") -> None:
+    # module-level with only the queue: the thread holds no reference to its LookBack (garbage collection)
+    while True:
+        job = q.get()
+        if job is None:
+            return
+        try:
+            job.started.set()
+            job.fn(*job.args)
+        except BaseException as exc:  # noqa: BLE001 - stored, the prediction is then never used
+            job.error = exc
+        finally:
+            job.args = None
+            job.done.set()
+
+
+class _Worker:
+    """A persistent daemon thread running :class:`_Job` s one after the other."""
+
+    def __init__(self):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.thread = threading.Thread(target=_worker_loop, args=(self._q,), daemon=True,
+                                       name="llampc-lookback-prepare")
+        self.thread.start()
+
+    def submit(self, job: _Job) -> None:
+        self._q.put(job)
+
+    def close(self) -> None:
+        """Stop the thread (after the job it runs) and join it."""
+        self._q.put(None)
+        if self.thread is not threading.current_thread():
+            self.thread.join()
+
+
 class LookBack:
     """Sliding-window selection of the best model of a bank.
 
@@ -66,11 +131,14 @@ class LookBack:
     substeps : RK4 sub-steps of the prediction (must match the MPC's prediction model; default 1).
     threads : threads of the C kernel.
     resync_every : steps between exact recomputations of the running sum from the ring.
+    prepare_ahead : whether a controller should call :meth:`prepare` after each step (read by
+        :class:`~llampc.control.LLAController`; default True; False: the fused path only, as before).
+        :meth:`prepare` itself works either way.
     """
 
     def __init__(self, bank: ModelBank, window: int = DEFAULT_WINDOW, weights=DEFAULT_WEIGHTS,
                  backend: str = "auto", dt: float = 0.02, substeps: int = 1, threads: int = 2,
-                 resync_every: int = 1000):
+                 resync_every: int = 1000, prepare_ahead: bool = True):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
@@ -79,6 +147,9 @@ class LookBack:
             raise LlampcInputError(f"LookBack dt must be > 0, got {dt!r}")
         if isinstance(resync_every, bool) or not isinstance(resync_every, (int, np.integer)) or resync_every < 1:
             raise LlampcInputError(f"LookBack resync_every must be an integer >= 1, got {resync_every!r}")
+        if not isinstance(prepare_ahead, (bool, np.bool_)):
+            raise LlampcInputError(f"LookBack prepare_ahead must be true or false, got {prepare_ahead!r}")
+        self.prepare_ahead = bool(prepare_ahead)
         self.bank = bank
         self.window = int(window)
         self.dt = float(dt)
@@ -101,11 +172,19 @@ class LookBack:
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
+        # preparation phase: the worker thread (lazily started), the increments buffer, the pending job
+        self._worker: _Worker | None = None
+        self._worker_final = None
+        self._pred: np.ndarray | None = None
+        self._job: _Job | None = None
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget all samples (the window starts empty)."""
+        """Forget all samples (the window starts empty); a pending prediction is waited for and
+        dropped, and the background worker thread (if any) is stopped (the next :meth:`prepare`
+        starts a new one)."""
+        self._stop_worker()
         self._ring[...] = 0
         self._row_bad[:] = False
         self._sum[:] = 0.0
@@ -115,6 +194,8 @@ class LookBack:
         """Accepted samples since the last reset."""
         self.n_rejected = 0
         """Samples rejected for a non-finite state or input."""
+        self.n_prepared = 0
+        """Updates since the last reset that used a prepared prediction (the others: the fused path)."""
         self.last_rejected = False
         """Whether the last ``update`` rejected its sample."""
         self.best: int | None = None
@@ -138,6 +219,66 @@ class LookBack:
         e[self._bad > 0] = np.inf
         return e
 
+    # -- preparation phase ---------------------------------------------------------------------
+    @property
+    def can_prepare(self) -> bool:
+        """Whether :meth:`prepare` runs a background prediction (the fused C window is in use)."""
+        return self._fused is not None
+
+    def prepare(self, x_prev, u_prev) -> bool:
+        """Start the bank's prediction from ``x_prev (6,)`` with ``u_prev (2,)`` on the background
+        thread and return once it runs (see the module docstring); the next :meth:`update` with
+        bitwise the same ``x_prev`` and ``u_prev`` uses it. Returns whether a prediction was started
+        (False without the fused C kernel or for non-finite inputs: nothing to prepare). A prediction
+        still pending from an earlier call is waited for and dropped first."""
+        self._drop_prepared()
+        if self._fused is None:
+            return False
+        x_prev = np.array(x_prev, np.float64)
+        u_prev = np.array(u_prev, np.float64)
+        if x_prev.shape != (6,) or u_prev.shape != (2,):
+            raise LlampcInputError(f"LookBack.prepare needs x_prev (6,), u_prev (2,); got "
+                                   f"{x_prev.shape}, {u_prev.shape}")
+        if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(u_prev))):
+            return False
+        if self._pred is None:
+            self._pred = self._fused.prediction_buffer()
+        if self._worker is None:
+            self._worker = _Worker()
+            self._worker_final = weakref.finalize(self, self._worker.close)
+        job = _Job(self._fused.predict, (x_prev, u_prev, self.dt, self._pred),
+                   (x_prev.tobytes(), u_prev.tobytes()))
+        self._job = job
+        self._worker.submit(job)
+        job.started.wait()  # releases the GIL: the worker enters the C call now, not at a later GIL switch
+        return True
+
+    def finish_prepare(self) -> None:
+        """Wait for a pending prediction to finish (it stays available to the next :meth:`update`)."""
+        if self._job is not None:
+            self._job.done.wait()
+
+    def _take_prepared(self, x_prev: np.ndarray, u_prev: np.ndarray) -> bool:
+        """Wait for the pending prediction and consume it; whether it is a valid one of these inputs."""
+        job, self._job = self._job, None
+        if job is None:
+            return False
+        job.done.wait()
+        return job.error is None and job.key == (x_prev.tobytes(), u_prev.tobytes())
+
+    def _drop_prepared(self) -> None:
+        job, self._job = self._job, None
+        if job is not None:
+            job.done.wait()  # the buffer must not be written while another prediction or a reset uses it
+
+    def _stop_worker(self) -> None:
+        self._drop_prepared()
+        if self._worker is not None:
+            self._worker_final.detach()
+            self._worker.close()
+            self._worker = None
+            self._worker_final = None
+
     # -- update --------------------------------------------------------------------------------
     def update(self, x_prev, u_prev, x_obs) -> int | None:
         """Add the sample ``(x_prev, u_prev) -> x_obs`` and return the selected model index or None."""
@@ -147,6 +288,7 @@ class LookBack:
         if x_prev.shape != (6,) or u_prev.shape != (2,) or x_obs.shape != (6,):
             raise LlampcInputError(f"LookBack.update needs x_prev (6,), u_prev (2,), x_obs (6,); got "
                                    f"{x_prev.shape}, {u_prev.shape}, {x_obs.shape}")
+        prepared = self._take_prepared(x_prev, u_prev) if self._job is not None else False
         if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(x_obs))):
             self.last_rejected = True
             self.n_rejected += 1
@@ -155,7 +297,7 @@ class LookBack:
         slot = self._pos
         row = self._ring[slot]
         if self._fused is not None:
-            return self._update_fused(x_prev, u_prev, x_obs, slot, row)
+            return self._update_fused(x_prev, u_prev, x_obs, slot, row, prepared)
         if self.count >= self.window:  # the oldest sample leaves the window
             if self._row_bad[slot]:
                 fin = np.isfinite(row)
@@ -181,17 +323,22 @@ class LookBack:
         self.best = self._select() if self.count >= self.window else None
         return self.best
 
-    def _update_fused(self, x_prev, u_prev, x_obs, slot, row) -> int | None:
+    def _update_fused(self, x_prev, u_prev, x_obs, slot, row, prepared=False) -> int | None:
         self._topk_cache = None
         ready_after = self.count + 1 >= self.window
-        if self._k_hint is not None and ready_after:
-            r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
-                                        self.count >= self.window, self._topk_buf)
-            idx, nbad, m = r
-            cache = self._topk_buf[:m].copy()
+        tk = self._topk_buf if self._k_hint is not None and ready_after else None
+        if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
+            self.n_prepared += 1
+            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
+                                                   self.count >= self.window, tk)
         else:
-            idx, nbad = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
-                                                self.count >= self.window)
+            r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
+                                        self.count >= self.window, tk)
+        if tk is not None:
+            idx, nbad, m = r
+            cache = tk[:m].copy()
+        else:
+            idx, nbad = r
             cache = None
         self._row_bad[slot] = nbad > 0
         self._pos = (slot + 1) % self.window

@@ -95,6 +95,11 @@ class Controller(ABC):
         Never needed for correct results (the interpreted builder gives the same ones); benchmarks
         call it so that every timed step runs compiled."""
 
+    def finish_background(self) -> None:
+        """Block until work a step left running in the background (LLA-MPC's look-back preparation,
+        :meth:`~llampc.adaptation.LookBack.prepare`) is done. Never needed for correct results;
+        benchmarks call it after each timed step, outside the step's timing. No-op by default."""
+
 
 class MPCController(Controller):
     """A controller made of a parameter/friction source, the planner and the NMPC.
@@ -197,6 +202,13 @@ class LLAController(MPCController):
     lookback: a :class:`~llampc.adaptation.LookBack` over the model bank.
     estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
     nominal: parameters used while fewer than W samples are in the window.
+
+    Preparation phase: when ``lookback.prepare_ahead`` (the default), after computing ``u`` at step
+    ``k`` the controller calls ``lookback.prepare(x_k, u)`` (only when the observation ``x_k`` was
+    accepted): the bank's prediction for the next step's look-back runs in the background while the
+    plant moves, and the next step's feedback path only compares it with ``x_{k+1}`` (bit-identical
+    results; used only when the input the plant applied is bitwise ``u``).
+    :meth:`finish_background` waits for it.
     """
 
     name = "lla"
@@ -207,6 +219,19 @@ class LLAController(MPCController):
         self.estimator = estimator
         self.nominal_theta = nominal.theta
         self._x_prev = None
+
+    def step(self, obs):
+        u = super().step(obs)
+        if self._x_prev is not None and getattr(self.lookback, "prepare_ahead", False):
+            t0 = time.perf_counter()
+            self.lookback.prepare(self._x_prev, u)  # _x_prev: this step's accepted observation
+            self._diag.timings["other"] = self._diag.timings.get("other", 0.0) + (time.perf_counter() - t0)
+        return u
+
+    def finish_background(self):
+        finish = getattr(self.lookback, "finish_prepare", None)
+        if finish is not None:
+            finish()
 
     def reset(self, x0):
         super().reset(x0)

@@ -238,6 +238,33 @@ class CKernel(BankKernel):
         return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old), topk_out)
 
 
+    # -- preparation phase (LookBack.prepare): the prediction split from the comparison -------------
+    def prediction_buffer(self) -> np.ndarray:
+        """A new buffer for :meth:`predict`: float32 ``(ceil(n / 1024), 6, 1024)`` (model ``j``, state
+        component ``i`` at ``[j // 1024, i, j % 1024]``; 24 bytes per model, 24 MB at ``n = 10^6``)."""
+        return np.empty(((self.n + 1023) // 1024, 6, 1024), np.float32)
+
+    def predict(self, x_prev, u_prev, dt, pred: np.ndarray) -> None:
+        """The RK4 increments ``f_j(x_prev, u_prev) - x_prev`` of every model into ``pred`` (from
+        :meth:`prediction_buffer`), float32: the first half of :meth:`window_step`, which does not need
+        the observation. ``x_prev (6,)``, ``u_prev (2,)`` validated and finite (float64). Releases the
+        GIL (OpenMP threads inside)."""
+        self._mod.predict_dynamic(self._soa, self.n, self._consts, tuple(x_prev[2:].tolist()),
+                                  tuple(u_prev.tolist()), self._w, float(dt), self.substeps, self.threads, pred)
+
+    def window_from_prediction(self, pred, x_prev, x_obs, row, wsum, bad, subtract_old: bool,
+                               topk_out: np.ndarray | None = None) -> tuple:
+        """:meth:`window_step` with the increments :meth:`predict` stored in ``pred`` for this ``x_prev``
+        (and the ``u_prev`` of the sample): the errors against ``x_obs - x_prev`` by the same float32
+        arithmetic, so bit-identical errors, sums, argmin and top-K; same arguments and return value."""
+        dobs = x_obs - x_prev
+        dobs[2] = math.remainder(dobs[2], TWO_PI)
+        a = (pred, self.n, tuple(dobs.tolist()), self._w, self.threads, row, wsum, bad, bool(subtract_old))
+        if topk_out is None:
+            return self._mod.window_pred_dynamic(*a)
+        return self._mod.window_pred_dynamic(*a, topk_out)
+
+
 class GroupedKernel(BankKernel):
     """The kernel of a whole bank: one sub-kernel per structure group, errors scattered into ``(N,)``."""
 

@@ -397,11 +397,12 @@ window_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restri
     res->best = best; res->idx = idx; res->nbad = nbad;
 }
 
-static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
-                       const float s0[4], const shared_t *sh0, const float ob[6], const float wf[6], float h,
-                       int substeps, int with_xy, int force_exact, float *out)
+/* The RK4 increments inc[6][0..hi-lo) of the models lo..hi-1 (hi - lo <= CHUNK): the prediction half of
+ * bank_chunk (predict_dynamic stores them, window_pred_dynamic compares them later). */
+static void bank_increments(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
+                            const float s0[4], const shared_t *sh0, float h, int substeps, int with_xy,
+                            int force_exact, float (*inc)[CHUNK])
 {
-    float inc[6][CHUNK];
     const Py_ssize_t m = hi - lo;
     for (int exact = force_exact ? 1 : 0; exact < 2; ++exact) {
         for (int i = 0; i < 6; ++i)
@@ -411,7 +412,15 @@ static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t 
             slow |= SUBSTEPS[with_xy ? 1 : 0][s == 0][exact](th, n, lo, hi, c, s0, sh0, h, inc);
         if (!slow) break;  /* sign(vx) was tanh(vx / V_ROLL) exactly at every stage of every model */
     }
-    bank_error(m, inc, ob, wf, out);
+}
+
+static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
+                       const float s0[4], const shared_t *sh0, const float ob[6], const float wf[6], float h,
+                       int substeps, int with_xy, int force_exact, float *out)
+{
+    float inc[6][CHUNK];
+    bank_increments(th, n, lo, hi, c, s0, sh0, h, substeps, with_xy, force_exact, inc);
+    bank_error(hi - lo, inc, ob, wf, out);
 }
 
 /* Shared argument parsing of step_dynamic and lookback_dynamic. */
@@ -587,87 +596,68 @@ static int kv_cmp(const void *a, const void *b)
     return kv_less(x, y) ? -1 : (kv_less(y, x) ? 1 : 0);
 }
 
+/* The window pass shared by lookback_dynamic (pred == NULL: the errors of each chunk computed from theta by
+ * bank_chunk, fused) and window_pred_dynamic (pred != NULL: the errors from the increments predict_dynamic
+ * stored, by the same bank_error, so the same float32 arithmetic on the same values: bit-identical).  Then
+ * window_chunk, the optional top-K, the argmin over chunks.  Called with the buffers validated and the GIL
+ * held (released around the parallel part).  Returns the tuple of lookback_dynamic or NULL. */
 static PyObject *
-lookback_dynamic(PyObject *self, PyObject *args)
+window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw, double *sm, int *bd,
+            int subtract_old, long long *tk_out, Py_ssize_t k)
 {
-    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
-    PyObject *tk_obj = Py_None;
-    int have_tk = 0;
-    Py_ssize_t n;
-    double cs[6], st[4], u[2], dobs[6], w[6], dt;
-    int substeps, nthreads, subtract_old;
-    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p|O", PARSE_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
-        return NULL;
     PyObject *ret = NULL;
-    chunk_res_t *res = NULL;
-    kv_t *heaps = NULL;
-    Py_ssize_t *sizes = NULL, k = 0;
-    job_t jb;
-    if (tk_obj != Py_None) {
-        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
-        have_tk = 1;
-        k = tko.len / (Py_ssize_t)sizeof(long long);
-    }
-    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || row.len != (Py_ssize_t)(n * sizeof(float))
-        || sum.len != (Py_ssize_t)(n * sizeof(double)) || bad.len != (Py_ssize_t)(n * sizeof(int))
-        || (have_tk && (k < 1 || k > n || tko.len != k * (Py_ssize_t)sizeof(long long)))) {
-        PyErr_SetString(PyExc_ValueError,
-                        "lookback_dynamic: theta must hold 8*n float32, row n float32, sum n float64, bad n int32, "
-                        "topk_out 1..n int64");
-        goto done;
-    }
-    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
-    {
-        const float *th = (const float *)theta.buf;
-        float *rw = (float *)row.buf;
-        double *sm = (double *)sum.buf;
-        int *bd = (int *)bad.buf;
-        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
+    const int have_tk = tk_out != NULL;
+    const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+    int nt = nchunks < jb->nthreads ? (int)nchunks : jb->nthreads;
 #ifndef _OPENMP
-        nt = 1;
+    nt = 1;
 #endif
-        if (nt < 1) nt = 1;
-        res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
-        if (have_tk) {
-            heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
-            sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
-        }
-        if (res == NULL || (have_tk && (heaps == NULL || sizes == NULL))) { PyErr_NoMemory(); goto done; }
-        Py_ssize_t m = 0;
-        Py_BEGIN_ALLOW_THREADS
+    if (nt < 1) nt = 1;
+    chunk_res_t *res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
+    kv_t *heaps = NULL;
+    Py_ssize_t *sizes = NULL;
+    if (have_tk) {
+        heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
+        sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
+    }
+    if (res == NULL || (have_tk && (heaps == NULL || sizes == NULL))) { PyErr_NoMemory(); goto done; }
+    Py_ssize_t m = 0;
+    Py_BEGIN_ALLOW_THREADS
 #ifdef _OPENMP
 #pragma omp parallel num_threads(nt) if (nt > 1)
 #endif
-        {
+    {
 #ifdef _OPENMP
-            const int t = omp_get_thread_num();
+        const int t = omp_get_thread_num();
 #pragma omp for schedule(static)
 #else
-            const int t = 0;
+        const int t = 0;
 #endif
-            for (Py_ssize_t c = 0; c < nchunks; ++c) {
-                float e[CHUNK];
-                Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-                bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
-                           jb.force_exact, e);
-                window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
-                /* top-K of the updated window sums while they are in cache (static schedule: each thread
-                 * sees its chunks in increasing order, as topk_range expects) */
-                if (have_tk) topk_range(sm, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
-            }
+        for (Py_ssize_t c = 0; c < nchunks; ++c) {
+            float e[CHUNK];
+            Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+            if (pred != NULL)
+                bank_error(hi - lo, (float (*)[CHUNK])(pred + c * 6 * CHUNK), jb->ob, jb->wf, e);
+            else
+                bank_chunk(th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->ob, jb->wf, jb->h, jb->substeps,
+                           jb->with_xy, jb->force_exact, e);
+            window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
+            /* top-K of the updated window sums while they are in cache (static schedule: each thread
+             * sees its chunks in increasing order, as topk_range expects) */
+            if (have_tk) topk_range(sm, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
         }
-        if (have_tk) {  /* merge as topk_f64 does */
-            for (int t = 0; t < nt; ++t) {
-                for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
-                m += sizes[t];
-            }
-            qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
-            if (m > k) m = k;
-            long long *o = (long long *)tko.buf;
-            for (Py_ssize_t i = 0; i < m; ++i) o[i] = (long long)heaps[i].idx;
+    }
+    if (have_tk) {  /* merge as topk_f64 does */
+        for (int t = 0; t < nt; ++t) {
+            for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
+            m += sizes[t];
         }
-        Py_END_ALLOW_THREADS
+        qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
+        if (m > k) m = k;
+        for (Py_ssize_t i = 0; i < m; ++i) tk_out[i] = (long long)heaps[i].idx;
+    }
+    Py_END_ALLOW_THREADS
+    {
         double best = INFINITY;
         Py_ssize_t idx = -1, nbad = 0;
         for (Py_ssize_t c = 0; c < nchunks; ++c) {  /* chunks in index order: ties keep the lowest index */
@@ -680,8 +670,141 @@ done:
     PyMem_RawFree(res);
     PyMem_RawFree(heaps);
     PyMem_RawFree(sizes);
+    return ret;
+}
+
+static int check_window_buffers(const char *who, Py_ssize_t n, const Py_buffer *row, const Py_buffer *sum,
+                                const Py_buffer *bad, int have_tk, const Py_buffer *tko, Py_ssize_t *k)
+{
+    *k = have_tk ? tko->len / (Py_ssize_t)sizeof(long long) : 0;
+    if (n < 0 || row->len != (Py_ssize_t)(n * sizeof(float)) || sum->len != (Py_ssize_t)(n * sizeof(double))
+        || bad->len != (Py_ssize_t)(n * sizeof(int))
+        || (have_tk && (*k < 1 || *k > n || tko->len != *k * (Py_ssize_t)sizeof(long long)))) {
+        PyErr_Format(PyExc_ValueError, "%s: row must hold n float32, sum n float64, bad n int32, topk_out 1..n int64",
+                     who);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *
+lookback_dynamic(PyObject *self, PyObject *args)
+{
+    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
+    PyObject *tk_obj = Py_None;
+    int have_tk = 0;
+    Py_ssize_t n, k = 0;
+    double cs[6], st[4], u[2], dobs[6], w[6], dt;
+    int substeps, nthreads, subtract_old;
+    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p|O", PARSE_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
+        return NULL;
+    PyObject *ret = NULL;
+    job_t jb;
+    if (tk_obj != Py_None) {
+        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
+        have_tk = 1;
+    }
+    if (theta.len != (Py_ssize_t)(8 * n * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, "lookback_dynamic: theta must hold 8*n float32");
+        goto done;
+    }
+    if (check_window_buffers("lookback_dynamic", n, &row, &sum, &bad, have_tk, &tko, &k) < 0) goto done;
+    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
+    ret = window_pass(&jb, (const float *)theta.buf, NULL, n, (float *)row.buf, (double *)sum.buf, (int *)bad.buf,
+                      subtract_old, have_tk ? (long long *)tko.buf : NULL, k);
+done:
     if (have_tk) PyBuffer_Release(&tko);
     PyBuffer_Release(&theta);
+    PyBuffer_Release(&row);
+    PyBuffer_Release(&sum);
+    PyBuffer_Release(&bad);
+    return ret;
+}
+
+/* Size in float32 of the prediction buffer of n models: (nchunks, 6, CHUNK). */
+static Py_ssize_t pred_len(Py_ssize_t n) { return ((n + CHUNK - 1) / CHUNK) * 6 * CHUNK; }
+
+/* The prediction half of lookback_dynamic: the RK4 increments of all n models from (state, u), written to
+ * pred laid out as (nchunks, 6, CHUNK) float32 (model j, component i at [j / CHUNK][i][j % CHUNK]; the
+ * tail of the last chunk is not written). */
+static PyObject *
+predict_dynamic(PyObject *self, PyObject *args)
+{
+    Py_buffer theta = {0}, pred = {0};
+    Py_ssize_t n;
+    double cs[6], st[4], u[2], w[6], dt, dobs[6] = {0, 0, 0, 0, 0, 0};
+    int substeps, nthreads;
+    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddd)(dd)(dddddd)diiw*", &theta, &n, &cs[0], &cs[1], &cs[2], &cs[3],
+                          &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3], &u[0], &u[1], &w[0], &w[1], &w[2], &w[3],
+                          &w[4], &w[5], &dt, &substeps, &nthreads, &pred))
+        return NULL;
+    PyObject *ret = NULL;
+    job_t jb;
+    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float))
+        || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, "predict_dynamic: theta must hold 8*n float32, pred "
+                                          "ceil(n/1024)*6*1024 float32");
+        goto done;
+    }
+    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
+    {
+        const float *th = (const float *)theta.buf;
+        float *pr = (float *)pred.buf;
+        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
+        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
+        Py_BEGIN_ALLOW_THREADS
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
+#endif
+        for (Py_ssize_t c = 0; c < nchunks; ++c) {
+            Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+            bank_increments(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.h, jb.substeps, jb.with_xy, jb.force_exact,
+                            (float (*)[CHUNK])(pr + c * 6 * CHUNK));
+        }
+        Py_END_ALLOW_THREADS
+        (void)nt;
+    }
+    Py_INCREF(Py_None);
+    ret = Py_None;
+done:
+    PyBuffer_Release(&theta);
+    PyBuffer_Release(&pred);
+    return ret;
+}
+
+/* The feedback half: lookback_dynamic's window pass with the errors from the increments in pred (of
+ * predict_dynamic with the same weights) against dobs. */
+static PyObject *
+window_pred_dynamic(PyObject *self, PyObject *args)
+{
+    Py_buffer pred = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
+    PyObject *tk_obj = Py_None;
+    int have_tk = 0, nthreads, subtract_old;
+    Py_ssize_t n, k = 0;
+    double dobs[6], w[6];
+    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddddd)iw*w*w*p|O", &pred, &n, &dobs[0], &dobs[1], &dobs[2], &dobs[3],
+                          &dobs[4], &dobs[5], &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &nthreads, &row, &sum, &bad,
+                          &subtract_old, &tk_obj))
+        return NULL;
+    PyObject *ret = NULL;
+    job_t jb;
+    memset(&jb, 0, sizeof jb);
+    if (tk_obj != Py_None) {
+        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
+        have_tk = 1;
+    }
+    if (n < 0 || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, "window_pred_dynamic: pred must hold ceil(n/1024)*6*1024 float32");
+        goto done;
+    }
+    if (check_window_buffers("window_pred_dynamic", n, &row, &sum, &bad, have_tk, &tko, &k) < 0) goto done;
+    for (int i = 0; i < 6; ++i) { jb.ob[i] = (float)dobs[i]; jb.wf[i] = (float)w[i]; }  /* as make_job */
+    jb.nthreads = nthreads < 1 ? 1 : nthreads;
+    ret = window_pass(&jb, NULL, (const float *)pred.buf, n, (float *)row.buf, (double *)sum.buf, (int *)bad.buf,
+                      subtract_old, have_tk ? (long long *)tko.buf : NULL, k);
+done:
+    if (have_tk) PyBuffer_Release(&tko);
+    PyBuffer_Release(&pred);
     PyBuffer_Release(&row);
     PyBuffer_Release(&sum);
     PyBuffer_Release(&bad);
@@ -843,6 +966,13 @@ static PyMethodDef methods[] = {
      "subtract_old, topk_out=None) -> (argmin or -1, n_nonfinite[, m]): the errors of step_dynamic written into "
      "the ring row (non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated "
      "in place; with topk_out (int64 (k,)) also the top-k of topk_f64(sum, bad, k) written there (m of them)."},
+    {"predict_dynamic", predict_dynamic, METH_VARARGS,
+     "predict_dynamic(theta_soa, n, consts6, state4, u2, weights6, dt, substeps, nthreads, pred) -> None: the RK4 "
+     "increments of the n models (the prediction half of lookback_dynamic) into pred, float32 laid out "
+     "(ceil(n/1024), 6, 1024): model j, component i at [j // 1024, i, j % 1024]."},
+    {"window_pred_dynamic", window_pred_dynamic, METH_VARARGS,
+     "window_pred_dynamic(pred, n, dobs6, weights6, nthreads, row, sum, bad, subtract_old, topk_out=None) -> as "
+     "lookback_dynamic, with the errors from the increments predict_dynamic stored in pred (bit-identical)."},
     {"topk_f64", topk_f64, METH_VARARGS,
      "topk_f64(e float64 (n,), bad int32 (n,) or None, k, nthreads, out int64 (>= min(k, n),)) -> m: the indices "
      "of the m <= k smallest finite e (bad == 0) written to out in the order (e, index)."},

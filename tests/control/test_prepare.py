@@ -1,0 +1,68 @@
+"""LLAController with the look-back preparation phase: the same closed loop bit for bit."""
+
+import numpy as np
+import pytest
+
+from llampc.adaptation import c_available
+from llampc.control.controllers import Observation
+from llampc.control.factory import build_controller
+from llampc.experiments.runner import RaceSettings
+from llampc.planning import plan_track
+from llampc.simulation import Simulator, scenario_from_name, start_state
+from llampc.tracks import load_track
+from llampc.vehicle import ORCA, ORCA_LIMITS
+
+needs_c = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
+
+
+@pytest.fixture(scope="module")
+def planned():
+    track = load_track("oval")
+    return (track,) + tuple(plan_track(track))
+
+
+def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
+    """Controller + plant closed loop (as the race runner and the benchmark step it), friction drop
+    included; the observation at the steps ``nan_at`` has a NaN (a rejected sample)."""
+    track, rl, lib = planned
+    settings = RaceSettings(controller="lla", bank_size=3000, scenario="sudden", window=5)
+    ctrl = build_controller(settings, {"lookback": {"prepare_ahead": prepare_ahead}}, track, rl, lib)
+    sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
+                    dt=settings.dt, substeps=settings.plant_substeps)
+    x0 = start_state(track)
+    x, u_prev = sim.reset(x0), np.zeros(2)
+    ctrl.reset(x0)
+    trace, expect_prepared, prepared_with = [], 0, None
+    for k in range(steps):
+        xo = x.copy()
+        if k in nan_at:
+            xo[4] = np.nan
+        u = ctrl.step(Observation(t=sim.t, x=xo, u_prev=u_prev))
+        ctrl.finish_background()
+        d = ctrl.diagnostics
+        trace.append((u.tobytes(), d.model_index, d.mu_est, d.sample_rejected))
+        # the prediction prepared at step k - 1 is usable when that observation was accepted, this one
+        # is too, and the plant applied bitwise the u the controller returned (it clips out-of-range u)
+        expect_prepared += prepared_with is not None and prepared_with == u_prev.tobytes() and not d.sample_rejected
+        res = sim.step(u)
+        prepared_with = None if d.sample_rejected else u.tobytes()
+        x, u_prev = res.x, res.u_applied
+    return trace, ctrl, expect_prepared
+
+
+@needs_c
+def test_closed_loop_with_preparation_is_bit_identical(planned):
+    on, c_on, expect = drive(planned, True)
+    off, c_off, _ = drive(planned, False)
+    assert on == off
+    assert sum(t[3] for t in on) == 1  # the rejected sample
+    assert any(t[1] >= 0 for t in on)  # the bank selected models (not only the nominal one)
+    # every sample whose input the plant applied unchanged came prepared
+    assert c_on.lookback.n_prepared == expect >= len(on) - 8
+    assert c_off.lookback.n_prepared == 0 and c_off.lookback._worker is None
+
+
+def test_finish_background_is_a_no_op_without_background_work(planned):
+    track, rl, lib = planned
+    ctrl = build_controller(RaceSettings(controller="oracle"), {}, track, rl, lib)
+    assert ctrl.finish_background() is None
