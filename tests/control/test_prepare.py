@@ -66,3 +66,13 @@ def test_finish_background_is_a_no_op_without_background_work(planned):
     track, rl, lib = planned
     ctrl = build_controller(RaceSettings(controller="oracle"), {}, track, rl, lib)
     assert ctrl.finish_background() is None
+
+
+def test_bench_config_suffix_sets_lookback_settings():
+    from llampc.errors import LlampcInputError
+    from llampc.experiments.bench import parse_config
+
+    c = parse_config("lla-2e4/lookback.prepare_ahead=false,hpipm_tol=1e-6")
+    assert c.bank_size == 20000 and c.lookback == (("prepare_ahead", False),) and c.mpc == (("hpipm_tol", 1e-6),)
+    with pytest.raises(LlampcInputError, match="prepare_aheadd"):
+        parse_config("lla-2e4/lookback.prepare_aheadd=false")

@@ -26,9 +26,11 @@ with ``x_k`` (errors, window bookkeeping, argmin, top-K: one memory pass); any o
 prepare, other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused
 path. Both paths give bit-identical results (the same float32 arithmetic). The computation per step is
 the same; only the feedback latency shrinks. Memory: the stored increments, ``6 N`` float32 (24 MB at
-``N = 10^6``), allocated on the first ``prepare``. ``prepare`` returns once the worker has entered the
-C call (so the GIL never delays the start); a pending prediction competes for the cores with whatever
-the caller does meanwhile.
+``N = 10^6``), allocated on the first ``prepare``. ``prepare`` returns at once (~0.02-0.08 ms); the
+worker then needs the GIL for a few microseconds to enter the C call, which it gets as soon as the
+caller blocks or calls into C (waiting for the next observation), at the latest after Python's
+switch interval (5 ms) if the caller keeps running Python code. A pending prediction competes for
+the cores with whatever the caller does meanwhile.
 
 Non-finite values
 -----------------
@@ -73,11 +75,10 @@ error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'
 class _Job:
     """One background prediction: ``fn(*args)`` on the worker; ``error`` set when it raised."""
 
-    __slots__ = ("fn", "args", "key", "started", "done", "error")
+    __slots__ = ("fn", "args", "key", "done", "error")
 
     def __init__(self, fn, args, key):
         self.fn, self.args, self.key = fn, args, key
-        self.started = threading.Event()
         self.done = threading.Event()
         self.error: BaseException | None = None
 
@@ -89,7 +90,6 @@ def _worker_loop(q: "queue.SimpleQueue") -> None:
         if job is None:
             return
         try:
-            job.started.set()
             job.fn(*job.args)
         except BaseException as exc:  # noqa: BLE001 - stored, the prediction is then never used
             job.error = exc
@@ -227,7 +227,7 @@ class LookBack:
 
     def prepare(self, x_prev, u_prev) -> bool:
         """Start the bank's prediction from ``x_prev (6,)`` with ``u_prev (2,)`` on the background
-        thread and return once it runs (see the module docstring); the next :meth:`update` with
+        thread and return at once (see the module docstring); the next :meth:`update` with
         bitwise the same ``x_prev`` and ``u_prev`` uses it. Returns whether a prediction was started
         (False without the fused C kernel or for non-finite inputs: nothing to prepare). A prediction
         still pending from an earlier call is waited for and dropped first."""
@@ -249,9 +249,8 @@ class LookBack:
         job = _Job(self._fused.predict, (x_prev, u_prev, self.dt, self._pred),
                    (x_prev.tobytes(), u_prev.tobytes()))
         self._job = job
-        self._worker.submit(job)
-        job.started.wait()  # releases the GIL: the worker enters the C call now, not at a later GIL switch
-        return True
+        self._worker.submit(job)  # no wait for the start: on a loaded machine the caller would then wait
+        return True               # for a core behind the kernel's own threads (7 ms at N = 1e6, 2 cores)
 
     def finish_prepare(self) -> None:
         """Wait for a pending prediction to finish (it stays available to the next :meth:`update`)."""

@@ -8,7 +8,12 @@ seeded generator), so machine load hits all of them alike. After ``warmup`` step
 steps are timed (``time.perf_counter`` wall time and ``time.process_time`` CPU time of the
 ``controller.step`` call) and split into the phases the controllers report in
 ``diagnostics.timings``: ``bank`` (bank prediction), ``window`` (window sum / argmin / mu),
-``planner``, ``mpc`` (NMPC solve), ``other``.
+``planner``, ``mpc`` (NMPC solve), ``other``, and ``prep``: the wall time of
+``controller.finish_background()``, called after each step outside its timed region (LLA-MPC's
+look-back prediction for the next step, started at the end of the step and run in the background,
+:meth:`~llampc.adaptation.LookBack.prepare`). So ``median`` is the feedback latency (observation in,
+input out) and ``prep`` the work hidden behind the plant's motion; the compute per step is
+``cpu med`` plus the background thread's share of ``prep``.
 
 Setup time (bank sampling + solver construction, ``build_controller``) is measured in the main
 process; peak memory (``resource.getrusage`` max RSS) of one configuration needs a process of its
@@ -39,7 +44,9 @@ DEFAULT_CONFIGS = ("lla-1e3", "lla-1e4", "lla-2e4", "lla-1e5", "lla-1e6", "oracl
 QUICK_CONFIGS = ("lla-100", "oracle")
 """The configurations of ``llampc bench --quick``."""
 PHASES = ("bank", "window", "planner", "mpc", "other")
-"""Phases of a controller step (keys of ``StepDiagnostics.timings``)."""
+"""Phases of a controller step (keys of ``StepDiagnostics.timings``); they add up to the step time.
+The background work waited for after the step (``Controller.finish_background``, outside the step's
+timing) is reported apart: ``prep_ms`` in the report, column ``prep`` in the table."""
 SHARED_TRACK = Path(os.environ.get("LLAMPC_SHARED", Path(__file__).resolve().parents[3].parent / "shared")
                     ) / "tracks" / "ethz.csv"
 """The paper's ETHZ track when the shared data folder sits beside the repository (or ``$LLAMPC_SHARED``)."""
@@ -54,6 +61,8 @@ class BenchConfig:
     bank_size: int = 0
     mpc: tuple = ()
     """``[mpc]`` settings of this configuration only, ``((key, value), ...)``."""
+    lookback: tuple = ()
+    """``[lookback]`` settings of this configuration only, ``((key, value), ...)``."""
 
 
 def parse_value(text: str):
@@ -72,17 +81,37 @@ def parse_value(text: str):
 def parse_config(name: str) -> BenchConfig:
     """``"lla-1e6"`` -> ``BenchConfig("lla-1e6", "lla", 1000000)``; ``"oracle"`` etc. as they are;
     a suffix ``/key=value,key=value`` sets ``[mpc]`` settings for this configuration only
-    (``"lla-2e4/qp_layout=stacked,hpipm_warm_start=false"``: the earlier RTI path)."""
+    (``"lla-2e4/qp_layout=stacked,hpipm_warm_start=false"``: the earlier RTI path); a key
+    ``lookback.KEY`` sets the ``[lookback]`` setting ``KEY`` instead
+    (``"lla-2e4/lookback.prepare_ahead=false"``: no look-back preparation phase)."""
     full = str(name).strip()
     name, _, extra = full.partition("/")
-    mpc = []
+    mpc, lookback = [], []
     for item in filter(None, (t.strip() for t in extra.split(","))):
         if "=" not in item:
             raise LlampcInputError(f"bench configuration {full!r}: expected key=value after '/', got {item!r}")
         k, v = item.split("=", 1)
-        mpc.append((k.strip(), parse_value(v)))
+        k = k.strip()
+        if k.startswith("lookback."):
+            k = k[len("lookback."):]
+            known = _lookback_keys()
+            if k not in known:
+                raise LlampcInputError(f"bench configuration {full!r}: unknown [lookback] key {k!r}; known: "
+                                       f"{', '.join(known)}")
+            lookback.append((k, parse_value(v)))
+        else:
+            mpc.append((k, parse_value(v)))
     c = _parse_base(name)
-    return dataclasses.replace(c, name=full, mpc=tuple(mpc)) if mpc else c
+    return dataclasses.replace(c, name=full, mpc=tuple(mpc), lookback=tuple(lookback)) if extra.strip() else c
+
+
+def _lookback_keys() -> tuple:
+    """Keyword settings of :class:`~llampc.adaptation.LookBack` a ``[lookback]`` table may set."""
+    import inspect
+
+    from ..adaptation import LookBack
+
+    return tuple(k for k in inspect.signature(LookBack).parameters if k not in ("bank", "window", "backend", "dt"))
 
 
 def _parse_base(name: str) -> BenchConfig:
@@ -117,6 +146,8 @@ class _Loop:
         self.cfg = cfg
         if cfg.mpc:
             tables = dict(tables, mpc=dict(tables.get("mpc", {}), **dict(cfg.mpc)))
+        if cfg.lookback:
+            tables = dict(tables, lookback=dict(tables.get("lookback", {}), **dict(cfg.lookback)))
         self.tables = tables
         settings = dataclasses.replace(base, controller=cfg.controller,
                                        **({"bank_size": cfg.bank_size} if cfg.controller == "lla" else {}))
@@ -138,6 +169,7 @@ class _Loop:
         self.u_prev = np.zeros(2)
         self.wall, self.cpu = [], []
         self.phases = {k: [] for k in PHASES}
+        self.prep = []
         self.iterations, self.failures, self.ended = [], 0, ""
         self.mu_est = []
 
@@ -152,12 +184,15 @@ class _Loop:
         c0, t0 = time.process_time(), time.perf_counter()
         u = self.controller.step(obs)
         t1, c1 = time.perf_counter(), time.process_time()
+        self.controller.finish_background()  # outside the step's timing: the "prep" phase
+        t2 = time.perf_counter()
         d = self.controller.diagnostics
         if record:
             self.wall.append(t1 - t0)
             self.cpu.append(c1 - c0)
             for k in PHASES:
                 self.phases[k].append(float(d.timings.get(k, 0.0)))
+            self.prep.append(t2 - t1)
             self.failures += int(not d.mpc_success)
             self.mu_est.append(d.mu_est)
         try:
@@ -217,10 +252,11 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
         c = lp.controller
         r = {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
              "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
-             "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()},
+             "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()}, "prep_ms": _stats_ms(lp.prep),
              "setup_s": lp.setup_s, "jit_wait_s": lp.jit_wait_s, "solver_setup_s": lp.solver_setup_s,
              "mpc_failures": lp.failures, "ended": lp.ended or "ok",
-             "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc)}
+             "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc),
+             "lookback_overrides": dict(lp.cfg.lookback)}
         results.append(r)
     if memory:
         for r, c in zip(results, cfgs):
@@ -294,8 +330,9 @@ def format_table(report: dict) -> str:
              f"{report['warmup']} warm-up steps, interleaved; mpc solver {report['mpc']['solver']}"]
     wn = max([10] + [len(r["name"]) for r in report["results"]])
     hdr = (f"{'config':{wn}s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
-           + " ".join(f"{k:>7s}" for k in PHASES) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
-    lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]); setup s = bank "
+           + " ".join(f"{k:>7s}" for k in PHASES + ("prep",)) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
+    lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]; 'prep' = background work "
+              "waited for after the step, outside its time: LLA's look-back prediction for the next step); setup s = bank "
               "sampling + solver construction (a QP-builder compile on a first run goes on in the background: "
               "jit_wait_s in --json; timed steps start after it); RSS MB = peak RSS of the configuration in its own process, "
               "+MB = above the process after imports", hdr, "-" * len(hdr)]
@@ -304,6 +341,7 @@ def format_table(report: dict) -> str:
         rss, drss = r.get("peak_rss_mb"), r.get("setup_rss_mb")
         lines.append(f"{r['name']:{wn}s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
                      f"{r['cpu_ms']['median']:7.3f} | " + " ".join(f"{ph[k]['median']:7.3f}" for k in PHASES)
+                     + f" {r.get('prep_ms', {}).get('median', float('nan')):7.3f}"
                      + f" | {r.get('ratio_to_oracle', float('nan')):7.2f} {r['setup_s']:7.2f} "
                      + (f"{rss:7.0f} " if rss is not None else f"{'-':>7s} ") + (f"{drss:6.0f}" if drss is not None else f"{'-':>6s}")
                      + f" {r['mpc_failures']:4d}"
