@@ -32,7 +32,7 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     x0 = start_state(track)
     x, u_prev = sim.reset(x0), np.zeros(2)
     ctrl.reset(x0)
-    trace, expect_prepared, prepared_with = [], 0, None
+    trace, expect_prepared, prepared_with, clipped = [], 0, None, 0
     for k in range(steps):
         xo = x.copy()
         if k in nan_at:
@@ -41,24 +41,26 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
         ctrl.finish_background()
         d = ctrl.diagnostics
         trace.append((u.tobytes(), d.model_index, d.mu_est, d.sample_rejected))
-        # the prediction prepared at step k - 1 is usable when that observation was accepted, this one
-        # is too, and the plant applied bitwise the u the controller returned (it clips out-of-range u)
+        # the prediction prepared at step k - 1 is usable when that observation was accepted and this
+        # one is too; the controller prepares with the input clipped as the plant clips it
         expect_prepared += prepared_with is not None and prepared_with == u_prev.tobytes() and not d.sample_rejected
         res = sim.step(u)
-        prepared_with = None if d.sample_rejected else u.tobytes()
+        clipped += not np.array_equal(res.u_applied, u)
+        prepared_with = None if d.sample_rejected else res.u_applied.tobytes()
         x, u_prev = res.x, res.u_applied
-    return trace, ctrl, expect_prepared
+    return trace, ctrl, expect_prepared, clipped
 
 
 @needs_c
 def test_closed_loop_with_preparation_is_bit_identical(planned):
-    on, c_on, expect = drive(planned, True)
-    off, c_off, _ = drive(planned, False)
+    on, c_on, expect, clipped = drive(planned, True)
+    off, c_off, _, _ = drive(planned, False)
     assert on == off
     assert sum(t[3] for t in on) == 1  # the rejected sample
     assert any(t[1] >= 0 for t in on)  # the bank selected models (not only the nominal one)
-    # every sample whose input the plant applied unchanged came prepared
-    assert c_on.lookback.n_prepared == expect >= len(on) - 8
+    # every accepted sample after an accepted one came prepared, clipped inputs included
+    assert clipped >= 1
+    assert c_on.lookback.n_prepared == expect == len(on) - 3   # not the first step, not around the NaN
     assert c_off.lookback.n_prepared == 0 and c_off.lookback._worker is None
 
 

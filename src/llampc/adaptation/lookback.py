@@ -59,6 +59,9 @@ from .kernels import make_kernel, topk, topk_numpy
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
 
+PREPARE_START_WAIT_S = 5e-4
+"""Longest wait [s] in :meth:`LookBack.prepare` for the worker thread to pick the prediction up."""
+
 DEFAULT_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 """Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``: the
 paper's plain ``||x_k - f(x_{k-1}, u_{k-1})||^2`` (SI units).
@@ -75,10 +78,11 @@ error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'
 class _Job:
     """One background prediction: ``fn(*args)`` on the worker; ``error`` set when it raised."""
 
-    __slots__ = ("fn", "args", "key", "done", "error")
+    __slots__ = ("fn", "args", "key", "started", "done", "error")
 
     def __init__(self, fn, args, key):
         self.fn, self.args, self.key = fn, args, key
+        self.started = threading.Event()
         self.done = threading.Event()
         self.error: BaseException | None = None
 
@@ -90,6 +94,7 @@ def _worker_loop(q: "queue.SimpleQueue") -> None:
         if job is None:
             return
         try:
+            job.started.set()
             job.fn(*job.args)
         except BaseException as exc:  # noqa: BLE001 - stored, the prediction is then never used
             job.error = exc
@@ -249,8 +254,12 @@ class LookBack:
         job = _Job(self._fused.predict, (x_prev, u_prev, self.dt, self._pred),
                    (x_prev.tobytes(), u_prev.tobytes()))
         self._job = job
-        self._worker.submit(job)  # no wait for the start: on a loaded machine the caller would then wait
-        return True               # for a core behind the kernel's own threads (7 ms at N = 1e6, 2 cores)
+        self._worker.submit(job)
+        # Hand the GIL to the worker until it is inside the kernel (which releases the GIL): otherwise it
+        # may only start when this thread next blocks, up to Python's switch interval (5 ms) later.
+        # Bounded: on a loaded machine the worker may not get a core soon (7 ms seen at N = 1e6).
+        job.started.wait(PREPARE_START_WAIT_S)
+        return True
 
     def finish_prepare(self) -> None:
         """Wait for a pending prediction to finish (it stays available to the next :meth:`update`)."""

@@ -224,7 +224,12 @@ class LLAController(MPCController):
         u = super().step(obs)
         if self._x_prev is not None and getattr(self.lookback, "prepare_ahead", False):
             t0 = time.perf_counter()
-            self.lookback.prepare(self._x_prev, u)  # _x_prev: this step's accepted observation
+            # the plant applies u clipped to the box and steering-rate limits; prepare for exactly that
+            # input (the next observation's u_prev), else the prediction would not match and be dropped
+            u_applied = u
+            if np.all(np.isfinite(obs.u_prev)):
+                u_applied = self.nmpc.limits.clip(u, np.asarray(obs.u_prev, float), self.nmpc.settings.Ts)
+            self.lookback.prepare(self._x_prev, u_applied)  # _x_prev: this step's accepted observation
             self._diag.timings["other"] = self._diag.timings.get("other", 0.0) + (time.perf_counter() - t0)
         return u
 
