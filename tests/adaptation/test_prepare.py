@@ -198,8 +198,15 @@ def test_prepare_without_fused_kernel_is_a_no_op():
     assert look._worker is None and look.n_prepared == 0
 
 
-def test_prepare_ahead_must_be_a_bool():
+def test_prepare_ahead_is_a_bool_or_auto():
     bank = sample_bank(10, None, np.random.default_rng(0))
     with pytest.raises(LlampcInputError, match="prepare_ahead"):
         LookBack(bank, prepare_ahead="yes")
-    assert LookBack(bank).prepare_ahead is True
+    from llampc.adaptation.lookback import PREPARE_AUTO_MIN_MODELS
+
+    assert LookBack(bank).prepare_ahead is (bank.n >= PREPARE_AUTO_MIN_MODELS)   # "auto"
+    assert LookBack(bank, prepare_ahead=True).prepare_ahead is True
+    assert LookBack(bank, prepare_ahead=False).prepare_ahead is False
+    big = sample_bank(PREPARE_AUTO_MIN_MODELS, None, np.random.default_rng(0))
+    assert LookBack(big).prepare_ahead is c_available()
+    assert LookBack(big, backend="numpy32").prepare_ahead is False   # nothing to prepare without C

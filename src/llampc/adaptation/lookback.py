@@ -59,6 +59,11 @@ from .kernels import make_kernel, topk, topk_numpy
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
 
+PREPARE_AUTO_MIN_MODELS = 30000
+"""Bank size from which ``prepare_ahead="auto"`` prepares: ``llampc bench`` (ETHZ, 2 cores), median
+step with / without: N = 2e4 2.01 / 2.02 ms (no gain: the hand-off to the worker and the comparison
+pass cost what the prediction saves), 5e4 2.02 / 2.39, 1e5 2.29 / 3.15, 1e6 6.1 / 16.0 ms."""
+
 PREPARE_START_WAIT_S = 5e-4
 """Longest wait [s] in :meth:`LookBack.prepare` for the worker thread to pick the prediction up."""
 
@@ -137,13 +142,14 @@ class LookBack:
     threads : threads of the C kernel.
     resync_every : steps between exact recomputations of the running sum from the ring.
     prepare_ahead : whether a controller should call :meth:`prepare` after each step (read by
-        :class:`~llampc.control.LLAController`; default True; False: the fused path only, as before).
-        :meth:`prepare` itself works either way.
+        :class:`~llampc.control.LLAController`): True, False (the fused path only) or ``"auto"``
+        (default): True from :data:`PREPARE_AUTO_MIN_MODELS` models on with the C kernel. The
+        resolved value is :attr:`prepare_ahead`. :meth:`prepare` itself works either way.
     """
 
     def __init__(self, bank: ModelBank, window: int = DEFAULT_WINDOW, weights=DEFAULT_WEIGHTS,
                  backend: str = "auto", dt: float = 0.02, substeps: int = 1, threads: int = 2,
-                 resync_every: int = 1000, prepare_ahead: bool = True):
+                 resync_every: int = 1000, prepare_ahead: bool | str = "auto"):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
@@ -152,9 +158,9 @@ class LookBack:
             raise LlampcInputError(f"LookBack dt must be > 0, got {dt!r}")
         if isinstance(resync_every, bool) or not isinstance(resync_every, (int, np.integer)) or resync_every < 1:
             raise LlampcInputError(f"LookBack resync_every must be an integer >= 1, got {resync_every!r}")
-        if not isinstance(prepare_ahead, (bool, np.bool_)):
-            raise LlampcInputError(f"LookBack prepare_ahead must be true or false, got {prepare_ahead!r}")
-        self.prepare_ahead = bool(prepare_ahead)
+        if not (isinstance(prepare_ahead, (bool, np.bool_)) or prepare_ahead == "auto"):
+            raise LlampcInputError(f"LookBack prepare_ahead must be true, false or 'auto', got {prepare_ahead!r}")
+        self._prepare_setting = prepare_ahead
         self.bank = bank
         self.window = int(window)
         self.dt = float(dt)
@@ -172,6 +178,9 @@ class LookBack:
         self._fused = ck if getattr(ck, "fused_window", False) else None
         # best_k in C (bounded heaps, exact same result as the numpy path) with the C backend
         self._c_topk = self.kernel.backend == "c"
+        self.prepare_ahead = bool(self._fused is not None and bank.n >= PREPARE_AUTO_MIN_MODELS
+                                  if self._prepare_setting == "auto" else self._prepare_setting)
+        """Whether the controller prepares the next step's prediction (see ``prepare_ahead`` above)."""
         self._threads = int(threads)
         # best_k fused into the window pass: after a first best_k(k), each fused update also computes the
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it

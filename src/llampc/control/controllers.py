@@ -203,11 +203,12 @@ class LLAController(MPCController):
     estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
     nominal: parameters used while fewer than W samples are in the window.
 
-    Preparation phase: when ``lookback.prepare_ahead`` (the default), after computing ``u`` at step
-    ``k`` the controller calls ``lookback.prepare(x_k, u)`` (only when the observation ``x_k`` was
-    accepted): the bank's prediction for the next step's look-back runs in the background while the
-    plant moves, and the next step's feedback path only compares it with ``x_{k+1}`` (bit-identical
-    results; used only when the input the plant applied is bitwise ``u``).
+    Preparation phase: when ``lookback.prepare_ahead`` (by default from 30000 models on), after
+    computing ``u`` at step ``k`` the controller calls ``lookback.prepare(x_k, u_applied)`` (only when
+    the observation ``x_k`` was accepted; ``u_applied`` = ``u`` clipped to the box and steering-rate
+    limits, as the plant applies it): the bank's prediction for the next step's look-back runs in the
+    background while the plant moves, and the next step's feedback path only compares it with
+    ``x_{k+1}`` (bit-identical results; used only when the next ``u_prev`` is bitwise ``u_applied``).
     :meth:`finish_background` waits for it.
     """
 

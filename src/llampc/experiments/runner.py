@@ -152,9 +152,10 @@ class LookbackTable:
     substeps: int = setting(1, "RK4 sub-steps of the bank's one-step prediction", check=in_range(1, 1000))
     threads: int = setting(2, "threads of the C kernel", check=in_range(1, 1024))
     resync_every: int = setting(1000, "steps between exact recomputations of the window sum", check=positive)
-    prepare_ahead: bool = setting(True, "predict the step just taken with every model right after the input "
-                                  "is computed, on a background thread, so the next step only compares "
-                                  "(same results; lower input latency)")
+    prepare_ahead: bool | str = setting("auto", "predict the step just taken with every model right after "
+                                        "the input is computed, on a background thread, so the next step "
+                                        "only compares (same results; lower input latency): true, false, or "
+                                        "'auto' (from 30000 models on)", check=one_of(True, False, "auto"))
 
     def __post_init__(self):
         validate(self)
