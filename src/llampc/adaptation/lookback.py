@@ -26,11 +26,12 @@ with ``x_k`` (errors, window bookkeeping, argmin, top-K: one memory pass); any o
 prepare, other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused
 path. Both paths give bit-identical results (the same float32 arithmetic). The computation per step is
 the same; only the feedback latency shrinks. Memory: the stored increments, ``6 N`` float32 (24 MB at
-``N = 10^6``), allocated on the first ``prepare``. ``prepare`` returns at once (~0.02-0.08 ms); the
-worker then needs the GIL for a few microseconds to enter the C call, which it gets as soon as the
-caller blocks or calls into C (waiting for the next observation), at the latest after Python's
-switch interval (5 ms) if the caller keeps running Python code. A pending prediction competes for
-the cores with whatever the caller does meanwhile.
+``N = 10^6``), allocated on the first ``prepare``. ``prepare`` waits until the worker is inside the
+C call (it needs the GIL for a few microseconds to get there; without the wait it would get it only
+when the caller next blocks, up to Python's switch interval of 5 ms later), at most
+:data:`PREPARE_START_WAIT_S`, ~0.15-0.2 ms in the closed loop here. A pending prediction competes for
+the cores with whatever the caller does meanwhile. ``prepare_ahead="auto"`` (the default) prepares
+from :data:`PREPARE_AUTO_MIN_MODELS` models on, where it pays.
 
 Non-finite values
 -----------------

@@ -343,9 +343,10 @@ class NMPC:
         """Bind preallocated numpy arrays to the QP builder and the QP solver (``casadi.Function.buffer``).
 
         The RTI step then runs without any numpy <-> ``casadi.DM`` conversion: converting the
-        inputs alone cost ~0.2 ms per step (measured: QP build 0.23 -> 0.04 ms, HPIPM call 0.86 ->
-        0.73 ms, same results bit for bit). Every input and output has its own array (no aliasing
-        between a function's inputs and outputs); the builder's outputs are the solver's inputs."""
+        inputs alone cost ~0.2 ms per step (measured: QP build 0.23 -> 0.04 ms; ``solve`` 1.14 ->
+        0.86 ms side by side, same results bit for bit). Every input and output has its own array
+        (no aliasing between a function's inputs and outputs); the builder's outputs are the
+        solver's inputs."""
         f, c = self._qp_shift, self._conic
         self._fb_shift, self._run_shift = f.buffer()
         self._in_shift = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]     # w_prev, xu, P
