@@ -32,6 +32,7 @@ Backends (:func:`available_backends`):
 from __future__ import annotations
 
 import math
+import os
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -39,6 +40,17 @@ import numpy as np
 from ...errors import LlampcInputError
 from ...vehicle import MODELS, rk4
 from ...vehicle.dynamics import NUMPY_OPS
+
+OMP_WAIT_POLICY_DEFAULT = "PASSIVE"
+"""``OMP_WAIT_POLICY`` set for the process before the kernel (and with it libgomp) loads, unless the
+environment already sets it. OpenMP's default spin-waiting made the kernel fall over on a loaded
+machine (``llampc bench --configs lla-2e4 oracle`` with one busy process beside it, three runs:
+lla-2e4 median 3.8-4.2 ms, p99 15.7-15.8 ms; passive: 2.07-2.19 / 2.44-3.25 ms) and is about as fast
+on a quiet one (median 1.62-1.78 ms spinning, 1.64-1.86 passive, four runs each; the bank phase
+~0.05 ms more when passive: its threads sleep between steps). It applies to every OpenMP library of the process
+that loads libgomp after this module (none of llampc's other dependencies does); set
+``OMP_WAIT_POLICY=active`` to keep spinning."""
+os.environ.setdefault("OMP_WAIT_POLICY", OMP_WAIT_POLICY_DEFAULT)
 
 try:  # the optional compiled module (built by setup.py; absent without a C compiler)
     from . import _bank_c  # type: ignore[attr-defined]
