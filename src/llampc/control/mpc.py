@@ -401,16 +401,14 @@ class NMPC:
         # the fast solve failed: HPIPM's robust mode once, on the same data (DM path, rare)
         import casadi as ca
 
-        self.qp_retries += 1
-        w_, g, A, lba, uba, lbx, ubx = (ca.DM(a) for a in self._out_shift)
-        A = ca.DM(self._A_sp, self._out_shift[2])
-        out = self._conic_robust.call([self._H, g, A, lba, uba, lbx, ubx, w_, *self._lam0])
-        st = self._conic_robust.stats()
-        self.qp_iterations = int(st.get("iter_count", -1))
-        if not st["success"]:
-            return w, False, f"qp failed: {self.settings.qp_solver} status {st.get('return_status')}", 1, np.nan
-        x = np.asarray(out[0].full(), float).reshape(-1)
-        return x, True, "rti", 1, self._rti_cost(x, float(out[1]), w, P)
+        w_, g, a, lba, uba, lbx, ubx = self._out_shift
+        args = [self._H, ca.DM(g), ca.DM(self._A_sp, a), *(ca.DM(v) for v in (lba, uba, lbx, ubx)), ca.DM(w_),
+                *self._lam0]
+        x, qp_cost, ok, qst = self._robust_qp(args)
+        if not ok:
+            return w, False, f"qp failed: {self.settings.qp_solver} status {qst}", 1, np.nan
+        x = np.asarray(x.full(), float).reshape(-1)
+        return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
 
     def wait_jit(self, timeout: float | None = None) -> str:
         """Block until a background compile of the QP builder has finished (or ``timeout`` [s]) and
@@ -550,15 +548,21 @@ class NMPC:
 
     # ------------------------------------------------------------------------------------------
     def _qp(self, conic, args):
-        """Solve one QP; ``(x, ok, status)``. HPIPM's robust mode is tried once on a failure."""
-        x_new = conic.call(args)[0]
+        """Solve one QP; ``(x, qp_cost, ok, status)``. HPIPM's robust mode is tried once on a failure."""
+        out = conic.call(args)
         st = conic.stats()
         self.qp_iterations = int(st.get("iter_count", -1))
         if not st["success"]:
-            self.qp_retries += 1
-            x_new = self._conic_robust.call(args)[0]
-            st = self._conic_robust.stats()
-        return x_new, bool(st["success"]), st.get("return_status")
+            return self._robust_qp(args)
+        return out[0], float(out[1]), True, st.get("return_status")
+
+    def _robust_qp(self, args):
+        """The same QP in HPIPM's robust mode (after a failed fast solve); as :meth:`_qp`."""
+        self.qp_retries += 1
+        out = self._conic_robust.call(args)
+        st = self._conic_robust.stats()
+        self.qp_iterations = int(st.get("iter_count", -1))
+        return out[0], float(out[1]), bool(st["success"]), st.get("return_status")
 
     def _solve_sqp(self, xu, P):
         s = self.settings
@@ -572,14 +576,12 @@ class NMPC:
         n_iter = 1 if s.solver == "rti" else s.sqp_max_iter
         status = "max_iter"
         for it in range(1, n_iter + 1):
-            x_new, ok, qst = self._qp(conic, [Hm, g, A, lba, uba, lbx, ubx, w, *lam0])
+            x_new, qp_cost, ok, qst = self._qp(conic, [Hm, g, A, lba, uba, lbx, ubx, w, *lam0])
             if not ok:
                 return w, False, f"qp failed: {s.qp_solver} status {qst}", it, np.nan
             if s.solver == "rti":   # (first step: from the forward simulation, DM path)
                 xn = np.asarray(x_new.full(), float).reshape(-1)
-                wn = np.asarray(w.full(), float).reshape(-1)
-                qp_cost = float(0.5 * xn @ (np.asarray(self._H.full()) @ xn) + np.asarray(g.full()).reshape(-1) @ xn)
-                return xn, True, "rti", 1, self._rti_cost(xn, qp_cost, wn, P)
+                return xn, True, "rti", 1, self._rti_cost(xn, qp_cost, np.asarray(w.full(), float).reshape(-1), P)
             dw = x_new - w
             step = float(ca_norm_inf(dw))
             if step <= s.sqp_tol:
