@@ -21,6 +21,8 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <stdint.h>
+#include <float.h>
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -365,7 +367,7 @@ static void bank_error(Py_ssize_t m, float (*restrict inc)[CHUNK], const float o
  * `bad`, kept out of the sum), and the argmin of the sum over models with bad == 0 is tracked (ties: the
  * lowest index).  Compiled without fast math: the operations, their order and their rounding are those
  * of the numpy code it replaces (sum - old, then + new), and the inf/NaN tests are real. */
-typedef struct { double best; Py_ssize_t idx; Py_ssize_t nbad; } chunk_res_t;
+typedef struct { double best; Py_ssize_t nbad; } chunk_res_t;
 
 #if defined(__GNUC__) && !defined(__clang__)
 #define NO_FAST_MATH __attribute__((optimize("no-fast-math")))
@@ -373,28 +375,75 @@ typedef struct { double best; Py_ssize_t idx; Py_ssize_t nbad; } chunk_res_t;
 #define NO_FAST_MATH
 #endif
 
-NO_FAST_MATH static void
+/* Finiteness on the bits (the compiler may not drop the test, whatever the math flags). */
+static inline uint32_t f32_bits(float v) { uint32_t b; memcpy(&b, &v, sizeof b); return b; }
+#define F32_FINITE(b) (((b) & 0x7f800000u) != 0x7f800000u)
+
+/* Branch-free so that it vectorises (the selects become blends); the arithmetic is still that of
+ * the numpy code: sum - old (finite old only), then + new (finite new only); x - 0.0 and x + 0.0 are
+ * exact, so the results equal the branchy version bit for bit (a sum is never -0.0). */
+BANK_CLONES NO_FAST_MATH static void
+window_chunk_update(Py_ssize_t m, const float *restrict e, float *restrict r, double *restrict sm,
+                    int *restrict bd, int subtract_old, Py_ssize_t *nbad_out)
+{
+    int nbad = 0;
+    const uint32_t keep_old = subtract_old ? 0xffffffffu : 0u;
+    for (Py_ssize_t j = 0; j < m; ++j) {
+        const uint32_t ob = f32_bits(r[j]), vb = f32_bits(e[j]);
+        const uint32_t ofin = -(uint32_t)F32_FINITE(ob), vfin = -(uint32_t)F32_FINITE(vb);  /* all ones or 0 */
+        const uint32_t sub = ofin & keep_old;
+        float so, sv, rv;
+        const uint32_t sob = ob & sub, svb = vb & vfin, rvb = (vb & vfin) | (0x7f800000u & ~vfin);
+        memcpy(&so, &sob, sizeof so); memcpy(&sv, &svb, sizeof sv); memcpy(&rv, &rvb, sizeof rv);
+        sm[j] = (sm[j] - (double)so) + (double)sv;   /* so, sv: the value or +0.0 */
+        const int nb = (int)(~vfin & 1u);
+        bd[j] += nb - (int)(keep_old & ~ofin & 1u);
+        r[j] = rv;                                   /* non-finite -> +inf */
+        nbad += nb;
+    }
+    *nbad_out = nbad;
+}
+
+/* min of sum over the models with bad == 0 (DBL_MAX when none: window sums are far below it).  Fast math
+ * is harmless here (a min does not round, all values are finite) and lets the reduction vectorise. */
+BANK_CLONES static double
+window_chunk_min(Py_ssize_t m, const double *restrict sm, const int *restrict bd)
+{
+    double best = DBL_MAX;
+    for (Py_ssize_t j = 0; j < m; ++j) {
+        const double k = bd[j] == 0 ? sm[j] : DBL_MAX;
+        best = k < best ? k : best;
+    }
+    return best;
+}
+
+/* Look-back window bookkeeping of one chunk, fused with the kernel (LookBack.update, see lookback.py):
+ * the leaving row's finite values are subtracted from the float64 running sum (non-finite ones decrement
+ * the per-model count `bad`), the new errors are stored in the ring row (non-finite -> +inf, counted in
+ * `bad`, kept out of the sum), and the chunk's smallest sum over models with bad == 0 is returned (the
+ * index, lowest on ties, is looked up at the end, in the winning chunk only: window_argmin). */
+static void
 window_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restrict row, double *restrict sum,
              int *restrict bad, int subtract_old, chunk_res_t *res)
 {
-    double best = INFINITY;
-    Py_ssize_t idx = -1, nbad = 0;
-    float *r = row + lo;
-    double *sm = sum + lo;
-    int *bd = bad + lo;
-    for (Py_ssize_t j = 0; j < m; ++j) {
-        if (subtract_old) {
-            float o = r[j];
-            if (isfinite(o)) sm[j] -= (double)o;
-            else bd[j] -= 1;
-        }
-        float v = e[j];
-        if (isfinite(v)) sm[j] += (double)v;
-        else { v = INFINITY; bd[j] += 1; ++nbad; }
-        r[j] = v;
-        if (bd[j] == 0 && sm[j] < best) { best = sm[j]; idx = lo + j; }
-    }
-    res->best = best; res->idx = idx; res->nbad = nbad;
+    window_chunk_update(m, e, row + lo, sum + lo, bad + lo, subtract_old, &res->nbad);
+    res->best = window_chunk_min(m, sum + lo, bad + lo);
+}
+
+/* The argmin over the chunks' results: the first chunk with the smallest minimum, then the first model of
+ * it that has it (so ties keep the lowest index); -1 when every model is excluded. */
+static Py_ssize_t window_argmin(const chunk_res_t *res, Py_ssize_t nchunks, Py_ssize_t n, const double *sum,
+                                const int *bad)
+{
+    double best = DBL_MAX;
+    Py_ssize_t cb = -1;
+    for (Py_ssize_t c = 0; c < nchunks; ++c)
+        if (res[c].best < best) { best = res[c].best; cb = c; }
+    if (cb < 0) return -1;
+    const Py_ssize_t lo = cb * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+    for (Py_ssize_t j = lo; j < hi; ++j)
+        if (bad[j] == 0 && sum[j] == best) return j;
+    return -1;  /* not reached */
 }
 
 /* The RK4 increments inc[6][0..hi-lo) of the models lo..hi-1 (hi - lo <= CHUNK): the prediction half of
@@ -658,12 +707,9 @@ window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, f
     }
     Py_END_ALLOW_THREADS
     {
-        double best = INFINITY;
-        Py_ssize_t idx = -1, nbad = 0;
-        for (Py_ssize_t c = 0; c < nchunks; ++c) {  /* chunks in index order: ties keep the lowest index */
-            nbad += res[c].nbad;
-            if (res[c].idx >= 0 && res[c].best < best) { best = res[c].best; idx = res[c].idx; }
-        }
+        Py_ssize_t nbad = 0;
+        for (Py_ssize_t c = 0; c < nchunks; ++c) nbad += res[c].nbad;
+        const Py_ssize_t idx = window_argmin(res, nchunks, n, sm, bd);
         ret = have_tk ? Py_BuildValue("nnn", idx, nbad, m) : Py_BuildValue("nn", idx, nbad);
     }
 done:
