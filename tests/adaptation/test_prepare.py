@@ -1,7 +1,4 @@
-"""The look-back's preparation phase: predict ahead (background thread), compare later, bit-identical."""
-
-import gc
-import threading
+"""The look-back's preparation phase: predict ahead, compare later, bit-identical."""
 
 import numpy as np
 import pytest
@@ -13,11 +10,6 @@ from llampc.vehicle import ORCA, get_model, rk4
 
 needs_c = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
 F = get_model("dynamic").numpy
-THREAD = "llampc-lookback-prepare"
-
-
-def workers() -> int:
-    return sum(t.name == THREAD and t.is_alive() for t in threading.enumerate())
 
 
 def bank_with_outliers(n, seed):
@@ -45,14 +37,18 @@ def closed_loop(steps, seed, slow_start=False):
 
 
 @needs_c
-@pytest.mark.parametrize("n, weights, substeps, threads", [
-    (5000, (1, 1, 1, 1, 1, 1), 1, 2),      # 5 chunks, the last one partial, two OpenMP threads
-    (5000, (0, 0, 0.5, 1, 1, 0.01), 2, 2),  # x, y not integrated (zero weights), two substeps
-    (700, (1, 2, 1, 1, 1, 1), 1, 1),        # one partial chunk
+@pytest.mark.parametrize("n, weights, substeps, threads, compare_threads", [
+    (5000, (1, 1, 1, 1, 1, 1), 1, 2, 2),      # 5 chunks, the last one partial, two OpenMP threads
+    (5000, (1, 1, 1, 1, 1, 1), 1, 2, None),   # the comparison on one thread (the default at this size)
+    (5000, (0, 0, 0.5, 1, 1, 0.01), 2, 2, 2),  # x, y not integrated (zero weights), two substeps
+    (700, (1, 2, 1, 1, 1, 1), 1, 1, None),     # one partial chunk
 ])
-def test_predict_then_window_is_bit_identical_to_fused_pass(n, weights, substeps, threads):
+def test_predict_then_window_is_bit_identical_to_fused_pass(n, weights, substeps, threads, compare_threads):
     bank = bank_with_outliers(n, n + substeps)
     kern = CKernel(bank.theta, "dynamic", bank.consts, weights, substeps, threads)
+    if compare_threads is not None:
+        kern.compare_threads = compare_threads
+    assert kern.compare_threads == (compare_threads or 1)
     ref_k = CKernel(bank.theta, "dynamic", bank.consts, weights, substeps, threads)
     W, k = 4, 7
     fused = [np.zeros((W, n), np.float32), np.zeros(n), np.zeros(n, np.int32)]
@@ -123,7 +119,7 @@ def test_stale_prediction_falls_back_to_fused_path():
 
 
 @needs_c
-def test_failed_prediction_is_never_used(monkeypatch):
+def test_failed_prediction_leaves_nothing_prepared(monkeypatch):
     bank = sample_bank(2500, None, np.random.default_rng(6))
     ref, prep = lookback(bank), lookback(bank)
 
@@ -133,7 +129,9 @@ def test_failed_prediction_is_never_used(monkeypatch):
 
     monkeypatch.setattr(prep._fused, "predict", broken)
     for x, u, xo in closed_loop(8, 7):
-        assert prep.prepare(x, u)
+        with pytest.raises(RuntimeError, match="boom"):
+            prep.prepare(x, u)
+        assert prep._prep_key is None
         assert prep.update(x, u, xo) == ref.update(x, u, xo)
         assert_same_state(ref, prep)
     assert prep.n_prepared == 0
@@ -153,7 +151,7 @@ def test_rejected_sample_during_pending_prepare():
     bad_obs[3] = np.nan
     best = prep.best
     assert prep.update(x, u, bad_obs) == best and prep.last_rejected and prep.n_rejected == 1
-    assert prep._job is None  # consumed, not kept for a later update
+    assert prep._prep_key is None  # consumed, not kept for a later update
     ref.update(x, u, bad_obs)
     assert_same_state(ref, prep)
     for x, u, xo in samples[6:]:  # the chain goes on (fused, then prepared) exactly as the reference
@@ -163,29 +161,21 @@ def test_rejected_sample_during_pending_prepare():
 
 
 @needs_c
-def test_worker_thread_is_cleaned_up_on_reset_and_garbage_collection():
-    gc.collect()
-    base = workers()
+def test_reset_drops_the_prepared_prediction():
     bank = sample_bank(2100, None, np.random.default_rng(10))
-    look = lookback(bank)
-    assert workers() == base  # started lazily
+    look, ref = lookback(bank), lookback(bank)
+    assert look._pred is None  # the buffer is allocated on the first prepare
     x, u, xo = closed_loop(1, 11)[0]
-    look.prepare(x, u)
-    assert workers() == base + 1
-    look.reset()  # a pending prediction is waited for and dropped, the thread stopped
-    assert workers() == base and look._job is None
-    look.update(x, u, xo)
+    assert look.prepare(x, u) and look._pred is not None
+    look.reset()
+    assert look._prep_key is None
+    assert look.update(x, u, xo) == ref.update(x, u, xo)
     assert look.n_prepared == 0 and look.count == 1
-    look.prepare(x, u)
-    look.finish_prepare()
-    assert look._job.done.is_set()
-    assert workers() == base + 1
-    del look
-    gc.collect()
-    for t in threading.enumerate():
-        if t.name == THREAD:
-            t.join(timeout=5)
-    assert workers() == base
+    assert look.prepare(x, u) and look.prepare(x, u)  # a second prepare replaces the first
+    look.update(x, u, xo)
+    ref.update(x, u, xo)
+    assert look.n_prepared == 1
+    assert_same_state(ref, look)
 
 
 def test_prepare_without_fused_kernel_is_a_no_op():
@@ -195,18 +185,14 @@ def test_prepare_without_fused_kernel_is_a_no_op():
     x, u, xo = closed_loop(1, 13)[0]
     assert not look.prepare(x, u)
     assert look.update(x, u, xo) is None and look.count == 1
-    assert look._worker is None and look.n_prepared == 0
+    assert look._pred is None and look.n_prepared == 0
 
 
 def test_prepare_ahead_is_a_bool_or_auto():
     bank = sample_bank(10, None, np.random.default_rng(0))
     with pytest.raises(LlampcInputError, match="prepare_ahead"):
         LookBack(bank, prepare_ahead="yes")
-    from llampc.adaptation.lookback import PREPARE_AUTO_MIN_MODELS
-
-    assert LookBack(bank).prepare_ahead is (bank.n >= PREPARE_AUTO_MIN_MODELS)   # "auto"
+    assert LookBack(bank).prepare_ahead is c_available()   # "auto": whenever the C kernel runs the bank
     assert LookBack(bank, prepare_ahead=True).prepare_ahead is True
     assert LookBack(bank, prepare_ahead=False).prepare_ahead is False
-    big = sample_bank(PREPARE_AUTO_MIN_MODELS, None, np.random.default_rng(0))
-    assert LookBack(big).prepare_ahead is c_available()
-    assert LookBack(big, backend="numpy32").prepare_ahead is False   # nothing to prepare without C
+    assert LookBack(bank, backend="numpy32").prepare_ahead is False   # nothing to prepare without C

@@ -38,7 +38,7 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
         if k in nan_at:
             xo[4] = np.nan
         u = ctrl.step(Observation(t=sim.t, x=xo, u_prev=u_prev))
-        ctrl.finish_background()
+        ctrl.prepare_next()  # the preparation phase, as the race runner and the benchmark call it
         d = ctrl.diagnostics
         trace.append((u.tobytes(), d.model_index, d.mu_est, d.sample_rejected))
         # the prediction prepared at step k - 1 is usable when that observation was accepted and this
@@ -61,13 +61,30 @@ def test_closed_loop_with_preparation_is_bit_identical(planned):
     # every accepted sample after an accepted one came prepared, clipped inputs included
     assert clipped >= 1
     assert c_on.lookback.n_prepared == expect == len(on) - 3   # not the first step, not around the NaN
-    assert c_off.lookback.n_prepared == 0 and c_off.lookback._worker is None
+    assert c_off.lookback.n_prepared == 0 and c_off.lookback._pred is None
 
 
-def test_finish_background_is_a_no_op_without_background_work(planned):
+def test_prepare_next_is_a_no_op_without_preparation_work(planned):
     track, rl, lib = planned
     ctrl = build_controller(RaceSettings(controller="oracle"), {}, track, rl, lib)
-    assert ctrl.finish_background() is None
+    assert ctrl.prepare_next() is None
+
+
+@needs_c
+def test_prepare_next_before_a_step_or_twice_prepares_nothing_wrong(planned):
+    track, rl, lib = planned
+    settings = RaceSettings(controller="lla", bank_size=2000, window=3)
+    ctrl = build_controller(settings, {"lookback": {"prepare_ahead": True}}, track, rl, lib)
+    x0 = start_state(track)
+    ctrl.reset(x0)
+    ctrl.prepare_next()  # no step yet: nothing to prepare
+    assert ctrl.lookback._prep_key is None
+    ctrl.step(Observation(t=0.0, x=x0, u_prev=np.zeros(2)))
+    ctrl.prepare_next()
+    key = ctrl.lookback._prep_key
+    assert key is not None
+    ctrl.prepare_next()  # the step's input was used: a second call changes nothing
+    assert ctrl.lookback._prep_key == key
 
 
 def test_bench_config_suffix_sets_lookback_settings():

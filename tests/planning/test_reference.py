@@ -109,3 +109,39 @@ def test_local_lookahead_matches_the_whole_lap_definition(setup):
             xy = np.column_stack([np.interp(sw, np.append(rl.s, rl.length), np.append(rl.xy[:, c], rl.xy[0, c]))
                                   for c in (0, 1)])
             np.testing.assert_allclose(ref.xy, xy, rtol=0, atol=1e-9)
+
+
+class SpeedOnly:
+    """A library exposing only ``speed(mu)``: the planner then uses whole profiles."""
+
+    def __init__(self, lib):
+        self.lib = lib
+
+    def speed(self, mu):
+        return self.lib.speed(mu)
+
+
+def test_library_slice_path_is_bit_identical_to_whole_profiles(setup):
+    """With a SpeedProfileLibrary the planner interpolates in mu only the slice the horizon reaches;
+    references must equal those from whole profiles bit for bit, mu changing every step (also beyond
+    the grid), along a lap that crosses the start line."""
+    from llampc.planning import SpeedProfileLibrary
+
+    track, rl = setup
+    K = len(rl.s)
+    grid = np.array([0.3, 0.6, 0.9, 1.2])
+    v = np.stack([2.0 * m + 0.3 * np.sin(2 * np.pi * rl.s / rl.length * (3 + i)) for i, m in enumerate(grid)])
+    lib = SpeedProfileLibrary(grid, rl.s, rl.length, v, v)
+    settings = PlannerSettings(speed_scale=0.9, min_speed=0.8)
+    fast = Planner(rl, lib, track, horizon=20, dt=0.05, settings=settings)
+    slow = Planner(rl, SpeedOnly(lib), track, horizon=20, dt=0.05, settings=settings)
+    assert fast._lib_v3 is not None and slow._lib_v3 is None
+    rng = np.random.default_rng(5)
+    for k in list(range(K - 60, K, 3)) + list(range(0, 60, 3)) + list(rng.integers(0, K, 20)):
+        mu = float(rng.choice([rng.uniform(0.1, 1.5), 0.3, 1.2, 0.2, 2.0]))
+        x = np.r_[rl.xy[k] + rng.normal(0, 0.01, 2), 0, 1, 0, 0]
+        a, b = fast.reference(x, mu), slow.reference(x, mu)
+        for name in ("xy", "s", "v"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.s0 == b.s0 and a.e0 == b.e0
+        assert np.array_equal(a.corridor.lo, b.corridor.lo) and np.array_equal(a.corridor.hi, b.corridor.hi)

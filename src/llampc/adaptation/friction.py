@@ -63,8 +63,10 @@ class FrictionEstimator:
         """One step from a :class:`~llampc.adaptation.LookBack`: mean ``mu`` of its ``K`` best models."""
         if not lookback.ready:
             return self.update(None)
-        idx = lookback.best_k(self.K) if self.K > 1 else (
-            np.array([lookback.best]) if lookback.best is not None else np.zeros(0, int))
+        if self.K == 1:  # the mean of one value is that value
+            best = lookback.best
+            return self.update(None if best is None else float(lookback.bank.mu[best]))
+        idx = lookback.best_k(self.K)
         if idx.size == 0:
             return self.update(None)
         return self.update(float(np.mean(lookback.bank.mu[idx])))

@@ -15,23 +15,28 @@ window instead). Each step costs ``O(N)``: subtract the leaving row, add the new
 float64 sum is re-synchronised from the ring every ``resync_every`` steps (``O(N W)``, amortised
 negligible) so rounding cannot accumulate over a long race.
 
-Preparation phase (latency hiding)
-----------------------------------
-The bank's prediction ``f_j(x_{k-1}, u_{k-1})`` does not need the new observation ``x_k``: with the C
-kernel, :meth:`LookBack.prepare` ``(x_{k-1}, u_{k-1})`` starts it on a background thread (one
-persistent worker per LookBack, started on the first ``prepare``; the C call releases the GIL, OpenMP
-threads inside) as soon as ``u_{k-1}`` is known, while the plant moves. :meth:`LookBack.update` with
-bitwise the same ``x_prev`` and ``u_prev`` then waits for it and only compares the stored increments
-with ``x_k`` (errors, window bookkeeping, argmin, top-K: one memory pass); any other update (no
-prepare, other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused
-path. Both paths give bit-identical results (the same float32 arithmetic). The computation per step is
-the same; only the feedback latency shrinks. Memory: the stored increments, ``6 N`` float32 (24 MB at
-``N = 10^6``), allocated on the first ``prepare``. ``prepare`` waits until the worker is inside the
-C call (it needs the GIL for a few microseconds to get there; without the wait it would get it only
-when the caller next blocks, up to Python's switch interval of 5 ms later), at most
-:data:`PREPARE_START_WAIT_S`, ~0.15-0.2 ms in the closed loop here. A pending prediction competes for
-the cores with whatever the caller does meanwhile. ``prepare_ahead="auto"`` (the default) prepares
-from :data:`PREPARE_AUTO_MIN_MODELS` models on, where it pays.
+Preparation phase (feedback latency)
+------------------------------------
+The bank's prediction ``f_j(x_{k-1}, u_{k-1})`` does not need the new observation ``x_k``. As in
+real-time iteration MPC, the work of a step splits into a *preparation* phase, done after ``u_{k-1}``
+has been sent and while the plant moves, and a *feedback* phase from ``x_k`` to ``u_k``: with the C
+kernel, :meth:`LookBack.prepare` ``(x_{k-1}, u_{k-1})`` computes and stores the RK4 increments of
+every model (the caller's thread, the kernel's OpenMP threads), and :meth:`LookBack.update` with
+bitwise the same ``x_prev`` and ``u_prev`` only compares them with ``x_k`` (errors, window
+bookkeeping, argmin, top-K: one memory pass; on one thread below
+:data:`~llampc.adaptation.kernels.COMPARE_PARALLEL_MIN_MODELS` models). Any other update (no prepare,
+other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused path. Both
+paths give bit-identical results (the same float32 arithmetic). The computation per step is the same
+plus one pass over the stored increments; the feedback latency shrinks (``llampc bench``). Memory:
+the increments, ``6 N`` float32 (24 MB at ``N = 10^6``), allocated on the first ``prepare``. The
+controller calls it from :meth:`~llampc.control.LLAController.prepare_next`; ``prepare_ahead="auto"``
+(the default) prepares whenever the C kernel runs the whole bank.
+
+(An earlier version ran the prediction on a background thread right after the step. A Python worker
+needs the GIL before it can start, 0.15-0.2 ms per step here; a native POSIX thread woken by a
+condition variable still cost 30-50 us per wake on this virtual machine, and up to 0.4 ms when the
+woken thread preempted the caller; the synchronous phase costs neither, and the caller decides when it
+runs.)
 
 Non-finite values
 -----------------
@@ -47,9 +52,6 @@ Non-finite values
 from __future__ import annotations
 
 import math
-import queue
-import threading
-import weakref
 
 import numpy as np
 
@@ -59,14 +61,6 @@ from .kernels import make_kernel, topk, topk_numpy
 
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
-
-PREPARE_AUTO_MIN_MODELS = 30000
-"""Bank size from which ``prepare_ahead="auto"`` prepares: ``llampc bench`` (ETHZ, 2 cores), median
-step with / without: N = 2e4 2.01 / 2.02 ms (no gain: the hand-off to the worker and the comparison
-pass cost what the prediction saves), 5e4 2.02 / 2.39, 1e5 2.29 / 3.15, 1e6 6.1 / 16.0 ms."""
-
-PREPARE_START_WAIT_S = 5e-4
-"""Longest wait [s] in :meth:`LookBack.prepare` for the worker thread to pick the prediction up."""
 
 DEFAULT_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 """Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``: the
@@ -79,53 +73,6 @@ no weighting was better beyond the seed-to-seed spread (mean |mu error| after se
 default bounds), so the simplest one stays. In SI units the yaw-rate error dominates (its one-step
 error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'), which makes
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
-
-
-class _Job:
-    """One background prediction: ``fn(*args)`` on the worker; ``error`` set when it raised."""
-
-    __slots__ = ("fn", "args", "key", "started", "done", "error")
-
-    def __init__(self, fn, args, key):
-        self.fn, self.args, self.key = fn, args, key
-        self.started = threading.Event()
-        self.done = threading.Event()
-        self.error: BaseException | None = None
-
-
-def _worker_loop(q: "queue.SimpleQueue") -> None:
-    # module-level with only the queue: the thread holds no reference to its LookBack (garbage collection)
-    while True:
-        job = q.get()
-        if job is None:
-            return
-        try:
-            job.started.set()
-            job.fn(*job.args)
-        except BaseException as exc:  # noqa: BLE001 - stored, the prediction is then never used
-            job.error = exc
-        finally:
-            job.args = None
-            job.done.set()
-
-
-class _Worker:
-    """A persistent daemon thread running :class:`_Job` s one after the other."""
-
-    def __init__(self):
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self.thread = threading.Thread(target=_worker_loop, args=(self._q,), daemon=True,
-                                       name="llampc-lookback-prepare")
-        self.thread.start()
-
-    def submit(self, job: _Job) -> None:
-        self._q.put(job)
-
-    def close(self) -> None:
-        """Stop the thread (after the job it runs) and join it."""
-        self._q.put(None)
-        if self.thread is not threading.current_thread():
-            self.thread.join()
 
 
 class LookBack:
@@ -142,10 +89,10 @@ class LookBack:
     substeps : RK4 sub-steps of the prediction (must match the MPC's prediction model; default 1).
     threads : threads of the C kernel.
     resync_every : steps between exact recomputations of the running sum from the ring.
-    prepare_ahead : whether a controller should call :meth:`prepare` after each step (read by
+    prepare_ahead : whether a controller should call :meth:`prepare` in its preparation phase (read by
         :class:`~llampc.control.LLAController`): True, False (the fused path only) or ``"auto"``
-        (default): True from :data:`PREPARE_AUTO_MIN_MODELS` models on with the C kernel. The
-        resolved value is :attr:`prepare_ahead`. :meth:`prepare` itself works either way.
+        (default): True when :attr:`can_prepare` (the C kernel runs the whole bank). The resolved
+        value is :attr:`prepare_ahead`. :meth:`prepare` itself works either way.
     """
 
     def __init__(self, bank: ModelBank, window: int = DEFAULT_WINDOW, weights=DEFAULT_WEIGHTS,
@@ -179,27 +126,22 @@ class LookBack:
         self._fused = ck if getattr(ck, "fused_window", False) else None
         # best_k in C (bounded heaps, exact same result as the numpy path) with the C backend
         self._c_topk = self.kernel.backend == "c"
-        self.prepare_ahead = bool(self._fused is not None and bank.n >= PREPARE_AUTO_MIN_MODELS
-                                  if self._prepare_setting == "auto" else self._prepare_setting)
+        self.prepare_ahead = bool(self.can_prepare if self._prepare_setting == "auto" else self._prepare_setting)
         """Whether the controller prepares the next step's prediction (see ``prepare_ahead`` above)."""
         self._threads = int(threads)
         # best_k fused into the window pass: after a first best_k(k), each fused update also computes the
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
-        # preparation phase: the worker thread (lazily started), the increments buffer, the pending job
-        self._worker: _Worker | None = None
-        self._worker_final = None
+        # preparation phase: the increments (allocated on the first prepare) and the inputs they are for
         self._pred: np.ndarray | None = None
-        self._job: _Job | None = None
+        self._prep_key: tuple | None = None
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget all samples (the window starts empty); a pending prediction is waited for and
-        dropped, and the background worker thread (if any) is stopped (the next :meth:`prepare`
-        starts a new one)."""
-        self._stop_worker()
+        """Forget all samples (the window starts empty) and a prepared prediction."""
+        self._prep_key = None
         self._ring[...] = 0
         self._row_bad[:] = False
         self._sum[:] = 0.0
@@ -237,17 +179,16 @@ class LookBack:
     # -- preparation phase ---------------------------------------------------------------------
     @property
     def can_prepare(self) -> bool:
-        """Whether :meth:`prepare` runs a background prediction (the fused C window is in use)."""
+        """Whether :meth:`prepare` computes a prediction (the fused C window is in use)."""
         return self._fused is not None
 
     def prepare(self, x_prev, u_prev) -> bool:
-        """Start the bank's prediction from ``x_prev (6,)`` with ``u_prev (2,)`` on the background
-        thread and return at once (see the module docstring); the next :meth:`update` with
-        bitwise the same ``x_prev`` and ``u_prev`` uses it. Returns whether a prediction was started
-        (False without the fused C kernel or for non-finite inputs: nothing to prepare). A prediction
-        still pending from an earlier call is waited for and dropped first."""
-        self._drop_prepared()
-        if self._fused is None:
+        """Preparation phase: compute the bank's prediction from ``x_prev (6,)`` with ``u_prev (2,)`` now,
+        for the next :meth:`update`, which uses it when its ``x_prev`` and ``u_prev`` are bitwise these
+        (see the module docstring). Returns whether a prediction was made (False without the fused C
+        kernel or for non-finite inputs: nothing to prepare); an unused earlier one is dropped."""
+        self._prep_key = None
+        if not self.can_prepare:
             return False
         x_prev = np.array(x_prev, np.float64)
         u_prev = np.array(u_prev, np.float64)
@@ -258,44 +199,14 @@ class LookBack:
             return False
         if self._pred is None:
             self._pred = self._fused.prediction_buffer()
-        if self._worker is None:
-            self._worker = _Worker()
-            self._worker_final = weakref.finalize(self, self._worker.close)
-        job = _Job(self._fused.predict, (x_prev, u_prev, self.dt, self._pred),
-                   (x_prev.tobytes(), u_prev.tobytes()))
-        self._job = job
-        self._worker.submit(job)
-        # Hand the GIL to the worker until it is inside the kernel (which releases the GIL): otherwise it
-        # may only start when this thread next blocks, up to Python's switch interval (5 ms) later.
-        # Bounded: on a loaded machine the worker may not get a core soon (7 ms seen at N = 1e6).
-        job.started.wait(PREPARE_START_WAIT_S)
+        self._fused.predict(x_prev, u_prev, self.dt, self._pred)  # raises: nothing is marked prepared
+        self._prep_key = (x_prev.tobytes(), u_prev.tobytes())
         return True
 
-    def finish_prepare(self) -> None:
-        """Wait for a pending prediction to finish (it stays available to the next :meth:`update`)."""
-        if self._job is not None:
-            self._job.done.wait()
-
     def _take_prepared(self, x_prev: np.ndarray, u_prev: np.ndarray) -> bool:
-        """Wait for the pending prediction and consume it; whether it is a valid one of these inputs."""
-        job, self._job = self._job, None
-        if job is None:
-            return False
-        job.done.wait()
-        return job.error is None and job.key == (x_prev.tobytes(), u_prev.tobytes())
-
-    def _drop_prepared(self) -> None:
-        job, self._job = self._job, None
-        if job is not None:
-            job.done.wait()  # the buffer must not be written while another prediction or a reset uses it
-
-    def _stop_worker(self) -> None:
-        self._drop_prepared()
-        if self._worker is not None:
-            self._worker_final.detach()
-            self._worker.close()
-            self._worker = None
-            self._worker_final = None
+        """Consume the prepared prediction; whether it is one of these inputs."""
+        key, self._prep_key = self._prep_key, None
+        return key is not None and key == (x_prev.tobytes(), u_prev.tobytes())
 
     # -- update --------------------------------------------------------------------------------
     def update(self, x_prev, u_prev, x_obs) -> int | None:
@@ -306,8 +217,10 @@ class LookBack:
         if x_prev.shape != (6,) or u_prev.shape != (2,) or x_obs.shape != (6,):
             raise LlampcInputError(f"LookBack.update needs x_prev (6,), u_prev (2,), x_obs (6,); got "
                                    f"{x_prev.shape}, {u_prev.shape}, {x_obs.shape}")
-        prepared = self._take_prepared(x_prev, u_prev) if self._job is not None else False
-        if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(x_obs))):
+        prepared = self._take_prepared(x_prev, u_prev) if self._prep_key is not None else False
+        # a prepared x_prev, u_prev are finite (prepare made nothing for other ones)
+        if not ((prepared or (np.isfinite(x_prev).all() and np.isfinite(u_prev).all()))
+                and np.isfinite(x_obs).all()):
             self.last_rejected = True
             self.n_rejected += 1
             return self.best

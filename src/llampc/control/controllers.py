@@ -95,10 +95,14 @@ class Controller(ABC):
         Never needed for correct results (the interpreted builder gives the same ones); benchmarks
         call it so that every timed step runs compiled."""
 
-    def finish_background(self) -> None:
-        """Block until work a step left running in the background (LLA-MPC's look-back preparation,
-        :meth:`~llampc.adaptation.LookBack.prepare`) is done. Never needed for correct results;
-        benchmarks call it after each timed step, outside the step's timing. No-op by default."""
+    def prepare_next(self) -> None:
+        """Preparation phase: the part of the next step's work that does not need the next observation
+        (LLA-MPC: the bank's one-step prediction from this step's observation and input,
+        :meth:`~llampc.adaptation.LookBack.prepare`), done now, while the caller waits for the next
+        observation, so that the next :meth:`step` (the feedback phase: observation in, input out) is
+        shorter. As in real-time iteration MPC, call it after :meth:`step` has returned the input and
+        before the next :meth:`step`. Optional: without it the next step does the same work itself,
+        with bit-identical results. No-op by default."""
 
 
 class MPCController(Controller):
@@ -203,13 +207,11 @@ class LLAController(MPCController):
     estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
     nominal: parameters used while fewer than W samples are in the window.
 
-    Preparation phase: when ``lookback.prepare_ahead`` (by default from 30000 models on), after
-    computing ``u`` at step ``k`` the controller calls ``lookback.prepare(x_k, u_applied)`` (only when
-    the observation ``x_k`` was accepted; ``u_applied`` = ``u`` clipped to the box and steering-rate
-    limits, as the plant applies it): the bank's prediction for the next step's look-back runs in the
-    background while the plant moves, and the next step's feedback path only compares it with
+    Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
+    kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
+    ``u_applied`` = ``u`` clipped to the box and steering-rate limits, as the plant applies it): the
+    bank's prediction for the next step's look-back, so that the next step only compares it with
     ``x_{k+1}`` (bit-identical results; used only when the next ``u_prev`` is bitwise ``u_applied``).
-    :meth:`finish_background` waits for it.
     """
 
     name = "lla"
@@ -220,34 +222,36 @@ class LLAController(MPCController):
         self.estimator = estimator
         self.nominal_theta = nominal.theta
         self._x_prev = None
+        self._u_last = None        # the input of the last step, until prepare_next uses it
+        self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
 
     def step(self, obs):
         u = super().step(obs)
-        if self._x_prev is not None and getattr(self.lookback, "prepare_ahead", False):
-            t0 = time.perf_counter()
-            # the plant applies u clipped to the box and steering-rate limits; prepare for exactly that
-            # input (the next observation's u_prev), else the prediction would not match and be dropped
-            u_applied = u
-            if np.all(np.isfinite(obs.u_prev)):
-                u_applied = self.nmpc.limits.clip(u, np.asarray(obs.u_prev, float), self.nmpc.settings.Ts)
-            self.lookback.prepare(self._x_prev, u_applied)  # _x_prev: this step's accepted observation
-            self._diag.timings["other"] = self._diag.timings.get("other", 0.0) + (time.perf_counter() - t0)
+        self._u_last = u
         return u
 
-    def finish_background(self):
-        finish = getattr(self.lookback, "finish_prepare", None)
-        if finish is not None:
-            finish()
+    def prepare_next(self):
+        u, self._u_last = self._u_last, None
+        if u is None or self._x_prev is None or not getattr(self.lookback, "prepare_ahead", False):
+            return
+        # the plant applies u clipped to the box and steering-rate limits; prepare for exactly that
+        # input (the next observation's u_prev), else the prediction would not match and be dropped
+        u_prev = self._u_prev_obs
+        u_applied = (self.nmpc.limits.clip(u, u_prev, self.nmpc.settings.Ts) if np.all(np.isfinite(u_prev))
+                     else u)
+        self.lookback.prepare(self._x_prev, u_applied)  # _x_prev: this step's accepted observation
 
     def reset(self, x0):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
         self._x_prev = np.array(x0, float)
+        self._u_last = None
 
     def adapt(self, obs, diag):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
+        self._u_prev_obs = np.asarray(obs.u_prev, float)
         if self._x_prev is not None:
             best = self.lookback.update(self._x_prev, obs.u_prev, x)
             diag.sample_rejected = bool(self.lookback.last_rejected)

@@ -9,11 +9,11 @@ steps are timed (``time.perf_counter`` wall time and ``time.process_time`` CPU t
 ``controller.step`` call) and split into the phases the controllers report in
 ``diagnostics.timings``: ``bank`` (bank prediction), ``window`` (window sum / argmin / mu),
 ``planner``, ``mpc`` (NMPC solve), ``other``, and ``prep``: the wall time of
-``controller.finish_background()``, called after each step outside its timed region (LLA-MPC's
-look-back prediction for the next step, started at the end of the step and run in the background,
-:meth:`~llampc.adaptation.LookBack.prepare`). So ``median`` is the feedback latency (observation in,
-input out) and ``prep`` the work hidden behind the plant's motion; the compute per step is
-``cpu med`` plus the background thread's share of ``prep``.
+``controller.prepare_next()``, the preparation phase, called after each step outside its timed region
+(LLA-MPC's look-back prediction for the next step, :meth:`~llampc.adaptation.LookBack.prepare`; as
+the race runner calls it). So ``median`` is the feedback latency (observation in, input out), the
+figure real-time iteration MPC quotes; ``total`` (the median of step + prep) is the controller's work
+per control period.
 
 Setup time (bank sampling + solver construction, ``build_controller``) is measured in the main
 process; peak memory (``resource.getrusage`` max RSS) of one configuration needs a process of its
@@ -45,8 +45,8 @@ QUICK_CONFIGS = ("lla-100", "oracle")
 """The configurations of ``llampc bench --quick``."""
 PHASES = ("bank", "window", "planner", "mpc", "other")
 """Phases of a controller step (keys of ``StepDiagnostics.timings``); they add up to the step time.
-The background work waited for after the step (``Controller.finish_background``, outside the step's
-timing) is reported apart: ``prep_ms`` in the report, column ``prep`` in the table."""
+The preparation phase after the step (``Controller.prepare_next``, outside the step's timing) is
+reported apart: ``prep_ms`` in the report, column ``prep`` in the table; ``total_ms`` is step + prep."""
 SHARED_TRACK = Path(os.environ.get("LLAMPC_SHARED", Path(__file__).resolve().parents[3].parent / "shared")
                     ) / "tracks" / "ethz.csv"
 """The paper's ETHZ track when the shared data folder sits beside the repository (or ``$LLAMPC_SHARED``)."""
@@ -184,7 +184,7 @@ class _Loop:
         c0, t0 = time.process_time(), time.perf_counter()
         u = self.controller.step(obs)
         t1, c1 = time.perf_counter(), time.process_time()
-        self.controller.finish_background()  # outside the step's timing: the "prep" phase
+        self.controller.prepare_next()  # outside the step's timing: the preparation phase, "prep"
         t2 = time.perf_counter()
         d = self.controller.diagnostics
         if record:
@@ -253,6 +253,7 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
         r = {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
              "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
              "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()}, "prep_ms": _stats_ms(lp.prep),
+             "total_ms": _stats_ms(np.add(lp.wall, lp.prep)),
              "setup_s": lp.setup_s, "jit_wait_s": lp.jit_wait_s, "solver_setup_s": lp.solver_setup_s,
              "mpc_failures": lp.failures, "ended": lp.ended or "ok",
              "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc),
@@ -330,9 +331,10 @@ def format_table(report: dict) -> str:
              f"{report['warmup']} warm-up steps, interleaved; mpc solver {report['mpc']['solver']}"]
     wn = max([10] + [len(r["name"]) for r in report["results"]])
     hdr = (f"{'config':{wn}s} {'median':>7s} {'p99':>7s} {'max':>7s} {'cpu med':>7s} | "
-           + " ".join(f"{k:>7s}" for k in PHASES + ("prep",)) + f" | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
-    lines += ["step times [ms] (wall; 'cpu med' = process time; phases: median [ms]; 'prep' = background work "
-              "waited for after the step, outside its time: LLA's look-back prediction for the next step); setup s = bank "
+           + " ".join(f"{k:>7s}" for k in PHASES + ("prep",)) + f" {'total':>7s} | {'/oracle':>7s} {'setup s':>7s} {'RSS MB':>7s} {'+MB':>6s} {'fail':>4s}")
+    lines += ["step times [ms] (wall, the feedback phase: observation in, input out; 'cpu med' = process time; phases: "
+              "median [ms]; 'prep' = the preparation phase after the step, outside its time: LLA's look-back prediction "
+              "for the next step; 'total' = median of step + prep, the work per control period); setup s = bank "
               "sampling + solver construction (a QP-builder compile on a first run goes on in the background: "
               "jit_wait_s in --json; timed steps start after it); RSS MB = peak RSS of the configuration in its own process, "
               "+MB = above the process after imports", hdr, "-" * len(hdr)]
@@ -342,6 +344,7 @@ def format_table(report: dict) -> str:
         lines.append(f"{r['name']:{wn}s} {s['median']:7.3f} {s['p99']:7.3f} {s['max']:7.2f} "
                      f"{r['cpu_ms']['median']:7.3f} | " + " ".join(f"{ph[k]['median']:7.3f}" for k in PHASES)
                      + f" {r.get('prep_ms', {}).get('median', float('nan')):7.3f}"
+                     + f" {r.get('total_ms', {}).get('median', float('nan')):7.3f}"
                      + f" | {r.get('ratio_to_oracle', float('nan')):7.2f} {r['setup_s']:7.2f} "
                      + (f"{rss:7.0f} " if rss is not None else f"{'-':>7s} ") + (f"{drss:6.0f}" if drss is not None else f"{'-':>6s}")
                      + f" {r['mpc_failures']:4d}"

@@ -152,10 +152,10 @@ class LookbackTable:
     substeps: int = setting(1, "RK4 sub-steps of the bank's one-step prediction", check=in_range(1, 1000))
     threads: int = setting(2, "threads of the C kernel", check=in_range(1, 1024))
     resync_every: int = setting(1000, "steps between exact recomputations of the window sum", check=positive)
-    prepare_ahead: bool | str = setting("auto", "predict the step just taken with every model right after "
-                                        "the input is computed, on a background thread, so the next step "
-                                        "only compares (same results; lower input latency): true, false, or "
-                                        "'auto' (from 30000 models on)", check=one_of(True, False, "auto"))
+    prepare_ahead: bool | str = setting("auto", "predict the step just taken with every model in the "
+                                        "controller's preparation phase, after the input is sent, so the next "
+                                        "step only compares (same results; lower input latency): true, false, "
+                                        "or 'auto' (with the C kernel)", check=one_of(True, False, "auto"))
 
     def __post_init__(self):
         validate(self)
@@ -373,7 +373,8 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
                               truth=truth)
             t0 = time.perf_counter()
             u = controller.step(obs)
-            step_time = time.perf_counter() - t0
+            controller.prepare_next()  # the preparation phase (a real car: while waiting for the next state)
+            step_time = time.perf_counter() - t0  # the controller's whole work per period
             diag = controller.diagnostics
             try:
                 res = sim.step(u)

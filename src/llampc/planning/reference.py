@@ -5,10 +5,12 @@ Per step (the hot path) the planner does a local projection of the car onto the 
 window of race-line points around the previous match, so a step costs tens of microseconds and
 wraps across the start line), then places the ``H`` reference points where a car driving the
 speed profile from there would be after ``Ts, 2 Ts, ..., H Ts``: with the profile's travel time
-``T(s) = int ds / v`` (trapezoidal in ``1/v``, cached per ``mu``), ``s_k = T^-1(T(s0) + k Ts)``,
-vectorised, exact for the piecewise profile and wrapping across the start line. ``v`` is the
-library's profile interpolated at the estimated ``mu`` and scaled by ``speed_scale``. The corridor of each reference point comes from the track point the race-line
-point projects to (precomputed once).
+``T(s) = int ds / v`` (trapezoidal in ``1/v``), ``s_k = T^-1(T(s0) + k Ts)``, vectorised, exact for
+the piecewise profile and wrapping across the start line. ``v`` is the library's profile
+interpolated at the estimated ``mu`` and scaled by ``speed_scale``; with a
+:class:`~llampc.planning.SpeedProfileLibrary` it is interpolated only on the slice of race-line points
+the horizon reaches (``mu`` changes every step with LLA-MPC). The corridor of each reference point
+comes from the track point the race-line point projects to (precomputed once).
 """
 
 from __future__ import annotations
@@ -132,6 +134,14 @@ class Planner:
         self._mu_cached = None
         self._v_cached = None
         self._idx = None
+        # a SpeedProfileLibrary's grid in three-lap form: the hot path interpolates in mu only the slice
+        # the horizon reaches (mu changes every step with LLA-MPC); any other library: whole profiles
+        lib_v = getattr(library, "v", None)
+        if callable(getattr(library, "interpolation", None)) and np.shape(lib_v)[-1:] == (K,):
+            lib_v = np.asarray(lib_v, float)
+            self._lib_v3 = np.concatenate([lib_v, lib_v, lib_v, lib_v[:, :1]], axis=1)
+        else:
+            self._lib_v3 = None
 
     # -- helpers ----------------------------------------------------------------------------
     def speed_profile(self, mu: float) -> np.ndarray:
@@ -143,6 +153,17 @@ class Planner:
             self._inv3 = 1.0 / self._v3
             self._mu_cached = mu
         return self._v_cached
+
+    def _speed_slice(self, mu: float, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Speed profile at ``mu`` and its inverse on the three-lap points ``lo..hi-1``: the elements of
+        ``speed_profile(mu)``'s three-lap arrays, by the same operations (bit-identical)."""
+        if self._lib_v3 is None:
+            self.speed_profile(mu)
+            return self._v3[lo:hi], self._inv3[lo:hi]
+        a, b, f = self.library.interpolation(mu)
+        v = ((1 - f) * self._lib_v3[a, lo:hi] + f * self._lib_v3[b, lo:hi]) * self.settings.speed_scale
+        v = np.maximum(v, self.settings.min_speed)
+        return v, 1.0 / v
 
     def project(self, xy) -> tuple[float, float]:
         """Arc length on the race line and signed lateral error (left > 0) of a point."""
@@ -187,7 +208,6 @@ class Planner:
         With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
         segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
         horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
-        self.speed_profile(mu)
         s0, e0, i = self._project(np.asarray(x[:2], float))
         K, H = self.K, self.H
         tk = self.dt * np.arange(1, H + 1)
@@ -195,7 +215,7 @@ class Planner:
         while True:
             hi = min(i + m, 3 * K)
             s_w = self._s3[i:hi + 1]
-            inv = self._inv3[i:hi + 1]
+            v_w, inv = self._speed_slice(mu, i, hi + 1)
             T = np.zeros(hi + 1 - i)
             np.cumsum(self._ds3[i:hi] * 0.5 * (inv[1:] + inv[:-1]), out=T[1:])
             t = np.interp(s0, s_w, T) + tk
@@ -206,7 +226,7 @@ class Planner:
                                        "speed profile")
             m *= 2
         s = np.interp(t, T, s_w)
-        v = np.interp(s, s_w, self._v3[i:hi + 1])
+        v = np.interp(s, s_w, v_w)
         xyc = np.interp(s, s_w, self._xy3[i:hi + 1])
         xy = np.column_stack([xyc.real, xyc.imag])
         # nearest race-line point's corridor (race-line spacing is a few cm)

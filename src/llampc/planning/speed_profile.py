@@ -291,7 +291,8 @@ class SpeedProfileLibrary:
         if len(self.mus) > 1 and np.any(np.diff(self.mus) <= 0):
             raise LlampcInputError("SpeedProfileLibrary.mus must be strictly increasing")
 
-    def _weights(self, mu: float):
+    def interpolation(self, mu: float) -> tuple[int, int, float]:
+        """``(i, j, f)``: the profile at ``mu`` is ``(1 - f) v[i] + f v[j]`` (clamped at the grid ends)."""
         mu = float(mu)
         if not np.isfinite(mu):
             raise LlampcInputError(f"mu must be finite, got {mu!r}")
@@ -304,7 +305,7 @@ class SpeedProfileLibrary:
 
     def speed(self, mu: float) -> np.ndarray:
         """Profile ``(K,)`` [m/s] for friction ``mu``: linear in mu, clamped at the grid ends."""
-        i, j, f = self._weights(mu)
+        i, j, f = self.interpolation(mu)
         return (1 - f) * self.v[i] + f * self.v[j]
 
     def speed_at(self, mu: float, s) -> np.ndarray:

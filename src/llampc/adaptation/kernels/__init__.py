@@ -59,6 +59,12 @@ except ImportError as exc:  # pragma: no cover - depends on the build
     _bank_c = None
     C_IMPORT_ERROR = str(exc)
 
+COMPARE_PARALLEL_MIN_MODELS = 200_000
+"""Bank size from which :meth:`CKernel.window_from_prediction` (the look-back's comparison with a prepared
+prediction) runs on the kernel's threads; below, on one. Measured here (2 cores, passive OpenMP waiting),
+``LookBack.update`` with a prepared prediction after 0.5 ms asleep, 1 / 2 threads: N = 2e4 0.10 / 0.18 ms,
+1e5 0.24 / 0.34, 2e5 0.47 / 0.49, 5e5 1.26 / 0.78, 1e6 3.2 / 1.7 ms."""
+
 BACKENDS = ("auto", "numpy64", "numpy", "numpy32", "c")
 """Backend names :func:`make_kernel` accepts."""
 
@@ -211,6 +217,9 @@ class CKernel(BankKernel):
         self._w = tuple(float(v) for v in self.weights)
 
         self._any_bad = bool(self._bad.any())
+        self.compare_threads = self.threads if self.n >= COMPARE_PARALLEL_MIN_MODELS else 1
+        """Threads of :meth:`window_from_prediction` (a memory pass: one thread below
+        :data:`COMPARE_PARALLEL_MIN_MODELS` models, where waking a second one costs more than it saves)."""
         self._mod = _bank_c  # the compiled module (benchmarks swap in another build side by side)
 
     def _args(self, x_prev, u_prev, dobs, dt):
@@ -271,7 +280,7 @@ class CKernel(BankKernel):
         arithmetic, so bit-identical errors, sums, argmin and top-K; same arguments and return value."""
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
-        a = (pred, self.n, tuple(dobs.tolist()), self._w, self.threads, row, wsum, bad, bool(subtract_old))
+        a = (pred, self.n, tuple(dobs.tolist()), self._w, self.compare_threads, row, wsum, bad, bool(subtract_old))
         if topk_out is None:
             return self._mod.window_pred_dynamic(*a)
         return self._mod.window_pred_dynamic(*a, topk_out)
