@@ -47,3 +47,21 @@ def test_update_from_lookback_mean_of_k_best():
 def test_rejects_bad_settings(kw):
     with pytest.raises(LlampcInputError):
         FrictionEstimator(**kw)
+
+
+@pytest.mark.parametrize("K", [1, 2, 7, 8, 100, 129, 1000])
+def test_update_from_gives_np_mean_bit_for_bit(K):
+    """The estimate is the mean mu of the K best models, computed as np.mean computes it."""
+    from llampc.adaptation import sample_bank
+
+    bank = sample_bank(3000, None, np.random.default_rng(K))
+    look = LookBack(bank, window=2)
+    rng = np.random.default_rng(0)
+    est = FrictionEstimator(gamma=1.0, K=K)  # no smoothing: mu is mu_bar
+    for _ in range(6):
+        x = np.r_[0, 0, rng.uniform(-3, 3), rng.uniform(0.5, 3), rng.normal(0, 0.2, 2)]
+        u = np.r_[rng.uniform(-0.1, 1), rng.uniform(-0.3, 0.3)]
+        look.update(x, u, x + rng.normal(0, 0.01, 6))
+        if look.ready:
+            idx = look.best_k(K)
+            assert est.update_from(look) == float(np.mean(bank.mu[idx]))

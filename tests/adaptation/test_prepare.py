@@ -196,3 +196,66 @@ def test_prepare_ahead_is_a_bool_or_auto():
     assert LookBack(bank, prepare_ahead=True).prepare_ahead is True
     assert LookBack(bank, prepare_ahead=False).prepare_ahead is False
     assert LookBack(bank, backend="numpy32").prepare_ahead is False   # nothing to prepare without C
+
+@needs_c
+@pytest.mark.parametrize("compare_threads, k", [(1, None), (2, 9)])
+def test_presubtracted_comparison_is_bit_identical(compare_threads, k):
+    """Mode 'presubtracted' (the sums minus the leaving row prepared in float64, a window without
+    non-finite errors) gives the sums, ring row, counts, argmin and top-K of the plain comparison,
+    also when new errors are not finite (NaN planted in the prediction: the second pass sets bad)."""
+    n, W = 4500, 3
+    bank = sample_bank(n, None, np.random.default_rng(21))
+    kern = CKernel(bank.theta, "dynamic", bank.consts, (1, 1, 1, 1, 1, 1), 1, 2)
+    kern.compare_threads = compare_threads
+    ring, wsum, bad = np.zeros((W, n), np.float32), np.zeros(n), np.zeros(n, np.int32)
+    pred = kern.prediction_buffer()
+    rng = np.random.default_rng(1)
+    used = with_nonfinite = 0
+    for step, (x, u, xo) in enumerate(closed_loop(12, 22)):
+        slot, full = step % W, step >= W
+        kern.predict(x, u, 0.02, pred)
+        if step in (7, 9):  # a few new errors non-finite; the window is clean before (they left at 10, 12)
+            pred.reshape(-1)[rng.choice(6 * n, 5, replace=False)] = np.nan
+        clean = not np.any(bad)
+        ref = [ring.copy(), wsum.copy(), bad.copy()]
+        tk_ref = None if k is None else np.empty(k, np.int64)
+        r_ref = kern.window_from_prediction(pred, x, xo, ref[0][slot], ref[1], ref[2], full, tk_ref)
+        if full and clean:
+            base = np.subtract(wsum, ring[slot])
+            tk = None if k is None else np.empty(k, np.int64)
+            r = kern.window_from_prediction(pred, x, xo, ring[slot], base, bad, True, tk, presubtracted=True)
+            assert r == r_ref
+            if k is not None:
+                assert np.array_equal(tk[: r[2]], tk_ref[: r_ref[2]])
+            assert base.tobytes() == ref[1].tobytes() and ring.tobytes() == ref[0].tobytes()
+            assert bad.tobytes() == ref[2].tobytes()
+            wsum = base
+            used += 1
+            if r[1] > 0:
+                with_nonfinite += 1
+                assert np.count_nonzero(bad) == r[1] and set(np.unique(bad)) == {0, 1}
+        else:
+            ring, wsum, bad = ref
+    assert used >= 5 and with_nonfinite == 1  # step 7 (step 9's window still holds step 7's row)
+
+
+@needs_c
+def test_lookback_takes_the_presubtracted_path_when_the_window_is_clean(monkeypatch):
+    bank = sample_bank(2600, None, np.random.default_rng(23))
+    ref, prep = lookback(bank), lookback(bank)
+    seen = []
+    orig = prep._fused.window_from_prediction
+
+    def spy(*a, presubtracted=False, **kw):
+        seen.append(presubtracted)
+        return orig(*a, presubtracted=presubtracted, **kw)
+
+    monkeypatch.setattr(prep._fused, "window_from_prediction", spy)
+    samples = closed_loop(20, 24)
+    for i, (x, u, xo) in enumerate(samples):
+        assert prep.update(x, u, xo) == ref.update(x, u, xo)
+        assert_same_state(ref, prep)
+        if i + 1 < len(samples):
+            prep.prepare(*samples[i + 1][:2])
+    # prepared from the second update on; presubtracted once the window is full (W = 5), no outliers here
+    assert seen == [False] * 4 + [True] * (len(samples) - 5)

@@ -69,4 +69,5 @@ class FrictionEstimator:
         idx = lookback.best_k(self.K)
         if idx.size == 0:
             return self.update(None)
-        return self.update(float(np.mean(lookback.bank.mu[idx])))
+        mu = lookback.bank.mu.take(idx)
+        return self.update(float(np.add.reduce(mu) / mu.size))  # np.mean's arithmetic: pairwise sum, one division

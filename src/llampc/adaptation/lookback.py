@@ -133,8 +133,11 @@ class LookBack:
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
-        # preparation phase: the increments (allocated on the first prepare) and the inputs they are for
+        # preparation phase: the increments (allocated on the first prepare) and the inputs they are for;
+        # the sums minus the leaving row (a second sum buffer, swapped with _sum) when _prep_base
         self._pred: np.ndarray | None = None
+        self._sum_next: np.ndarray | None = None
+        self._prep_base = False
         self._prep_key: tuple | None = None
         self.reset()
 
@@ -200,6 +203,14 @@ class LookBack:
         if self._pred is None:
             self._pred = self._fused.prediction_buffer()
         self._fused.predict(x_prev, u_prev, self.dt, self._pred)  # raises: nothing is marked prepared
+        # the leaving row's part of the sums does not need the observation either: with a window free of
+        # non-finite errors, the next update's sums minus that row, into the second sum buffer (float64, as
+        # the comparison would subtract it); the comparison then adds the new errors there (and swaps)
+        self._prep_base = self.count >= self.window and not self._row_bad.any()
+        if self._prep_base:
+            if self._sum_next is None:
+                self._sum_next = np.empty_like(self._sum)
+            np.subtract(self._sum, self._ring[self._pos], out=self._sum_next)
         self._prep_key = (x_prev.tobytes(), u_prev.tobytes())
         return True
 
@@ -258,7 +269,12 @@ class LookBack:
         self._topk_cache = None
         ready_after = self.count + 1 >= self.window
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
-        if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
+        if prepared and self._prep_base:  # the prepared errors added to the prepared sums (then swapped in)
+            self.n_prepared += 1
+            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum_next, self._bad,
+                                                   True, tk, presubtracted=True)
+            self._sum, self._sum_next = self._sum_next, self._sum
+        elif prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
             r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
                                                    self.count >= self.window, tk)
