@@ -21,14 +21,17 @@ The bank's prediction ``f_j(x_{k-1}, u_{k-1})`` does not need the new observatio
 real-time iteration MPC, the work of a step splits into a *preparation* phase, done after ``u_{k-1}``
 has been sent and while the plant moves, and a *feedback* phase from ``x_k`` to ``u_k``: with the C
 kernel, :meth:`LookBack.prepare` ``(x_{k-1}, u_{k-1})`` computes and stores the RK4 increments of
-every model (the caller's thread, the kernel's OpenMP threads), and :meth:`LookBack.update` with
-bitwise the same ``x_prev`` and ``u_prev`` only compares them with ``x_k`` (errors, window
-bookkeeping, argmin, top-K: one memory pass; on one thread below
+every model (the caller's thread, the kernel's OpenMP threads) and, when no error in the window is
+non-finite, the sums minus the row that will leave the window (float64, into a second sum buffer);
+:meth:`LookBack.update` with bitwise the same ``x_prev`` and ``u_prev`` only compares the increments
+with ``x_k`` and adds the errors (ring row, sums, argmin, top-K: one memory pass that reads neither
+the leaving row nor the non-finite counts; on one thread below
 :data:`~llampc.adaptation.kernels.COMPARE_PARALLEL_MIN_MODELS` models). Any other update (no prepare,
-other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused path. Both
-paths give bit-identical results (the same float32 arithmetic). The computation per step is the same
-plus one pass over the stored increments; the feedback latency shrinks (``llampc bench``). Memory:
-the increments, ``6 N`` float32 (24 MB at ``N = 10^6``), allocated on the first ``prepare``. The
+other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused path. All
+paths give bit-identical results (the same float32 errors, the same float64 roundings in the same
+order). The computation per step is the same plus one pass over the stored increments; the feedback
+latency shrinks (``llampc bench``). Memory: the increments, ``6 N`` float32, and the second sum
+buffer, ``N`` float64 (24 + 8 MB at ``N = 10^6``), allocated on the first ``prepare``. The
 controller calls it from :meth:`~llampc.control.LLAController.prepare_next`; ``prepare_ahead="auto"``
 (the default) prepares whenever the C kernel runs the whole bank.
 

@@ -227,7 +227,7 @@ class LLAController(MPCController):
 
     def step(self, obs):
         u = super().step(obs)
-        self._u_last = u
+        self._u_last = u.copy()  # the caller may change its array before prepare_next
         return u
 
     def prepare_next(self):
