@@ -272,15 +272,15 @@ class LookBack:
         self._topk_cache = None
         ready_after = self.count + 1 >= self.window
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
-        if prepared and self._prep_base:  # the prepared errors added to the prepared sums (then swapped in)
+        if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
-            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum_next, self._bad,
-                                                   True, tk, presubtracted=True)
-            self._sum, self._sum_next = self._sum_next, self._sum
-        elif prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
-            self.n_prepared += 1
-            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
-                                                   self.count >= self.window, tk)
+            if self._prep_base:  # added to the sums prepare() stored without the leaving row, swapped in
+                r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum_next, self._bad,
+                                                       True, tk, presubtracted=True)
+                self._sum, self._sum_next = self._sum_next, self._sum
+            else:
+                r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
+                                                       self.count >= self.window, tk)
         else:
             r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
                                         self.count >= self.window, tk)
