@@ -21,17 +21,14 @@ The bank's prediction ``f_j(x_{k-1}, u_{k-1})`` does not need the new observatio
 real-time iteration MPC, the work of a step splits into a *preparation* phase, done after ``u_{k-1}``
 has been sent and while the plant moves, and a *feedback* phase from ``x_k`` to ``u_k``: with the C
 kernel, :meth:`LookBack.prepare` ``(x_{k-1}, u_{k-1})`` computes and stores the RK4 increments of
-every model (the caller's thread, the kernel's OpenMP threads) and, when no error in the window is
-non-finite, the sums minus the row that will leave the window (float64, into a second sum buffer);
-:meth:`LookBack.update` with bitwise the same ``x_prev`` and ``u_prev`` only compares the increments
-with ``x_k`` and adds the errors (ring row, sums, argmin, top-K: one memory pass that reads neither
-the leaving row nor the non-finite counts; on one thread below
+every model (the caller's thread, the kernel's OpenMP threads), and :meth:`LookBack.update` with
+bitwise the same ``x_prev`` and ``u_prev`` only compares them with ``x_k`` (errors, window
+bookkeeping, argmin, top-K: one memory pass; on one thread below
 :data:`~llampc.adaptation.kernels.COMPARE_PARALLEL_MIN_MODELS` models). Any other update (no prepare,
-other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused path. All
-paths give bit-identical results (the same float32 errors, the same float64 roundings in the same
-order). The computation per step is the same plus one pass over the stored increments; the feedback
-latency shrinks (``llampc bench``). Memory: the increments, ``6 N`` float32, and the second sum
-buffer, ``N`` float64 (24 + 8 MB at ``N = 10^6``), allocated on the first ``prepare``. The
+other inputs, a failed prediction, a rejected sample, a reset in between) takes the fused path. Both
+paths give bit-identical results (the same float32 arithmetic). The computation per step is the same
+plus one pass over the stored increments; the feedback latency shrinks (``llampc bench``). Memory:
+the increments, ``6 N`` float32 (24 MB at ``N = 10^6``), allocated on the first ``prepare``. The
 controller calls it from :meth:`~llampc.control.LLAController.prepare_next`; ``prepare_ahead="auto"``
 (the default) prepares whenever the C kernel runs the whole bank.
 
@@ -136,11 +133,8 @@ class LookBack:
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
-        # preparation phase: the increments (allocated on the first prepare) and the inputs they are for;
-        # the sums minus the leaving row (a second sum buffer, swapped with _sum) when _prep_base
+        # preparation phase: the increments (allocated on the first prepare) and the inputs they are for
         self._pred: np.ndarray | None = None
-        self._sum_next: np.ndarray | None = None
-        self._prep_base = False
         self._prep_key: tuple | None = None
         self.reset()
 
@@ -206,14 +200,6 @@ class LookBack:
         if self._pred is None:
             self._pred = self._fused.prediction_buffer()
         self._fused.predict(x_prev, u_prev, self.dt, self._pred)  # raises: nothing is marked prepared
-        # the leaving row's part of the sums does not need the observation either: with a window free of
-        # non-finite errors, the next update's sums minus that row, into the second sum buffer (float64, as
-        # the comparison would subtract it); the comparison then adds the new errors there (and swaps)
-        self._prep_base = self.count >= self.window and not self._row_bad.any()
-        if self._prep_base:
-            if self._sum_next is None:
-                self._sum_next = np.empty_like(self._sum)
-            np.subtract(self._sum, self._ring[self._pos], out=self._sum_next)
         self._prep_key = (x_prev.tobytes(), u_prev.tobytes())
         return True
 
@@ -274,13 +260,8 @@ class LookBack:
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
         if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
-            if self._prep_base:  # added to the sums prepare() stored without the leaving row, swapped in
-                r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum_next, self._bad,
-                                                       True, tk, presubtracted=True)
-                self._sum, self._sum_next = self._sum_next, self._sum
-            else:
-                r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
-                                                       self.count >= self.window, tk)
+            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
+                                                   self.count >= self.window, tk)
         else:
             r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
                                         self.count >= self.window, tk)

@@ -144,11 +144,15 @@ class Planner:
             self._lib_v3 = None
 
     # -- helpers ----------------------------------------------------------------------------
+    def _scaled(self, v: np.ndarray) -> np.ndarray:
+        """A library speed profile (or a slice of one) as the planner uses it: ``speed_scale`` times,
+        at least ``min_speed``."""
+        return np.maximum(v * self.settings.speed_scale, self.settings.min_speed)
+
     def speed_profile(self, mu: float) -> np.ndarray:
         """Scaled speed profile ``(K,)`` at ``mu`` (cached while mu does not change)."""
         if self._mu_cached != mu:
-            v = np.asarray(self.library.speed(mu), float) * self.settings.speed_scale
-            self._v_cached = v = np.maximum(v, self.settings.min_speed)
+            self._v_cached = v = self._scaled(np.asarray(self.library.speed(mu), float))
             self._v3 = np.concatenate([v, v, v, v[:1]])
             self._inv3 = 1.0 / self._v3
             self._mu_cached = mu
@@ -160,9 +164,8 @@ class Planner:
         if self._lib_v3 is None:
             self.speed_profile(mu)
             return self._v3[lo:hi], self._inv3[lo:hi]
-        a, b, f = self.library.interpolation(mu)
-        v = ((1 - f) * self._lib_v3[a, lo:hi] + f * self._lib_v3[b, lo:hi]) * self.settings.speed_scale
-        v = np.maximum(v, self.settings.min_speed)
+        a, b, f = self.library.interpolation(mu)  # as SpeedProfileLibrary.speed, on the slice
+        v = self._scaled((1 - f) * self._lib_v3[a, lo:hi] + f * self._lib_v3[b, lo:hi])
         return v, 1.0 / v
 
     def project(self, xy) -> tuple[float, float]:

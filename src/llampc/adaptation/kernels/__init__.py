@@ -274,19 +274,13 @@ class CKernel(BankKernel):
                                   tuple(u_prev.tolist()), self._w, float(dt), self.substeps, self.threads, pred)
 
     def window_from_prediction(self, pred, x_prev, x_obs, row, wsum, bad, subtract_old: bool,
-                               topk_out: np.ndarray | None = None, presubtracted: bool = False) -> tuple:
+                               topk_out: np.ndarray | None = None) -> tuple:
         """:meth:`window_step` with the increments :meth:`predict` stored in ``pred`` for this ``x_prev``
         (and the ``u_prev`` of the sample): the errors against ``x_obs - x_prev`` by the same float32
-        arithmetic, so bit-identical errors, sums, argmin and top-K; same arguments and return value.
-
-        ``presubtracted``: ``wsum`` already holds the sums minus the leaving row (its finite values, in
-        float64: ``np.subtract(sums, row, out=wsum)``) and no error in the window is non-finite (``bad``
-        all 0): the pass then reads neither the leaving row nor ``bad`` (``subtract_old`` is ignored;
-        ``bad[j]`` becomes 1 where a new error is not finite). The same sums bit for bit."""
+        arithmetic, so bit-identical errors, sums, argmin and top-K; same arguments and return value."""
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
-        mode = 2 if presubtracted else int(bool(subtract_old))
-        a = (pred, self.n, tuple(dobs.tolist()), self._w, self.compare_threads, row, wsum, bad, mode)
+        a = (pred, self.n, tuple(dobs.tolist()), self._w, self.compare_threads, row, wsum, bad, bool(subtract_old))
         if topk_out is None:
             return self._mod.window_pred_dynamic(*a)
         return self._mod.window_pred_dynamic(*a, topk_out)

@@ -430,51 +430,6 @@ window_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restri
     res->best = window_chunk_min(m, sum + lo, bad + lo);
 }
 
-/* window_chunk when the window holds no non-finite error (every bad[j] == 0) and sum already holds the
- * sums minus the leaving row (the preparation phase subtracted it, in float64, as window_chunk_update
- * would): add the new errors, store them in the ring row, and take the chunk's minimum without reading the
- * leaving row or `bad`; a non-finite new error (-> +inf, kept out of the sum) sets bad[j] = 1 in a second
- * pass over the chunk, taken only when there is one.  Same arithmetic, so the same sums bit for bit. */
-BANK_CLONES NO_FAST_MATH static void
-window_chunk_base_update(Py_ssize_t m, const float *restrict e, float *restrict r, double *restrict sm,
-                         Py_ssize_t *nbad_out)
-{
-    int nbad = 0;
-    for (Py_ssize_t j = 0; j < m; ++j) {
-        const uint32_t vb = f32_bits(e[j]);
-        const uint32_t vfin = -(uint32_t)F32_FINITE(vb);
-        float sv, rv;
-        const uint32_t svb = vb & vfin, rvb = (vb & vfin) | (0x7f800000u & ~vfin);
-        memcpy(&sv, &svb, sizeof sv); memcpy(&rv, &rvb, sizeof rv);
-        sm[j] = sm[j] + (double)sv;
-        r[j] = rv;
-        nbad += (int)(~vfin & 1u);
-    }
-    *nbad_out = nbad;
-}
-
-BANK_CLONES static double
-window_chunk_base_min(Py_ssize_t m, const double *restrict sm)
-{
-    double best = DBL_MAX;
-    for (Py_ssize_t j = 0; j < m; ++j) best = sm[j] < best ? sm[j] : best;
-    return best;
-}
-
-static void
-window_chunk_base(Py_ssize_t lo, Py_ssize_t m, const float *restrict e, float *restrict row, double *restrict sum,
-                  int *restrict bad, chunk_res_t *res)
-{
-    window_chunk_base_update(m, e, row + lo, sum + lo, &res->nbad);
-    if (res->nbad == 0) {
-        res->best = window_chunk_base_min(m, sum + lo);
-    } else {
-        for (Py_ssize_t j = 0; j < m; ++j)
-            if (!F32_FINITE(f32_bits(row[lo + j]))) bad[lo + j] = 1;
-        res->best = window_chunk_min(m, sum + lo, bad + lo);
-    }
-}
-
 /* The argmin over the chunks' results: the first chunk with the smallest minimum, then the first model of
  * it that has it (so ties keep the lowest index); -1 when every model is excluded. */
 static Py_ssize_t window_argmin(const chunk_res_t *res, Py_ssize_t nchunks, Py_ssize_t n, const double *sum,
@@ -695,13 +650,9 @@ static int kv_cmp(const void *a, const void *b)
  * stored, by the same bank_error, so the same float32 arithmetic on the same values: bit-identical).  Then
  * window_chunk, the optional top-K, the argmin over chunks.  Called with the buffers validated and the GIL
  * held (released around the parallel part).  Returns the tuple of lookback_dynamic or NULL. */
-/* window_pass modes: add the new errors; also subtract the leaving row; add to sums that already had it
- * subtracted, in a window without non-finite errors (window_chunk_base) */
-enum { WINDOW_ADD = 0, WINDOW_SUBTRACT = 1, WINDOW_BASE = 2 };
-
 static PyObject *
 window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw, double *sm, int *bd,
-            int mode, long long *tk_out, Py_ssize_t k)
+            int subtract_old, long long *tk_out, Py_ssize_t k)
 {
     PyObject *ret = NULL;
     const int have_tk = tk_out != NULL;
@@ -739,10 +690,7 @@ window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, f
             else
                 bank_chunk(th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->ob, jb->wf, jb->h, jb->substeps,
                            jb->with_xy, jb->force_exact, e);
-            if (mode == WINDOW_BASE)
-                window_chunk_base(lo, hi - lo, e, rw, sm, bd, &res[c]);
-            else
-                window_chunk(lo, hi - lo, e, rw, sm, bd, mode == WINDOW_SUBTRACT, &res[c]);
+            window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
             /* top-K of the updated window sums while they are in cache (static schedule: each thread
              * sees its chunks in increasing order, as topk_range expects) */
             if (have_tk) topk_range(sm, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
@@ -871,19 +819,18 @@ done:
 }
 
 /* The feedback half: lookback_dynamic's window pass with the errors from the increments in pred (of
- * predict_dynamic with the same weights) against dobs.  mode: 0 add, 1 also subtract the leaving row (in
- * row on entry), 2 sum already has it subtracted and no error in the window is non-finite (bad all 0). */
+ * predict_dynamic with the same weights) against dobs. */
 static PyObject *
 window_pred_dynamic(PyObject *self, PyObject *args)
 {
     Py_buffer pred = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
     PyObject *tk_obj = Py_None;
-    int have_tk = 0, nthreads, mode;
+    int have_tk = 0, nthreads, subtract_old;
     Py_ssize_t n, k = 0;
     double dobs[6], w[6];
-    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddddd)iw*w*w*i|O", &pred, &n, &dobs[0], &dobs[1], &dobs[2], &dobs[3],
+    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddddd)iw*w*w*p|O", &pred, &n, &dobs[0], &dobs[1], &dobs[2], &dobs[3],
                           &dobs[4], &dobs[5], &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &nthreads, &row, &sum, &bad,
-                          &mode, &tk_obj))
+                          &subtract_old, &tk_obj))
         return NULL;
     PyObject *ret = NULL;
     job_t jb;
@@ -892,16 +839,15 @@ window_pred_dynamic(PyObject *self, PyObject *args)
         if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
         have_tk = 1;
     }
-    if (n < 0 || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float)) || mode < WINDOW_ADD || mode > WINDOW_BASE) {
-        PyErr_SetString(PyExc_ValueError, "window_pred_dynamic: pred must hold ceil(n/1024)*6*1024 float32, "
-                                          "mode 0, 1 or 2");
+    if (n < 0 || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, "window_pred_dynamic: pred must hold ceil(n/1024)*6*1024 float32");
         goto done;
     }
     if (check_window_buffers("window_pred_dynamic", n, &row, &sum, &bad, have_tk, &tko, &k) < 0) goto done;
     for (int i = 0; i < 6; ++i) { jb.ob[i] = (float)dobs[i]; jb.wf[i] = (float)w[i]; }  /* as make_job */
     jb.nthreads = nthreads < 1 ? 1 : nthreads;
     ret = window_pass(&jb, NULL, (const float *)pred.buf, n, (float *)row.buf, (double *)sum.buf, (int *)bad.buf,
-                      mode, have_tk ? (long long *)tko.buf : NULL, k);
+                      subtract_old, have_tk ? (long long *)tko.buf : NULL, k);
 done:
     if (have_tk) PyBuffer_Release(&tko);
     PyBuffer_Release(&pred);
@@ -1071,10 +1017,8 @@ static PyMethodDef methods[] = {
      "increments of the n models (the prediction half of lookback_dynamic) into pred, float32 laid out "
      "(ceil(n/1024), 6, 1024): model j, component i at [j // 1024, i, j % 1024]."},
     {"window_pred_dynamic", window_pred_dynamic, METH_VARARGS,
-     "window_pred_dynamic(pred, n, dobs6, weights6, nthreads, row, sum, bad, mode, topk_out=None) -> as "
-     "lookback_dynamic, with the errors from the increments predict_dynamic stored in pred (bit-identical); mode 0, "
-     "1: subtract_old false, true; 2: sum already holds the sums minus the leaving row and bad is all 0 (neither "
-     "the leaving row nor bad is read; bad[j] = 1 where a new error is not finite)."},
+     "window_pred_dynamic(pred, n, dobs6, weights6, nthreads, row, sum, bad, subtract_old, topk_out=None) -> as "
+     "lookback_dynamic, with the errors from the increments predict_dynamic stored in pred (bit-identical)."},
     {"topk_f64", topk_f64, METH_VARARGS,
      "topk_f64(e float64 (n,), bad int32 (n,) or None, k, nthreads, out int64 (>= min(k, n),)) -> m: the indices "
      "of the m <= k smallest finite e (bad == 0) written to out in the order (e, index)."},
