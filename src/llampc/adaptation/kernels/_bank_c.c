@@ -650,6 +650,24 @@ static int kv_cmp(const void *a, const void *b)
  * stored, by the same bank_error, so the same float32 arithmetic on the same values: bit-identical).  Then
  * window_chunk, the optional top-K, the argmin over chunks.  Called with the buffers validated and the GIL
  * held (released around the parallel part).  Returns the tuple of lookback_dynamic or NULL. */
+/* One chunk of window_pass: the errors (from pred, or the fused kernel), the window bookkeeping, and the
+ * top-K of the updated sums into the heap h (when not NULL) while they are in cache (each thread sees its
+ * chunks in increasing order, as topk_range expects). */
+static inline void window_one_chunk(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw,
+                                    double *sm, int *bd, int subtract_old, Py_ssize_t c, Py_ssize_t k, kv_t *h,
+                                    Py_ssize_t *hsize, chunk_res_t *res)
+{
+    float e[CHUNK];
+    Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
+    if (pred != NULL)
+        bank_error(hi - lo, (float (*)[CHUNK])(pred + c * 6 * CHUNK), jb->ob, jb->wf, e);
+    else
+        bank_chunk(th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->ob, jb->wf, jb->h, jb->substeps, jb->with_xy,
+                   jb->force_exact, e);
+    window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
+    if (h != NULL) topk_range(sm, bd, lo, hi, k, h, hsize);
+}
+
 static PyObject *
 window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw, double *sm, int *bd,
             int subtract_old, long long *tk_out, Py_ssize_t k)
@@ -672,28 +690,23 @@ window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, f
     if (res == NULL || (have_tk && (heaps == NULL || sizes == NULL))) { PyErr_NoMemory(); goto done; }
     Py_ssize_t m = 0;
     Py_BEGIN_ALLOW_THREADS
+    if (nt == 1) {  /* no OpenMP region: its set-up costs ~10-20 us when the caches are cold */
+        for (Py_ssize_t c = 0; c < nchunks; ++c)
+            window_one_chunk(jb, th, pred, n, rw, sm, bd, subtract_old, c, k, have_tk ? heaps : NULL, sizes, res);
+    } else {
 #ifdef _OPENMP
-#pragma omp parallel num_threads(nt) if (nt > 1)
+#pragma omp parallel num_threads(nt)
 #endif
-    {
+        {
 #ifdef _OPENMP
-        const int t = omp_get_thread_num();
+            const int t = omp_get_thread_num();
 #pragma omp for schedule(static)
 #else
-        const int t = 0;
+            const int t = 0;
 #endif
-        for (Py_ssize_t c = 0; c < nchunks; ++c) {
-            float e[CHUNK];
-            Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            if (pred != NULL)
-                bank_error(hi - lo, (float (*)[CHUNK])(pred + c * 6 * CHUNK), jb->ob, jb->wf, e);
-            else
-                bank_chunk(th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->ob, jb->wf, jb->h, jb->substeps,
-                           jb->with_xy, jb->force_exact, e);
-            window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
-            /* top-K of the updated window sums while they are in cache (static schedule: each thread
-             * sees its chunks in increasing order, as topk_range expects) */
-            if (have_tk) topk_range(sm, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
+            for (Py_ssize_t c = 0; c < nchunks; ++c)
+                window_one_chunk(jb, th, pred, n, rw, sm, bd, subtract_old, c, k,
+                                 have_tk ? heaps + (Py_ssize_t)t * k : NULL, sizes + t, res);
         }
     }
     if (have_tk) {  /* merge as topk_f64 does */
