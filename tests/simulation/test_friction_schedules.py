@@ -45,15 +45,27 @@ def test_gradual_floor_and_other_parameters():
     np.testing.assert_array_equal(f[:, FACTOR_NAMES.index("Dr")], 1.0)
 
 
-def test_sudden_drops_by_0628_in_02s_then_holds():
+def test_sudden_drops_by_0628_in_10_steps_then_holds():
     f = FrictionSchedule(kind="sudden", onset="t>=1.0").factors(*history(200))[:, DF]
     t = np.arange(200) * DT
-    assert np.all(f[t < 1.0 - 1e-9] == 1.0)
-    after = t > 1.2 + 1e-9
+    assert np.all(f[t < 1.0 + 1e-9] == 1.0)
+    after = t > 1.2 - 1e-9
     np.testing.assert_allclose(f[after], (21 / 22) ** 10, rtol=1e-10)
     assert (21 / 22) ** 10 == pytest.approx(0.628, abs=5e-4)
     # exactly one factor (21/22) per 0.02 s step in between
     np.testing.assert_allclose(f[50:61], (21 / 22) ** np.arange(11), rtol=1e-10)
+
+
+def research_code_factor(n_steps: int, lo: float, hi: float, ts: float = DT) -> np.ndarray:
+    """The public LLA-MPC research code's sudden drop (``update_friction``), as an oracle: at every
+    step ``i`` with ``lo < i * Ts < hi`` (floating point) Df, Dr are multiplied by 21/22 before
+    the step is simulated. Returns the factor in effect during each step."""
+    out, f = np.ones(n_steps), 1.0
+    for i in range(n_steps):
+        if lo < i * ts < hi:
+            f *= 21 / 22
+        out[i] = f
+    return out
 
 
 @pytest.mark.parametrize("name, track, t0, kind", [
@@ -70,10 +82,41 @@ def test_paper_presets(name, track, t0, kind):
     assert np.all(f[before] == 1.0)
     i = np.searchsorted(t, t0 - 1e-9)
     if kind == "sudden":
-        np.testing.assert_allclose(f[i + 10:], (21 / 22) ** 10, rtol=1e-9)
-        assert f[i + 9] > f[i + 10]
+        np.testing.assert_array_equal(f, research_code_factor(1200, t0, t0 + 0.2))
     else:
         np.testing.assert_allclose(f[i:], (1 - 1 / 2600) ** np.arange(1200 - i), rtol=1e-9)
+
+
+# (preset, track): (multiplications, first and last step multiplied), counted by hand from
+# lo < i * 0.02 < hi in floating point (ETHZ exp. 3: 165 * 0.02 = 3.3000000000000003 > 3.3).
+SUDDEN_PRESET_STEPS = {
+    ("paper-exp2", "ethz"): (9, 716, 724),
+    ("paper-exp2", "ethzmobil"): (9, 501, 509),
+    ("paper-exp3", "ethz"): (10, 165, 174),
+    ("paper-exp3", "ethzmobil"): (9, 251, 259),
+}
+
+
+@pytest.mark.parametrize("key", list(SUDDEN_PRESET_STEPS))
+def test_sudden_presets_multiply_as_the_research_code(key):
+    n, first, last = SUDDEN_PRESET_STEPS[key]
+    sc = scenario_from_name(*key)
+    f = sc.factors(*history(1200))[:, DF]
+    drops = np.flatnonzero(np.diff(np.concatenate([[1.0], f])) < 0)  # steps where a multiplication acts
+    assert len(drops) == n and drops[0] == first and drops[-1] == last
+    np.testing.assert_allclose(f[last:], (21 / 22) ** n, rtol=1e-14)  # n products vs a power
+    # the plant's incremental evaluation agrees step for step
+    state, t = sc.start(), np.arange(1200) * DT
+    for k in range(first - 2, last + 3):
+        state, fk = sc.advance(state, t[k], t[k], 0.0)
+        assert fk[DF] == f[k]
+
+
+def test_generic_sudden_is_ten_steps_wherever_the_onset_lies():
+    for k_on in range(100, 160):  # every rounding of k * 0.02
+        f = scenario_from_name("sudden").factors(*history(300, lap_at=k_on))[:, DF]
+        drops = np.flatnonzero(np.diff(f) < 0) + 1
+        np.testing.assert_array_equal(drops, np.arange(k_on + 1, k_on + 11))
 
 
 def test_presets_fall_back_to_lap_onset_on_other_tracks():

@@ -18,11 +18,17 @@ Global change (``kind``)
 ``gradual``   ``factor ** ((t - t_on) / step_dt)`` for ``t >= t_on`` (default ``factor = 1 - 1/2600``
               per ``step_dt = 0.02`` s: about -1.9 %/s), optionally limited to ``duration`` seconds and
               bounded below by ``floor``.
-``sudden``    the same law limited to ``duration = 0.2`` s with ``factor = 1 - 1/22`` per step:
-              ``(21/22)**10 = 0.628`` (about -37 %) after 0.2 s, constant afterwards.
+``sudden``    multiply by ``factor`` (default ``1 - 1/22``) at every sample ``t_j = j * step_dt``
+              (``j`` an integer, computed in floating point as ``j * step_dt``) that lies strictly
+              inside ``(t_on, t_on + duration)``; constant afterwards. This is the research code's
+              arithmetic (``if lo < i * Ts < hi: D *= 21/22``). The default ``duration = 0.21`` s
+              holds 10 samples wherever the onset lies: ``(21/22)**10 = 0.628`` (about -37 %). The
+              paper presets use the research code's window of 0.2 s, which holds 9 samples
+              (``0.658``) on ETHZ exp. 2 and ETHZMobil exp. 2 and 3, and 10 (``0.628``) on ETHZ
+              exp. 3, where ``165 * 0.02 = 3.3000000000000003 > 3.3``.
 
-The law is written in continuous time so that sampled every ``step_dt`` from the onset it is
-exactly the research code's "multiply by ``factor`` every step": ``factor**k`` after ``k`` steps.
+``gradual`` is written in continuous time so that sampled every ``step_dt`` from the onset it is
+the research code's "multiply by ``factor`` every step": ``factor**k`` after ``k`` steps.
 
 Onset (``onset``)
 -----------------
@@ -66,8 +72,12 @@ GRADUAL_FACTOR = 1.0 - 1.0 / 2600.0
 """Default per-step factor of ``gradual`` (per 0.02 s: about -1.9 %/s)."""
 SUDDEN_FACTOR = 1.0 - 1.0 / 22.0
 """Default per-step factor of ``sudden``."""
-SUDDEN_DURATION = 0.2
-"""Default duration of ``sudden`` [s] (10 steps of 0.02 s: factor 0.628)."""
+SUDDEN_DURATION = 0.21
+"""Default duration of ``sudden`` [s]: 10 samples of 0.02 s strictly inside it wherever the onset
+lies (factor 0.628); half a step more than 0.2 s so that rounding of ``j * step_dt`` never moves
+a sample across its end."""
+PAPER_SUDDEN_DURATION = 0.2
+"""Duration of the paper presets' sudden drop [s]: the research code's window ``lo < t < hi``."""
 
 _ONSET_RE = re.compile(r"^\s*(t|lap|s)\s*>=\s*([-+0-9.eE]+)\s*$")
 
@@ -186,7 +196,7 @@ class FrictionSchedule:
     onset: str = setting("lap>=1", "when the change starts: 't>=SECONDS', 'lap>=N' or 's>=METRES'", check=_check_onset)
     factor: float | None = setting(None, "factor per step_dt (default: 1-1/2600 gradual, 1-1/22 sudden)", check=in_range(0.0, 1.0e6, lo_open=True))
     step_dt: float = setting(0.02, "the step the per-step factor refers to [s]", check=positive)
-    duration: float | None = setting(None, "how long the change lasts [s] (default: unlimited gradual, 0.2 sudden)", check=lambda v: None if v >= 0 else "must be >= 0")
+    duration: float | None = setting(None, "how long the change lasts [s] (default: unlimited gradual, 0.21 sudden: 10 steps)", check=lambda v: None if v >= 0 else "must be >= 0")
     floor: float = setting(0.0, "lowest value of the global factor [-]", check=lambda v: None if v >= 0 else "must be >= 0")
     applies_to: list[str] | tuple[str, ...] = setting(("Df", "Dr"), "parameters scaled (of Bf, Br, Cf, Cr, Df, Dr)", check=_check_names)
     patches: list | tuple = setting((), "friction patches (tables with s_start, s_end, factor, ramp, applies_to)")
@@ -229,12 +239,23 @@ class FrictionSchedule:
     def global_factor(self, t, t_on) -> np.ndarray:
         """Global factor at times ``t`` given the onset time ``t_on`` (``None``/NaN: not yet)."""
         t = np.asarray(t, float)
-        if self.kind == "constant" or t_on is None:
+        if self.kind == "constant" or t_on is None or np.isnan(t_on):
             return np.ones_like(t)
-        t_on = np.asarray(t_on, float)
-        elapsed = np.clip(t - t_on, 0.0, self.active_duration)
-        elapsed = np.where(np.isnan(elapsed), 0.0, elapsed)
+        if self.kind == "sudden":
+            return np.maximum(self._sudden_factor(t, float(t_on)), self.floor)
+        elapsed = np.clip(t - float(t_on), 0.0, self.active_duration)
         return np.maximum(self.rate ** (elapsed / self.step_dt), self.floor)
+
+    def _sudden_factor(self, t: np.ndarray, t_on: float) -> np.ndarray:
+        """``factor`` multiplied in once per sample ``j * step_dt`` strictly inside
+        ``(t_on, t_on + duration)`` and ``<= t``: repeated products, as the research code."""
+        hi = t_on + self.active_duration
+        last = min(hi, float(np.max(t, initial=t_on)))  # no sample past the history matters
+        j = np.arange(math.floor(t_on / self.step_dt), math.floor(last / self.step_dt) + 2)
+        tj = j * self.step_dt  # as the research code: integer times float, in floating point
+        tj = tj[(tj > t_on) & (tj < hi)]
+        products = np.cumprod(np.concatenate([[1.0], np.full(tj.size, self.rate)]))
+        return products[np.searchsorted(tj, t, side="right")]
 
     def onset_time(self, t, s, lap) -> float | None:
         """Onset time [s] on an ordered history (arrays ``(N,)``), ``None`` if not reached."""
@@ -338,10 +359,12 @@ _PAPER_ONSETS = {
 _DESCRIPTIONS = {
     "constant": "nominal friction throughout",
     "gradual": "Df, Dr x (1-1/2600) per 0.02 s (~-1.9 %/s) from the completion of lap 1",
-    "sudden": "Df, Dr x (1-1/22) per 0.02 s for 0.2 s (x0.628) at the completion of lap 1",
+    "sudden": "Df, Dr x (1-1/22) at each of the 10 steps after the completion of lap 1 (x0.628)",
     "paper-exp1": "paper Exp. 1: gradual from t = 14.3 s (ETHZ) / 5 s (ETHZMobil)",
-    "paper-exp2": "paper Exp. 2: sudden in 14.3 < t < 14.5 s (ETHZ) / 10 < t < 10.2 s (ETHZMobil)",
-    "paper-exp3": "paper Exp. 3: early sudden in 3.3 < t < 3.5 s (ETHZ) / 5 < t < 5.2 s (ETHZMobil)",
+    "paper-exp2": "paper Exp. 2: x(1-1/22) at each step in 14.3 < t < 14.5 s (ETHZ) / 10 < t < 10.2 s "
+                  "(ETHZMobil): 9 steps, x0.658",
+    "paper-exp3": "paper Exp. 3: the same early, in 3.3 < t < 3.5 s (ETHZ: 10 steps by rounding, x0.628) / "
+                  "5 < t < 5.2 s (ETHZMobil: 9 steps, x0.658)",
 }
 
 
@@ -374,7 +397,8 @@ def scenario_from_name(name: str, track_name: str | None = None) -> FrictionSche
     kind, onsets = _PAPER_ONSETS[name]
     t0 = onsets.get(_track_key(track_name))
     onset = f"t>={t0}" if t0 is not None else "lap>=1"
-    return FrictionSchedule(kind=kind, onset=onset, name=name)
+    duration = PAPER_SUDDEN_DURATION if kind == "sudden" else None
+    return FrictionSchedule(kind=kind, onset=onset, duration=duration, name=name)
 
 
 def scenario_from_config(config: Mapping[str, Any], where: str = "[scenario]") -> FrictionSchedule:
