@@ -190,3 +190,33 @@ def test_write_report_is_complete_and_self_contained(records):
     # no figures: nothing drawn, the rest still written
     paths = rp.write_report(g, out / "again", figures=False)
     assert paths.figures == [] and paths.report_html.is_file() and (out / "again" / "results.csv").is_file()
+
+
+def test_headline_opens_the_report_with_flying_laps_off_track_and_compute(records):
+    recs, out = records
+    rows = dict(rp.headline_rows(rp.compute_tables(recs)))
+    # flying lap = lap 2 of experiment 1: oracle (7.2 + 7.4 + 7.6) / 3 = 7.4, paper 7.50
+    assert rows["ethz: flying lap (exp. 1, lap 2) [s]"][0] == "7.40 ± 0.20 (paper 7.50)"
+    # off track: only experiment 1 here; lla20k finished 3/3, mean (0.5 + 0.7 + 1.5) / 3
+    assert rows["ethz: time off track, 3 laps [s] (range over experiments)"][1] == "0.90 (paper 0.78)"
+    assert rows["ethz: compute time per step [ms]"] == ["20.0 (paper 20)", "30.0 (paper 30)", "60.0 (paper 60)"]
+    paths = rp.write_report(grid(), out, figures=False)
+    page = paths.report_html.read_text()
+    assert page.index("At a glance") < page.index("Tables (ours beside the paper")
+    assert "7.40 ± 0.20 (paper 7.50)" in page.split("Tables (ours")[0]
+    md = paths.tables_md.read_text()
+    assert md.index("## At a glance") < md.index("## ethz")
+
+
+@pytest.mark.parametrize("argv", [["/abs/path/src/llampc/cli/main.py", "reproduce", "--out", "d d"],
+                                  ["/venv/bin/llampc", "reproduce", "--out", "d d"]])
+def test_manifest_command_is_rerunnable_and_fingerprint_recorded(argv, records):
+    assert rp.rerunnable_command(argv) == "llampc reproduce --out 'd d'"
+    recs, _ = records
+    man = rp.manifest(grid(), recs, command=argv)
+    assert man["command"].startswith("llampc reproduce")
+    fp = man["fingerprint"]
+    assert set(fp["packages"]) == {"numpy", "scipy", "casadi", "osqp"}
+    import numpy
+    assert fp["packages"]["numpy"] == numpy.__version__
+    assert fp["isa"] and "compiled" in fp["bank_kernel"]

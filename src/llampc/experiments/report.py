@@ -38,6 +38,7 @@ import numpy as np
 from .. import __version__
 from .outputs import atomic_write_bytes, atomic_write_text, read_csv, write_csv, write_json
 from .paper import COMPUTE_METRIC, METRIC_LABELS, METRICS, PAPER_COLUMNS, paper_table, paper_value
+from .provenance import fingerprint
 from .sweep import RunSpec, dedupe, run_dir
 
 TABLE_METRICS = METRICS
@@ -291,6 +292,8 @@ def tables_markdown(tables: Sequence[Table]) -> str:
              "Each cell: our mean ± sample std over seeds (paper's published number); `/ Oracle` columns: "
              "ratio of the mean to the Oracle's mean in the same row (the paper's ratio). × = no finished "
              "run (paper: did not finish), – = no such number; `n=a/b` = only a of b runs have the value.", ""]
+    if tables:
+        lines += ["## At a glance", "", headline_markdown(tables), ""]
     for t in tables:
         cols = _columns(t)
         lines += [f"## {t.track}", ""]
@@ -307,6 +310,59 @@ def tables_markdown(tables: Sequence[Table]) -> str:
             lines.append(f"| {_row_label(exp, metric)} | " + " | ".join(vals) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+HEADLINE_CONTROLLERS = ("oracle", "lla20k", "apacrace")
+"""Controllers of the report's headline (those with a flying lap in the paper)."""
+
+
+def headline_rows(tables: Sequence[Table]) -> list[tuple[str, list[str]]]:
+    """The result at a glance, per track: the flying lap (lap 2 of experiment 1), the range of
+    time off track over the experiments and the compute time per step, ours beside the paper's,
+    for :data:`HEADLINE_CONTROLLERS`. Returns ``(row label, [cell per controller])``."""
+    rows = []
+    for t in tables:
+        ctrls = [c for c in HEADLINE_CONTROLLERS if c in t.controllers]
+        lap = t.rows.get((1, "lap2_s"), {})
+        rows.append((f"{t.track}: flying lap (exp. 1, lap 2) [s]",
+                     [format_cell(lap[c], "lap2_s") if c in lap else "–" for c in ctrls]))
+        off = [cells for (exp, m), cells in t.rows.items() if m == "violation_s" and exp != "all"]
+        rows.append((f"{t.track}: time off track, 3 laps [s] (range over experiments)",
+                     [_range_cell([o[c] for o in off if c in o]) for c in ctrls]))
+        comp = t.rows.get(("all", COMPUTE_METRIC), {})
+        rows.append((f"{t.track}: compute time per step [ms]",
+                     [_ms_cell(comp[c]) if c in comp else "–" for c in ctrls]))
+    return rows
+
+
+def _range_cell(cells: Sequence[Cell]) -> str:
+    ours = [c.mean for c in cells if c.mean is not None]
+    paper = [c.paper for c in cells if c.paper is not None]
+    fmt = lambda v: "×" if not v else (f"{min(v):.2f}" if min(v) == max(v) else f"{min(v):.2f}-{max(v):.2f}")
+    return f"{fmt(ours)} (paper {fmt(paper) if paper else '–'})"
+
+
+def _ms_cell(cell: Cell) -> str:
+    ours = "×" if cell.mean is None else f"{cell.mean * 1e3:.1f}"
+    return f"{ours} (paper {'–' if cell.paper is None else f'{cell.paper * 1e3:.0f}'})"
+
+
+def headline_markdown(tables: Sequence[Table]) -> str:
+    """:func:`headline_rows` as a markdown table (the first thing ``tables.md`` shows)."""
+    labels = {"oracle": "Oracle", "lla20k": "LLA-MPC N=20K", "apacrace": "APACRace"}
+    ctrls = [c for c in HEADLINE_CONTROLLERS if tables and c in tables[0].controllers]
+    lines = ["| | " + " | ".join(labels[c] for c in ctrls) + " |", "|---|" + "---|" * len(ctrls)]
+    lines += [f"| {label} | " + " | ".join(vals) + " |" for label, vals in headline_rows(tables)]
+    return "\n".join(lines)
+
+
+def headline_html(tables: Sequence[Table]) -> str:
+    labels = {"oracle": "Oracle", "lla20k": "LLA-MPC N=20K", "apacrace": "APACRace"}
+    ctrls = [c for c in HEADLINE_CONTROLLERS if tables and c in tables[0].controllers]
+    parts = ["<table><tr><th></th>" + "".join(f"<th>{labels[c]}</th>" for c in ctrls) + "</tr>"]
+    parts += [f"<tr><td>{html.escape(label)}</td>" + "".join(f"<td>{html.escape(v)}</td>" for v in vals) + "</tr>"
+              for label, vals in headline_rows(tables)]
+    return "".join(parts) + "</table>"
 
 
 def tables_columns(tables: Sequence[Table]) -> dict[str, list]:
@@ -586,19 +642,31 @@ def _git_commit() -> str | None:
         return None
 
 
+def rerunnable_command(argv: Sequence[str]) -> str:
+    """The command a reader can rerun: ``llampc <arguments>`` whatever path started the CLI
+    (``sys.argv[0]`` is the absolute path of an entry point or of ``cli/main.py``)."""
+    argv = list(argv)
+    first = Path(argv[0]).name if argv else ""
+    if first in ("llampc", "main.py", "__main__.py", "-m", "-c") or first.startswith("llampc"):
+        argv = ["llampc", *argv[1:]]
+    return shlex.join(argv)
+
+
 def manifest(grid: Sequence[RunSpec], records: Sequence[RunRecord], command: Sequence[str] | None = None,
              extra: dict | None = None) -> dict:
-    """The exact command, package version, date, platform and the grid of the report."""
+    """The command to rerun, package version, date, platform, the :func:`fingerprint` of what
+    shapes the numbers beyond llampc's code, and the grid of the report."""
     unique = {r.spec.run_id: r.status for r in records}
     counts = {k: sum(v == k for v in unique.values()) for k in ("done", "failed", "missing")}
     grid = dedupe(grid)
     return {
-        "command": shlex.join(list(command if command is not None else sys.argv)),
+        "command": rerunnable_command(command if command is not None else sys.argv),
         "llampc_version": __version__,
         "git_commit": _git_commit(),
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
+        "fingerprint": fingerprint(),
         "counts": counts,
         "grid_summary": {
             "runs": len(dedupe(grid, across_groups=True)),
@@ -632,6 +700,7 @@ def report_html(tables, records, figures: Sequence[Path], man: dict) -> str:
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>llampc reproduce</title>"
              f"<style>{_CSS}</style></head><body>",
              "<h1>LLA-MPC reproduction</h1>",
+             *(["<h2>At a glance</h2>", headline_html(tables)] if tables else []),
              f"<p><code>{html.escape(man.get('command', ''))}</code><br>llampc {html.escape(str(man.get('llampc_version')))}"
              f" (commit {html.escape(str(man.get('git_commit')))}), {html.escape(str(man.get('date')))}, "
              f"{html.escape(str(man.get('platform')))}</p>",
