@@ -58,6 +58,16 @@ def read_track_csv(path, name: str | None = None) -> Track:
     The track is named ``name`` or the file stem."""
     path = Path(path)
     where = str(path)
+    header, rows = _split_rows(_read_text(path, where), where)
+    ncol = len(header) if header is not None else len(rows[0][1])
+    if header is None and ncol < 2:
+        raise TrackError(f"{where}: not a CSV file (line {rows[0][0]} has no comma-separated columns)")
+    data = _parse_numbers(rows, ncol, where)
+    return _build_track(data, header, name or path.stem, where)
+
+
+def _read_text(path: Path, where: str) -> str:
+    """The file's text (UTF-8, an optional BOM dropped); a missing, unreadable or binary file raises."""
     if not path.exists():
         raise TrackError(f"{where}: file not found")
     if path.is_dir():
@@ -70,11 +80,18 @@ def read_track_csv(path, name: str | None = None) -> Track:
         raise TrackError(f"{where}: cannot read ({e.strerror})") from None
     if "\x00" in text:
         raise TrackError(f"{where}: not a CSV text file (binary data)")
+    return text
+
+
+def _split_rows(text: str, where: str) -> tuple[list[str] | None, list[tuple[int, list[str]]]]:
+    """``(header or None, [(line number, tokens), ...])`` of the non-blank lines.
+
+    The header is the first line before any data row that is not all numbers (or a ``#`` comment
+    of at least 4 names); other comment lines are skipped."""
     lines = [(k + 1, ln.strip()) for k, ln in enumerate(text.splitlines())]
     lines = [(k, ln) for k, ln in lines if ln]
     if not lines:
         raise TrackError(f"{where}: empty file")
-
     header: list[str] | None = None
     rows: list[tuple[int, list[str]]] = []
     for k, ln in lines:
@@ -92,9 +109,11 @@ def read_track_csv(path, name: str | None = None) -> Track:
         rows.append((k, toks))
     if not rows:
         raise TrackError(f"{where}: empty file (no data rows)")
-    ncol = len(header) if header is not None else len(rows[0][1])
-    if header is None and ncol < 2:
-        raise TrackError(f"{where}: not a CSV file (line {rows[0][0]} has no comma-separated columns)")
+    return header, rows
+
+
+def _parse_numbers(rows: list[tuple[int, list[str]]], ncol: int, where: str) -> np.ndarray:
+    """The data rows as a finite ``(rows, ncol)`` array; the first bad cell raises, naming its line."""
     data = np.empty((len(rows), ncol))
     for r, (k, toks) in enumerate(rows):
         if len(toks) != ncol:
@@ -108,16 +127,19 @@ def read_track_csv(path, name: str | None = None) -> Track:
     if bad.any():
         r, c = np.argwhere(bad)[0]
         raise TrackError(f"{where}: line {rows[r][0]}, column {c + 1}: {rows[r][1][c]!r} is not finite (NaN or inf)")
+    return data
 
-    name = name or path.stem
+
+def _build_track(data: np.ndarray, header: list[str] | None, name: str, where: str) -> Track:
+    """The :class:`Track` of the parsed columns: by header names, else by the number of columns."""
     if header is not None:
         names = [_norm(h) for h in header]
         if all(_norm(c) in names for c in _BORDER_COLS):
-            cols = [names.index(_norm(c)) for c in _BORDER_COLS]
-            d = data[:, cols]
+            d = data[:, [names.index(_norm(c)) for c in _BORDER_COLS]]
             return Track.from_borders(d[:, 0:2], d[:, 2:4], d[:, 4:6], name, where=where)
         ix, iy, ir, il = _widths_columns(header, where)
         return Track.from_widths(data[:, [ix, iy]], data[:, ir], data[:, il], name, where=where)
+    ncol = data.shape[1]
     if ncol == 6:
         return Track.from_borders(data[:, 0:2], data[:, 2:4], data[:, 4:6], name, where=where)
     if ncol == 4:
