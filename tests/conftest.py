@@ -1,22 +1,25 @@
-"""Shared fixtures. Track data of the paper lives in ``../shared/tracks`` (never copied here).
+"""Shared fixtures. Track data of the paper lives in the shared data folder (``$LLAMPC_SHARED``, else
+``../shared`` beside the checkout: :func:`llampc.tracks.shared_dir`), never copied here.
 
-In CI (``CI=true``) a missing ``../shared`` is an error, not a skip."""
+In CI (``CI=true``) a missing shared file is an error, not a skip."""
 
 import os
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("LLAMPC_SHARED", ROOT.parent / "shared"))
+from llampc.tracks import SHARED_ENV, shared_dir
+
+SHARED = shared_dir()
 
 
 def shared_path(*parts) -> Path:
-    p = SHARED.joinpath(*parts)
-    if not p.exists():
+    p = None if SHARED is None else SHARED.joinpath(*parts)
+    if p is None or not p.exists():
+        what = p if p is not None else f"the shared data folder (set {SHARED_ENV} or put shared/ beside the repository)"
         if os.environ.get("CI", "").lower() == "true":
-            raise FileNotFoundError(f"CI needs {p} (the shared/ folder beside the repository)")
-        pytest.skip(f"{p} not available")
+            raise FileNotFoundError(f"CI needs {what}")
+        pytest.skip(f"{what} not available")
     return p
 
 
@@ -32,5 +35,5 @@ def ethzmobil_csv() -> Path:
 
 @pytest.fixture
 def shared():
-    """``shared(*parts) -> Path`` inside ``../shared`` (an error in CI when missing, else a skip)."""
+    """``shared(*parts) -> Path`` inside the shared data folder (an error in CI when missing, else a skip)."""
     return shared_path

@@ -1,7 +1,8 @@
 """Bad track files and polylines: a clear one-line error (CLI exit 2) or a track that works.
 
-Every malformed file goes through the CLI (``llampc race --track FILE``) and must give exit code 2
-and one line ``llampc: error: FILE: <what is wrong>``; the property tests feed random polylines,
+Every malformed file of the one catalogue :data:`BAD_FILES` goes through the library
+(``load_track``: a one-line ``TrackError`` naming the file) and the CLI (``llampc race --track FILE``:
+exit code 2 and that line as ``llampc: error: FILE: <what is wrong>``); the property tests feed random polylines,
 widths and CSV text to the library and accept only a working :class:`Track` or a ``TrackError``.
 """
 
@@ -13,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from llampc.errors import TrackError
-from llampc.tracks import Track, load_track
+from llampc.tracks import SHARED_ENV, Track, load_track
 from llampc.tracks.io import read_track_csv
 
 HEADER = "x,y,w_right,w_left"
@@ -43,75 +44,110 @@ def stadium(gap):
     return np.vstack([bottom, right, top, left])
 
 
-def _bad_files(tmp):
-    """(file, expected phrase) for each kind of malformed track file."""
+def _loop(m=60, r=1.0):
+    th = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    return np.column_stack([r * np.cos(th), r * np.sin(th)])
+
+
+def _rows(lines, bad_at=None, bad_row=None, header=HEADER):
+    """CSV text: ``header``, the widths rows ``lines`` and ``bad_row`` inserted before row ``bad_at``."""
+    body = list(lines)
+    if bad_at is not None:
+        body.insert(bad_at, bad_row)
+    return "\n".join(([header] if header else []) + body) + "\n"
+
+
+_BODY = [f"{a},{b},0.2,0.2" for a, b in _loop()]
+_TH = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+
+
+def _borders_crossing(p):
     c = ellipse()
-    cases = []
-
-    def add(name, phrase, writer):
-        p = tmp / name
-        writer(p)
-        cases.append((p, phrase))
-
-    add("empty.csv", "empty file", lambda p: p.write_text(""))
-    add("blank.csv", "empty file", lambda p: p.write_text("\n  \n\n"))
-    add("header_only.csv", "no data rows", lambda p: p.write_text(HEADER + "\n"))
-    add("binary.csv", "not a CSV text file", lambda p: p.write_bytes(bytes(range(256)) * 4))
-    add("prose.csv", "not a CSV file", lambda p: p.write_text("this is\nnot a track\n"))
-    add("wrong_columns.csv", "wrong columns", lambda p: p.write_text("a,b,c\n1,2,3\n4,5,6\n"))
-    add("three_columns.csv", "wrong columns", lambda p: np.savetxt(p, np.c_[c, np.ones(len(c))], delimiter=","))
-    add("ragged.csv", "columns, expected 4",
-        lambda p: p.write_text(HEADER + "\n" + "\n".join(f"{x},{y},0.3,0.3" for x, y in c[:20]) + "\n1,2,3\n"))
-    add("text_value.csv", "cannot parse", lambda p: p.write_text(HEADER + "\n1,2,abc,0.3\n"))
-
-    def with_value(i, j, v):
-        def w(p):
-            d = np.c_[c, np.full(len(c), 0.3), np.full(len(c), 0.3)]
-            d[i, j] = v
-            np.savetxt(p, d, delimiter=",", header=HEADER, comments="")
-        return w
-
-    add("nan.csv", "not finite", with_value(7, 0, np.nan))
-    add("inf.csv", "not finite", with_value(3, 2, np.inf))
-    add("few_points.csv", "centre points, need at least", lambda p: write_widths(p, c[::20]))
-    add("negative_width.csv", "widths must be > 0", with_value(10, 2, -0.1))
-    add("zero_width.csv", "widths must be > 0", with_value(0, 3, 0.0))
-    add("open.csv", "open polyline, cannot be closed", lambda p: write_widths(p, c[:50]))
-    add("tiny.csv", "absurd scale", lambda p: write_widths(p, c * 1e-4, 1e-5, 1e-5))
-    add("huge.csv", "absurd scale", lambda p: write_widths(p, c * 1e5, 1e3, 1e3))
-    add("figure_eight.csv", "self-intersecting centre line",
-        lambda p: write_widths(p, np.c_[10 * np.sin(np.linspace(0, 2 * np.pi, 100, endpoint=False)),
-                                        5 * np.sin(2 * np.linspace(0, 2 * np.pi, 100, endpoint=False))]))
-    # straights 0.5 m apart, 0.4 m to each side: the borders of the two straights cross
-    add("overlapping.csv", "self-intersecting", lambda p: write_widths(p, stadium(0.5), 0.4, 0.4))
-    add("all_same_point.csv", "zero-length", lambda p: write_widths(p, np.zeros((20, 2))))
-
-    def borders_swapped_inside(p):
-        n = np.c_[np.cos(np.linspace(0, 2 * np.pi, 80, endpoint=False)), 2 * np.sin(np.linspace(0, 2 * np.pi, 80, endpoint=False))]
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        inner, outer = c - 0.3 * n, c + 0.3 * n
-        inner[5] = c[5] + 0.1 * n[5]          # the inner border crosses over to the outer side
-        d = np.c_[c, inner, outer]
-        np.savetxt(p, d, delimiter=",", header="x_center,y_center,x_inner,y_inner,x_outer,y_outer", comments="")
-
-    add("border_crosses_centre.csv", "crosses the centre line", borders_swapped_inside)
-    return cases
+    n = np.c_[np.cos(np.linspace(0, 2 * np.pi, 80, endpoint=False)), 2 * np.sin(np.linspace(0, 2 * np.pi, 80, endpoint=False))]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    inner, outer = c - 0.3 * n, c + 0.3 * n
+    inner[5] = c[5] + 0.1 * n[5]          # the inner border crosses over to the outer side
+    np.savetxt(p, np.c_[c, inner, outer], delimiter=",", header="x_center,y_center,x_inner,y_inner,x_outer,y_outer",
+               comments="")
 
 
-def test_every_bad_track_file_is_one_clear_line_via_the_cli(tmp_path, cli_error):
+def _text(content):
+    return lambda p: p.write_text(content)
+
+
+def _widths(centre, w_right=0.3, w_left=0.3):
+    return lambda p: write_widths(p, centre, w_right, w_left)
+
+
+# The one catalogue of bad track files: name -> (writer of the file at a path (None: nothing is
+# written), phrases the one-line error must contain). Each goes through the library and the CLI.
+BAD_FILES = {
+    "missing": (None, ["file not found"]),
+    "directory": (lambda p: p.mkdir(), ["is a directory, not a track CSV file"]),
+    "empty": (_text(""), ["empty file"]),
+    "blank lines only": (_text("\n  \n\n"), ["empty file"]),
+    "header only": (_text(HEADER + "\n\n"), ["empty file (no data rows)"]),
+    "binary": (lambda p: p.write_bytes(bytes(range(256)) * 4), ["not a CSV text file (binary or not UTF-8)"]),
+    "nul bytes in text": (_text(HEADER + "\n1,2,0.3,0.3\x00\n"), ["not a CSV text file (binary data)"]),
+    "prose": (_text("This is not a track.\nJust words here\n"), ["not a CSV file (line 1 has no comma-separated columns)"]),
+    "unparsable": (_text(_rows(_BODY, 5, "1.0,abc,0.2,0.2")), ["line 7, column 2: cannot parse 'abc' as a number"]),
+    "ragged": (_text(_rows(_BODY, 5, "1.0,2.0,0.2")), ["line 7 has 3 columns, expected 4"]),
+    "unknown 4 column names": (_text(_rows(_BODY, header="a,b,c,d")), ["wrong columns a,b,c,d"]),
+    "unknown 3 column names": (_text("a,b,c\n1,2,3\n4,5,6\n"), ["wrong columns a,b,c"]),
+    "5 columns, no header": (_text(_rows([r + ",1" for r in _BODY], header="")), ["wrong columns: 5 columns without a header"]),
+    "3 columns, no header": (lambda p: np.savetxt(p, np.c_[ellipse(), np.ones(80)], delimiter=","),
+                             ["wrong columns: 3 columns without a header"]),
+    "nan": (_text(_rows(_BODY, 5, "nan,1,0.2,0.2")), ["line 7, column 1: 'nan' is not finite"]),
+    "inf": (_text(_rows(_BODY, 5, "1,1,inf,0.2")), ["line 7, column 3: 'inf' is not finite"]),
+    "too few points": (_widths(_loop(8), 0.2, 0.2), ["only 8 centre points", "need at least"]),
+    "figure eight": (_widths(np.column_stack([np.sin(2 * _TH), np.sin(_TH)]), 0.05, 0.05), ["self-intersecting centre line"]),
+    "dumbbell border": (_widths(np.column_stack([2 * np.cos(_TH), np.sin(_TH) * (0.15 + 0.85 * np.cos(_TH) ** 2)]), 0.25, 0.25),
+                        ["self-intersecting left border"]),
+    # straights 0.5 m apart, 0.4 m to each side: the surfaces of the two straights overlap
+    "overlapping straights": (_widths(stadium(0.5), 0.4, 0.4), ["self-intersecting"]),
+    "zero right width": (_widths(_loop(), np.where(np.arange(60) == 7, 0.0, 0.2), 0.2), ["w_right[7]", "widths must be > 0"]),
+    "zero left width at the start": (_widths(ellipse(), 0.3, np.where(np.arange(80) == 0, 0.0, 0.3)),
+                                     ["w_left[0]", "widths must be > 0"]),
+    "negative width": (_widths(_loop(), 0.2, -0.1), ["widths must be > 0"]),
+    "open": (_widths(_loop()[:45], 0.2, 0.2), ["open polyline, cannot be closed"]),
+    "tiny": (_widths(_loop(60, 0.05), 0.01, 0.01), ["absurd scale"]),
+    "huge": (_widths(ellipse() * 1e5, 1e3, 1e3), ["absurd scale"]),
+    "duplicated point": (_widths(np.insert(_loop(), 10, _loop()[10], axis=0), 0.2, 0.2), ["zero-length segment"]),
+    "all the same point": (_widths(np.zeros((20, 2))), ["zero-length"]),
+    "border crosses the centre": (_borders_crossing, ["crosses the centre line"]),
+}
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_bad_track_file_is_one_clear_line_in_the_library_and_the_cli(case, tmp_path, cli_error):
+    writer, phrases = BAD_FILES[case]
+    path = tmp_path / "bad.csv"
+    if writer is not None:
+        writer(path)
+    with pytest.raises(TrackError) as err:
+        load_track(path)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(f"{path}: "), msg      # one line naming the file
+    assert all(p in msg for p in phrases), msg                        # and the problem
     out = tmp_path / "out"
-    for path, phrase in _bad_files(tmp_path):
-        msg = cli_error("race", "--track", path, "--out", out, "--no-plots")
-        assert str(path) in msg, msg                     # names the file
-        assert phrase in msg, (path.name, msg)           # and what is wrong with it
-    assert not out.exists()                              # nothing was raced, nothing written
+    assert cli_error("race", "--track", path, "--out", out, "--no-plots") == f"llampc: error: {msg}"
+    assert not out.exists()                                           # nothing was raced, nothing written
 
 
-def test_missing_file_directory_and_unknown_name(tmp_path, cli_error):
-    assert "file not found" in cli_error("race", "--track", tmp_path / "nope.csv")
-    assert "is a directory" in cli_error("race", "--track", tmp_path)
+def test_unknown_track_name(cli_error):
     msg = cli_error("race", "--track", "ovl")
     assert "unknown track 'ovl'" in msg and "did you mean 'oval'" in msg
+
+
+@pytest.mark.parametrize("argv", [("track", "plot", "ethz"), ("race", "--track", "ethzmobil")])
+def test_a_paper_track_by_name_without_its_data_says_how_to_pass_it(argv, tmp_path, monkeypatch, cli_error):
+    monkeypatch.setenv(SHARED_ENV, str(tmp_path))           # a shared folder without tracks/
+    monkeypatch.chdir(tmp_path)
+    msg = cli_error(*argv, "--out", tmp_path / "out")
+    name = "ethz" if "ethz" in argv else "ethzmobil"
+    assert f"track {name!r} is a paper track whose data is not shipped" in msg
+    assert f"pass the CSV file: --track path/to/{name}.csv, or set {SHARED_ENV}=" in msg
+    assert not (tmp_path / "out").exists()
 
 
 def test_good_files_still_load(tmp_path, ethz_csv):

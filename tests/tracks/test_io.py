@@ -1,8 +1,25 @@
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+import llampc
 from llampc.errors import TrackError
-from llampc.tracks import Track, load_track, read_track_csv, write_track_csv
+from llampc.tracks import (
+    PAPER_TRACKS,
+    SHARED_ENV,
+    Track,
+    load_track,
+    read_track_csv,
+    shared_dir,
+    shared_file,
+    write_track_csv,
+)
 
 
 def shoelace(p):
@@ -69,13 +86,13 @@ def test_widths_formats_tum_comment_header_and_no_header(tmp_path):
     xy = np.column_stack([2 * np.cos(th), np.sin(th)])
     wr, wl = np.full(100, 0.2), np.full(100, 0.3)
     tum = tmp_path / "tum.csv"
-    rows = "\n".join(f"{a},{b},{c},{d}" for a, b, c, d in zip(xy[:, 0], xy[:, 1], wr, wl))
+    rows = "\n".join(f"{a},{b},{c},{d}" for a, b, c, d in zip(xy[:, 0], xy[:, 1], wr, wl, strict=True))
     tum.write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + rows + "\n")
     bare = tmp_path / "bare.csv"
     bare.write_text(rows + "\n")
     swapped = tmp_path / "named.csv"          # columns found by name, not position
     swapped.write_text("w_left, y, x, w_right\n" + "\n".join(
-        f"{d},{b},{a},{c}" for a, b, c, d in zip(xy[:, 0], xy[:, 1], wr, wl)) + "\n")
+        f"{d},{b},{a},{c}" for a, b, c, d in zip(xy[:, 0], xy[:, 1], wr, wl, strict=True)) + "\n")
     for p in (tum, bare, swapped):
         t = load_track(p)
         np.testing.assert_allclose(t.centre, xy)
@@ -84,80 +101,7 @@ def test_widths_formats_tum_comment_header_and_no_header(tmp_path):
     assert t.is_inside(np.array([0.0, 0.71])) and not t.is_inside(np.array([0.0, 0.69]))
 
 
-def _loop(m=60, r=1.0):
-    th = np.linspace(0, 2 * np.pi, m, endpoint=False)
-    return np.column_stack([r * np.cos(th), r * np.sin(th)])
-
-
-def _write(tmp_path, name, xy, wr=0.2, wl=0.2, header="x,y,w_right,w_left"):
-    wr = np.broadcast_to(wr, len(xy))
-    wl = np.broadcast_to(wl, len(xy))
-    lines = [header] if header else []
-    lines += [f"{a},{b},{c},{d}" for (a, b), c, d in zip(xy, wr, wl)]
-    p = tmp_path / name
-    p.write_text("\n".join(lines) + "\n")
-    return p
-
-
-def _bad_files(tmp_path):
-    c = _loop()
-    th = np.linspace(0, 2 * np.pi, 120, endpoint=False)
-    eight = np.column_stack([np.sin(2 * th), np.sin(th)])
-    dumbbell = np.column_stack([2 * np.cos(th), np.sin(th) * (0.15 + 0.85 * np.cos(th) ** 2)])
-    arc = _loop(60)[:45]                                    # 270 degrees of a circle: open
-    dup = np.insert(c, 10, c[10], axis=0)
-    cases = {
-        "missing": (tmp_path / "nope.csv", "file not found"),
-        "empty": (tmp_path / "empty.csv", "empty"),
-        "header only": (tmp_path / "header.csv", "empty"),
-        "binary": (tmp_path / "binary.csv", "not a CSV"),
-        "not csv": (tmp_path / "prose.csv", "not a CSV"),
-        "unparsable": (tmp_path / "unparsable.csv", "cannot parse 'abc'"),
-        "ragged": (tmp_path / "ragged.csv", "has 3 columns, expected 4"),
-        "wrong columns header": (tmp_path / "cols.csv", "wrong columns"),
-        "wrong columns count": (tmp_path / "cols5.csv", "wrong columns"),
-        "nan": (tmp_path / "nan.csv", "not finite"),
-        "inf": (tmp_path / "inf.csv", "not finite"),
-        "too few": (_write(tmp_path, "few.csv", _loop(8)), "only 8 centre points"),
-        "self-intersecting": (_write(tmp_path, "eight.csv", eight, 0.05, 0.05), "self-intersecting centre line"),
-        "border": (_write(tmp_path, "dumbbell.csv", dumbbell, 0.25, 0.25), "self-intersecting left border"),
-        "zero width": (_write(tmp_path, "zero.csv", c, np.where(np.arange(60) == 7, 0.0, 0.2)), "w_right[7]"),
-        "negative width": (_write(tmp_path, "neg.csv", c, 0.2, -0.1), "widths must be > 0"),
-        "open": (_write(tmp_path, "open.csv", arc), "open polyline, cannot be closed"),
-        "tiny": (_write(tmp_path, "tiny.csv", _loop(60, 0.05), 0.01, 0.01), "absurd scale"),
-        "huge": (_write(tmp_path, "huge.csv", _loop(60, 1e4), 2, 2), "absurd scale"),
-        "zero-length": (_write(tmp_path, "dup.csv", dup), "zero-length segment"),
-    }
-    (tmp_path / "empty.csv").write_text("")
-    (tmp_path / "header.csv").write_text("x,y,w_right,w_left\n\n")
-    (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)
-    (tmp_path / "prose.csv").write_text("This is not a track.\nJust words here\n")
-    body = [f"{a},{b},0.2,0.2" for a, b in c]
-    (tmp_path / "unparsable.csv").write_text("x,y,w_right,w_left\n" + "\n".join(body[:5] + ["1.0,abc,0.2,0.2"] + body[5:]))
-    (tmp_path / "ragged.csv").write_text("x,y,w_right,w_left\n" + "\n".join(body[:5] + ["1.0,2.0,0.2"] + body[5:]))
-    (tmp_path / "cols.csv").write_text("a,b,c,d\n" + "\n".join(body))
-    (tmp_path / "cols5.csv").write_text("\n".join(f"{a},{b},0.2,0.2,1" for a, b in c))
-    (tmp_path / "nan.csv").write_text("x,y,w_right,w_left\n" + "\n".join(body[:5] + ["nan,1,0.2,0.2"] + body[5:]))
-    (tmp_path / "inf.csv").write_text("x,y,w_right,w_left\n" + "\n".join(body[:5] + ["1,1,inf,0.2"] + body[5:]))
-    return cases
-
-
-CASES = ["missing", "empty", "header only", "binary", "not csv", "unparsable", "ragged",
-         "wrong columns header", "wrong columns count", "nan", "inf", "too few", "self-intersecting",
-         "border", "zero width", "negative width", "open", "tiny", "huge", "zero-length"]
-
-
-@pytest.mark.parametrize("case", CASES)
-def test_malformed_files_raise_a_one_line_track_error(case, tmp_path):
-    path, problem = _bad_files(tmp_path)[case]
-    with pytest.raises(TrackError) as err:
-        load_track(path)
-    msg = str(err.value)
-    assert "\n" not in msg
-    assert str(path) in msg, msg                    # names the file
-    assert problem in msg, msg                      # and the problem
-
-
+# the catalogue of malformed files (library and CLI) is tests/robustness/test_track_files.py
 def test_borders_format_errors(tmp_path, ethz_csv):
     raw = np.loadtxt(ethz_csv, delimiter=",", skiprows=1)
     header = "x_center,y_center,x_inner,y_inner,x_outer,y_outer"
@@ -176,6 +120,11 @@ def test_borders_format_errors(tmp_path, ethz_csv):
         load_track(p)
 
 
+def _loop(m=60, r=1.0):
+    th = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    return np.column_stack([r * np.cos(th), r * np.sin(th)])
+
+
 def test_the_duplicated_end_point_is_dropped_and_the_gap_connected():
     c = _loop(50)
     t = Track(np.vstack([c, c[:1]]), 0.2, 0.2, "dup-end")
@@ -185,9 +134,72 @@ def test_the_duplicated_end_point_is_dropped_and_the_gap_connected():
     assert u.length == pytest.approx(2 * np.pi, rel=1e-4)
 
 
-def test_load_track_by_name_and_unknown_names(monkeypatch, ethz_csv):
+def test_load_track_by_name_and_unknown_names():
     assert load_track("oval").name == "oval"
     with pytest.raises(TrackError, match=r"unknown track 'ovall'.*did you mean 'oval'"):
         load_track("ovall")
-    monkeypatch.setenv("LLAMPC_SHARED", str(ethz_csv.parents[1]))
-    assert load_track("ethz").length == pytest.approx(17.8, abs=0.1)
+
+
+def test_a_bare_name_is_looked_up_in_the_shared_folder(monkeypatch, tmp_path):
+    (tmp_path / "tracks").mkdir()
+    write_track_csv(load_track("kidney"), tmp_path / "tracks" / "ethz.csv")
+    write_track_csv(load_track("oval"), tmp_path / "tracks" / "mine.csv")
+    monkeypatch.setenv(SHARED_ENV, str(tmp_path))
+    assert shared_dir() == tmp_path
+    assert shared_file("tracks", "mine.csv") == tmp_path / "tracks" / "mine.csv"
+    assert shared_file("tracks", "nope.csv") is None
+    t = load_track("ethz")
+    assert t.name == "ethz" and t.length == pytest.approx(load_track("kidney").length, rel=1e-9)
+    assert load_track("mine").length == pytest.approx(load_track("oval").length, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", PAPER_TRACKS)
+def test_a_paper_track_not_there_says_how_to_pass_its_file(name, monkeypatch, tmp_path):
+    monkeypatch.setenv(SHARED_ENV, str(tmp_path))           # a shared folder without the file
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(TrackError) as err:
+        load_track(name)
+    msg = str(err.value)
+    assert "\n" not in msg and f"track {name!r} is a paper track whose data is not shipped" in msg
+    assert f"--track path/to/{name}.csv" in msg and f"{SHARED_ENV}=<folder containing tracks/{name}.csv>" in msg
+    assert f"{tmp_path} has no tracks/{name}.csv" in msg
+
+
+def test_the_paper_track_by_name_is_the_shared_file(ethz_csv, monkeypatch):
+    monkeypatch.setenv(SHARED_ENV, str(ethz_csv.parents[1]))
+    np.testing.assert_array_equal(load_track("ethz").centre, load_track(ethz_csv).centre)
+
+
+def test_shared_dir_of_a_source_checkout_is_beside_the_repository(monkeypatch):
+    monkeypatch.delenv(SHARED_ENV, raising=False)
+    repo = Path(llampc.__file__).resolve().parents[2]
+    assert (repo / "pyproject.toml").is_file()           # these tests run from a source checkout
+    beside = repo.parent / "shared"
+    assert shared_dir() == (beside if beside.is_dir() else None)
+    monkeypatch.setenv(SHARED_ENV, "")                      # empty: as if unset
+    assert shared_dir() == (beside if beside.is_dir() else None)
+
+
+def test_an_installed_package_without_shared_data_gives_the_clear_error(tmp_path):
+    """A copy of the package outside any checkout (as pip installs it): no shared folder, no crash."""
+    site = tmp_path / "site-packages"
+    shutil.copytree(Path(llampc.__file__).parent, site / "llampc", ignore=shutil.ignore_patterns("__pycache__"))
+    code = textwrap.dedent("""
+        import llampc
+        from llampc.errors import TrackError
+        from llampc.tracks import load_track, shared_dir
+        print(llampc.__file__)
+        print(shared_dir())
+        try:
+            load_track("ethz")
+        except TrackError as e:
+            print(e)
+    """)
+    env = {k: v for k, v in os.environ.items() if k != SHARED_ENV}
+    env["PYTHONPATH"] = str(site)
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    where, found, msg = out.stdout.splitlines()
+    assert Path(where).is_relative_to(site) and found == "None"
+    assert msg.startswith("track 'ethz' is a paper track whose data is not shipped (no shared data folder)")

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 import time
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..tracks.io import shared_file
 
 DEFAULT_CONFIGS = ("lla-1e3", "lla-1e4", "lla-2e4", "lla-1e5", "lla-1e6", "oracle", "nominal", "apacrace")
 """The configurations of a full ``llampc bench``."""
@@ -47,9 +47,8 @@ PHASES = ("bank", "window", "planner", "mpc", "other")
 """Phases of a controller step (keys of ``StepDiagnostics.timings``); they add up to the step time.
 The preparation phase after the step (``Controller.prepare_next``, outside the step's timing) is
 reported apart: ``prep_ms`` in the report, column ``prep`` in the table; ``total_ms`` is step + prep."""
-SHARED_TRACK = Path(os.environ.get("LLAMPC_SHARED", Path(__file__).resolve().parents[3].parent / "shared")
-                    ) / "tracks" / "ethz.csv"
-"""The paper's ETHZ track when the shared data folder sits beside the repository (or ``$LLAMPC_SHARED``)."""
+SHARED_TRACK = shared_file("tracks", "ethz.csv")
+"""The paper's ETHZ track in the shared data folder (:func:`llampc.tracks.shared_dir`), or None."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +129,7 @@ def _parse_base(name: str) -> BenchConfig:
 
 def default_track() -> str:
     """``shared/tracks/ethz.csv`` when present, else '' (the default built-in track)."""
-    return str(SHARED_TRACK) if SHARED_TRACK.exists() else ""
+    return str(SHARED_TRACK) if SHARED_TRACK is not None else ""
 
 
 class _Loop:

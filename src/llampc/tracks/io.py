@@ -156,11 +156,51 @@ def write_track_csv(track: Track, path) -> Path:
     return path
 
 
+SHARED_ENV = "LLAMPC_SHARED"
+"""Environment variable naming the shared data folder (see :func:`shared_dir`)."""
+PAPER_TRACKS = ("ethz", "ethzmobil")
+"""The paper's tracks: their CSV files are not shipped with the package (see :func:`shared_dir`)."""
+
+
+def shared_dir() -> Path | None:
+    """The shared data folder (the paper's tracks as ``tracks/ethz.csv``, ``tracks/ethzmobil.csv``),
+    which is never shipped with the package; ``None`` when there is none.
+
+    ``$LLAMPC_SHARED`` when that environment variable is set (returned as given: callers check the
+    files they need); else, in a source checkout (editable install: this file is
+    ``<repo>/src/llampc/tracks/io.py``), the ``shared/`` folder beside the repository when it
+    exists. An installed package has no such folder."""
+    env = os.environ.get(SHARED_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    parents = Path(__file__).resolve().parents
+    if len(parents) > 3 and parents[2].name == "src" and (parents[3] / "pyproject.toml").is_file():
+        beside = parents[3].parent / "shared"
+        if beside.is_dir():
+            return beside
+    return None
+
+
+def shared_file(*parts: str) -> Path | None:
+    """``shared_dir() / parts`` when that file exists, else ``None``."""
+    root = shared_dir()
+    path = None if root is None else root.joinpath(*parts)
+    return path if path is not None and path.is_file() else None
+
+
+def _paper_track_missing(name: str) -> TrackError:
+    root = shared_dir()
+    where = "no shared data folder" if root is None else f"{root} has no tracks/{name}.csv"
+    return TrackError(f"track {name!r} is a paper track whose data is not shipped ({where}); pass the CSV "
+                      f"file: --track path/to/{name}.csv, or set {SHARED_ENV}=<folder containing tracks/{name}.csv>")
+
+
 def load_track(name_or_path) -> Track:
     """A built-in track by name (see :func:`list_tracks`) or a track CSV file by path.
 
-    A bare name that is not built in is also looked up as ``$LLAMPC_SHARED/tracks/<name>.csv`` when
-    that environment variable is set (``load_track("ethz")`` for the paper's tracks)."""
+    A bare name that is not built in is also looked up as ``tracks/<name>.csv`` in the shared data
+    folder (:func:`shared_dir`): ``load_track("ethz")`` for the paper's tracks (:data:`PAPER_TRACKS`),
+    which raise a :class:`TrackError` saying how to pass the file when it is not there."""
     from .builtin import builtin_track, list_tracks
 
     if isinstance(name_or_path, Track):
@@ -168,9 +208,12 @@ def load_track(name_or_path) -> Track:
     text = os.fspath(name_or_path)
     if text in list_tracks():
         return builtin_track(text)
-    shared = os.environ.get("LLAMPC_SHARED")
-    if shared and re.fullmatch(r"[A-Za-z0-9_-]+", text) and (Path(shared) / "tracks" / f"{text}.csv").is_file():
-        return read_track_csv(Path(shared) / "tracks" / f"{text}.csv")
+    if re.fullmatch(r"[A-Za-z0-9_-]+", text):
+        found = shared_file("tracks", f"{text}.csv")
+        if found is not None:
+            return read_track_csv(found)
+        if text in PAPER_TRACKS and not Path(text).exists():
+            raise _paper_track_missing(text)
     looks_like_path = isinstance(name_or_path, Path) or any(ch in text for ch in "/\\.") or Path(text).exists()
     if looks_like_path:
         return read_track_csv(text)
