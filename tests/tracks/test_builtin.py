@@ -1,9 +1,18 @@
+import hashlib
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from llampc.errors import TrackError
-from llampc.tracks import DEFAULT_TRACK, builtin_track, describe_track, list_tracks, load_track
-from llampc.tracks.builtin import _DESIGNS, _centre
+from llampc.tracks import (
+    DEFAULT_TRACK,
+    builtin_track,
+    describe_track,
+    list_tracks,
+    load_track,
+)
 from llampc.vehicle import ORCA, ORCA_LIMITS
 
 WHEELBASE = ORCA.lf + ORCA.lr
@@ -26,7 +35,7 @@ def brute_force_crossings(p):
     C, D = a[None], b[None]
     hit = (orient(A, B, C) * orient(A, B, D) < 0) & (orient(C, D, A) * orient(C, D, B) < 0)
     i, j = np.nonzero(np.triu(hit, 2))
-    return [(x, y) for x, y in zip(i, j) if not (x == 0 and y == m - 1)]
+    return [(x, y) for x, y in zip(i, j, strict=True) if not (x == 0 and y == m - 1)]
 
 
 def test_list_and_default():
@@ -68,7 +77,15 @@ def test_default_is_technical_but_fair():
     assert np.mean(k < 0.05) > 0.25          # and straights
 
 
+def _digest(centre) -> str:
+    return hashlib.sha256(np.ascontiguousarray(centre, dtype=np.float64).tobytes()).hexdigest()
+
+
 def test_builtins_are_deterministic():
-    for name in list_tracks():
-        again = _centre.__wrapped__(_DESIGNS[name])
-        np.testing.assert_array_equal(again, builtin_track(name).centre)
+    """A fresh process (no cache) builds every built-in track bit for bit the same."""
+    code = ("import hashlib, numpy as np; from llampc.tracks import builtin_track, list_tracks\n"
+            "for n in list_tracks():\n"
+            "    print(n, hashlib.sha256(np.ascontiguousarray(builtin_track(n).centre, dtype=np.float64).tobytes()).hexdigest())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    fresh = dict(line.split() for line in out.stdout.splitlines())
+    assert fresh == {name: _digest(builtin_track(name).centre) for name in list_tracks()}
