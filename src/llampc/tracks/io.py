@@ -58,6 +58,16 @@ def read_track_csv(path, name: str | None = None) -> Track:
     The track is named ``name`` or the file stem."""
     path = Path(path)
     where = str(path)
+    header, rows = _split_rows(_read_text(path, where), where)
+    ncol = len(header) if header is not None else len(rows[0][1])
+    if header is None and ncol < 2:
+        raise TrackError(f"{where}: not a CSV file (line {rows[0][0]} has no comma-separated columns)")
+    data = _parse_numbers(rows, ncol, where)
+    return _build_track(data, header, name or path.stem, where)
+
+
+def _read_text(path: Path, where: str) -> str:
+    """The file's text (UTF-8, an optional BOM dropped); a missing, unreadable or binary file raises."""
     if not path.exists():
         raise TrackError(f"{where}: file not found")
     if path.is_dir():
@@ -70,11 +80,18 @@ def read_track_csv(path, name: str | None = None) -> Track:
         raise TrackError(f"{where}: cannot read ({e.strerror})") from None
     if "\x00" in text:
         raise TrackError(f"{where}: not a CSV text file (binary data)")
+    return text
+
+
+def _split_rows(text: str, where: str) -> tuple[list[str] | None, list[tuple[int, list[str]]]]:
+    """``(header or None, [(line number, tokens), ...])`` of the non-blank lines.
+
+    The header is the first line before any data row that is not all numbers (or a ``#`` comment
+    of at least 4 names); other comment lines are skipped."""
     lines = [(k + 1, ln.strip()) for k, ln in enumerate(text.splitlines())]
     lines = [(k, ln) for k, ln in lines if ln]
     if not lines:
         raise TrackError(f"{where}: empty file")
-
     header: list[str] | None = None
     rows: list[tuple[int, list[str]]] = []
     for k, ln in lines:
@@ -92,9 +109,11 @@ def read_track_csv(path, name: str | None = None) -> Track:
         rows.append((k, toks))
     if not rows:
         raise TrackError(f"{where}: empty file (no data rows)")
-    ncol = len(header) if header is not None else len(rows[0][1])
-    if header is None and ncol < 2:
-        raise TrackError(f"{where}: not a CSV file (line {rows[0][0]} has no comma-separated columns)")
+    return header, rows
+
+
+def _parse_numbers(rows: list[tuple[int, list[str]]], ncol: int, where: str) -> np.ndarray:
+    """The data rows as a finite ``(rows, ncol)`` array; the first bad cell raises, naming its line."""
     data = np.empty((len(rows), ncol))
     for r, (k, toks) in enumerate(rows):
         if len(toks) != ncol:
@@ -108,16 +127,19 @@ def read_track_csv(path, name: str | None = None) -> Track:
     if bad.any():
         r, c = np.argwhere(bad)[0]
         raise TrackError(f"{where}: line {rows[r][0]}, column {c + 1}: {rows[r][1][c]!r} is not finite (NaN or inf)")
+    return data
 
-    name = name or path.stem
+
+def _build_track(data: np.ndarray, header: list[str] | None, name: str, where: str) -> Track:
+    """The :class:`Track` of the parsed columns: by header names, else by the number of columns."""
     if header is not None:
         names = [_norm(h) for h in header]
         if all(_norm(c) in names for c in _BORDER_COLS):
-            cols = [names.index(_norm(c)) for c in _BORDER_COLS]
-            d = data[:, cols]
+            d = data[:, [names.index(_norm(c)) for c in _BORDER_COLS]]
             return Track.from_borders(d[:, 0:2], d[:, 2:4], d[:, 4:6], name, where=where)
         ix, iy, ir, il = _widths_columns(header, where)
         return Track.from_widths(data[:, [ix, iy]], data[:, ir], data[:, il], name, where=where)
+    ncol = data.shape[1]
     if ncol == 6:
         return Track.from_borders(data[:, 0:2], data[:, 2:4], data[:, 4:6], name, where=where)
     if ncol == 4:
@@ -134,11 +156,51 @@ def write_track_csv(track: Track, path) -> Path:
     return path
 
 
+SHARED_ENV = "LLAMPC_SHARED"
+"""Environment variable naming the shared data folder (see :func:`shared_dir`)."""
+PAPER_TRACKS = ("ethz", "ethzmobil")
+"""The paper's tracks: their CSV files are not shipped with the package (see :func:`shared_dir`)."""
+
+
+def shared_dir() -> Path | None:
+    """The shared data folder (the paper's tracks as ``tracks/ethz.csv``, ``tracks/ethzmobil.csv``),
+    which is never shipped with the package; ``None`` when there is none.
+
+    ``$LLAMPC_SHARED`` when that environment variable is set (returned as given: callers check the
+    files they need); else, in a source checkout (editable install: this file is
+    ``<repo>/src/llampc/tracks/io.py``), the ``shared/`` folder beside the repository when it
+    exists. An installed package has no such folder."""
+    env = os.environ.get(SHARED_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    parents = Path(__file__).resolve().parents
+    if len(parents) > 3 and parents[2].name == "src" and (parents[3] / "pyproject.toml").is_file():
+        beside = parents[3].parent / "shared"
+        if beside.is_dir():
+            return beside
+    return None
+
+
+def shared_file(*parts: str) -> Path | None:
+    """``shared_dir() / parts`` when that file exists, else ``None``."""
+    root = shared_dir()
+    path = None if root is None else root.joinpath(*parts)
+    return path if path is not None and path.is_file() else None
+
+
+def _paper_track_missing(name: str) -> TrackError:
+    root = shared_dir()
+    where = "no shared data folder" if root is None else f"{root} has no tracks/{name}.csv"
+    return TrackError(f"track {name!r} is a paper track whose data is not shipped ({where}); pass the CSV "
+                      f"file: --track path/to/{name}.csv, or set {SHARED_ENV}=<folder containing tracks/{name}.csv>")
+
+
 def load_track(name_or_path) -> Track:
     """A built-in track by name (see :func:`list_tracks`) or a track CSV file by path.
 
-    A bare name that is not built in is also looked up as ``$LLAMPC_SHARED/tracks/<name>.csv`` when
-    that environment variable is set (``load_track("ethz")`` for the paper's tracks)."""
+    A bare name that is not built in is also looked up as ``tracks/<name>.csv`` in the shared data
+    folder (:func:`shared_dir`): ``load_track("ethz")`` for the paper's tracks (:data:`PAPER_TRACKS`),
+    which raise a :class:`TrackError` saying how to pass the file when it is not there."""
     from .builtin import builtin_track, list_tracks
 
     if isinstance(name_or_path, Track):
@@ -146,9 +208,12 @@ def load_track(name_or_path) -> Track:
     text = os.fspath(name_or_path)
     if text in list_tracks():
         return builtin_track(text)
-    shared = os.environ.get("LLAMPC_SHARED")
-    if shared and re.fullmatch(r"[A-Za-z0-9_-]+", text) and (Path(shared) / "tracks" / f"{text}.csv").is_file():
-        return read_track_csv(Path(shared) / "tracks" / f"{text}.csv")
+    if re.fullmatch(r"[A-Za-z0-9_-]+", text):
+        found = shared_file("tracks", f"{text}.csv")
+        if found is not None:
+            return read_track_csv(found)
+        if text in PAPER_TRACKS and not Path(text).exists():
+            raise _paper_track_missing(text)
     looks_like_path = isinstance(name_or_path, Path) or any(ch in text for ch in "/\\.") or Path(text).exists()
     if looks_like_path:
         return read_track_csv(text)
