@@ -1,16 +1,17 @@
 """NMPC solve time: RTI variants, sqp, ipopt side by side on one closed-loop segment (prints figures).
 
-Variants: ``rti`` (default: 'increments' layout, HPIPM primal warm start, JIT-compiled QP builder),
-``rti-interp`` (the same, QP builder interpreted), ``rti-old`` (the
-earlier path: 'stacked' layout, cold HPIPM start), ``rti-osqp`` (the same QP through OSQP),
-``sqp`` (converged Gauss-Newton SQP), ``ipopt`` (converged, exact Hessian). Besides the wall time
-of ``solve`` the table has its process time and HPIPM's interior-point iterations per step.
+Variants: ``rti`` (default: HPIPM primal warm start, JIT-compiled QP builder), ``rti-interp``
+(the same, QP builder interpreted), ``rti-cold`` (HPIPM started cold), ``sqp`` (converged
+Gauss-Newton SQP), ``ipopt`` (converged, exact Hessian). Besides the wall time of ``solve`` the
+table has its process time and HPIPM's interior-point iterations per step. (The earlier 'stacked'
+QP layout and the OSQP/qrqp/daqp QP solvers left the library: check out a commit before their
+removal for those A/B runs.)
 
 The solvers are stepped in lockstep on the same closed loop (the RTI loop drives the true
 plant; sqp and ipopt solve the same state each step with their own warm starts), interleaved so
 machine noise hits them alike. Also reports the tracking error of the RTI loop.
 
-    python benchmarks/bench_mpc.py [--steps 400]
+    python benchmarks/bench_mpc.py [--steps 400]     (--steps 40: a smoke run of a few seconds)
 """
 
 from __future__ import annotations
@@ -29,14 +30,14 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=400)
     args = ap.parse_args(argv)
     H, Ts = 20, 0.02
-    variants = {"rti": {}, "rti-interp": {"jit": False}, "rti-old": {"qp_layout": "stacked", "hpipm_warm_start": False},
-                "rti-osqp": {"qp_solver": "osqp"}, "sqp": {"solver": "sqp"}, "ipopt": {"solver": "ipopt"}}
+    variants = {"rti": {}, "rti-interp": {"jit": False}, "rti-cold": {"hpipm_warm_start": False},
+                "sqp": {"solver": "sqp"}, "ipopt": {"solver": "ipopt"}}
     solvers = {}
     for name, kw in variants.items():
         t0 = time.perf_counter()
         solvers[name] = NMPC(MPCSettings(**{"solver": "rti", **kw}), PredictionModel.from_structure("dynamic"),
                              ORCA_LIMITS)
-        print(f"build {name:6s} {time.perf_counter() - t0:6.2f} s")
+        print(f"build {name:10s} {time.perf_counter() - t0:6.2f} s")
     # a figure-eight-like reference: circle R = 0.8 m at 2 m/s with a 20 %-grip-loss plant
     R, v = 0.8, 2.0
     theta_plant = ORCA.scaled(Df=0.8, Dr=0.8).theta
@@ -63,15 +64,15 @@ def main(argv=None):
             res[name] = r
             times[name].append(r.solve_time_s)
             iters[name].append(r.iterations)
-            if name.startswith("rti") and name != "rti-osqp":
+            if name.startswith("rti"):
                 qp_iters[name].append(solvers[name].qp_iterations)
         du0.append(np.abs(res["rti"].u[0] - res["ipopt"].u[0]))
         u = res["rti"].u[0]
         x = rk4(dyn, x, u, theta_plant, ORCA.fixed, Ts, 10)
         dev.append(abs(np.hypot(x[0], x[1]) - R))
-    skip = 20
+    skip = min(20, args.steps // 2)
     print(f"\n{args.steps} steps (first {skip} skipped), H = {H}, Ts = {Ts}")
-    print(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>8s} {'cpu med':>8s} {'/rti':>6s} {'SQP it':>7s} "
+    print(f"{'solver':10s} {'median ms':>10s} {'p99 ms':>8s} {'cpu med':>8s} {'/rti':>6s} {'SQP it':>7s} "
           f"{'QP it':>6s} {'failures':>9s}")
     med = {}
     for name in solvers:
@@ -79,7 +80,7 @@ def main(argv=None):
     for name in solvers:
         a = np.array(times[name][skip:]) * 1e3
         qi = np.mean(qp_iters[name][skip:]) if qp_iters[name] else float("nan")
-        print(f"{name:9s} {np.median(a):10.3f} {np.percentile(a, 99):8.3f} {med[name]:8.3f} "
+        print(f"{name:10s} {np.median(a):10.3f} {np.percentile(a, 99):8.3f} {med[name]:8.3f} "
               f"{med[name] / med['rti']:6.2f} {np.mean(iters[name][skip:]):7.2f} {qi:6.1f} {solvers[name].failures:9d}")
     print("(/rti: ratio of the median process times)")
     du0 = np.array(du0[skip:])

@@ -8,7 +8,8 @@ Usage::
 
     s = from_mapping(MPCSettings, {"horizon": 30}, where="[mpc] in race.toml")
 
-:func:`from_mapping` rejects a key that is not a field (with a "did you mean" suggestion), checks
+:func:`from_mapping` rejects a key that is not a field (with a "did you mean" suggestion, or why it
+was removed when the class lists it in a ``removed_keys`` mapping of key -> reason), checks
 types (``int`` is accepted where ``float`` is expected, ``bool`` never counts as a number), recurses
 into nested settings dataclasses, and runs each field's ``check``. Every failure raises
 :class:`~llampc.errors.ConfigError` with a one-line message that names the key and where it came from.
@@ -139,7 +140,10 @@ def from_mapping(cls, mapping: Mapping[str, Any] | None, where: str = ""):
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     kwargs = {}
+    removed = getattr(cls, "removed_keys", {})
     for key, value in mapping.items():
+        if key in removed and key not in fields:
+            raise ConfigError(f"{label}: {key!r} was removed: {removed[key]}; delete it from the table")
         if key not in fields:
             raise ConfigError(f"{label}: unknown key {key!r}{suggest(key, fields)}; "
                               f"known keys: {', '.join(fields)}")

@@ -44,7 +44,7 @@ def test_bench_quick_json(capsys):
 
 
 def test_bench_table_and_mpc_option(capsys):
-    legacy = "nominal/qp_layout=stacked,hpipm_warm_start=false"
+    legacy = "nominal/hpipm_warm_start=false,jit=false"
     rc = main(["bench", "--quick", "--track", "switchback", "--configs", "nominal", legacy, "--steps", "3",
                "--warmup", "1", "--mpc", "hpipm_mode=speed_abs"])
     assert rc == 0
@@ -52,7 +52,7 @@ def test_bench_table_and_mpc_option(capsys):
     assert "3 timed steps" in out and "median" in out
     assert sum(line.startswith("nominal ") for line in out.splitlines()) == 1 and legacy in out
     c = parse_config(legacy)
-    assert c.name == legacy and c.mpc == (("qp_layout", "stacked"), ("hpipm_warm_start", False))
+    assert c.name == legacy and c.mpc == (("hpipm_warm_start", False), ("jit", False))
 
 
 def test_bench_bad_input_is_one_line(capsys):

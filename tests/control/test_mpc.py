@@ -107,15 +107,16 @@ def test_straight_converges_to_line(rti):
 
 
 # -- RTI/SQP against IPOPT ----------------------------------------------------------------------
-def fixed_problem():
+def fixed_problem(h=H):
+    """Start 2 cm outside a circle, whose corridor is 1.5 cm wide outwards, for horizon ``h``."""
     R, v = 0.8, 1.5
     x0 = np.array([R + 0.02, -0.01, np.pi / 2 + 0.05, 1.3, 0.02, 0.5])
     u_prev = np.array([0.2, 0.05])
-    ref = circle_ref(R, v)(0)
-    ph = v / R * TS * np.arange(1, H + 1)
+    ref = circle_ref(R, v)(0)[:h]
+    ph = v / R * TS * np.arange(1, h + 1)
     c = np.column_stack([R * np.cos(ph), R * np.sin(ph)])
     n = -c / R                                               # normal pointing to the centre (left)
-    bnd = Boundary(c, n, -0.015 * np.ones(H), 0.1 * np.ones(H))
+    bnd = Boundary(c, n, -0.015 * np.ones(h), 0.1 * np.ones(h))
     return x0, u_prev, ref, bnd
 
 
@@ -132,6 +133,9 @@ def test_sqp_converged_matches_ipopt(sqp):
         np.testing.assert_allclose(a.u[0], b.u[0], atol=1e-5)    # the applied input
         np.testing.assert_allclose(a.x, b.x, atol=tol_x)
         assert a.cost == pytest.approx(b.cost, rel=1e-6)
+        assert nmpc.nw == 8 * (H + 1) + 3 * H                     # z = [x, u_prev], v = [du, s]
+        if nmpc is accurate:
+            np.testing.assert_allclose(a.u, b.u, atol=1e-4)       # the late, weakly weighted inputs
         # the boundary binds (the start is 2 cm outside a 1.5 cm bound): slacks are used, equally
         assert np.max(a.slack) > 1e-3
         np.testing.assert_allclose(a.slack, b.slack, atol=1e-5)
@@ -141,21 +145,30 @@ def test_sqp_converged_matches_ipopt(sqp):
 
 
 # -- parameters without rebuilding ------------------------------------------------------------
-def test_changing_parameters_changes_prediction_without_rebuild(sqp):
+def _no_casadi_builds(monkeypatch):
+    """Any CasADi function or solver built from now on fails the test (a solve must build nothing)."""
+    def build(*_a, **_k):
+        raise AssertionError("a CasADi function was built while solving")
+
+    for name in ("Function", "conic", "qpsol", "nlpsol", "external"):
+        monkeypatch.setattr(ca, name, build)
+
+
+def test_changing_parameters_changes_prediction_without_rebuild(sqp, monkeypatch):
     x0 = np.array([0.8, 0.0, np.pi / 2, 1.5, 0.0, 1.8])
     u_prev, ref, bnd = np.array([0.2, 0.08]), circle_ref(0.8, 1.5)(0), None
-    solver_ids = (id(sqp._conic), id(sqp._qp_shift), id(sqp._qp_iter))
+    _no_casadi_builds(monkeypatch)
     preds = []
     for theta in (ORCA.theta, ORCA.scaled(Df=0.6, Dr=0.6).theta, ORCA.scaled(Bf=1.5, Cr0=2.0).theta):
         sqp.reset()
         r = sqp.solve(x0, u_prev, ref, bnd, theta)
-        assert r.success and r.status == "converged"
+        assert r.success and r.status == "converged", r.status
         # the prediction is the RK4 of the model with *these* parameters under the planned inputs
         for k in range(H):
             np.testing.assert_allclose(r.x[k + 1], rk4(DYN.numpy, r.x[k], r.u[k], theta, ORCA.fixed, TS, 1),
                                        atol=1e-8)
         preds.append(r.x)
-    assert (id(sqp._conic), id(sqp._qp_shift), id(sqp._qp_iter)) == solver_ids
+    monkeypatch.undo()
     assert np.max(np.abs(preds[0] - preds[1])) > 1e-2
     assert np.max(np.abs(preds[0] - preds[2])) > 1e-3
 
@@ -241,31 +254,27 @@ def test_input_and_rate_bounds_hold_on_an_aggressive_reference(rti):
 
 
 # -- failures ---------------------------------------------------------------------------------
-class _Raising:
-    def call(self, *a, **k):
-        raise RuntimeError("injected")
-
-    def stats(self):
-        return {"success": False}
+def _raise_injected(*_a, **_k):
+    raise RuntimeError("injected")
 
 
-def test_fallback_shifted_then_brake_and_counted(rti, monkeypatch):
+def test_fallback_shifted_then_brake_and_counted(monkeypatch):
+    nmpc = NMPC(MPCSettings(solver="rti", jit=False))
     x0, u_prev, ref, bnd = fixed_problem()
-    rti.reset()
-    f0 = rti.failures
-    ok = rti.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    ok = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
     assert ok.success and ok.fallback == "none"
     bad = x0.copy()
     bad[2] = np.nan
-    r1 = rti.solve(bad, ok.u[0], ref, bnd, ORCA.theta)       # NaN state: failure, never raises
+    r1 = nmpc.solve(bad, ok.u[0], ref, bnd, ORCA.theta)      # NaN state: failure, never raises
     assert not r1.success and r1.fallback == "shifted"
     np.testing.assert_allclose(r1.u[0], ok.u[1])
     np.testing.assert_allclose(r1.x[0], ok.x[1])
-    monkeypatch.setattr(rti, "_conic", _Raising())
-    monkeypatch.setattr(rti, "_conic_robust", _Raising())
+    # every CasADi evaluation (QP builders, HPIPM, both call paths) raises from now on
+    monkeypatch.setattr(ca.Function, "call", _raise_injected)
+    monkeypatch.setattr(ca.Function, "buffer", _raise_injected)
     fb, u_applied = [r1.fallback], r1.u[0]
     for k in range(2, H + 2):
-        r = rti.solve(x0, u_applied, ref, bnd, ORCA.theta)
+        r = nmpc.solve(x0, u_applied, ref, bnd, ORCA.theta)
         u_applied = r.u[0]
         assert not r.success and "injected" in r.status
         fb.append(r.fallback)
@@ -274,9 +283,9 @@ def test_fallback_shifted_then_brake_and_counted(rti, monkeypatch):
     assert fb == ["shifted"] * (H - 1) + ["brake"] * 2     # the plan runs out after H-1 shifts
     assert r.u[0, 1] == ok.u[-1, 1]                         # steering held
     assert r.u[0, 0] == ORCA_LIMITS.d_min                   # brakes (vx > 0.5 m/s)
-    assert rti.failures - f0 == H + 1
+    assert nmpc.failures == H + 1
     monkeypatch.undo()
-    again = rti.solve(x0, u_prev, ref, bnd, ORCA.theta)     # recovers from a forward simulation
+    again = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)    # recovers from a forward simulation
     assert again.success
     np.testing.assert_allclose(again.u[0], ok.u[0], atol=1e-6)
 
@@ -308,21 +317,15 @@ def test_bad_inputs_raise_clear_errors(rti):
         PredictionModel.from_structure("unicycle")
 
 
-# -- QP layouts, warm start, QP solvers -----------------------------------------------------------
-def test_both_layouts_converge_to_the_ipopt_solution():
-    x0, u_prev, ref, bnd = fixed_problem()
-    b = NMPC(MPCSettings(solver="ipopt")).solve(x0, u_prev, ref, bnd, ORCA.theta)
-    assert b.success
-    for layout in ("increments", "stacked"):
-        nmpc = NMPC(MPCSettings(solver="sqp", qp_layout=layout, hpipm_mode="balance"))
-        assert nmpc.nw == (8 if layout == "increments" else 9) * (H + 1) + 3 * H
-        a = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
-        assert a.status == "converged"
-        np.testing.assert_allclose(a.u[0], b.u[0], atol=1e-5)
-        np.testing.assert_allclose(a.u, b.u, atol=1e-4)       # the late, weakly weighted inputs
-        np.testing.assert_allclose(a.x, b.x, atol=1e-5)
-        np.testing.assert_allclose(a.slack, b.slack, atol=1e-5)
-        assert a.cost == pytest.approx(b.cost, rel=1e-6)
+# -- warm start, tolerances, removed options -----------------------------------------------------
+def test_removed_options_are_config_errors_that_say_so():
+    from llampc.settings import from_mapping
+
+    for key, value in (("qp_layout", "stacked"), ("qp_solver", "osqp")):
+        with pytest.raises(ConfigError, match=rf"\[mpc\] in race.toml: '{key}' was removed: .*git history"):
+            from_mapping(MPCSettings, {"horizon": 10, key: value}, where="[mpc] in race.toml")
+    with pytest.raises(ConfigError, match="unknown key 'qp_layot'"):     # a typo is still a typo
+        from_mapping(MPCSettings, {"qp_layot": "increments"}, where="[mpc]")
 
 
 def _rti_loop_iterations(settings, steps=80):
@@ -344,20 +347,9 @@ def _rti_loop_iterations(settings, steps=80):
 def test_rti_warm_start_saves_interior_point_iterations_not_accuracy():
     it_ws, xs_ws = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=True))
     it_cold, xs_cold = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=False))
-    it_old, xs_old = _rti_loop_iterations(MPCSettings(solver="rti", hpipm_warm_start=False, qp_layout="stacked"))
     assert np.mean(it_ws[10:]) < 0.85 * np.mean(it_cold[10:])
-    # the same closed loop to well under a millimetre, in both layouts
+    # the same closed loop to well under a millimetre
     assert np.max(np.abs(xs_ws[:, :2] - xs_cold[:, :2])) < 5e-4
-    assert np.max(np.abs(xs_ws[:, :2] - xs_old[:, :2])) < 5e-4
-
-
-def test_other_qp_solvers_give_the_same_rti_step():
-    x0, u_prev, ref, bnd = fixed_problem()
-    a = NMPC(MPCSettings(solver="rti", hpipm_tol=0)).solve(x0, u_prev, ref, bnd, ORCA.theta)  # tight QP
-    b = NMPC(MPCSettings(solver="rti", qp_solver="osqp")).solve(x0, u_prev, ref, bnd, ORCA.theta)
-    assert a.success and b.success
-    np.testing.assert_allclose(b.u, a.u, atol=2e-3)
-    assert b.cost == pytest.approx(a.cost, rel=1e-3)
 
 
 def test_default_hpipm_tolerance_keeps_the_applied_input_and_the_predicted_path():
@@ -376,6 +368,16 @@ def test_default_hpipm_tolerance_keeps_the_applied_input_and_the_predicted_path(
 
 
 # -- JIT-compiled QP builder --------------------------------------------------------------------
+def objective(s: MPCSettings, u_prev, ref, r) -> float:
+    """The objective of the module docstring at the plan of result ``r`` (numpy)."""
+    q = np.full(len(ref), s.q)
+    q[-1] += s.q_terminal
+    e = r.x[1:, :2] - ref
+    du = np.diff(np.vstack([u_prev, r.u]), axis=0)
+    return float(q @ np.sum(e * e, axis=1) + np.sum(du ** 2 * [s.r_d, s.r_delta])
+                 + s.w_slack2 * r.slack @ r.slack + s.w_slack1 * np.sum(r.slack))
+
+
 def test_jit_gives_the_same_rti_step_and_cost_as_the_interpreted_builder():
     x0, u_prev, ref, bnd = fixed_problem()
     a, b = NMPC(MPCSettings(solver="rti", jit=True)), NMPC(MPCSettings(solver="rti", jit=False))
@@ -386,30 +388,35 @@ def test_jit_gives_the_same_rti_step_and_cost_as_the_interpreted_builder():
         ra, rb = a.solve(x0, u_prev, ref, bnd, ORCA.theta), b.solve(x0, u_prev, ref, bnd, ORCA.theta)
         np.testing.assert_array_equal(ra.u, rb.u)
         np.testing.assert_array_equal(ra.x, rb.x)
-        assert ra.cost == pytest.approx(float(a._f_J(a._prev_w, a._pack(ref, bnd, ORCA.theta))), rel=1e-9)
+        assert ra.cost == rb.cost
+        assert ra.cost == pytest.approx(objective(a.settings, u_prev, ref, ra), rel=1e-9)
     assert NMPC(MPCSettings(solver="rti", jit=True)).jit_status == "cached"   # a second build loads it
 
 
 def test_jit_compiles_in_the_background_and_swaps_in_mid_race(tmp_path, monkeypatch):
     """Empty cache: the constructor returns at once with the interpreted builder, the compile runs
-    on the JIT thread, and the compiled builder replaces it without changing any result."""
+    on the JIT thread, and the compiled builder replaces it without changing any result (a short
+    horizon keeps the compile short)."""
     monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
-    x0, u_prev, ref, bnd = fixed_problem()
-    a = NMPC(MPCSettings(solver="rti", jit=True))
-    b = NMPC(MPCSettings(solver="rti", jit=False))
+    h = 4
+    x0, u_prev, ref, bnd = fixed_problem(h)
+    a = NMPC(MPCSettings(horizon=h, solver="rti", jit=True))
+    b = NMPC(MPCSettings(horizon=h, solver="rti", jit=False))
     assert a.jit_status == "compiling"
-    builders = []
+    statuses = []
     for k in range(6):
         if k == 3:
             assert a.wait_jit(timeout=300) == "compiled"
         ra, rb = a.solve(x0, u_prev, ref, bnd, ORCA.theta), b.solve(x0, u_prev, ref, bnd, ORCA.theta)
-        builders.append(a._qp_shift.class_name())
+        statuses.append(a.jit_status)
+        assert ra.success
         np.testing.assert_array_equal(ra.u, rb.u)
+        np.testing.assert_array_equal(ra.x, rb.x)
         assert ra.cost == rb.cost
-    assert builders[0] == "SXFunction" and builders[-1] != "SXFunction"
+    assert statuses[0] == "compiling" and statuses[-1] == "compiled"
     assert len(list((tmp_path / "jit").glob("qp_shift-*.so"))) == 1
-    c = NMPC(MPCSettings(solver="rti", jit=True, jit_background=False))
-    assert c.jit_status == "cached" and c._qp_shift.class_name() != "SXFunction"
+    c = NMPC(MPCSettings(horizon=h, solver="rti", jit=True, jit_background=False))
+    assert c.jit_status == "cached"
 
 
 def test_jit_falls_back_without_a_compiler(monkeypatch):
@@ -453,7 +460,7 @@ def test_rti_buffers_give_the_call_path_solution_step_after_step():
     nmpc = NMPC(MPCSettings(solver="rti"))
     results = _circle_steps(nmpc, 25, hook)
     assert expected[0] is None and all(e is not None for e in expected[1:])
-    for r, e in zip(results[1:], expected[1:]):
+    for r, e in zip(results[1:], expected[1:], strict=True):
         assert r.success
         U, X, _ = nmpc._unpack(e)
         np.testing.assert_array_equal(r.x, X)
@@ -476,7 +483,7 @@ def test_rti_fast_qp_failure_is_retried_in_robust_mode_on_the_buffer_path():
         u = a[t].u[0]
         x = plant(x, u)
     assert weak.qp_retries == 6 and weak.failures == 0
-    for ra, rb in zip(a, b):
+    for ra, rb in zip(a, b, strict=True):
         assert ra.success and rb.success
         np.testing.assert_allclose(ra.u, rb.u, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ra.x, rb.x, rtol=0, atol=1e-12)

@@ -27,7 +27,7 @@ def clean_lla():
 
 
 def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
-    original = NMPC._solve_sqp
+    original = NMPC._solve_rti
     calls = {"n": 0, "injected": 0}
     burst = range(30, 55)         # 25 failures in a row: 19 shifted plans (H = 20), then brake
 
@@ -42,7 +42,7 @@ def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
             return w, False, "injected timeout", it, cost
         return original(self, xu, P)
 
-    monkeypatch.setattr(NMPC, "_solve_sqp", flaky)
+    monkeypatch.setattr(NMPC, "_solve_rti", flaky)
     res = run_race(dataclasses.replace(FAST, controller="oracle", max_time=3.0))
     s, tr = res.summary, res.trace
     assert s["end_reason"] == "time_limit" and not s["partial"]

@@ -28,7 +28,7 @@ def register(sub) -> None:
                    help="configurations: lla-<N> (e.g. lla-2e4), oracle, nominal, apacrace "
                         "(default: lla-1e3 lla-1e4 lla-2e4 lla-1e5 lla-1e6 oracle nominal apacrace); "
                         "a suffix /key=value,... sets [mpc] settings of that configuration only, e.g. "
-                        "oracle/qp_layout=stacked,hpipm_warm_start=false (the earlier RTI path); a key "
+                        "oracle/hpipm_warm_start=false (HPIPM started cold); a key "
                         "lookback.KEY sets the [lookback] setting KEY instead, e.g. "
                         "lla-2e4/lookback.prepare_ahead=false (no look-back preparation phase)")
     p.add_argument("--steps", type=int, help="timed steps (default 300; --quick: 20)")

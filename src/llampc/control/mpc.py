@@ -16,27 +16,24 @@ where ``p_k = x_k[0:2]`` is the predicted position. The cost is quadratic in the
 variables, so its Gauss-Newton Hessian is exact and constant; only the dynamics are linearised.
 
 Decision variables are laid out for the structure-exploiting QP solver HPIPM, all constraints
-stage-wise (``w = [z_0, v_0, z_1, ..., v_{H-1}, z_H]``), in one of two layouts
-(:attr:`MPCSettings.qp_layout`):
-
-* ``"increments"`` (default): stage states ``z_k = [x_k (6), u_{k-1} (2)]``, stage controls
-  ``v_k = [du_k (2), s_{k+1} (1)]`` with ``u_k = u_{k-1} + du_k``, ``z_{k+1} = [f(x_k, u_k), u_k]``.
-  Input bounds are boxes on ``z_{k+1}``, the steering-rate bound a box on ``du_k``; the boundary of
-  stage ``k+1`` is written through the dynamics, ``(f(x_k, u_k)_{xy} - c) . n``, which inside the QP
-  is the same row as on ``z_{k+1}`` (same linearisation) but belongs to stage ``k``. 8 states,
-  3 controls, 2 general constraints per stage.
-* ``"stacked"`` (the earlier layout): ``z_k = [x_k, u_{k-1}, s_k]``, ``v_k = [u_k, s_{k+1}]``,
-  ``z_{k+1} = [f(x_k, u_k), u_k, s_{k+1}]``; 9 states, 3 controls, rate and boundary as general
-  constraints.
+stage-wise (``w = [z_0, v_0, z_1, ..., v_{H-1}, z_H]``): stage states ``z_k = [x_k (6), u_{k-1} (2)]``,
+stage controls ``v_k = [du_k (2), s_{k+1} (1)]`` with ``u_k = u_{k-1} + du_k``,
+``z_{k+1} = [f(x_k, u_k), u_k]``. Input bounds are boxes on ``z_{k+1}``, the steering-rate bound a
+box on ``du_k``; the boundary of stage ``k+1`` is written through the dynamics,
+``(f(x_k, u_k)_{xy} - c) . n``, which inside the QP is the same row as on ``z_{k+1}`` (same
+linearisation) but belongs to stage ``k``. 8 states, 3 controls, 2 general constraints per stage.
+(The earlier 9-state layout and the qrqp/osqp/daqp QP solvers are gone from the library: git
+history keeps them for A/B runs, ``benchmarks/README.md`` their figures.)
 
 Solvers (:attr:`MPCSettings.solver`):
 
 * ``"rti"``: real-time iteration, one Gauss-Newton SQP step per call: one CasADi function builds
   the QP (linearisation at the shifted previous solution) and HPIPM (``casadi.conic``) solves it,
-  its interior point started from that shifted solution (:attr:`MPCSettings.hpipm_warm_start`:
-  about 30 % fewer iterations); both run on preallocated numpy buffers
-  (``casadi.Function.buffer``: no numpy <-> DM conversion, ~25 % of the step) with the same
-  results as CasADi's ``call``; ``benchmarks/README.md`` lists what else was tried;
+  its interior point started from that shifted solution (:attr:`MPCSettings.hpipm_warm_start`);
+  both run on preallocated numpy buffers (``casadi.Function.buffer``: no numpy <-> DM conversion)
+  with the same results as CasADi's ``call``. The first step, and the one after a failure, starts
+  from a forward simulation instead. ``benchmarks/README.md`` has the figures and what else was
+  tried;
 * ``"sqp"``: the same step iterated until the step is below :attr:`MPCSettings.sqp_tol`;
 * ``"ipopt"``: reference path, IPOPT with the exact Hessian, converged.
 """
@@ -45,13 +42,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from ..settings import non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
-from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from .jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from .models import PredictionModel
 
@@ -61,14 +59,11 @@ def ca_norm_inf(v) -> float:
 
     return float(ca.norm_inf(v))
 
-NZ = NX + NU + 1
-"""Augmented stage state ``z = [x (6), u_prev (2), slack (1)]``."""
+
+NZ = NX + NU
+"""Stage state ``z = [x (6), u_prev (2)]``."""
 NV = NU + 1
-"""Stage control ``v = [u (2), next slack (1)]``."""
-NZ_INC = NX + NU
-"""Augmented stage state of the ``"increments"`` layout: ``z = [x (6), u_prev (2)]``."""
-NV_INC = NU + 1
-"""Stage control of the ``"increments"`` layout: ``v = [du (2), next slack (1)]``."""
+"""Stage control ``v = [du (2), next slack (1)]``."""
 
 
 @dataclass(frozen=True)
@@ -94,24 +89,17 @@ class MPCSettings:
                             "(damps steps in unweighted states; does not move converged solutions)",
                             check=non_negative)
     hpipm_warm_start: bool = setting(True, "'rti' only: start HPIPM's interior point from the shifted "
-                                     "previous solution (primal warm start, about 30 % fewer iterations); "
-                                     "'sqp' always starts its QPs cold (accurate at convergence)")
+                                     "previous solution (primal warm start: fewer iterations, see "
+                                     "benchmarks/README.md); 'sqp' always starts its QPs cold (accurate "
+                                     "at convergence)")
     hpipm_iter_max: int = setting(100, "most HPIPM interior-point iterations per QP", check=positive)
     hpipm_tol: float = setting(1e-5, "'rti' only: HPIPM exit tolerance on all residuals (stationarity, "
                                "equality, inequality, complementarity); 0 = HPIPM's defaults for the mode. "
-                               "1e-5: 6.3 instead of 8.9 interior-point iterations on average (ETHZ, "
-                               "oracle), laps within 0.15 % and the same mu error on paper-exp2; 1e-4 "
-                               "(5.4) made two QPs fail after the fault-injection test's braking burst; "
-                               "'sqp' solves its QPs to HPIPM's default accuracy", check=non_negative)
+                               "1e-5 saves iterations and leaves the race unchanged, 1e-4 made QPs fail "
+                               "(see benchmarks/README.md); 'sqp' solves its QPs to HPIPM's default "
+                               "accuracy", check=non_negative)
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)
-    qp_layout: str = setting("increments", "stage layout of the QP: 'increments' (z = [x, u_prev], "
-                             "v = [du, slack]: 8 states, 3 controls, boxes for the input and rate "
-                             "bounds) or 'stacked' (z = [x, u_prev, slack], v = [u, slack]: 9 states, "
-                             "3 controls, the earlier layout)", check=one_of("increments", "stacked"))
-    qp_solver: str = setting("hpipm", "QP solver of 'rti'/'sqp': 'hpipm' (structure-exploiting), "
-                             "or CasADi's sparse 'qrqp', 'osqp', dense 'daqp' (for comparisons)",
-                             check=one_of("hpipm", "qrqp", "osqp", "daqp"))
     sqp_max_iter: int = setting(50, "most SQP iterations for solver 'sqp'", check=positive)
     sqp_tol: float = setting(1e-6, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
     sqp_merit_mu: float = setting(1e3, "weight of the constraint violation in the L1 merit function "
@@ -119,14 +107,22 @@ class MPCSettings:
     ipopt_max_iter: int = setting(200, "most IPOPT iterations for solver 'ipopt'", check=positive)
     ipopt_tol: float = setting(1e-8, "IPOPT convergence tolerance", check=positive)
     jit: bool = setting(True, "'rti' only: compile the QP builder to C (CasADi codegen + the system C "
-                        "compiler, -O1) and load it (~3x faster QP build); the library is cached "
-                        "under the plan cache folder, keyed by a hash of the C source, so only the "
-                        "first run pays the compile (~10 s); falls back to the interpreted function "
+                        "compiler, -O1) and load it (a faster QP build, see benchmarks/README.md); the "
+                        "library is cached under the plan cache folder, keyed by a hash of the C source, "
+                        "so only the first run pays the compile; falls back to the interpreted function "
                         "when no compiler is found or compiling fails")
     jit_background: bool = setting(True, "compile the QP builder on a background thread when it is not "
                                    "cached (the interpreted builder, same results bit for bit, runs "
-                                   "until it is ready: setup stays ~1 s on a first run); false: "
+                                   "until it is ready, so a first run's setup stays short); false: "
                                    "compile before the constructor returns")
+
+    removed_keys = {
+        "qp_layout": "the QP has one stage layout, 'increments' (the 'stacked' layout is in git history "
+                     "for A/B runs)",
+        "qp_solver": "HPIPM is the only QP solver of 'rti'/'sqp' (qrqp, osqp and daqp are in git history "
+                     "for A/B runs)",
+    }
+    """Keys the ``[mpc]`` table had once: :func:`~llampc.settings.from_mapping` says why they are gone."""
 
     def __post_init__(self):
         validate(self)
@@ -154,6 +150,152 @@ class MPCResult:
     """Boundary slacks ``s_k`` (H,) [m] of stages 1..H (None on a fallback)."""
 
 
+# -- the problem ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Problem:
+    """The NMPC's problem in the stage layout (module docstring), as CasADi SX expressions.
+
+    What the Gauss-Newton ('rti'/'sqp') and the IPOPT setups of :class:`NMPC` start from; built by
+    :func:`build_problem`."""
+
+    w: Any
+    """Decision variables ``[z_0, v_0, ..., v_{H-1}, z_H]`` (nw,)."""
+    P: Any
+    """Parameters ``[ref (2H), c (2H), n (2H), lo (H), hi (H), p (n_p)]`` (see :meth:`NMPC._pack`)."""
+    xu: Any
+    """``[x0, u_prev]`` (8,): fixes ``z_0``."""
+    w_prev: Any
+    """The previous solution (nw,), input of the shifted warm start."""
+    J: Any
+    """Objective."""
+    g: Any
+    """Constraints, stage by stage: dynamics (8 rows, equalities), boundary (2 rows)."""
+    lbg: Any
+    ubg: Any
+    lbx: Any
+    """Variable bounds (``z_0 = xu``)."""
+    ubx: Any
+    w_shift: Any
+    """Warm start from ``w_prev``: stage 0 dropped, the last stage predicted with its input held."""
+    w_init: Any
+    """Warm start from a forward simulation holding ``u_prev`` (clipped to the bounds)."""
+    ng_stage: list
+    """General constraints per stage (HPIPM's ``ng``)."""
+    q_stage: list
+    """Weights ``q_k`` of the position error, ``k = 0..H`` (``q_0`` unused)."""
+
+    @property
+    def nw(self) -> int:
+        return int(self.w.shape[0])
+
+
+def stage_slices(H: int) -> tuple[list[slice], list[slice]]:
+    """Where ``z_k`` (k = 0..H) and ``v_k`` (k = 0..H-1) sit in ``w``."""
+    n = NZ + NV
+    return ([slice(k * n, k * n + NZ) for k in range(H + 1)],
+            [slice(k * n + NZ, (k + 1) * n) for k in range(H)])
+
+
+def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -> Problem:
+    """The problem of the module docstring for ``model``, settings ``s`` and input ``limits``."""
+    import casadi as ca
+
+    H = s.horizon
+    zi, vi = stage_slices(H)
+    w = ca.SX.sym("w", NZ * (H + 1) + NV * H)
+    P = ca.SX.sym("P", 8 * H + model.n_p)       # ref(2H) c(2H) n(2H) lo(H) hi(H) p(n_p)
+    xu = ca.SX.sym("xu", NX + NU)               # [x0, u_prev]
+    Z = [w[sl] for sl in zi]
+    V = [w[sl] for sl in vi]
+    q_stage = [s.q + (s.q_terminal if k == H else 0.0) for k in range(H + 1)]
+    J = _objective(s, Z, V, ca.reshape(P[0:2 * H], 2, H), q_stage)
+    g, lbg, ubg = _constraints(model, s.Ts, Z, V, P)
+    lbx, ubx = _variable_bounds(H, limits, s.Ts, xu)
+    w_prev = ca.SX.sym("w_prev", w.shape[0])
+    w_shift, w_init = _warm_starts(model, s.Ts, limits, w_prev, xu, P[8 * H:], H)
+    return Problem(w, P, xu, w_prev, J, g, lbg, ubg, lbx, ubx, w_shift, w_init, [2] * H + [0], q_stage)
+
+
+def _objective(s: MPCSettings, Z, V, ref, q_stage):
+    """Position error of stages 1..H, then input increments and slacks of stages 0..H-1."""
+    import casadi as ca
+
+    H = len(V)
+    R = ca.diag(ca.DM([s.r_d, s.r_delta]))
+    J = 0
+    for k in range(1, H + 1):
+        e = Z[k][0:2] - ref[:, k - 1]
+        J += q_stage[k] * ca.dot(e, e)
+    for k in range(H):
+        du, sk = V[k][0:NU], V[k][NU]
+        J += ca.mtimes([du.T, R, du]) + s.w_slack2 * sk ** 2 + s.w_slack1 * sk
+    return J
+
+
+def _constraints(model: PredictionModel, Ts: float, Z, V, P):
+    """``(g, lbg, ubg)``, stage-wise: ``z_{k+1} = [f(x_k, u_k), u_k]``, then the boundary of
+    ``p_{k+1}`` through the dynamics (inside the QP the same row as on ``z_{k+1}``, the QP's
+    dynamics being the same linearisation, but stage-wise)."""
+    import casadi as ca
+
+    H = len(V)
+    cc = ca.reshape(P[2 * H:4 * H], 2, H)
+    nn = ca.reshape(P[4 * H:6 * H], 2, H)
+    lo, hi, p = P[6 * H:7 * H], P[7 * H:8 * H], P[8 * H:]
+    g, lbg, ubg = [], [], []
+    for k in range(H):
+        du, sk = V[k][0:NU], V[k][NU]
+        uk = Z[k][NX:] + du
+        xnext = model.discrete(Z[k][0:NX], uk, p, Ts)
+        g.append(ca.vertcat(xnext, uk) - Z[k + 1])
+        lbg.append(ca.DM.zeros(NZ))
+        ubg.append(ca.DM.zeros(NZ))
+        proj = ca.dot(xnext[0:2] - cc[:, k], nn[:, k])     # lo - s <= (p - c) . n <= hi + s
+        g.append(ca.vertcat(proj + sk, proj - sk))
+        lbg.append(ca.vertcat(lo[k], -ca.inf))
+        ubg.append(ca.vertcat(ca.inf, hi[k]))
+    return ca.vertcat(*g), ca.vertcat(*lbg), ca.vertcat(*ubg)
+
+
+def _variable_bounds(H: int, limits: InputLimits, Ts: float, xu):
+    """``(lbx, ubx)``: ``z_0 = xu``, the steering rate and ``s >= 0`` on ``v_k``, the input box on
+    ``z_{k+1}``."""
+    import casadi as ca
+
+    zi, vi = stage_slices(H)
+    rate = limits.delta_rate_max * Ts
+    lbx = np.full(zi[H].stop, -np.inf)
+    ubx = np.full(zi[H].stop, np.inf)
+    for k in range(H):
+        lbx[vi[k]] = [-np.inf, -rate, 0.0]
+        ubx[vi[k]] = [np.inf, rate, np.inf]
+        lbx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.lower
+        ubx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.upper
+    return ca.vertcat(xu, ca.DM(lbx[NZ:])), ca.vertcat(xu, ca.DM(ubx[NZ:]))
+
+
+def _warm_starts(model: PredictionModel, Ts: float, limits: InputLimits, wp, xu, p, H: int):
+    """``(w_shift, w_init)``: ``wp`` shifted by one stage (``z_0`` <- measured, ``v_0..v_{H-2}`` <-
+    ``v_1..v_{H-1}``, the last stage predicted with its input held), and a forward simulation
+    holding ``u_prev`` clipped to the input box."""
+    import casadi as ca
+
+    zi, vi = stage_slices(H)
+    zl, vl = wp[zi[H]], wp[vi[H - 1]]
+    u_last = zl[NX:]
+    v_last = ca.vertcat(0.0, 0.0, vl[NU])
+    w_shift = ca.vertcat(xu, wp[vi[1].start:zi[H].stop], v_last,
+                         model.discrete(zl[0:NX], u_last, p, Ts), u_last)
+    u_hold = ca.fmin(ca.fmax(xu[NX:], ca.DM(limits.lower)), ca.DM(limits.upper))
+    parts, xs = [xu], xu[0:NX]
+    for k in range(H):
+        parts.append(ca.vertcat(u_hold - xu[NX:], 0.0) if k == 0 else ca.DM.zeros(NV))
+        xs = model.discrete(xs, u_hold, p, Ts)
+        parts.append(ca.vertcat(xs, u_hold))
+    return w_shift, ca.vertcat(*parts)
+
+
+# -- the controller ------------------------------------------------------------------------------
 class NMPC:
     """Nonlinear MPC with one solver built at construction; ``p`` is a parameter of it.
 
@@ -171,245 +313,92 @@ class NMPC:
         self.failures = 0
         self.qp_retries = 0
         """How often the fast QP solve failed and HPIPM's robust mode was tried."""
-        self._jit_job = None                     # a background compile of the QP builder, if any
         self.qp_iterations = 0
-        """Interior-point (or active-set) iterations of the last QP solve ('rti'/'sqp'; 0 before)."""
-        self.H = H = s.horizon
+        """Interior-point iterations of the last QP solve ('rti'/'sqp'; 0 before)."""
+        self.jit_status = "off"
+        """'off' | 'compiling' (on the JIT thread; interpreted until then) | 'compiled' | 'cached'
+        (the QP builder runs compiled) | why it fell back to the interpreted builder."""
+        self._jit_job = None                     # a background compile of the QP builder, if any
+        self.H = s.horizon
         self.n_p = self.model.n_p
-        inc = s.qp_layout == "increments"
-        self._nz, self._nv = nz, nv = (NZ_INC, NV_INC) if inc else (NZ, NV)
-        self.nw = nz * (H + 1) + nv * H
-        self._prev_w = None                       # last accepted solution (casadi DM, warm start)
+        self._prev_w = None                       # last accepted solution (warm start)
         self._plan: tuple[np.ndarray, np.ndarray] | None = None  # (u, x) of the last success
         self._plan_offset = 0                    # how many steps the plan has been shifted by
-
-        # ---- symbols and layout --------------------------------------------------------------
-        w = ca.SX.sym("w", self.nw)
-        P = ca.SX.sym("P", 8 * H + self.n_p)       # ref(2H) c(2H) n(2H) lo(H) hi(H) p(n_p)
-        ref = ca.reshape(P[0:2 * H], 2, H)
-        cc = ca.reshape(P[2 * H:4 * H], 2, H)
-        nn = ca.reshape(P[4 * H:6 * H], 2, H)
-        lo, hi = P[6 * H:7 * H], P[7 * H:8 * H]
-        p = P[8 * H:]
-        zi = [slice(k * (nz + nv), k * (nz + nv) + nz) for k in range(H + 1)]
-        vi = [slice(k * (nz + nv) + nz, (k + 1) * (nz + nv)) for k in range(H)]
-        self._zi, self._vi = zi, vi
-        Z = [w[sl] for sl in zi]
-        V = [w[sl] for sl in vi]
-        xu = ca.SX.sym("xu", NX + NU)                  # [x0, u_prev]
-        rate = limits.delta_rate_max * s.Ts
-        R = ca.diag(ca.DM([s.r_d, s.r_delta]))
-        qk = [s.q + (s.q_terminal if k == H else 0.0) for k in range(H + 1)]
-        lbx = np.full(self.nw, -np.inf)
-        ubx = np.full(self.nw, np.inf)
-        g, lbg_sym, ubg_sym = [], [], []
-
-        def boundary_rows(pos, sk, k):            # lo - s <= (pos - c) . n <= hi + s, stage k+1
-            proj = ca.dot(pos - cc[:, k], nn[:, k])
-            g.append(ca.vertcat(proj + sk, proj - sk))
-            lbg_sym.append(ca.vertcat(lo[k], -ca.inf))
-            ubg_sym.append(ca.vertcat(ca.inf, hi[k]))
-
-        J = 0
-        for k in range(1, H + 1):
-            e = Z[k][0:2] - ref[:, k - 1]
-            J += qk[k] * ca.dot(e, e)
-        if inc:
-            # z_k = [x_k, u_{k-1}], v_k = [du_k, s_{k+1}]: u_k = u_{k-1} + du_k
-            for k in range(H):
-                du, sk = V[k][0:NU], V[k][NU]
-                J += ca.mtimes([du.T, R, du]) + s.w_slack2 * sk ** 2 + s.w_slack1 * sk
-                uk = Z[k][NX:] + du
-                xnext = self.model.discrete(Z[k][0:NX], uk, p, s.Ts)
-                g.append(ca.vertcat(xnext, uk) - Z[k + 1])
-                lbg_sym.append(ca.DM.zeros(nz))
-                ubg_sym.append(ca.DM.zeros(nz))
-                # boundary of p_{k+1} through the dynamics: inside the QP this row equals the one
-                # on z_{k+1} (the QP's dynamics are the same linearisation), but it is stage-wise
-                boundary_rows(xnext[0:2], sk, k)
-                lbx[vi[k]] = [-np.inf, -rate, 0.0]
-                ubx[vi[k]] = [np.inf, rate, np.inf]
-                lbx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.lower
-                ubx[zi[k + 1].start + NX:zi[k + 1].stop] = limits.upper
-            ng_stage = [2] * H + [0]
+        pb = build_problem(self.model, s, limits)
+        self.nw, self.ng = pb.nw, int(pb.g.shape[0])
+        self._f_J = ca.Function("J", [pb.w, pb.P], [pb.J])
+        if s.solver == "ipopt":
+            self._setup_ipopt(pb)
         else:
-            # z_k = [x_k, u_{k-1}, s_k], v_k = [u_k, s_{k+1}]
-            for k in range(H):
-                du = V[k][0:NU] - Z[k][NX:NX + NU]
-                J += ca.mtimes([du.T, R, du])
-            for k in range(1, H + 1):
-                sk = Z[k][nz - 1]
-                J += s.w_slack2 * sk ** 2 + s.w_slack1 * sk
-            for k in range(H + 1):
-                if k < H:
-                    xk, uk = Z[k][0:NX], V[k][0:NU]
-                    xnext = self.model.discrete(xk, uk, p, s.Ts)
-                    g.append(ca.vertcat(xnext, uk, V[k][NU]) - Z[k + 1])
-                    lbg_sym.append(ca.DM.zeros(nz))
-                    ubg_sym.append(ca.DM.zeros(nz))
-                    g.append(V[k][1] - Z[k][NX + 1])     # steering rate
-                    lbg_sym.append(ca.DM(-rate))
-                    ubg_sym.append(ca.DM(rate))
-                if k >= 1:
-                    boundary_rows(Z[k][0:2], Z[k][nz - 1], k - 1)
-            for k in range(H):
-                lbx[vi[k]] = [limits.d_min, -limits.delta_max, 0.0]
-                ubx[vi[k]] = [limits.d_max, limits.delta_max, np.inf]
-            for k in range(1, H + 1):
-                lbx[zi[k].stop - 1] = 0.0
-            ng_stage = [1] + [3] * (H - 1) + [2]
-        g = ca.vertcat(*g)
-        lbg_e = ca.vertcat(*lbg_sym)
-        ubg_e = ca.vertcat(*ubg_sym)
-        self.ng = g.shape[0]
+            self._setup_gauss_newton(pb)
 
-        # ---- variable bounds (x0, u_prev enter through z_0) ------------------------------------
-        z0 = xu if inc else ca.vertcat(xu, 0.0)
-        lbx_e = ca.vertcat(z0, ca.DM(lbx[nz:]))
-        ubx_e = ca.vertcat(z0, ca.DM(ubx[nz:]))
-
-        # ---- warm starts: shifted previous solution, or a forward simulation ------------------
-        wp = ca.SX.sym("w_prev", self.nw)
-        zl, vl = wp[zi[H]], wp[vi[H - 1]]
-        # (stage 0 dropped: z_0 <- measured, v_0..v_{H-2} <- v_1..v_{H-1}, last stage repeated)
-        u_hold = ca.fmin(ca.fmax(xu[NX:], ca.DM(limits.lower)), ca.DM(limits.upper))
-        if inc:
-            u_last = zl[NX:]
-            v_last = ca.vertcat(0.0, 0.0, vl[NU])
-            w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], v_last,
-                                 self.model.discrete(zl[0:NX], u_last, p, s.Ts), u_last)
-            parts, xs = [z0], xu[0:NX]
-            for k in range(H):
-                parts.append(ca.vertcat(u_hold - xu[NX:], 0.0) if k == 0 else ca.DM.zeros(nv))
-                xs = self.model.discrete(xs, u_hold, p, s.Ts)
-                parts.append(ca.vertcat(xs, u_hold))
-        else:
-            w_shift = ca.vertcat(z0, wp[vi[1].start:zi[H].stop], vl,
-                                 self.model.discrete(zl[0:NX], vl[0:NU], p, s.Ts), vl)
-            parts, xs = [z0], xu[0:NX]
-            for k in range(H):
-                parts.append(ca.vertcat(u_hold, 0.0))
-                xs = self.model.discrete(xs, u_hold, p, s.Ts)
-                parts.append(ca.vertcat(xs, u_hold, 0.0))
-        w_init = ca.vertcat(*parts)
-        self._f_shift = ca.Function("w_shift", [wp, xu, P], [w_shift])
-        self._f_init = ca.Function("w_init", [xu, P], [w_init])
-        self._f_J = ca.Function("J", [w, P], [J])
-
-        if s.solver in ("rti", "sqp"):
-            Hs = ca.hessian(J, w)[0]
-            Hdm = ca.DM(ca.evalf(ca.substitute(Hs, ca.vertcat(w, P), ca.DM.zeros(w.shape[0] + P.shape[0]))))
-            g_lin = ca.substitute(ca.gradient(J, w), w, ca.DM.zeros(self.nw))   # J = w'Hw/2 + g_lin'w + c
-            A = ca.jacobian(g, w)
-            off = g - ca.mtimes(A, w)                     # g(w) ~ A w + off near the linearisation point
-            eps = s.lm_reg                                 # Levenberg-Marquardt term eps ||w - wbar||^2 / 2
-            qp_out = [ca.densify(g_lin - eps * w), A, ca.densify(lbg_e - off), ca.densify(ubg_e - off),
-                      ca.densify(lbx_e), ca.densify(ubx_e)]
-            f_qp = ca.Function("qp_data", [w, xu, P], qp_out)
-            ws = f_qp(w_shift, xu, P)
-            wi = f_qp(w_init, xu, P)
-            w_shift = ca.densify(w_shift)
-            w_init = ca.densify(w_init)
-            self._qp_iter = f_qp
-            # L1 merit for the SQP line search: cost + mu * (constraint violation)
-            viol = ca.sum1(ca.fmax(lbg_e - g, 0) + ca.fmax(g - ubg_e, 0))
-            self._merit = ca.Function("merit", [w, P], [J + s.sqp_merit_mu * viol])
-            self._qp_shift = ca.Function("qp_shift", [wp, xu, P], [w_shift, *ws])
-            self._qp_init = ca.Function("qp_init", [xu, P], [w_init, *wi])
-            self._H = Hdm + eps * ca.DM.eye(self.nw)
-            qp = {"h": self._H.sparsity(), "a": A.sparsity()}
-            self._conic = self._make_conic("qp", qp, ng_stage, robust=False)
-            # same QP, HPIPM's robust mode: retried once when the fast solve fails
-            self._conic_robust = self._make_conic("qp_robust", qp, ng_stage, robust=True)
-            self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
-            self.jit_status = "off"
-            """'off' | 'compiling' (on the JIT thread; interpreted until then) | 'compiled' | 'cached'
-            (the QP builder runs compiled) | why it fell back to the interpreted builder."""
-            if s.jit and s.solver == "rti":
-                self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
-                self.jit_status = "compiling"
-                self._poll_jit()
-            self._qk = np.repeat(np.asarray(qk[1:], float), 2)   # weights of |ref_k|^2 in the constant
-            self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
-        else:
-            nlp = {"x": w, "p": P, "f": J, "g": g}
-            opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
-                                                     "max_iter": s.ipopt_max_iter, "tol": s.ipopt_tol,
-                                                     "bound_relax_factor": 0.0}}
-            self._nlp = ca.nlpsol("nlp", "ipopt", nlp, opts)
-            self._bounds = ca.Function("bounds", [xu, P], [lbx_e, ubx_e, lbg_e, ubg_e])
-
-    def _bind_rti_buffers(self) -> None:
-        """Bind preallocated numpy arrays to the QP builder and the QP solver (``casadi.Function.buffer``).
-
-        The RTI step then runs without any numpy <-> ``casadi.DM`` conversion: converting the
-        inputs alone cost ~0.2 ms per step (measured: QP build 0.23 -> 0.04 ms; ``solve`` 1.14 ->
-        0.86 ms side by side, same results bit for bit). Every input and output has its own array
-        (no aliasing between a function's inputs and outputs); the builder's outputs are the
-        solver's inputs."""
-        f, c = self._qp_shift, self._conic
-        self._fb_shift, self._run_shift = f.buffer()
-        self._in_shift = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]     # w_prev, xu, P
-        self._out_shift = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]  # w, g, A, lba, uba, lbx, ubx
-        for i, a in enumerate(self._in_shift):
-            self._fb_shift.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._out_shift):
-            self._fb_shift.set_res(i, memoryview(a))
-        w, g, A, lba, uba, lbx, ubx = self._out_shift
-        given = {"h": np.asarray(self._H.nonzeros(), float), "g": g, "a": A, "lba": lba, "uba": uba,
-                 "lbx": lbx, "ubx": ubx, "x0": w}
-        self._in_qp = [memoryview(given.get(name, np.zeros(c.nnz_in(i)))) for i, name in enumerate(c.name_in())]
-        self._out_qp = [np.zeros(c.nnz_out(i)) for i in range(c.n_out())]         # x, cost, lam_a, lam_x
-        self._out_qp_mv = [memoryview(a) for a in self._out_qp]
-        self._A_sp = self._conic.sparsity_in(2)
-
-    def _bind_qp(self) -> None:
-        """A fresh buffer of the QP solver for every solve: a reused one keeps HPIPM's work memory
-        from the previous solve, which its warm start then reads (other solutions than the
-        ``call`` path, which gets fresh work vectors)."""
-        self._fb_qp, self._run_qp = self._conic.buffer()
-        for i, a in enumerate(self._in_qp):
-            self._fb_qp.set_arg(i, a)
-        for i, a in enumerate(self._out_qp_mv):
-            self._fb_qp.set_res(i, a)
-
-    def _rti_cost(self, x, qp_cost: float, w, P) -> float:
-        """Objective at ``x`` from the QP's own objective ``x'(H0 + eps I)x / 2 + (g0 - eps w)'x``:
-        ``J = qp_cost + eps (w'x - x'x / 2) + sum_k q_k |ref_k|^2``."""
-        ref = P[0:2 * self.H]
-        eps = self.settings.lm_reg
-        return float(qp_cost + eps * (w @ x - 0.5 * (x @ x)) + self._qk @ (ref * ref))
-
-    def _solve_rti(self, xu, P):
-        """One RTI step on the bound buffers (warm start from the previous solution)."""
-        if self._jit_job is not None:
-            self._poll_jit()
-        if self._in_shift is None:
-            self._bind_rti_buffers()
-        np.copyto(self._in_shift[0], self._prev_w)
-        np.copyto(self._in_shift[1], xu)
-        np.copyto(self._in_shift[2], P)
-        self._run_shift()
-        self._bind_qp()
-        self._run_qp()
-        st = self._fb_qp.stats()
-        self.qp_iterations = int(st.get("iter_count", -1))
-        w = self._out_shift[0]
-        if st["success"]:
-            x = self._out_qp[0].copy()
-            return x, True, "rti", 1, self._rti_cost(x, float(self._out_qp[1][0]), w, P)
-        # the fast solve failed: HPIPM's robust mode once, on the same data (DM path, rare)
+    def _setup_ipopt(self, pb: Problem) -> None:
+        """The reference path: IPOPT on the NLP, warm-started like the QPs."""
         import casadi as ca
 
-        w_, g, a, lba, uba, lbx, ubx = self._out_shift
-        args = [self._H, ca.DM(g), ca.DM(self._A_sp, a), *(ca.DM(v) for v in (lba, uba, lbx, ubx)), ca.DM(w_),
-                *self._lam0]
-        x, qp_cost, ok, qst = self._robust_qp(args)
-        if not ok:
-            return w, False, f"qp failed: {self.settings.qp_solver} status {qst}", 1, np.nan
-        x = np.asarray(x.full(), float).reshape(-1)
-        return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
+        s = self.settings
+        self._f_shift = ca.Function("w_shift", [pb.w_prev, pb.xu, pb.P], [pb.w_shift])
+        self._f_init = ca.Function("w_init", [pb.xu, pb.P], [pb.w_init])
+        opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": s.ipopt_max_iter,
+                                                 "tol": s.ipopt_tol, "bound_relax_factor": 0.0}}
+        self._nlp = ca.nlpsol("nlp", "ipopt", {"x": pb.w, "p": pb.P, "f": pb.J, "g": pb.g}, opts)
+        self._bounds = ca.Function("bounds", [pb.xu, pb.P], [pb.lbx, pb.ubx, pb.lbg, pb.ubg])
 
+    def _setup_gauss_newton(self, pb: Problem) -> None:
+        """'rti'/'sqp': the QP builders (at the shifted solution, the forward simulation, any ``w``),
+        the constant Hessian, HPIPM (fast and robust), the L1 merit of the line search, the JIT."""
+        import casadi as ca
+
+        s, w, xu, P = self.settings, pb.w, pb.xu, pb.P
+        Hs = ca.hessian(pb.J, w)[0]
+        Hdm = ca.DM(ca.evalf(ca.substitute(Hs, ca.vertcat(w, P), ca.DM.zeros(w.shape[0] + P.shape[0]))))
+        g_lin = ca.substitute(ca.gradient(pb.J, w), w, ca.DM.zeros(self.nw))   # J = w'Hw/2 + g_lin'w + c
+        A = ca.jacobian(pb.g, w)
+        off = pb.g - ca.mtimes(A, w)                  # g(w) ~ A w + off near the linearisation point
+        eps = s.lm_reg                                 # Levenberg-Marquardt term eps ||w - wbar||^2 / 2
+        qp_out = [ca.densify(g_lin - eps * w), A, ca.densify(pb.lbg - off), ca.densify(pb.ubg - off),
+                  ca.densify(pb.lbx), ca.densify(pb.ubx)]
+        self._qp_iter = ca.Function("qp_data", [w, xu, P], qp_out)
+        ws = self._qp_iter(pb.w_shift, xu, P)
+        wi = self._qp_iter(pb.w_init, xu, P)
+        self._qp_shift = ca.Function("qp_shift", [pb.w_prev, xu, P], [ca.densify(pb.w_shift), *ws])
+        self._qp_init = ca.Function("qp_init", [xu, P], [ca.densify(pb.w_init), *wi])
+        viol = ca.sum1(ca.fmax(pb.lbg - pb.g, 0) + ca.fmax(pb.g - pb.ubg, 0))
+        self._merit = ca.Function("merit", [w, P], [pb.J + s.sqp_merit_mu * viol])
+        self._H = Hdm + eps * ca.DM.eye(self.nw)
+        qp = {"h": self._H.sparsity(), "a": A.sparsity()}
+        self._conic = self._make_conic("qp", qp, pb.ng_stage, robust=False)
+        # same QP, HPIPM's robust mode: retried once when the fast solve fails
+        self._conic_robust = self._make_conic("qp_robust", qp, pb.ng_stage, robust=True)
+        self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
+        self._qk = np.repeat(np.asarray(pb.q_stage[1:], float), 2)   # weights of |ref_k|^2 in the constant
+        self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
+        if s.jit and s.solver == "rti":
+            self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
+            self.jit_status = "compiling"
+            self._poll_jit()
+
+    def _make_conic(self, name, qp, ng_stage, robust: bool):
+        """HPIPM with the stage structure for the 'rti'/'sqp' QPs: as the settings say, or in its
+        robust mode (cold, 200 iterations, default tolerances) for the retry after a failure."""
+        import casadi as ca
+
+        s, H = self.settings, self.H
+        if robust:
+            hp = {"mode": "robust", "iter_max": 200, "warm_start": 0}
+        else:
+            hp = {"mode": s.hpipm_mode, "iter_max": s.hpipm_iter_max,
+                  "warm_start": int(s.hpipm_warm_start and s.solver == "rti")}
+            if s.hpipm_tol > 0 and s.solver == "rti":
+                hp.update(res_g_max=s.hpipm_tol, res_b_max=s.hpipm_tol, res_d_max=s.hpipm_tol,
+                          res_m_max=s.hpipm_tol)
+            if s.hpipm_mu0 > 0:
+                hp["mu0"] = s.hpipm_mu0
+        opts = {"N": H, "nx": [NZ] * (H + 1), "nu": [NV] * H + [0], "ng": ng_stage,
+                "print_time": False, "error_on_fail": False, "inf": 1e4, "hpipm": hp}
+        return ca.conic(name, "hpipm", qp, opts)
+
+    # -- JIT ---------------------------------------------------------------------------------
     def wait_jit(self, timeout: float | None = None) -> str:
         """Block until a background compile of the QP builder has finished (or ``timeout`` [s]) and
         swap the compiled builder in; returns :attr:`jit_status`."""
@@ -440,40 +429,12 @@ class NMPC:
         args = [rng.uniform(-1.0, 1.0, f.size1_in(i)) for i in range(f.n_in())]
         try:
             same = all(np.array_equal(np.asarray(a.full()), np.asarray(b.full()), equal_nan=True)
-                       for a, b in zip(f.call(args), g.call(args)))
+                       for a, b in zip(f.call(args), g.call(args), strict=True))
         except Exception:  # noqa: BLE001
             same = False
         return (g, status) if same else (None, "compiled function differs from the interpreted one")
 
-    def _make_conic(self, name, qp, ng_stage, robust: bool):
-        """The QP solver of the 'rti'/'sqp' step (HPIPM with the stage structure, or another conic)."""
-        import casadi as ca
-
-        s, H = self.settings, self.H
-        if robust or s.qp_solver == "hpipm":
-            hp = {"mode": "robust", "iter_max": 200, "warm_start": 0} if robust else {
-                "mode": s.hpipm_mode, "iter_max": s.hpipm_iter_max, "warm_start": int(s.hpipm_warm_start and s.solver == "rti")}
-            if s.hpipm_tol > 0 and s.solver == "rti" and not robust:
-                hp.update(res_g_max=s.hpipm_tol, res_b_max=s.hpipm_tol, res_d_max=s.hpipm_tol,
-                          res_m_max=s.hpipm_tol)
-            if s.hpipm_mu0 > 0 and not robust:
-                hp["mu0"] = s.hpipm_mu0
-            opts = {"N": H, "nx": [self._nz] * (H + 1), "nu": [self._nv] * H + [0], "ng": ng_stage,
-                    "print_time": False, "error_on_fail": False, "inf": 1e4, "hpipm": hp}
-            return ca.conic(name, "hpipm", qp, opts)
-        opts = {"print_time": False, "error_on_fail": False}
-        if s.qp_solver == "osqp":
-            opts["osqp"] = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000,
-                            "polish": True}
-            opts["warm_start_primal"] = True
-            opts["warm_start_dual"] = True
-        elif s.qp_solver == "qrqp":
-            opts["print_iter"] = False
-            opts["print_header"] = False
-            opts["print_info"] = False
-        return ca.conic(name, s.qp_solver, qp, opts)
-
-    # ------------------------------------------------------------------------------------------
+    # -- solve ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the warm start and the last plan (``failures`` is kept)."""
         self._prev_w = None
@@ -520,11 +481,9 @@ class NMPC:
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(P))):
             return self._fail("non-finite input (x0, u_prev, ref, boundary or p)", x0, u_prev, t0)
         xu = np.concatenate([x0, u_prev])
+        step = {"rti": self._solve_rti, "sqp": self._solve_sqp, "ipopt": self._solve_ipopt}[self.settings.solver]
         try:
-            if self.settings.solver == "ipopt":
-                w, ok, status, iters, cost = self._solve_ipopt(xu, P)
-            else:
-                w, ok, status, iters, cost = self._solve_sqp(xu, P)
+            w, ok, status, iters, cost = step(xu, P)
         except Exception as e:  # noqa: BLE001 - any solver exception is a failure, never raised
             return self._fail(f"exception: {type(e).__name__}: {e}", x0, u_prev, t0)
         if not ok:
@@ -539,18 +498,99 @@ class NMPC:
 
     def _unpack(self, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Planned inputs ``(H, 2)``, predicted states ``(H+1, 6)`` and slacks ``(H,)`` of ``w``."""
-        nz, nv = self._nz, self._nv
-        Zs = np.concatenate([np.asarray(w, float).reshape(-1), np.zeros(nv)]).reshape(self.H + 1, nz + nv)
-        X = Zs[:, :NX].copy()
-        if self.settings.qp_layout == "increments":
-            return Zs[1:, NX:nz].copy(), X, Zs[:-1, nz + NU].copy()
-        return Zs[:-1, nz:nz + NU].copy(), X, Zs[1:, nz - 1].copy()
+        Zs = np.concatenate([np.asarray(w, float).reshape(-1), np.zeros(NV)]).reshape(self.H + 1, NZ + NV)
+        return Zs[1:, NX:NZ].copy(), Zs[:, :NX].copy(), Zs[:-1, NZ + NU].copy()
 
-    # ------------------------------------------------------------------------------------------
-    def _qp(self, conic, args):
+    # -- 'rti' -----------------------------------------------------------------------------------
+    def _solve_rti(self, xu, P):
+        """One real-time iteration: warm-started on the buffers, or from a forward simulation when
+        there is no previous solution (the first step, after a reset or a failure)."""
+        if self._prev_w is None:
+            return self._rti_from_simulation(xu, P)
+        return self._rti_warm(xu, P)
+
+    def _rti_from_simulation(self, xu, P):
+        """One Gauss-Newton step at the forward simulation (CasADi's DM path; rare)."""
+        w, g, A, lba, uba, lbx, ubx = self._qp_init.call([xu, P])
+        x_new, qp_cost, ok, qst = self._qp([self._H, g, A, lba, uba, lbx, ubx, w, *self._lam0])
+        if not ok:
+            return w, False, f"qp failed: hpipm status {qst}", 1, np.nan
+        x = np.asarray(x_new.full(), float).reshape(-1)
+        return x, True, "rti", 1, self._rti_cost(x, qp_cost, np.asarray(w.full(), float).reshape(-1), P)
+
+    def _rti_warm(self, xu, P):
+        """One Gauss-Newton step at the shifted previous solution, on the bound numpy buffers."""
+        if self._jit_job is not None:
+            self._poll_jit()
+        if self._in_shift is None:
+            self._bind_rti_buffers()
+        np.copyto(self._in_shift[0], self._prev_w)
+        np.copyto(self._in_shift[1], xu)
+        np.copyto(self._in_shift[2], P)
+        self._run_shift()
+        self._bind_qp()
+        self._run_qp()
+        st = self._fb_qp.stats()
+        self.qp_iterations = int(st.get("iter_count", -1))
+        w = self._out_shift[0]
+        if st["success"]:
+            x = self._out_qp[0].copy()
+            return x, True, "rti", 1, self._rti_cost(x, float(self._out_qp[1][0]), w, P)
+        # the fast solve failed: HPIPM's robust mode once, on the same data (DM path, rare)
+        import casadi as ca
+
+        w_, g, a, lba, uba, lbx, ubx = self._out_shift
+        args = [self._H, ca.DM(g), ca.DM(self._A_sp, a), *(ca.DM(v) for v in (lba, uba, lbx, ubx)), ca.DM(w_),
+                *self._lam0]
+        x, qp_cost, ok, qst = self._robust_qp(args)
+        if not ok:
+            return w, False, f"qp failed: hpipm status {qst}", 1, np.nan
+        x = np.asarray(x.full(), float).reshape(-1)
+        return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
+
+    def _bind_rti_buffers(self) -> None:
+        """Bind preallocated numpy arrays to the QP builder and the QP solver (``casadi.Function.buffer``):
+        the warm RTI step then runs without numpy <-> ``casadi.DM`` conversions (what that saves:
+        benchmarks/README.md). Every input and output has its own array (no aliasing between a
+        function's inputs and outputs); the builder's outputs are the solver's inputs."""
+        f, c = self._qp_shift, self._conic
+        self._fb_shift, self._run_shift = f.buffer()
+        self._in_shift = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]     # w_prev, xu, P
+        self._out_shift = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]  # w, g, A, lba, uba, lbx, ubx
+        for i, a in enumerate(self._in_shift):
+            self._fb_shift.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out_shift):
+            self._fb_shift.set_res(i, memoryview(a))
+        w, g, A, lba, uba, lbx, ubx = self._out_shift
+        given = {"h": np.asarray(self._H.nonzeros(), float), "g": g, "a": A, "lba": lba, "uba": uba,
+                 "lbx": lbx, "ubx": ubx, "x0": w}
+        self._in_qp = [memoryview(given.get(name, np.zeros(c.nnz_in(i)))) for i, name in enumerate(c.name_in())]
+        self._out_qp = [np.zeros(c.nnz_out(i)) for i in range(c.n_out())]         # x, cost, lam_a, lam_x
+        self._out_qp_mv = [memoryview(a) for a in self._out_qp]
+        self._A_sp = self._conic.sparsity_in(2)
+
+    def _bind_qp(self) -> None:
+        """A fresh buffer of the QP solver for every solve: a reused one keeps HPIPM's work memory
+        from the previous solve, which its warm start then reads (other solutions than the
+        ``call`` path, which gets fresh work vectors)."""
+        self._fb_qp, self._run_qp = self._conic.buffer()
+        for i, a in enumerate(self._in_qp):
+            self._fb_qp.set_arg(i, a)
+        for i, a in enumerate(self._out_qp_mv):
+            self._fb_qp.set_res(i, a)
+
+    def _rti_cost(self, x, qp_cost: float, w, P) -> float:
+        """Objective at ``x`` from the QP's own objective ``x'(H0 + eps I)x / 2 + (g0 - eps w)'x``:
+        ``J = qp_cost + eps (w'x - x'x / 2) + sum_k q_k |ref_k|^2``."""
+        ref = P[0:2 * self.H]
+        eps = self.settings.lm_reg
+        return float(qp_cost + eps * (w @ x - 0.5 * (x @ x)) + self._qk @ (ref * ref))
+
+    # -- QP solves ('rti' cold step, 'sqp') -----------------------------------------------------
+    def _qp(self, args):
         """Solve one QP; ``(x, qp_cost, ok, status)``. HPIPM's robust mode is tried once on a failure."""
-        out = conic.call(args)
-        st = conic.stats()
+        out = self._conic.call(args)
+        st = self._conic.stats()
         self.qp_iterations = int(st.get("iter_count", -1))
         if not st["success"]:
             return self._robust_qp(args)
@@ -564,42 +604,41 @@ class NMPC:
         self.qp_iterations = int(st.get("iter_count", -1))
         return out[0], float(out[1]), bool(st["success"]), st.get("return_status")
 
+    # -- 'sqp' -----------------------------------------------------------------------------------
     def _solve_sqp(self, xu, P):
+        """Gauss-Newton SQP with an L1-merit line search until the step is below ``sqp_tol``."""
         s = self.settings
-        conic, Hm, lam0 = self._conic, self._H, self._lam0
-        if s.solver == "rti" and self._prev_w is not None:
-            return self._solve_rti(xu, P)
         if self._prev_w is not None:
             w, g, A, lba, uba, lbx, ubx = self._qp_shift.call([self._prev_w, xu, P])
         else:
             w, g, A, lba, uba, lbx, ubx = self._qp_init.call([xu, P])
-        n_iter = 1 if s.solver == "rti" else s.sqp_max_iter
         status = "max_iter"
-        for it in range(1, n_iter + 1):
-            x_new, qp_cost, ok, qst = self._qp(conic, [Hm, g, A, lba, uba, lbx, ubx, w, *lam0])
+        for it in range(1, s.sqp_max_iter + 1):
+            x_new, qp_cost, ok, qst = self._qp([self._H, g, A, lba, uba, lbx, ubx, w, *self._lam0])
             if not ok:
-                return w, False, f"qp failed: {s.qp_solver} status {qst}", it, np.nan
-            if s.solver == "rti":   # (first step: from the forward simulation, DM path)
-                xn = np.asarray(x_new.full(), float).reshape(-1)
-                return xn, True, "rti", 1, self._rti_cost(xn, qp_cost, np.asarray(w.full(), float).reshape(-1), P)
+                return w, False, f"qp failed: hpipm status {qst}", it, np.nan
             dw = x_new - w
-            step = float(ca_norm_inf(dw))
-            if step <= s.sqp_tol:
+            if float(ca_norm_inf(dw)) <= s.sqp_tol:
                 w = x_new
                 status = "converged"
                 break
-            # backtracking on the L1 merit function (full step if it decreases the merit)
-            phi0 = float(self._merit.call([w, P])[0])
-            alpha = 1.0
-            for _ in range(8):
-                cand = w + alpha * dw
-                if float(self._merit.call([cand, P])[0]) < phi0:
-                    break
-                alpha *= 0.5
-            w = cand
+            w = self._line_search(w, dw, P)
             g, A, lba, uba, lbx, ubx = self._qp_iter.call([w, xu, P])
         return w, True, status, it, float(self._f_J.call([w, P])[0])
 
+    def _line_search(self, w, dw, P):
+        """Backtracking on the L1 merit function: the full step if it decreases the merit, else
+        halved up to 7 times (the last candidate is taken in any case)."""
+        phi0 = float(self._merit.call([w, P])[0])
+        alpha = 1.0
+        for _ in range(8):
+            cand = w + alpha * dw
+            if float(self._merit.call([cand, P])[0]) < phi0:
+                break
+            alpha *= 0.5
+        return cand
+
+    # -- 'ipopt' ---------------------------------------------------------------------------------
     def _solve_ipopt(self, xu, P):
         if self._prev_w is not None:
             w0 = self._f_shift.call([self._prev_w, xu, P])[0]
@@ -611,6 +650,7 @@ class NMPC:
         return (sol["x"], bool(st["success"]), str(st["return_status"]),
                 int(st.get("iter_count", -1)), float(sol["f"]))
 
+    # -- fallback --------------------------------------------------------------------------------
     def _fail(self, status: str, x0, u_prev, t0) -> MPCResult:
         """Fallback: the last plan shifted by one more step, else a braking input."""
         self.failures += 1

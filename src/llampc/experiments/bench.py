@@ -81,7 +81,7 @@ def parse_value(text: str):
 def parse_config(name: str) -> BenchConfig:
     """``"lla-1e6"`` -> ``BenchConfig("lla-1e6", "lla", 1000000)``; ``"oracle"`` etc. as they are;
     a suffix ``/key=value,key=value`` sets ``[mpc]`` settings for this configuration only
-    (``"lla-2e4/qp_layout=stacked,hpipm_warm_start=false"``: the earlier RTI path); a key
+    (``"lla-2e4/hpipm_warm_start=false"``: HPIPM started cold); a key
     ``lookback.KEY`` sets the ``[lookback]`` setting ``KEY`` instead
     (``"lla-2e4/lookback.prepare_ahead=false"``: no look-back preparation phase)."""
     full = str(name).strip()
