@@ -13,7 +13,7 @@ from llampc.control.controllers import Observation
 from llampc.control.mpc import MPCResult, MPCSettings
 from llampc.errors import ConfigError
 from llampc.planning.reference import Boundary, Reference
-from llampc.vehicle import G, ORCA, ORCA_LIMITS, get_model, rk4
+from llampc.vehicle import ORCA, ORCA_LIMITS, G, get_model, rk4
 
 DT, H, R = 0.02, 20, 1.0
 

@@ -21,6 +21,18 @@ def planned():
     return (track,) + tuple(plan_track(track))
 
 
+def count_prepares(lookback) -> list:
+    """Wrap ``lookback.prepare`` (public) to record what each call returned."""
+    made, prepare = [], lookback.prepare
+
+    def counted(x_prev, u_prev):
+        made.append(prepare(x_prev, u_prev))
+        return made[-1]
+
+    lookback.prepare = counted
+    return made
+
+
 def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     """Controller + plant closed loop (as the race runner and the benchmark step it), friction drop
     included; the observation at the steps ``nan_at`` has a NaN (a rejected sample)."""
@@ -32,6 +44,7 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     x0 = start_state(track)
     x, u_prev = sim.reset(x0), np.zeros(2)
     ctrl.reset(x0)
+    made = count_prepares(ctrl.lookback)
     trace, expect_prepared, prepared_with, clipped = [], 0, None, 0
     for k in range(steps):
         xo = x.copy()
@@ -48,20 +61,21 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
         clipped += not np.array_equal(res.u_applied, u)
         prepared_with = None if d.sample_rejected else res.u_applied.tobytes()
         x, u_prev = res.x, res.u_applied
-    return trace, ctrl, expect_prepared, clipped
+    return trace, ctrl, expect_prepared, clipped, made
 
 
 @needs_c
 def test_closed_loop_with_preparation_is_bit_identical(planned):
-    on, c_on, expect, clipped = drive(planned, True)
-    off, c_off, _, _ = drive(planned, False)
+    on, c_on, expect, clipped, made_on = drive(planned, True)
+    off, c_off, _, _, made_off = drive(planned, False)
     assert on == off
     assert sum(t[3] for t in on) == 1  # the rejected sample
     assert any(t[1] >= 0 for t in on)  # the bank selected models (not only the nominal one)
     # every accepted sample after an accepted one came prepared, clipped inputs included
     assert clipped >= 1
     assert c_on.lookback.n_prepared == expect == len(on) - 3   # not the first step, not around the NaN
-    assert c_off.lookback.n_prepared == 0 and c_off.lookback._pred is None
+    assert made_on == [True] * (len(on) - 1)   # after every accepted step (not the NaN one)
+    assert c_off.lookback.n_prepared == 0 and made_off == []   # off: no prediction is ever made
 
 
 def test_prepare_next_is_a_no_op_without_preparation_work(planned):
@@ -77,14 +91,18 @@ def test_prepare_next_before_a_step_or_twice_prepares_nothing_wrong(planned):
     ctrl = build_controller(settings, {"lookback": {"prepare_ahead": True}}, track, rl, lib)
     x0 = start_state(track)
     ctrl.reset(x0)
+    made = count_prepares(ctrl.lookback)
     ctrl.prepare_next()  # no step yet: nothing to prepare
-    assert ctrl.lookback._prep_key is None
-    ctrl.step(Observation(t=0.0, x=x0, u_prev=np.zeros(2)))
+    assert made == []
+    u = ctrl.step(Observation(t=0.0, x=x0, u_prev=np.zeros(2)))
     ctrl.prepare_next()
-    key = ctrl.lookback._prep_key
-    assert key is not None
-    ctrl.prepare_next()  # the step's input was used: a second call changes nothing
-    assert ctrl.lookback._prep_key == key
+    assert made == [True]
+    ctrl.prepare_next()  # the step's input was used: a second call prepares nothing
+    assert made == [True]
+    # the next step (with the input as the plant applies it) uses that one prediction
+    x1 = x0 + np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ctrl.step(Observation(t=settings.dt, x=x1, u_prev=ORCA_LIMITS.clip(u, np.zeros(2), settings.dt)))
+    assert ctrl.lookback.n_prepared == 1
 
 
 def test_bench_config_suffix_sets_lookback_settings():
