@@ -3,10 +3,10 @@ background thread.
 
 ``jit_compile(f)`` generates ``f``'s C source with CasADi's code generator, hashes it (with the
 flags, the compiler and the CasADi version) and looks for ``cache_dir()/jit/<name>-<hash>.so``.
-A cached library loads at once; otherwise the system C compiler builds it (~10 s at -O1 for the
-NMPC's QP builder), either before ``jit_compile`` returns (``wait=True``) or on the process's
-single JIT worker thread (``wait=False``): the caller keeps using the interpreted function and
-swaps in the compiled one when :meth:`JitJob.done` says so. The library is written atomically,
+A cached library loads at once; otherwise the system C compiler builds it (seconds for the NMPC's
+QP builder: see benchmarks/README.md), either before ``jit_compile`` returns (``wait=True``) or
+on the process's single JIT worker thread (``wait=False``): the caller keeps using the
+interpreted function and swaps in the compiled one when :meth:`JitJob.done` says so. The library is written atomically,
 so a compile that is interrupted leaves nothing behind in the cache.
 
 The worker is one daemon thread per process, started on first use, compiling one library at a time
@@ -28,7 +28,7 @@ from concurrent.futures import Future
 from pathlib import Path
 
 JIT_CFLAGS = ("-O1", "-shared", "-fPIC")
-"""Flags of the JIT compile (-O1: 0.13 ms per QP build vs 0.18 ms at -O0, 10 s vs 3.5 s to compile)."""
+"""Flags of the JIT compile: -O1 builds faster QPs than -O0 for a longer compile (see benchmarks/README.md)."""
 
 
 class JitJob:
