@@ -445,7 +445,9 @@ def _circle_steps(nmpc, steps, hook=None):
 def test_rti_buffers_give_the_call_path_solution_step_after_step():
     """The warm-started RTI step runs on numpy buffers bound to the QP builder and HPIPM; it must
     return exactly what CasADi's DM ``call`` path returns on the same data, every step (a reused
-    HPIPM buffer once kept work memory between solves and drifted from the second step on)."""
+    HPIPM buffer once kept work memory between solves and drifted from the second step on).
+    It compares two internal paths, so it has to use the private builder and solver: no public
+    way gives the DM ``call`` path's result."""
     expected = []
 
     def hook(nmpc, x, u, ref):
