@@ -7,11 +7,19 @@ import json
 import numpy as np
 import pytest
 
-from llampc.control.controllers import MPCController
 from llampc import fileio
+from llampc.control.controllers import MPCController
+from llampc.errors import LlampcInputError
 from llampc.experiments import outputs
 from llampc.experiments.outputs import read_csv, write_json
-from llampc.experiments.runner import RaceFailed, RaceInterrupted, RaceSettings, run_race, write_outputs
+from llampc.experiments.plots import PLOT_FILES
+from llampc.experiments.runner import (
+    RaceFailed,
+    RaceInterrupted,
+    RaceSettings,
+    run_race,
+    write_outputs,
+)
 
 ARGS = ["race", "--track", "oval", "--controller", "nominal", "--scenario", "constant", "--laps", "1",
         "--no-plots"]
@@ -92,18 +100,59 @@ def test_interrupted_write_leaves_the_old_file_or_none(tmp_path, monkeypatch):
     assert leftovers(tmp_path) == []
 
 
-def test_outputs_interrupted_midway_leave_no_stale_summary(tmp_path, monkeypatch):
-    r = run_race(RaceSettings(track="oval", controller="nominal", scenario="constant", max_time=0.2))
+def short_race():
+    return run_race(RaceSettings(track="oval", controller="nominal", scenario="constant", max_time=0.2))
+
+
+def test_outputs_interrupted_midway_keep_the_previous_run(tmp_path, monkeypatch):
+    r = short_race()
     out = write_outputs(r, tmp_path / "run", plots=False)
-    assert (out / "summary.json").exists()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"summary.json", "trace.csv"}
     r2 = dataclasses.replace(r, summary=dict(r.summary, seed=99))
 
     def boom(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("llampc.experiments.runner.write_csv", boom)
+    monkeypatch.setattr("llampc.experiments.runner.write_json", boom)   # after the new trace is written
     with pytest.raises(KeyboardInterrupt):
         write_outputs(r2, out, plots=False)
-    # the old summary would describe a trace that is no longer the one beside it: it is gone
-    assert not (out / "summary.json").exists()
-    assert leftovers(out) == []
+    # the previous run, untouched: its summary still describes the trace beside it
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert json.loads((out / "summary.json").read_text())["seed"] == 0
+    assert leftovers(out) == [] and leftovers(tmp_path) == []
+
+
+def test_rerun_replaces_the_whole_run_folder(tmp_path):
+    r = short_race()
+    out = write_outputs(r, tmp_path / "run", plots=True)
+    assert sorted(p.name for p in out.iterdir()) == sorted(["summary.json", "trace.csv", *PLOT_FILES])
+    write_outputs(dataclasses.replace(r, summary=dict(r.summary, seed=7)), out, plots=False)
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json", "trace.csv"]   # no stale plots
+    assert json.loads((out / "summary.json").read_text())["seed"] == 7
+    assert leftovers(tmp_path) == []
+    (tmp_path / "ref").mkdir()
+    assert out.stat().st_mode == (tmp_path / "ref").stat().st_mode               # a usual folder mode
+
+
+def test_a_folder_with_other_files_is_refused_not_replaced(tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    with pytest.raises(LlampcInputError, match="notes.txt"):
+        write_outputs(short_race(), out, plots=False)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"] and leftovers(tmp_path) == []
+
+
+def test_interrupted_rerun_into_a_run_folder_leaves_only_the_partial_run(cli, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("summary.json", "trace.csv", *PLOT_FILES):                # a previous complete run
+        (out / name).write_text("old")
+    stop_after(monkeypatch, 30, KeyboardInterrupt())
+    rc, _, err = cli(*ARGS, "--out", out)
+    assert rc == 130 and f"partial results (interrupted) in {out}/" in err
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json", "trace.csv"]
+    assert json.loads((out / "summary.json").read_text())["partial"] is True
+    assert len(read_csv(out / "trace.csv")["t"]) == 30
+    assert leftovers(tmp_path) == []

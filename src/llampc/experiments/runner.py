@@ -459,17 +459,20 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
 
 
 def write_outputs(result: RaceResult, out_dir, plots: bool = True) -> Path:
-    """Write ``trace.csv``, the plots (optionally) and, last, ``summary.json`` into ``out_dir``.
+    """Write ``trace.csv``, the plots (optionally) and ``summary.json`` as the run folder ``out_dir``.
 
-    Each file is written atomically (complete or absent). A ``summary.json`` left by an earlier run
-    is removed first, so a summary always describes the files beside it.
+    The files go into a new sibling folder that replaces ``out_dir`` as a whole once they are all
+    written (:func:`~llampc.experiments.outputs.replacing_folder`): the folder holds this run's
+    outputs only, and an error or Ctrl-C while writing leaves the previous run's folder as it was.
+    A folder holding other files than a run's is refused (:class:`LlampcInputError`), not replaced.
     """
+    from .outputs import replacing_folder
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").unlink(missing_ok=True)
-    write_csv(out / "trace.csv", result.trace)
-    if plots and len(result.trace["t"]):
-        from .plots import race_plots
-        result.summary["plots"] = [p.name for p in race_plots(result, out)]
-    write_json(out / "summary.json", result.summary)
+    with replacing_folder(out) as tmp:
+        write_csv(tmp / "trace.csv", result.trace)
+        if plots and len(result.trace["t"]):
+            from .plots import race_plots
+            result.summary["plots"] = [p.name for p in race_plots(result, tmp)]
+        write_json(tmp / "summary.json", result.summary)
     return out
