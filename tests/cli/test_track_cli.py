@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 
 from llampc.cli.main import main
@@ -41,3 +42,63 @@ def test_unknown_track_is_a_one_line_error(capsys):
     assert main(["track", "show", "no-such-track"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("llampc: error:") and "\n" not in err
+
+
+def one_line_error(capsys, argv) -> str:
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("llampc: error: --out "), captured.err
+    assert "Traceback" not in captured.err + captured.out and captured.out == ""
+    return lines[0]
+
+
+@pytest.mark.parametrize("out,phrase", [
+    ("/proc/llampc-no-such/oval.png", "cannot write into /proc/llampc-no-such"),
+    ("{tmp}/file/oval.png", "file is a file, not a folder"),
+    ("{tmp}/oval.foo", "unsupported file type '.foo'"),
+    ("{tmp}/oval", "no file type"),
+    ("{tmp}/file", "no file type"),                          # an existing file without a figure suffix
+])
+def test_track_plot_bad_out_is_one_line_before_planning(capsys, tmp_path, monkeypatch, out, phrase):
+    (tmp_path / "file").write_text("x")
+
+    def no_planning(*a, **k):
+        raise AssertionError("planned before checking --out")
+
+    monkeypatch.setattr("llampc.planning.plan_track", no_planning)
+    msg = one_line_error(capsys, ["track", "plot", "oval", "--out", out.format(tmp=tmp_path)])
+    assert phrase in msg, msg
+
+
+def test_track_plot_into_a_folder_prints_the_written_path(cache, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "figs").mkdir()
+    assert main(["track", "plot", "oval", "--out", "figs"]) == 0
+    assert capsys.readouterr().out.strip() == "figs/oval.png"
+    assert (tmp_path / "figs" / "oval.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["track", "plot", "oval", "--out", "new/sub/o.svg"]) == 0   # missing folders are created
+    assert capsys.readouterr().out.strip() == "new/sub/o.svg"
+    assert b"<svg" in (tmp_path / "new" / "sub" / "o.svg").read_bytes()[:500]
+    assert main(["track", "plot", "oval"]) == 0                             # default: ./TRACK.png
+    assert capsys.readouterr().out.strip() == "oval.png" and (tmp_path / "oval.png").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figs", "new", "oval.png"]   # no leftovers
+
+
+def test_track_figure_has_labelled_equal_axes_start_and_direction(cache):
+    from llampc.cli.track import track_figure
+    from llampc.tracks import load_track
+
+    track = load_track("oval")
+    fig = track_figure(track, mu=0.7)
+    ax = fig.axes[0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
+    assert ax.get_aspect() == 1.0
+    assert "mu = 0.7" in ax.get_title()
+    start = [ln for ln in ax.get_lines() if ln.get_label() == "start"]
+    assert len(start) == 1 and np.allclose(start[0].get_xydata()[0], track.centre[0])
+    arrows = [t for t in ax.texts if getattr(t, "arrow_patch", None) is not None]
+    assert len(arrows) == 1
+    # it points the way the car drives: along the track's direction at the start
+    assert np.dot(np.subtract(arrows[0].xy, arrows[0].xyann), track.centre[5] - track.centre[0]) > 0
+    assert any("planned speed [m/s]" in a.get_ylabel() for a in fig.axes[1:])  # the colour bar

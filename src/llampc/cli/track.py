@@ -1,6 +1,7 @@
 """``llampc track``: list the built-in tracks, show a track's planning figures, plot its race line.
 
-``llampc track list``; ``llampc track show TRACK [--json]``; ``llampc track plot TRACK [--out FILE]``.
+``llampc track list``; ``llampc track show TRACK [--json]``;
+``llampc track plot TRACK [--out FILE|DIR] [--mu MU]``.
 TRACK is a built-in name or a CSV path. Planning goes through the on-disk cache
 (:func:`llampc.planning.plan_track`).
 """
@@ -11,6 +12,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+from ..errors import LlampcInputError
 
 SHOW_MUS = (0.5, 0.7, 0.909, 1.0)
 """Friction values whose planned lap times ``show`` prints."""
@@ -29,7 +32,10 @@ def register(sub) -> None:
     ps.set_defaults(func=_show)
     pp = tsub.add_parser("plot", help="plot borders, centre line and race line coloured by speed")
     pp.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
-    pp.add_argument("--out", default=None, help="output PNG (default: TRACKNAME.png)")
+    pp.add_argument("--out", default=None, metavar="FILE|DIR",
+                    help="output figure, a file name ending in .png, .pdf or .svg, or an existing "
+                         "folder (then DIR/TRACKNAME.png); missing parent folders are created "
+                         "[default: TRACKNAME.png in the current folder]")
     pp.add_argument("--mu", type=float, default=0.909, help="friction of the speed colouring (default 0.909)")
     pp.set_defaults(func=_plot)
     p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
@@ -80,38 +86,43 @@ def _show(args) -> int:
     return 0
 
 
-def _plot(args) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def track_figure(track, mu: float = 0.909):
+    """The figure of ``llampc track plot``: borders, centre line, the race line coloured by the
+    planned speed at friction ``mu``, the start and the driving direction; axes in metres."""
     from matplotlib.collections import LineCollection
 
+    from ..experiments.plots import colorbar, draw_track, mark_start, pyplot
     from ..planning import plan_track
+
+    raceline, library = plan_track(track)
+    fig, ax = pyplot().subplots(figsize=(8, 7))
+    draw_track(ax, track)
+    xy = np.vstack([raceline.xy, raceline.xy[:1]])
+    lc = LineCollection(np.stack([xy[:-1], xy[1:]], axis=1), cmap="viridis", linewidths=2.0, zorder=3)
+    lc.set_array(library.speed(mu))
+    ax.add_collection(lc)
+    mark_start(ax, raceline.xy, track.centre[0])
+    colorbar(fig, ax, lc, f"planned speed [m/s] at mu = {mu:g}")
+    ax.set_title(f"{track.name}: race line {raceline.length:.2f} m, "
+                 f"lap {library.lap_time(mu):.2f} s at mu = {mu:g}")
+    ax.legend(loc="best", fontsize=8)
+    return fig
+
+
+def _plot(args) -> int:
+    from ..experiments.outputs import atomic_write, check_output
+    from ..experiments.plots import pyplot
     from ..tracks import load_track
 
     track = load_track(args.track)
-    raceline, library = plan_track(track)
-    left, right = track.border_polylines()
-    v = library.speed(args.mu)
-    fig, ax = plt.subplots(figsize=(8, 7))
-    for b in (left, right):
-        bb = np.vstack([b, b[:1]])
-        ax.plot(bb[:, 0], bb[:, 1], "k-", lw=1.0)
-    c = np.vstack([track.centre, track.centre[:1]])
-    ax.plot(c[:, 0], c[:, 1], "--", color="0.6", lw=0.8, label="centre line")
-    xy = np.vstack([raceline.xy, raceline.xy[:1]])
-    seg = np.stack([xy[:-1], xy[1:]], axis=1)
-    lc = LineCollection(seg, cmap="viridis", linewidths=2.0)
-    lc.set_array(v)
-    ax.add_collection(lc)
-    fig.colorbar(lc, ax=ax, label=f"planned speed [m/s] at mu = {args.mu:g}")
-    ax.set_aspect("equal")
-    ax.set_title(f"{track.name}: race line {raceline.length:.2f} m, "
-                 f"lap {library.lap_time(args.mu):.2f} s at mu = {args.mu:g}")
-    ax.legend(loc="best")
-    out = Path(args.out) if args.out else Path(f"{track.name}.png")
-    fig.savefig(out, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    out = check_output(args.out or Path("."), figure_name=f"{track.name}.png")
+    fig = track_figure(track, args.mu)
+    try:
+        atomic_write(out, lambda f: fig.savefig(f, format=out.suffix[1:].lower(), dpi=120,
+                                                bbox_inches="tight"))
+    except OSError as e:
+        raise LlampcInputError(f"--out {out}: cannot write: {e.strerror or e}") from None
+    finally:
+        pyplot().close(fig)
     print(out)
     return 0
