@@ -8,8 +8,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from llampc.errors import ConfigError, LlampcInputError
-from llampc.experiments.runner import (RaceSettings, bank_memory_bytes, check_memory, load_config,
-                                       validate_tables)
+from llampc.experiments.runner import (
+    RaceSettings,
+    bank_memory_bytes,
+    check_memory,
+    load_config,
+    validate_tables,
+)
 from llampc.settings import from_mapping
 
 # (CLI arguments, phrase the message must contain)
@@ -101,6 +106,27 @@ def test_out_is_a_file(cli_error, tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     assert "exists and is not a folder" in cli_error("race", "--out", f)
+
+
+@pytest.mark.parametrize("out,phrase", [
+    ("/proc/llampc-no-such/run", "cannot write into /proc/llampc-no-such"),
+    ("{tmp}/file/run", "file is a file, not a folder"),
+    ("{tmp}/mine", "holds files that are not a run's outputs (notes.txt)"),
+    (".", "is the current folder or holds it"),
+])
+def test_bad_out_is_refused_before_the_race(cli_error, tmp_path, monkeypatch, out, phrase):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    monkeypatch.chdir(tmp_path / "mine" if out == "." else tmp_path)
+
+    def no_race(*a, **k):
+        raise AssertionError("raced before checking --out")
+
+    monkeypatch.setattr("llampc.experiments.runner.run_race", no_race)
+    msg = cli_error("race", "--track", "oval", "--out", out.format(tmp=tmp_path))
+    assert phrase in msg, msg
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 
 def test_memory_estimate_refuses_what_does_not_fit():

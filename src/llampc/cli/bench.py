@@ -37,8 +37,9 @@ def register(sub) -> None:
     p.add_argument("--track", help="track name or CSV (default: shared/tracks/ethz.csv if present, "
                                    "else the default built-in track)")
     p.add_argument("--scenario", default="paper-exp2", help="friction scenario (default paper-exp2)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--bank-backend", dest="bank_backend", default="auto", choices=["auto", "c", "numpy32", "numpy64"])
+    p.add_argument("--seed", type=int, default=0, help="seed of the bank sampling (default 0)")
+    p.add_argument("--bank-backend", dest="bank_backend", default="auto", choices=["auto", "c", "numpy32", "numpy64"],
+                   help="bank kernel backend (default auto: the C kernel if compiled, else numpy32)")
     p.add_argument("--mpc", action="append", default=[], metavar="KEY=VALUE",
                    help="[mpc] setting for every configuration (repeatable), e.g. --mpc solver=sqp")
     p.add_argument("--no-memory", dest="memory", action="store_false", help="skip the per-configuration "
@@ -48,7 +49,12 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..experiments.bench import DEFAULT_CONFIGS, QUICK_CONFIGS, format_table, run_bench
+    from ..experiments.bench import (
+        DEFAULT_CONFIGS,
+        QUICK_CONFIGS,
+        format_table,
+        run_bench,
+    )
 
     configs = args.configs or (QUICK_CONFIGS if args.quick else DEFAULT_CONFIGS)
     steps = args.steps if args.steps is not None else (20 if args.quick else 300)

@@ -3,6 +3,7 @@
 Each command lives in its own module of this package exposing ``register(subparsers)``, which
 adds a sub-parser whose ``func(args) -> int`` runs the command. Bad user input
 (:class:`~llampc.errors.LlampcInputError`) is reported on one line, exit code 2, no traceback.
+``llampc`` without a command prints the help and exits with code 2 (a usage error: nothing ran).
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
-        prog="llampc", description="LLA-MPC: adaptive model-predictive racing under changing grip.")
+        prog="llampc", description="LLA-MPC: adaptive model-predictive racing under changing grip.",
+        epilog="Without a command llampc prints this help (exit code 2). Start with: llampc race")
     parser.add_argument("--version", action="version", version=f"llampc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
@@ -45,15 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        if getattr(args, "func", None) is None:
-            if args.command is None and "race" in parser._subparsers._group_actions[0].choices:
-                # No command: the main job, a race with default settings.
-                args = parser.parse_args(["race"] + (argv or []))
-            else:
-                parser.print_help()
-                return 0
     except SystemExit as e:  # --help, --version, usage errors (already printed on one line)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    if getattr(args, "func", None) is None:  # no command: say what there is, run nothing
+        parser.print_help()
+        return 2
     try:
         return int(args.func(args) or 0)
     except LlampcInputError as e:
