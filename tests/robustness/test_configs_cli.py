@@ -192,3 +192,13 @@ def test_random_toml_text_is_a_config_or_a_config_error(tmp_path, text):
         return
     assert isinstance(s, RaceSettings) and isinstance(tables, dict)
     tomllib.loads(text)  # it was valid TOML
+
+
+def test_default_run_folder_with_other_files_is_refused(cli_error, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    folder = tmp_path / "runs" / "oval-oracle-constant-s3"
+    folder.mkdir(parents=True)
+    (folder / "notes.txt").write_text("keep me")
+    msg = cli_error("race", "--track", "oval", "--controller", "oracle", "--scenario", "constant", "--seed", "3")
+    assert "run folder runs/oval-oracle-constant-s3: holds files that are not a run's outputs" in msg
+    assert [p.name for p in folder.iterdir()] == ["notes.txt"]

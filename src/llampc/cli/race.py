@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
     track = load_track(settings.track or DEFAULT_TRACK)
     schedule, scenario = _schedule(settings, tables, track)
     default_out = Path("runs") / f"{track.name}-{settings.controller}-{scenario}-s{settings.seed}"
-    out = check_output(args.out or default_out)
+    out = check_output(args.out or default_out, option="--out" if args.out else "run folder")
     warning = friction_never_changes(settings, schedule, track.length)
     if warning:
         print(f"llampc: warning: {warning}", file=sys.stderr)
