@@ -8,8 +8,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from llampc.errors import ConfigError, LlampcInputError
-from llampc.experiments.runner import (RaceSettings, bank_memory_bytes, check_memory, load_config,
-                                       validate_tables)
+from llampc.experiments.runner import (
+    RaceSettings,
+    bank_memory_bytes,
+    check_memory,
+    load_config,
+    validate_tables,
+)
 from llampc.settings import from_mapping
 
 # (CLI arguments, phrase the message must contain)
@@ -103,6 +108,27 @@ def test_out_is_a_file(cli_error, tmp_path):
     assert "exists and is not a folder" in cli_error("race", "--out", f)
 
 
+@pytest.mark.parametrize("out,phrase", [
+    ("/proc/llampc-no-such/run", "cannot write into /proc/llampc-no-such"),
+    ("{tmp}/file/run", "file is a file, not a folder"),
+    ("{tmp}/mine", "holds files that are not a run's outputs (notes.txt)"),
+    (".", "is the current folder or holds it"),
+])
+def test_bad_out_is_refused_before_the_race(cli_error, tmp_path, monkeypatch, out, phrase):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    monkeypatch.chdir(tmp_path / "mine" if out == "." else tmp_path)
+
+    def no_race(*a, **k):
+        raise AssertionError("raced before checking --out")
+
+    monkeypatch.setattr("llampc.experiments.runner.run_race", no_race)
+    msg = cli_error("race", "--track", "oval", "--out", out.format(tmp=tmp_path))
+    assert phrase in msg, msg
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
 def test_memory_estimate_refuses_what_does_not_fit():
     s = RaceSettings(bank_size=1_000_000, window=10)
     need = bank_memory_bytes(1_000_000, 10)
@@ -166,3 +192,13 @@ def test_random_toml_text_is_a_config_or_a_config_error(tmp_path, text):
         return
     assert isinstance(s, RaceSettings) and isinstance(tables, dict)
     tomllib.loads(text)  # it was valid TOML
+
+
+def test_default_run_folder_with_other_files_is_refused(cli_error, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    folder = tmp_path / "runs" / "oval-oracle-constant-s3"
+    folder.mkdir(parents=True)
+    (folder / "notes.txt").write_text("keep me")
+    msg = cli_error("race", "--track", "oval", "--controller", "oracle", "--scenario", "constant", "--seed", "3")
+    assert "run folder runs/oval-oracle-constant-s3: holds files that are not a run's outputs" in msg
+    assert [p.name for p in folder.iterdir()] == ["notes.txt"]
