@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from llampc.experiments.runner import RaceSettings, run_race
-from llampc.tracks.io import shared_dir
+from llampc.tracks import shared_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "experiments"))

@@ -43,21 +43,29 @@ def test_bounds_hold_at_every_node(ethzmobil_lap):
     assert np.all(np.abs(lap.r) <= ORCA_LIMITS.delta_rate_max + tol)
 
 
-def test_time_domain_model_driven_by_the_optimal_inputs_follows_the_path(ethzmobil_lap):
-    """Integrate the time-domain dynamic bicycle (the plant's equations) with the lap's inputs
-    (duty held per interval, steering ramped at the interval's rate) from the lap's first node:
-    after 40 intervals it is where the lap says, to millimetres."""
-    track, lap = ethzmobil_lap
-    x = np.array([*lap.xy[0], lap.psi[0], lap.vx[0], lap.vy[0], lap.omega[0]])
-    delta = lap.delta[0]
-    consts = ORCA.fixed
-    f = lambda x, u, th, c: dynamic_bicycle(x, u, th, c)
-    for k in range(40):
-        dt = lap.t[k + 1] - lap.t[k]
-        sub = 20
+def _drive(lap, k, x, delta, intervals, sub=20):
+    """The time-domain dynamic bicycle (the plant's equations) driven from node ``k`` for
+    ``intervals`` intervals by the lap's inputs: duty held, steering ramped at the interval's rate."""
+    K = lap.s.size
+    for j in range(k, k + intervals):
+        t_next = lap.t[(j + 1) % K] if (j + 1) % K else lap.lap_time
+        dt = (t_next - lap.t[j % K]) / sub
         for _ in range(sub):
-            x = rk4(f, x, np.array([lap.d[k], delta]), ORCA.theta, consts, dt / sub, 1)
-            delta += lap.r[k] * dt / sub
+            x = rk4(dynamic_bicycle, x, np.array([lap.d[j % K], delta]), ORCA.theta, ORCA.fixed, dt, 1)
+            delta += lap.r[j % K] * dt
+    return x
+
+
+def test_time_domain_model_driven_by_the_optimal_inputs_follows_the_path(ethzmobil_lap):
+    """The spatial problem is the plant's model: from every node, one interval of the time-domain
+    model lands on the next node (< 1 mm; the optimiser would exploit a coarse integration of the
+    stiff tyre dynamics), and 40 intervals in a row stay within millimetres."""
+    _, lap = ethzmobil_lap
+    K = lap.s.size
+    state = lambda k: np.array([*lap.xy[k % K], lap.psi[k % K], lap.vx[k % K], lap.vy[k % K], lap.omega[k % K]])
+    err = [np.linalg.norm(_drive(lap, k, state(k), lap.delta[k], 1)[:2] - lap.xy[(k + 1) % K]) for k in range(K)]
+    assert max(err) < 1e-3
+    x = _drive(lap, 0, state(0), lap.delta[0], 40)
     assert np.linalg.norm(x[:2] - lap.xy[40]) < 5e-3
     assert x[3] == pytest.approx(lap.vx[40], abs=0.02)
 

@@ -44,6 +44,8 @@ class MinTimeSettings:
     half_length: float = setting(0.05, "half of the car body's length [m]", check=lambda v: None if v >= 0 else "must be >= 0")
     allowance: float = setting(0.01, "clearance of the body to each border, for tracking error [m]",
                                check=lambda v: None if v >= 0 else "must be >= 0")
+    substeps: int = setting(4, "RK4 steps per interval (the tyre dynamics are stiff: one step of a slow "
+                            "interval is inaccurate, and the optimiser exploits the error)", check=in_range(1, 100))
     max_heading_error: float = setting(1.0, "bound on |psi - psi_centre| [rad]", check=in_range(0.05, math.pi))
     v_min: float = setting(0.3, "lowest longitudinal speed [m/s] (keeps the slip angles regular)", check=positive)
     max_iter: int = setting(3000, "most IPOPT iterations", check=in_range(1, 100_000))
@@ -112,17 +114,23 @@ def _ops():
     return _casadi_ops()
 
 
-def _rk4_interval(f, h: float):
-    """CasADi ``F(z, w, kappa[3]) -> (z_next, dt)``: one RK4 step of ``h`` metres (kappa at the
-    start, middle and end of the interval)."""
+def _rk4_interval(f, h: float, substeps: int):
+    """CasADi ``F(z, w, kappa[2 m + 1]) -> (z_next, dt)``: ``m = substeps`` RK4 steps over ``h``
+    metres (``kappa`` at the start, middle and end of each step, shared between neighbours)."""
     import casadi as ca
 
-    z, w, k = ca.SX.sym("z", 6), ca.SX.sym("w", 2), ca.SX.sym("k", 3)
-    k1, t1 = f(z, w, k[0])
-    k2, t2 = f(z + h / 2 * k1, w, k[1])
-    k3, t3 = f(z + h / 2 * k2, w, k[1])
-    k4, t4 = f(z + h * k3, w, k[2])
-    return ca.Function("F", [z, w, k], [z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), h / 6 * (t1 + 2 * t2 + 2 * t3 + t4)])
+    m = int(substeps)
+    z0, w, k = ca.SX.sym("z", 6), ca.SX.sym("w", 2), ca.SX.sym("k", 2 * m + 1)
+    z, hs, t = z0, h / m, 0
+    for i in range(m):
+        ka, kb, kc = k[2 * i], k[2 * i + 1], k[2 * i + 2]
+        k1, t1 = f(z, w, ka)
+        k2, t2 = f(z + hs / 2 * k1, w, kb)
+        k3, t3 = f(z + hs / 2 * k2, w, kb)
+        k4, t4 = f(z + hs * k3, w, kc)
+        z = z + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        t = t + hs / 6 * (t1 + 2 * t2 + 2 * t3 + t4)
+    return ca.Function("F", [z0, w, k], [z, t])
 
 
 def _initial_guess(kappa: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -145,11 +153,12 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     K = int(settings.intervals)
     h = track.length / K
     s = np.arange(K) * h
-    kap = np.stack([track.curvature(s), track.curvature(s + h / 2), track.curvature(s + h)], axis=1)
+    m = int(settings.substeps)
+    kap = track.curvature(s[:, None] + (h / (2 * m)) * np.arange(2 * m + 1)[None, :])  # (K, 2m + 1)
     _, _, wl, wr = track.interpolate(s)
     if warm is not None and warm.s.size != K:
         raise LlampcInputError(f"warm start has {warm.s.size} nodes, the problem {K}")
-    F = _rk4_interval(_spatial_rhs(params), h).map(K)
+    F = _rk4_interval(_spatial_rhs(params), h, m).map(K)
 
     Z, W = ca.MX.sym("Z", 6, K), ca.MX.sym("W", 2, K)
     znext, dts = F(Z, W, ca.DM(kap.T))
