@@ -19,12 +19,13 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import numbers
 import types
 import typing
 from dataclasses import field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Collection, Mapping
 
-from .errors import ConfigError
+from .errors import ConfigError, LlampcInputError
 
 
 def setting(default, doc: str, check: Callable[[Any], str | None] | None = None, **kw):
@@ -57,6 +58,33 @@ def in_range(lo, hi, lo_open=False, hi_open=False):
     return check
 
 
+def integer(lo=None, hi=None):
+    """Check: an integer (``int`` or a numpy integer, never a ``bool``) in ``[lo, hi]``; a bound of
+    ``None`` is open. Use it for settings fields and, through :func:`check_value`, for arguments."""
+    if lo is not None and hi is not None:
+        want = f"must be an integer in [{lo}, {hi}]"
+    elif lo is not None:
+        want = f"must be an integer >= {lo}"
+    elif hi is not None:
+        want = f"must be an integer <= {hi}"
+    else:
+        want = "must be an integer"
+
+    def check(v):
+        ok = (isinstance(v, numbers.Integral) and not isinstance(v, bool)
+              and (lo is None or v >= lo) and (hi is None or v <= hi))
+        return None if ok else want
+    return check
+
+
+def check_value(what: str, value, check: Callable[[Any], str | None]) -> None:
+    """Raise :class:`~llampc.errors.LlampcInputError` ``"{what} = {value!r}: {phrase}"`` when
+    ``check(value)`` objects (a function argument checked like a settings field)."""
+    msg = check(value)
+    if msg:
+        raise LlampcInputError(f"{what} = {value!r}: {msg}")
+
+
 def one_of(*choices):
     def check(v):
         return None if v in choices else f"must be one of {', '.join(map(repr, choices))}"
@@ -77,8 +105,15 @@ def validate(obj) -> None:
         v = getattr(obj, f.name)
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"{where}.{f.name} = {v!r}: must be finite")
+        if v is None and f.init:  # None only where the annotation allows it (a direct call, no from_mapping)
+            tp = typing.get_type_hints(type(obj))[f.name]
+            if not _type_ok(None, tp)[0]:
+                raise ConfigError(f"{where}.{f.name} = None: expected {_type_name(tp)}")
         if check is not None and v is not None:
-            msg = check(v)
+            try:
+                msg = check(v)
+            except (TypeError, ValueError):  # e.g. a str compared with a number: a direct call, no from_mapping
+                msg = f"has the wrong type ({type(v).__name__})"
             if msg:
                 raise ConfigError(f"{where}.{f.name} = {v!r}: {msg}")
 
@@ -113,7 +148,7 @@ def _type_ok(value, tp) -> tuple[bool, Any]:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 return False, value
-            out = [_type_ok(v, a) for v, a in zip(value, args)]
+            out = [_type_ok(v, a) for v, a in zip(value, args, strict=True)]
         else:
             a = args[0] if args else Any
             out = [_type_ok(v, a) for v in value]
@@ -127,17 +162,18 @@ def _type_ok(value, tp) -> tuple[bool, Any]:
     return True, value
 
 
-def from_mapping(cls, mapping: Mapping[str, Any] | None, where: str = ""):
+def from_mapping(cls, mapping: Mapping[str, Any] | None, where: str = "", exclude: Collection[str] = ()):
     """Build settings ``cls`` from a mapping (e.g. a TOML table), strictly.
 
-    Unknown keys, wrong types and out-of-range values raise :class:`ConfigError`.
+    Unknown keys, wrong types and out-of-range values raise :class:`ConfigError`. The fields named in
+    ``exclude`` count as unknown keys here (they are set elsewhere, e.g. at the top level of a race).
     """
     mapping = {} if mapping is None else mapping
     label = where or cls.__name__
     if not isinstance(mapping, Mapping):
         raise ConfigError(f"{label}: expected a table of settings, got {type(mapping).__name__}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in exclude}
     kwargs = {}
     for key, value in mapping.items():
         if key not in fields:

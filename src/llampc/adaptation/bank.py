@@ -28,8 +28,15 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import one_of, setting, validate
-from ..vehicle import MODELS, NTHETA, ORCA, THETA_NAMES, VehicleParams, friction_coefficient
+from ..settings import check_value, integer, one_of, setting, validate
+from ..vehicle import (
+    MODELS,
+    NTHETA,
+    ORCA,
+    THETA_NAMES,
+    VehicleParams,
+    friction_coefficient,
+)
 
 MAX_BANK = 10**7
 """Largest bank :func:`sample_bank` accepts (memory is ``O(N)``: 64 bytes of ``theta`` per model)."""
@@ -232,8 +239,7 @@ def sample_bank(n: int, bounds: BankBounds | None = None, rng: np.random.Generat
     """
     if not isinstance(rng, np.random.Generator):
         raise LlampcInputError("sample_bank: rng must be a numpy.random.Generator (e.g. np.random.default_rng(0))")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_BANK:
-        raise LlampcInputError(f"sample_bank: n must be an integer in [1, {MAX_BANK}], got {n!r}")
+    check_value("sample_bank: n", n, integer(1, MAX_BANK))
     n = int(n)
     bounds = BankBounds() if bounds is None else bounds
     lo, hi = bounds.box(nominal)

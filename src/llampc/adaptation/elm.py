@@ -79,22 +79,27 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from ..errors import LlampcInputError
-from ..settings import from_mapping, in_range, non_negative, one_of, positive, setting, validate
+from ..settings import (
+    from_mapping,
+    in_range,
+    integer,
+    non_negative,
+    one_of,
+    positive,
+    setting,
+    validate,
+)
 from ..vehicle.dynamics import NUMPY_OPS, V_ROLL, V_SLIP_MIN, _casadi_ops, bicycle_rhs
 from ..vehicle.params import NU, NX, ORCA, VehicleParams, friction_coefficient
 
 __all__ = ["ELMSettings", "ELMTireModel", "OnlineELM", "bicycle_rhs_from_forces"]
 
 
-def _positive_int(v):
-    return None if isinstance(v, int) and v > 0 else "must be a positive integer"
-
-
 @dataclass(frozen=True)
 class ELMSettings:
     """Settings of the ELM tire model and its online training (TOML table ``[apacrace.elm]``)."""
 
-    n_hidden: int = setting(30, "hidden neurons per tire (front and rear each)", check=_positive_int)
+    n_hidden: int = setting(30, "hidden neurons per tire (front and rear each)", check=integer(1))
     activation: str = setting("tanh", "hidden activation: 'tanh' or 'sigmoid'",
                               check=one_of("tanh", "sigmoid"))
     symmetric: bool = setting(True, "odd features: F(-alpha) = -F(alpha), F(0) = 0 by construction")
@@ -106,9 +111,9 @@ class ELMSettings:
     seed: int = setting(0, "seed of the fixed random hidden layer")
     dt: float = setting(0.02, "sampling time Ts of the transitions [s]", check=positive)
     window: int = setting(410, "sliding window of training samples (410 = 8.2 s at 50 Hz)",
-                          check=_positive_int)
+                          check=integer(1))
     min_samples: int = setting(12, "training starts once this many samples are stored",
-                               check=_positive_int)
+                               check=integer(1))
     collect_time: float = setting(8.0, "data-collection phase [s]: the controller uses the "
                                   "kinematic model until this much data has arrived",
                                   check=non_negative)
@@ -126,7 +131,7 @@ class ELMSettings:
                                    "|alpha| [rad]", check=non_negative)
     mu_slip_cap: float = setting(0.6, "mu: and up to at most this |alpha| [rad]", check=positive)
     mu_grid: int = setting(121, "points of the grid on which the force peak is searched",
-                           check=_positive_int)
+                           check=integer(1))
     mu0: float = setting(1.0, "mu reported before training", check=in_range(0, 5, lo_open=True))
 
     def __post_init__(self):

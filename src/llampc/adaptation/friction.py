@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..settings import check_value, integer
 
 DEFAULT_GAMMA = 0.3
 """Smoothing factor chosen by ``benchmarks/study_lookback.py`` (time constant ~3 steps = 0.06 s).
@@ -37,8 +38,7 @@ class FrictionEstimator:
             raise LlampcInputError(f"FrictionEstimator gamma must be in (0, 1], got {gamma!r}")
         if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
             raise LlampcInputError(f"FrictionEstimator mu0 must be finite and > 0, got {mu0!r}")
-        if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1:
-            raise LlampcInputError(f"FrictionEstimator K must be an integer >= 1, got {K!r}")
+        check_value("FrictionEstimator K", K, integer(1))
         self.gamma = float(gamma)
         self.mu0 = float(mu0)
         self.K = int(K)
