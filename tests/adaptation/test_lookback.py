@@ -1,10 +1,20 @@
 import numpy as np
 import pytest
 
-from llampc.adaptation import (DEFAULT_WEIGHTS, FrictionEstimator, LookBack, ModelBank, c_available,
-                               sample_bank)
-from llampc.errors import LlampcInputError
-from llampc.vehicle import G, ORCA, get_model, rk4
+from llampc.adaptation import (
+    DEFAULT_WEIGHTS,
+    DEFAULT_WINDOW,
+    FrictionEstimator,
+    LookBack,
+    LookBackSettings,
+    ModelBank,
+    c_available,
+    make_kernel,
+    sample_bank,
+)
+from llampc.errors import ConfigError, LlampcInputError
+from llampc.experiments.runner import validate_tables
+from llampc.vehicle import ORCA, G, get_model, rk4
 
 needs_c = pytest.mark.skipif(not c_available(), reason="compiled bank kernel not built")
 F = get_model("dynamic").numpy
@@ -157,9 +167,64 @@ def test_lookback_input_errors():
     look = LookBack(bank, weights=DEFAULT_WEIGHTS)
     with pytest.raises(LlampcInputError, match="x_prev"):
         look.update(np.zeros(4), np.zeros(2), np.zeros(6))
-    with pytest.raises(LlampcInputError, match="k >= 1"):
-        look.best_k(0)
-    assert look.best_k(3).size == 0  # not ready yet
+    for bad in (0, 2.0, True):
+        with pytest.raises(LlampcInputError, match=f"k = {bad!r}: must be an integer >= 1"):
+            look.best_k(bad)
+    assert look.best_k(np.int64(3)).size == 0  # not ready yet (a numpy integer is an integer)
+
+
+@pytest.mark.parametrize("option, value, phrase", [
+    ("window", 0, "window = 0: must be an integer >= 1"),
+    ("window", 2.5, "window = 2.5: must be an integer >= 1"),
+    ("window", True, "window = True: must be an integer"),
+    ("weights", (1, 1, 1), "weights = (1, 1, 1): must be 6 finite weights"),
+    ("weights", np.zeros(6), "not all 0"),
+    ("weights", "abcdef", "weights = 'abcdef'"),
+    ("backend", "cuda", "backend = 'cuda': must be one of"),
+    ("dt", 0.0, "dt = 0.0: must be > 0"),
+    ("dt", float("nan"), "dt = nan: must be finite"),
+    ("dt", "0.02", "dt = '0.02': has the wrong type (str)"),
+    ("substeps", 0, "substeps = 0: must be an integer in [1, 1000]"),
+    ("threads", 1.0, "threads = 1.0: must be an integer in [1, 1024]"),
+    ("resync_every", -1, "resync_every = -1: must be an integer >= 1"),
+    ("prepare_ahead", 1, "prepare_ahead = 1: must be true, false or 'auto'"),
+])
+def test_lookback_options_are_checked_by_its_settings(option, value, phrase):
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    for make in (lambda: LookBack(bank, **{option: value}), lambda: LookBackSettings(**{option: value})):
+        with pytest.raises(ConfigError) as e:
+            make()
+        assert phrase in str(e.value) and "\n" not in str(e.value)
+
+
+def test_lookback_settings_are_its_options():
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    s = LookBackSettings(window=3, weights=np.array([0, 0, 1, 1, 1, 0.5]), backend="numpy64", threads=1,
+                         prepare_ahead=False)
+    assert s.weights == (0.0, 0.0, 1.0, 1.0, 1.0, 0.5)  # any sequence of 6 numbers: stored as floats
+    look = LookBack.from_settings(bank, s)
+    assert look.settings == s and look.window == 3 and look.backend_name == "numpy-float64"
+    np.testing.assert_array_equal(look.weights, s.weights)
+    assert not look.prepare_ahead
+    default = LookBack(bank)
+    assert default.settings == LookBackSettings()  # LookBack's defaults are the settings' defaults
+    assert default.window == DEFAULT_WINDOW and default.settings.weights == DEFAULT_WEIGHTS
+
+
+def test_lookback_table_keys_and_errors():
+    # a race's [lookback] table: every option but the top-level window, dt and backend
+    validate_tables({"lookback": {"weights": [1, 1, 1, 1, 1, 2], "substeps": 2, "threads": 1,
+                                  "resync_every": 10, "prepare_ahead": "auto"}})
+    with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
+                                          r"resync_every, prepare_ahead$"):
+        validate_tables({"lookback": {"windw": 3}})
+    for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
+        with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):
+            validate_tables({"lookback": {key: 3}})
+    with pytest.raises(ConfigError, match=r"\[lookback\]\.threads = True: expected int, got bool"):
+        validate_tables({"lookback": {"threads": True}})
+    with pytest.raises(ConfigError, match=r"\[lookback\]: LookBackSettings\.substeps = 0: must be an integer"):
+        validate_tables({"lookback": {"substeps": 0}})
 
 
 def test_defaults_track_a_sudden_friction_drop_within_0p05():
@@ -195,17 +260,17 @@ def test_fused_c_window_equals_the_numpy_bookkeeping(threads):
     theta[77, 4] = 1e20  # a huge (float32-representable) D_f: its float32 errors overflow to inf
     bank = ModelBank(theta, bank.structure, bank.structures, bank.consts)
     fused = LookBack(bank, window=3, backend="c", threads=threads, resync_every=7)
-    plain = LookBack(bank, window=3, backend="c", threads=threads, resync_every=7)
-    assert fused._fused is not None
-    plain._fused = None
+    # the numpy bookkeeping (a float32 kernel without the one-pass window) on the C kernel's errors
+    plain = LookBack(bank, window=3, backend="numpy32", threads=threads, resync_every=7)
+    plain.kernel = make_kernel(bank, DEFAULT_WEIGHTS, "c", threads=threads)
+    assert fused.can_prepare and not plain.can_prepare  # only the first one uses the C kernel's window pass
     x = np.array([0.0, 0.0, 0.3, 1.5, 0.05, 0.8])
     for i in range(20):
         u = np.array([0.5, 0.2 * np.sin(i)])
         xo = rk4(get_model("dynamic").numpy, x, u, bank.theta[1234], bank.consts, 0.02, 1)
         assert fused.update(x, u, xo) == plain.update(x, u, xo)
-        np.testing.assert_array_equal(fused._ring, plain._ring)
-        np.testing.assert_array_equal(fused._sum, plain._sum)
-        np.testing.assert_array_equal(fused._bad, plain._bad)
-        np.testing.assert_array_equal(fused.window_errors, plain.window_errors)
+        assert fused.window_errors.tobytes() == plain.window_errors.tobytes()  # sums and exclusions
+        if fused.ready:
+            np.testing.assert_array_equal(fused.best_k(50), plain.best_k(50))
         x = xo
     assert fused.best == 5 and np.isinf(fused.window_errors[77])

@@ -81,8 +81,7 @@ def lookback(bank, **kw):
 
 def assert_same_state(a: LookBack, b: LookBack):
     assert a.best == b.best and a.count == b.count and a.n_rejected == b.n_rejected
-    assert a._sum.tobytes() == b._sum.tobytes() and a._ring.tobytes() == b._ring.tobytes()
-    assert np.array_equal(a._bad, b._bad)
+    assert a.window_errors.tobytes() == b.window_errors.tobytes()  # the sums and the excluded models
 
 
 @needs_c
@@ -127,14 +126,14 @@ def test_failed_prediction_leaves_nothing_prepared(monkeypatch):
         pred[...] = 0.0  # garbage in the buffer, then a failure
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(prep._fused, "predict", broken)
+    (_, kernel), = prep.kernel.parts  # the C kernel of the whole bank
+    monkeypatch.setattr(kernel, "predict", broken)
     for x, u, xo in closed_loop(8, 7):
         with pytest.raises(RuntimeError, match="boom"):
             prep.prepare(x, u)
-        assert prep._prep_key is None
         assert prep.update(x, u, xo) == ref.update(x, u, xo)
+        assert prep.n_prepared == 0  # nothing was marked prepared: the update took the fused path
         assert_same_state(ref, prep)
-    assert prep.n_prepared == 0
 
 
 @needs_c
@@ -151,12 +150,13 @@ def test_rejected_sample_during_pending_prepare():
     bad_obs[3] = np.nan
     best = prep.best
     assert prep.update(x, u, bad_obs) == best and prep.last_rejected and prep.n_rejected == 1
-    assert prep._prep_key is None  # consumed, not kept for a later update
     ref.update(x, u, bad_obs)
     assert_same_state(ref, prep)
     for x, u, xo in samples[6:]:  # the chain goes on (fused, then prepared) exactly as the reference
         assert prep.update(x, u, xo) == ref.update(x, u, xo)
         assert_same_state(ref, prep)
+    # the prediction was consumed by the rejected update, not kept for samples[6] (the same x, u)
+    assert prep.n_prepared == 0
     assert not prep.prepare(np.full(6, np.nan), u)  # nothing to prepare from a non-finite state
 
 
@@ -164,11 +164,9 @@ def test_rejected_sample_during_pending_prepare():
 def test_reset_drops_the_prepared_prediction():
     bank = sample_bank(2100, None, np.random.default_rng(10))
     look, ref = lookback(bank), lookback(bank)
-    assert look._pred is None  # the buffer is allocated on the first prepare
     x, u, xo = closed_loop(1, 11)[0]
-    assert look.prepare(x, u) and look._pred is not None
+    assert look.prepare(x, u)
     look.reset()
-    assert look._prep_key is None
     assert look.update(x, u, xo) == ref.update(x, u, xo)
     assert look.n_prepared == 0 and look.count == 1
     assert look.prepare(x, u) and look.prepare(x, u)  # a second prepare replaces the first
@@ -185,7 +183,7 @@ def test_prepare_without_fused_kernel_is_a_no_op():
     x, u, xo = closed_loop(1, 13)[0]
     assert not look.prepare(x, u)
     assert look.update(x, u, xo) is None and look.count == 1
-    assert look._pred is None and look.n_prepared == 0
+    assert look.n_prepared == 0
 
 
 def test_prepare_ahead_is_a_bool_or_auto():

@@ -84,7 +84,7 @@ def test_lookback_best_k_c_equals_numpy_path(nan_rows):
     theta[::7] = theta[0]  # duplicated models: equal window errors, ties everywhere
     bank = ModelBank(theta, 0)
     look = LookBack(bank, window=3, backend="c")
-    assert look._c_topk
+    assert look.kernel.backend == "c"  # best_k runs the compiled top-K
     x = np.array([0.0, 0.0, 0.1, 1.5, 0.05, 0.3])
     u = np.array([0.3, 0.1])
     for step in range(6):
@@ -98,7 +98,7 @@ def test_lookback_best_k_c_equals_numpy_path(nan_rows):
         if look.ready and look.best is not None:
             assert look.best_k(1)[0] == look.best
     if nan_rows:
-        assert look._row_bad.any()  # the excluded path was exercised
+        assert np.isinf(look.window_errors).any()  # the excluded path was exercised
 
 
 @needs_c

@@ -45,7 +45,7 @@ def test_controller_built_with_the_env_thread_count(monkeypatch):
     raceline, library = plan_track(track)
     settings = RaceSettings(controller="lla", bank_size=50)
     monkeypatch.setenv(BANK_THREADS_ENV, "1")
-    assert build_controller(settings, {}, track, raceline, library).lookback._threads == 1
+    assert build_controller(settings, {}, track, raceline, library).lookback.settings.threads == 1
     # an explicit [lookback] threads wins
     ctrl = build_controller(settings, {"lookback": {"threads": 2}}, track, raceline, library)
-    assert ctrl.lookback._threads == 2
+    assert ctrl.lookback.settings.threads == 2

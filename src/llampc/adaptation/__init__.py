@@ -12,13 +12,23 @@ Typical use::
 
 from .bank import MAX_BANK, BankBounds, ModelBank, sample_bank
 from .friction import DEFAULT_GAMMA, FrictionEstimator
-from .kernels import (BACKENDS, BankKernel, CKernel, GroupedKernel, NumpyKernel, available_backends,
-                      c_available, c_build_info, make_kernel, resolve_backend)
-from .lookback import DEFAULT_WEIGHTS, DEFAULT_WINDOW, LookBack
+from .kernels import (
+    BACKENDS,
+    BankKernel,
+    CKernel,
+    GroupedKernel,
+    NumpyKernel,
+    available_backends,
+    c_available,
+    c_build_info,
+    make_kernel,
+    resolve_backend,
+)
+from .lookback import DEFAULT_WEIGHTS, DEFAULT_WINDOW, LookBack, LookBackSettings
 
 __all__ = [
     "MAX_BANK", "BankBounds", "ModelBank", "sample_bank", "DEFAULT_GAMMA", "FrictionEstimator",
     "BACKENDS", "BankKernel", "CKernel", "GroupedKernel", "NumpyKernel", "available_backends",
     "c_available", "c_build_info", "make_kernel", "resolve_backend", "DEFAULT_WEIGHTS",
-    "DEFAULT_WINDOW", "LookBack",
+    "DEFAULT_WINDOW", "LookBack", "LookBackSettings",
 ]

@@ -51,13 +51,17 @@ Non-finite values
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..settings import check_value, integer, one_of, positive, setting, validate
 from .bank import ModelBank
-from .kernels import make_kernel, topk, topk_numpy
+from .kernels import BACKENDS, make_kernel, topk, topk_numpy
+from .kernels.interface import PredictionKernel, WindowKernel, check_weights
 
 DEFAULT_WINDOW = 10
 """Look-back window ``W`` [steps]: the paper's 0.2 s at Ts = 0.02 s."""
@@ -75,60 +79,84 @@ error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
 
 
+def _bool_or_auto(v):
+    return None if isinstance(v, (bool, np.bool_)) or v == "auto" else "must be true, false or 'auto'"
+
+
+@dataclass(frozen=True)
+class LookBackSettings:
+    """The options of :class:`LookBack`; a race's ``[lookback]`` table sets all but ``window``, ``dt``
+    and ``backend`` (its top-level ``window``, ``dt`` and ``bank_backend``)."""
+
+    window: int = setting(DEFAULT_WINDOW, "look-back window W [steps]", check=integer(1))
+    weights: tuple[float, ...] = setting(DEFAULT_WEIGHTS, "weights of the squared one-step error per state "
+                                         "component [x, y, psi, vx, vy, omega]", check=check_weights)
+    backend: str = setting("auto", "bank kernel backend (see llampc.adaptation.kernels)", check=one_of(*BACKENDS))
+    dt: float = setting(0.02, "sampling period of the updates [s]", check=positive)
+    substeps: int = setting(1, "RK4 sub-steps of the bank's one-step prediction (the MPC's prediction "
+                               "model uses the same)", check=integer(1, 1000))
+    threads: int = setting(2, "threads of the C kernel", check=integer(1, 1024))
+    resync_every: int = setting(1000, "steps between exact recomputations of the window sum from the ring",
+                                check=integer(1))
+    prepare_ahead: bool | str = setting("auto", "predict the step just taken with every model in the "
+                                        "controller's preparation phase, after the input is sent, so the next "
+                                        "step only compares (same results; lower input latency): true, false, "
+                                        "or 'auto' (with the C kernel)", check=_bool_or_auto)
+
+    def __post_init__(self):
+        if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
+            object.__setattr__(self, "weights", tuple(float(w) for w in np.asarray(self.weights, np.float64)))
+        validate(self)
+
+
+_DEFAULTS = LookBackSettings()
+
+
 class LookBack:
     """Sliding-window selection of the best model of a bank.
 
     Parameters
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
-    window : ``W`` >= 1 [steps].
-    weights : 6 weights of the squared error per state component (default :data:`DEFAULT_WEIGHTS`).
-    backend : kernel backend (``"auto"``, ``"c"``, ``"numpy32"``, ``"numpy64"``, see
-        :mod:`llampc.adaptation.kernels`); :attr:`backend_name` says which one runs.
-    dt : sampling period [s] of ``update`` calls (default 0.02).
-    substeps : RK4 sub-steps of the prediction (must match the MPC's prediction model; default 1).
-    threads : threads of the C kernel.
-    resync_every : steps between exact recomputations of the running sum from the ring.
-    prepare_ahead : whether a controller should call :meth:`prepare` in its preparation phase (read by
-        :class:`~llampc.control.LLAController`): True, False (the fused path only) or ``"auto"``
-        (default): True when :attr:`can_prepare` (the C kernel runs the whole bank). The resolved
-        value is :attr:`prepare_ahead`. :meth:`prepare` itself works either way.
+    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead : the fields of
+        :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
+        ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
+        which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
+        preparation phase (read by :class:`~llampc.control.LLAController`): True, False (the fused path
+        only) or ``"auto"``: True when :attr:`can_prepare`; the resolved value is :attr:`prepare_ahead`.
+        :meth:`prepare` itself works either way.
     """
 
-    def __init__(self, bank: ModelBank, window: int = DEFAULT_WINDOW, weights=DEFAULT_WEIGHTS,
-                 backend: str = "auto", dt: float = 0.02, substeps: int = 1, threads: int = 2,
-                 resync_every: int = 1000, prepare_ahead: bool | str = "auto"):
+    def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
+                 backend: str = _DEFAULTS.backend, dt: float = _DEFAULTS.dt, substeps: int = _DEFAULTS.substeps,
+                 threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
+                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
-        if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
-            raise LlampcInputError(f"LookBack window must be an integer >= 1, got {window!r}")
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-            raise LlampcInputError(f"LookBack dt must be > 0, got {dt!r}")
-        if isinstance(resync_every, bool) or not isinstance(resync_every, (int, np.integer)) or resync_every < 1:
-            raise LlampcInputError(f"LookBack resync_every must be an integer >= 1, got {resync_every!r}")
-        if not (isinstance(prepare_ahead, (bool, np.bool_)) or prepare_ahead == "auto"):
-            raise LlampcInputError(f"LookBack prepare_ahead must be true, false or 'auto', got {prepare_ahead!r}")
-        self._prepare_setting = prepare_ahead
+        s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
+                             threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead)
+        self.settings = s
+        """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank
-        self.window = int(window)
-        self.dt = float(dt)
-        self.resync_every = int(resync_every)
-        self.kernel = make_kernel(bank, weights, backend, substeps, threads)
+        self.window = int(s.window)
+        self.dt = float(s.dt)
+        self.resync_every = int(s.resync_every)
+        self.kernel = make_kernel(bank, s.weights, s.backend, s.substeps, s.threads)
         self.weights = self.kernel.weights
         n = bank.n
         self._ring = np.zeros((self.window, n), self.kernel.dtype)
         self._row_bad = np.zeros(self.window, bool)
         self._sum = np.zeros(n, np.float64)
         self._bad = np.zeros(n, np.int32)
-        parts = getattr(self.kernel, "parts", ())
-        ck = parts[0][1] if len(parts) == 1 else None
-        # one compiled pass for errors + window bookkeeping + argmin when the whole bank is one C kernel
-        self._fused = ck if getattr(ck, "fused_window", False) else None
+        # the optional capabilities of kernels.interface, used when one kernel runs the whole bank
+        parts = self.kernel.parts
+        part = parts[0][1] if len(parts) == 1 else None
+        self._fused = part if isinstance(part, WindowKernel) and part.fused_window else None
+        self._predictor = self._fused if isinstance(self._fused, PredictionKernel) else None
         # best_k in C (bounded heaps, exact same result as the numpy path) with the C backend
         self._c_topk = self.kernel.backend == "c"
-        self.prepare_ahead = bool(self.can_prepare if self._prepare_setting == "auto" else self._prepare_setting)
+        self.prepare_ahead = bool(self.can_prepare if s.prepare_ahead == "auto" else s.prepare_ahead)
         """Whether the controller prepares the next step's prediction (see ``prepare_ahead`` above)."""
-        self._threads = int(threads)
         # best_k fused into the window pass: after a first best_k(k), each fused update also computes the
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
@@ -137,6 +165,11 @@ class LookBack:
         self._pred: np.ndarray | None = None
         self._prep_key: tuple | None = None
         self.reset()
+
+    @classmethod
+    def from_settings(cls, bank: ModelBank, settings: LookBackSettings) -> "LookBack":
+        """A look-back over ``bank`` with ``settings``."""
+        return cls(bank, **{f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)})
 
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -179,14 +212,15 @@ class LookBack:
     # -- preparation phase ---------------------------------------------------------------------
     @property
     def can_prepare(self) -> bool:
-        """Whether :meth:`prepare` computes a prediction (the fused C window is in use)."""
-        return self._fused is not None
+        """Whether :meth:`prepare` computes a prediction (one kernel runs the whole bank and it is a
+        :class:`~llampc.adaptation.kernels.interface.PredictionKernel`, as the C kernel is)."""
+        return self._predictor is not None
 
     def prepare(self, x_prev, u_prev) -> bool:
         """Preparation phase: compute the bank's prediction from ``x_prev (6,)`` with ``u_prev (2,)`` now,
         for the next :meth:`update`, which uses it when its ``x_prev`` and ``u_prev`` are bitwise these
-        (see the module docstring). Returns whether a prediction was made (False without the fused C
-        kernel or for non-finite inputs: nothing to prepare); an unused earlier one is dropped."""
+        (see the module docstring). Returns whether a prediction was made (False without
+        :attr:`can_prepare` or for non-finite inputs: nothing to prepare); an unused earlier one is dropped."""
         self._prep_key = None
         if not self.can_prepare:
             return False
@@ -198,8 +232,8 @@ class LookBack:
         if not (np.all(np.isfinite(x_prev)) and np.all(np.isfinite(u_prev))):
             return False
         if self._pred is None:
-            self._pred = self._fused.prediction_buffer()
-        self._fused.predict(x_prev, u_prev, self.dt, self._pred)  # raises: nothing is marked prepared
+            self._pred = self._predictor.prediction_buffer()
+        self._predictor.predict(x_prev, u_prev, self.dt, self._pred)  # raises: nothing is marked prepared
         self._prep_key = (x_prev.tobytes(), u_prev.tobytes())
         return True
 
@@ -260,7 +294,7 @@ class LookBack:
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
         if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
-            r = self._fused.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
+            r = self._predictor.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
                                                    self.count >= self.window, tk)
         else:
             r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
@@ -307,8 +341,7 @@ class LookBack:
         the top-``k`` inside their window pass (no second pass over ``N``); ``best_k(k)`` then returns
         that. Returns int64 ``(m,)``.
         """
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise LlampcInputError(f"best_k needs an integer k >= 1, got {k!r}")
+        check_value("LookBack.best_k: k", k, integer(1))
         if self.count < self.window:
             return np.zeros(0, np.int64)
         if self._topk_cache is not None and k == self._k_hint:
@@ -317,6 +350,6 @@ class LookBack:
             self._k_hint = int(k)
             self._topk_buf = np.empty(int(k), np.int64)
         if self._c_topk:
-            return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self._threads)
+            return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self.settings.threads)
         e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded
         return topk_numpy(e, int(k))

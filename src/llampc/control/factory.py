@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -12,7 +13,6 @@ from ..vehicle import ORCA, ORCA_LIMITS
 from .controllers import LLAController, NominalController, OracleController
 from .models import PredictionModel
 from .mpc import NMPC, MPCSettings
-
 
 BANK_THREADS_ENV = "LLAMPC_BANK_THREADS"
 """Environment variable with the bank kernel's thread count for controllers built here (when the
@@ -43,6 +43,16 @@ def mpc_settings(settings, tables) -> MPCSettings:
     return from_mapping(MPCSettings, table, where="[mpc]")
 
 
+def lookback_settings(settings, tables):
+    """The look-back's :class:`~llampc.adaptation.LookBackSettings`: the ``[lookback]`` table with the
+    race's ``window``, ``dt`` and ``bank_backend``."""
+    from ..adaptation import LookBackSettings
+
+    table = dict(tables.get("lookback", {}))
+    table.update(window=settings.window, dt=settings.dt, backend=settings.bank_backend)
+    return from_mapping(LookBackSettings, table, where="[lookback]")
+
+
 def build_planner(settings, tables, track, raceline, library):
     from ..planning.reference import Planner, PlannerSettings
 
@@ -66,8 +76,8 @@ def build_controller(settings, tables, track, raceline, library):
 
         return build_apacrace(settings, tables, planner, ms)
     # the bank and the NMPC must predict with the same integrator: one substeps setting for both
-    substeps = int(tables.get("lookback", {}).get("substeps", 1))
-    nmpc = NMPC(ms, PredictionModel.from_structure("dynamic", ORCA.fixed, substeps=substeps), ORCA_LIMITS)
+    lb = lookback_settings(settings, tables)
+    nmpc = NMPC(ms, PredictionModel.from_structure("dynamic", ORCA.fixed, substeps=lb.substeps), ORCA_LIMITS)
     if name == "nominal":
         return NominalController(nmpc, planner, ORCA)
     if name == "oracle":
@@ -79,11 +89,9 @@ def build_controller(settings, tables, track, raceline, library):
         bounds = from_mapping(BankBounds, bank_table, where="[bank]") if bank_table else BankBounds()
         rng = np.random.default_rng(settings.seed)
         bank = sample_bank(settings.bank_size, bounds, rng)
-        lb_table = dict(tables.get("lookback", {}))
-        if "threads" not in lb_table and bank_threads_from_env() is not None:
-            lb_table["threads"] = bank_threads_from_env()
-        lookback = LookBack(bank, window=settings.window, backend=settings.bank_backend, dt=settings.dt,
-                            **lb_table)
+        if "threads" not in tables.get("lookback", {}) and bank_threads_from_env() is not None:
+            lb = dataclasses.replace(lb, threads=bank_threads_from_env())
+        lookback = LookBack.from_settings(bank, lb)
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA)
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}

@@ -19,7 +19,15 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError
-from ..settings import from_mapping, in_range, non_negative, one_of, positive, setting, to_dict, validate
+from ..settings import (
+    from_mapping,
+    in_range,
+    non_negative,
+    one_of,
+    setting,
+    to_dict,
+    validate,
+)
 from .metrics import summarize
 from .outputs import write_csv, write_json
 
@@ -134,50 +142,32 @@ def check_memory(settings: "RaceSettings", available: int | None = None) -> None
                           f"{avail / 2**30:.3g} GiB of memory available; use a smaller bank or window")
 
 
-def _check_weights(v):
-    if v is None:
-        return None
-    if len(v) != 6 or any(not math.isfinite(x) or x < 0 for x in v) or not any(x > 0 for x in v):
-        return "must be 6 finite weights >= 0, not all 0, for [x, y, psi, vx, vy, omega]"
-    return None
-
-
-@dataclass(frozen=True)
-class LookbackTable:
-    """Keys of the ``[lookback]`` table (passed to :class:`~llampc.adaptation.LookBack`; the window,
-    period and backend are the top-level ``window``, ``dt`` and ``bank_backend``)."""
-
-    weights: list[float] | None = setting(None, "weights of the squared one-step error per state component",
-                                          check=_check_weights)
-    substeps: int = setting(1, "RK4 sub-steps of the bank's one-step prediction", check=in_range(1, 1000))
-    threads: int = setting(2, "threads of the C kernel", check=in_range(1, 1024))
-    resync_every: int = setting(1000, "steps between exact recomputations of the window sum", check=positive)
-    prepare_ahead: bool | str = setting("auto", "predict the step just taken with every model in the "
-                                        "controller's preparation phase, after the input is sent, so the next "
-                                        "step only compares (same results; lower input latency): true, false, "
-                                        "or 'auto' (with the C kernel)", check=one_of(True, False, "auto"))
-
-    def __post_init__(self):
-        validate(self)
-
-
 TABLES = ("mpc", "planner", "bank", "lookback", "scenario", "apacrace")
 """Tables a race configuration may have."""
 
 _TOP_LEVEL_IN_TABLE = {"lookback": {"window": "window", "dt": "dt", "backend": "bank_backend"}}
+"""Settings of a table's class that a race sets at its top level instead: key -> top-level key."""
+
+
+def _table_settings() -> dict[str, type]:
+    """The settings class of every table but ``[scenario]`` (a schedule: ``scenario_from_config``)."""
+    from ..adaptation import BankBounds, LookBackSettings
+    from ..control.apacrace import APACRaceSettings
+    from ..control.mpc import MPCSettings
+    from ..planning.reference import PlannerSettings
+
+    return {"mpc": MPCSettings, "planner": PlannerSettings, "bank": BankBounds, "lookback": LookBackSettings,
+            "apacrace": APACRaceSettings}
 
 
 def validate_tables(tables: dict, where: str = "") -> None:
     """Check every table of a race configuration strictly, whatever the controller (a key of a table
     the chosen controller does not use is still checked). Raises :class:`ConfigError`."""
-    from ..adaptation import BankBounds
-    from ..control.apacrace import APACRaceSettings
-    from ..control.mpc import MPCSettings
-    from ..planning.reference import PlannerSettings
     from ..settings import suggest
     from ..simulation import scenario_from_config
 
     pre = f"{where}: " if where else ""
+    settings_of = _table_settings()
     for name, table in tables.items():
         if name not in TABLES:
             shown = name if name.isprintable() else repr(name)
@@ -185,24 +175,14 @@ def validate_tables(tables: dict, where: str = "") -> None:
         if not isinstance(table, dict):
             raise ConfigError(f"{pre}[{name}] must be a table, got {type(table).__name__}")
         label = f"{pre}[{name}]"
-        for key, top in _TOP_LEVEL_IN_TABLE.get(name, {}).items():
+        top_level = _TOP_LEVEL_IN_TABLE.get(name, {})
+        for key, top in top_level.items():
             if key in table:
                 raise ConfigError(f"{label}: {key!r} is not a key of this table: set the top-level {top!r} instead")
-        if name == "mpc":
-            from_mapping(MPCSettings, table, where=label)
-        elif name == "planner":
-            from_mapping(PlannerSettings, table, where=label)
-        elif name == "bank":
-            from_mapping(BankBounds, table, where=label)
-        elif name == "lookback":
-            from_mapping(LookbackTable, table, where=label)
-        elif name == "apacrace":
-            t = dict(table)
-            if "elm" in t and not isinstance(t["elm"], dict):
-                raise ConfigError(f"{label}.elm must be a table, got {type(t['elm']).__name__}")
-            from_mapping(APACRaceSettings, t, where=label)
-        elif name == "scenario":
+        if name == "scenario":
             scenario_from_config(table, where=label)
+        else:
+            from_mapping(settings_of[name], table, where=label, exclude=top_level)
 
 
 def check_setup(settings: "RaceSettings", tables: dict, track) -> None:
