@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.optimize import fsolve
 
-from llampc.vehicle import G, MODELS, ORCA, get_model, rk4
-from llampc.vehicle.dynamics import V_SLIP_MIN
+from llampc.vehicle import MODELS, ORCA, G, get_model, rk4
+from llampc.vehicle.dynamics import NUMPY_OPS, V_SLIP_MIN, casadi_ops
 
 
 def random_batch(rng, n):
@@ -140,7 +140,7 @@ def test_equals_paper_equations_above_low_speed_floor():
     rng = np.random.default_rng(3)
     x, u, _ = random_batch(rng, 300)
     x[:, 3] = rng.uniform(0.2, 4.0, 300)
-    for xi, ui in zip(x, u):
+    for xi, ui in zip(x, u, strict=True):
         np.testing.assert_allclose(get_model("dynamic").numpy(xi, ui, ORCA.theta, ORCA.fixed),
                                    paper_rhs(xi, ui), rtol=1e-12, atol=1e-9)
     assert V_SLIP_MIN <= 0.2
@@ -170,3 +170,13 @@ def test_casadi_gradients_are_finite_at_standstill():
     x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
     J = ca.Function("J", [x, u], [ca.jacobian(f(x, u, ORCA.theta), ca.vertcat(x, u))])
     assert np.all(np.isfinite(np.array(J(np.zeros(6), np.zeros(2)))))
+
+
+def test_the_two_math_namespaces_have_the_same_functions():
+    # a model written against one namespace runs on the other: the same names, both callable
+    ops = casadi_ops()
+    assert sorted(vars(ops)) == sorted(vars(NUMPY_OPS))
+    x = ca.SX.sym("x")
+    for name in ("sin", "cos", "tan", "atan", "tanh", "fabs"):
+        f = ca.Function("f", [x], [getattr(ops, name)(x)])
+        assert float(f(0.3)) == pytest.approx(float(getattr(NUMPY_OPS, name)(0.3)), rel=1e-15)

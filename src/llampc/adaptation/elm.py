@@ -89,7 +89,7 @@ from ..settings import (
     setting,
     validate,
 )
-from ..vehicle.dynamics import NUMPY_OPS, V_ROLL, V_SLIP_MIN, _casadi_ops, bicycle_rhs
+from ..vehicle.dynamics import NUMPY_OPS, V_ROLL, V_SLIP_MIN, bicycle_rhs, casadi_ops
 from ..vehicle.params import NU, NX, ORCA, VehicleParams, friction_coefficient
 
 __all__ = ["ELMSettings", "ELMTireModel", "OnlineELM", "bicycle_rhs_from_forces"]
@@ -224,7 +224,7 @@ class ELMTireModel:
 
         g, c = ca.DM(self.gains[tire]), ca.DM(self.centres[tire])
         a = alpha / self.slip_scale
-        ops = _casadi_ops()
+        ops = casadi_ops()
         h = self._phi(g * (a - c), ops)
         if self.symmetric:
             h = h - self._phi(g * (-a - c), ops)
@@ -287,7 +287,7 @@ class ELMTireModel:
         """The same model symbolically: ``x`` (6,1), ``u`` (2,1), ``p`` (n_p,1) CasADi SX/MX."""
         import casadi as ca
 
-        ops = _casadi_ops()
+        ops = casadi_ops()
         n, nw = self.n_hidden, self.n_w
         af, ar = self.slip_angles(x, u, ops)
         af = ca.fmin(ca.fmax(af, p[nw]), p[nw + 1])

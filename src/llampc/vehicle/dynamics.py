@@ -1,7 +1,7 @@
 """Vehicle dynamics as pure, batch-first functions ``f(x, u, theta) -> xdot``.
 
 One definition, two back ends: every model is written once against a tiny math namespace
-(:data:`NUMPY_OPS` or :data:`CASADI_OPS`), so the numpy bank and the CasADi NMPC evaluate exactly
+(:data:`NUMPY_OPS` or :func:`casadi_ops`), so the numpy bank and the CasADi NMPC evaluate exactly
 the same equations.
 
 Layouts
@@ -54,7 +54,8 @@ NUMPY_OPS = types.SimpleNamespace(
 )
 
 
-def _casadi_ops():
+def casadi_ops() -> types.SimpleNamespace:
+    """The math namespace of :data:`NUMPY_OPS` for CasADi symbols (imports CasADi on first use)."""
     import casadi as ca
 
     return types.SimpleNamespace(
@@ -163,7 +164,7 @@ class ModelStructure:
 
     def casadi(self, x, u, theta, consts):
         """Evaluate symbolically (CasADi SX/MX column vectors; ``consts`` numeric or symbolic)."""
-        return self.rhs(x, u, theta, consts, _casadi_ops())
+        return self.rhs(x, u, theta, consts, casadi_ops())
 
     def casadi_function(self, consts=None, name: str | None = None):
         """A ``casadi.Function`` ``f(x[6], u[2], theta[8]) -> xdot[6]`` with the constants embedded."""

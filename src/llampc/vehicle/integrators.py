@@ -22,15 +22,3 @@ def rk4(f, x, u, theta, consts, dt: float, substeps: int = 1):
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
 
-
-def euler(f, x, u, theta, consts, dt: float, substeps: int = 1):
-    """Explicit Euler over ``dt`` in ``substeps`` steps (for comparison only)."""
-    if substeps < 1:
-        raise ValueError(f"substeps must be >= 1, got {substeps}")
-    h = dt / substeps
-    for _ in range(substeps):
-        x = x + h * f(x, u, theta, consts)
-    return x
-
-
-INTEGRATORS = {"rk4": rk4, "euler": euler}

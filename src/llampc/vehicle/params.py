@@ -32,7 +32,7 @@ of the car, so we divide by ``m g`` (nominal ORCA: 0.909).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
