@@ -12,11 +12,10 @@ different structures are compared by the same error.
 Default bounds (relative to ORCA), justified by ``benchmarks/study_lookback.py``: ``Df, Dr`` in
 ``[0.3, 1.3]`` x nominal -- the paper scenarios move them between 1.0 and ~0.5 x nominal, so the
 truth keeps a margin of 0.2-0.3 to the edges of the bank -- and the other six parameters (nominal in
-those scenarios) within ``+-10 %``. Measured (N = 20000, W = 10, gamma = 0.3, 6 bank seeds, open
-loop, sudden drop to 0.6 then decay): mean |mu error| after settling 0.020 with ``+-10 %``, 0.028
-with ``+-15 %``, 0.039 with ``+-20 %`` and 0.15 with ``+-50 %``: while the tyres are not saturated
-only the cornering stiffness ``B C D`` is identifiable, so wide ``B, C`` bounds let a wrong ``D``
-compensate. Widen with :meth:`BankBounds.uniform` when ``B, C`` are really uncertain.
+those scenarios) within ``+-10 %``. Wider bounds on those six gave larger friction errors (figures:
+benchmarks/README.md): while the tyres are not saturated only the cornering stiffness ``B C D`` is
+identifiable, so wide ``B, C`` bounds let a wrong ``D`` compensate. Widen with
+:meth:`BankBounds.uniform` when ``B, C`` are really uncertain.
 """
 
 from __future__ import annotations

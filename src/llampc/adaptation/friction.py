@@ -16,11 +16,10 @@ from ..errors import LlampcInputError
 from ..settings import check_value, integer
 
 DEFAULT_GAMMA = 0.3
-"""Smoothing factor chosen by ``benchmarks/study_lookback.py`` (time constant ~3 steps = 0.06 s).
-With the default bank (N = 20000, 6 seeds): mean |mu error| after settling 0.020 (gamma = 1: 0.026),
-largest error 0.054 (gamma = 1: 0.079), 0.3 s after the sudden drop 0.022 (gamma = 0.1: 0.08-0.12,
-too slow). Averaging the 10 best models (``K = 10``) roughly halves the errors again (0.010 after
-settling); ``K = 1`` stays the default as in the paper."""
+"""Smoothing factor chosen by ``benchmarks/study_lookback.py`` (a time constant of about 3 steps):
+smaller errors than no smoothing, a faster response than gamma = 0.1 (figures: benchmarks/README.md).
+``K = 1`` stays the estimator's default as in the paper; averaging the ``K`` best models reduces the
+error further."""
 
 
 class FrictionEstimator:

@@ -30,13 +30,8 @@ paths give bit-identical results (the same float32 arithmetic). The computation 
 plus one pass over the stored increments; the feedback latency shrinks (``llampc bench``). Memory:
 the increments, ``6 N`` float32 (24 MB at ``N = 10^6``), allocated on the first ``prepare``. The
 controller calls it from :meth:`~llampc.control.LLAController.prepare_next`; ``prepare_ahead="auto"``
-(the default) prepares whenever the C kernel runs the whole bank.
-
-(An earlier version ran the prediction on a background thread right after the step. A Python worker
-needs the GIL before it can start, 0.15-0.2 ms per step here; a native POSIX thread woken by a
-condition variable still cost 30-50 us per wake on this virtual machine, and up to 0.4 ms when the
-woken thread preempted the caller; the synchronous phase costs neither, and the caller decides when it
-runs.)
+(the default) prepares whenever the C kernel runs the whole bank. (Why synchronous, not on a
+background thread: see benchmarks/README.md.)
 
 Non-finite values
 -----------------
@@ -70,12 +65,9 @@ DEFAULT_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 """Default weights of the squared error per state component ``[x, y, psi, vx, vy, omega]``: the
 paper's plain ``||x_k - f(x_{k-1}, u_{k-1})||^2`` (SI units).
 
-Chosen by ``benchmarks/study_lookback.py``: against ``[0, 0, 0, 1, 1, 0.01]`` (velocities and a
-yaw rate scaled by 0.1 s) and the inverse variance of the bank's one-step errors per component,
-no weighting was better beyond the seed-to-seed spread (mean |mu error| after settling
-0.020 / 0.019 / 0.019, worst over 6 seeds 0.5 s after the drop 0.015 / 0.049 / 0.021 with the
-default bounds), so the simplest one stays. In SI units the yaw-rate error dominates (its one-step
-error is ~20x the velocities'; the positions' are ``dt/2`` times the velocities'), which makes
+Chosen by ``benchmarks/study_lookback.py``: neither weighting the velocities and a scaled yaw rate
+only nor the inverse variance of the one-step errors selected better beyond the seed-to-seed spread,
+so the simplest one stays (figures: benchmarks/README.md). In SI units the yaw-rate error dominates, which makes
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
 
 

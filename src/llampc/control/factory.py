@@ -17,8 +17,8 @@ from .mpc import NMPC, MPCSettings
 BANK_THREADS_ENV = "LLAMPC_BANK_THREADS"
 """Environment variable with the bank kernel's thread count for controllers built here (when the
 ``[lookback]`` table does not set ``threads``). The reproduction sweep sets it in its worker
-processes to ``cpu_count // workers``: two races with two OpenMP threads each on two cores spin-wait
-for each other (LLA-MPC steps of 7-15 ms instead of ~2 ms); the results do not depend on it."""
+processes to ``cpu_count // workers``, so that parallel races do not wait for each other's threads
+(see benchmarks/README.md); the results do not depend on it."""
 
 
 def bank_threads_from_env() -> int | None:
