@@ -9,9 +9,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from llampc.adaptation.elm import ELMSettings, ELMTireModel, OnlineELM, bicycle_rhs_from_forces
+from llampc.adaptation.elm import (
+    ELMSettings,
+    ELMTireModel,
+    OnlineELM,
+    bicycle_rhs_from_forces,
+)
 from llampc.errors import ConfigError, LlampcInputError
-from llampc.vehicle import G, ORCA, get_model, rk4
+from llampc.vehicle import ORCA, get_model, rk4
 from llampc.vehicle.dynamics import dynamic_bicycle_forces
 
 DT = 0.02
@@ -240,7 +245,8 @@ def test_training_starts_after_min_samples_and_collection_phase():
     # slow transitions are not used for training
     slow = X0[0].copy()
     slow[3] = 0.1
-    n = elm.n_samples, elm.n_updates
+    n = elm.n_samples
+    assert not elm.update(slow, U[0], slow) and elm.n_samples == n  # counted, not stored
     assert not OnlineELM().update(slow, U[0], slow)
 
 

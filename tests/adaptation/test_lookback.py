@@ -229,7 +229,9 @@ def test_lookback_table_keys_and_errors():
 
 def test_defaults_track_a_sudden_friction_drop_within_0p05():
     # the study's scenario, shortened: grip 1.0 for 2 s, drop to 0.6 over 0.2 s, then -2 %/s
-    grip = lambda t: 1.0 if t < 2.0 else (1.0 - 2.0 * (t - 2.0) if t < 2.2 else 0.6 - 0.02 * (t - 2.2))
+    def grip(t):
+        return 1.0 if t < 2.0 else (1.0 - 2.0 * (t - 2.0) if t < 2.2 else 0.6 - 0.02 * (t - 2.2))
+
     look = LookBack(sample_bank(20000, None, np.random.default_rng(0)))
     est = FrictionEstimator()
     x = np.array([0, 0, 0, 1.0, 0, 0])

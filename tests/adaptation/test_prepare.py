@@ -65,7 +65,7 @@ def test_predict_then_window_is_bit_identical_to_fused_pass(n, weights, substeps
         rs = kern.window_from_prediction(pred, x, xo, split[0][slot], split[1], split[2], sub, tk_s)
         assert rf == rs
         assert np.array_equal(tk_f[: rf[2]], tk_s[: rs[2]])
-        for a, b in zip(fused, split):
+        for a, b in zip(fused, split, strict=True):
             assert a.tobytes() == b.tobytes()
         # the same errors as the plain kernel step (the oracle of the fused path's own tests)
         e = ref_k.step(x, u, xo, 0.02)

@@ -90,12 +90,12 @@ class Controller(ABC):
     def diagnostics(self) -> StepDiagnostics:
         """Diagnostics of the last step."""
 
-    def wait_ready(self, timeout: float | None = None) -> None:
+    def wait_ready(self, timeout: float | None = None) -> None:  # noqa: B027 - an optional hook: a no-op by default
         """Block until background set-up work (a JIT compile of the NMPC's QP builder) is done.
         Never needed for correct results (the interpreted builder gives the same ones); benchmarks
         call it so that every timed step runs compiled."""
 
-    def prepare_next(self) -> None:
+    def prepare_next(self) -> None:  # noqa: B027 - an optional hook: a no-op by default
         """Preparation phase: the part of the next step's work that does not need the next observation
         (LLA-MPC: the bank's one-step prediction from this step's observation and input,
         :meth:`~llampc.adaptation.LookBack.prepare`), done now, while the caller waits for the next
