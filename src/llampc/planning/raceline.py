@@ -29,10 +29,10 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.interpolate import CubicSpline
 
 from ..errors import LlampcInputError, TrackError
 from ..settings import positive, setting, validate
+from ..tracks.geometry import ClosedPolyline, chord_knots, periodic_spline
 
 DEFAULT_MARGIN = 0.04
 """Default clearance [m] of the race line (the car's centre of mass) to each border.
@@ -96,10 +96,10 @@ def _as_closed_xy(xy, name="centre") -> np.ndarray:
 
 
 def _periodic_spline(xy: np.ndarray):
-    """Periodic cubic spline through the closed polygon ``xy`` (M, 2), chord-length parameter."""
-    closed = np.vstack([xy, xy[:1]])
-    t = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
-    return CubicSpline(t, closed, bc_type="periodic"), t
+    """:func:`~llampc.tracks.geometry.periodic_spline` through the closed polygon ``xy (M, 2)`` and
+    its chord-length knots ``(M + 1,)``."""
+    t = chord_knots(xy)
+    return periodic_spline(xy, t), t
 
 
 def _arc_length_table(spline, t_end: float, n_dense: int):
@@ -222,18 +222,12 @@ class RaceLine:
         return self.xy_at(s), self.psi_at(s), self.kappa_at(s)
 
     def project(self, xy) -> np.ndarray:
-        """Arc length of the nearest line point to each ``xy (..., 2)`` (brute force over the
-        segments, exact point-to-segment projection)."""
+        """Arc length ``(...)`` of the nearest line point to each ``xy (..., 2)``: the exact nearest
+        point of the polyline through ``self.xy`` (global search,
+        :meth:`~llampc.tracks.geometry.ClosedPolyline.project`), ``s_i + t ds`` as in :meth:`xy_at`."""
         xy = np.asarray(xy, float)
-        a = self.xy
-        b = np.roll(self.xy, -1, axis=0)
-        ab = b - a
-        q = xy.reshape(-1, 1, 2)
-        t = np.clip(np.sum((q - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
-        d2 = np.sum((a + t[..., None] * ab - q) ** 2, -1)
-        j = np.argmin(d2, axis=1)
-        s = self.s[j] + t[np.arange(len(j)), j] * self.ds   # consistent with xy_at
-        return self.wrap(s).reshape(xy.shape[:-1])
+        i, t, _ = ClosedPolyline(self.xy).project(xy.reshape(-1, 2))
+        return self.wrap(self.s[i] + t * self.ds).reshape(xy.shape[:-1])
 
 
 def centre_line(centre, step: float = 0.04) -> RaceLine:

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import LlampcInputError
 from ..settings import in_range, non_negative, positive, setting, validate
+from ..tracks.geometry import ClosedPolyline
 
 
 @dataclass(frozen=True)
@@ -109,12 +110,7 @@ class Planner:
         self.length = float(raceline.length)
         self.library = library
         self.K = len(self.s)
-        # closed-loop arrays for interpolation across the start line
-        self._s_ext = np.append(self.s, self.length)
-        self._xy_ext = np.vstack([self.xy, self.xy[:1]])
-        seg = np.diff(self._xy_ext, axis=0)
-        self._seg = seg
-        self._seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+        self._poly = ClosedPolyline(self.xy)
         # three laps end to end (the reference looks ahead from any point of the first): the hot
         # path works on a short slice of these, never wraps and never touches the whole lap
         K, L = self.K, self.length
@@ -174,31 +170,17 @@ class Planner:
         return float(s % self.length), e
 
     def _project(self, xy) -> tuple[float, float, int]:
-        """``(s, e, i)``: arc length ``s`` in ``[s_i, s_{i+1}]`` of the nearest segment ``i``, error ``e``."""
-        K, w = self.K, self.settings.search_window
-        i0 = self._idx
-        if i0 is None or 2 * w + 1 >= K:
-            sl, cand = slice(0, K), None
-        elif w <= i0 < K - w:
-            sl, cand = slice(i0 - w, i0 + w + 1), None
-        else:
-            sl, cand = None, (i0 + np.arange(-w, w + 1)) % K
-        pts, seg, sl2 = ((self._xy_ext[sl], self._seg[sl], self._seg_len2[sl]) if cand is None
-                         else (self._xy_ext[cand], self._seg[cand], self._seg_len2[cand]))
-        rel = xy - pts
-        t = np.clip(np.einsum("ij,ij->i", rel, seg) / sl2, 0.0, 1.0)
-        d = rel - t[:, None] * seg
-        dist2 = np.einsum("ij,ij->i", d, d)
-        j = int(np.argmin(dist2))
-        if i0 is not None and dist2[j] > 0.25:  # lost (> 0.5 m away): global search
-            self._idx = None
-            return self._project(xy)
-        i = int(j + sl.start) if cand is None else int(cand[j])
-        self._idx = i
-        s = self.s[i] + t[j] * np.sqrt(self._seg_len2[i])
-        g = self._seg[i]
-        cross = g[0] * rel[j, 1] - g[1] * rel[j, 0]
-        return float(s), float(np.sign(cross) * np.sqrt(dist2[j])), i
+        """``(s, e, i)``: arc length ``s`` in ``[s_i, s_{i+1}]`` of the nearest segment ``i``, error ``e``.
+
+        The search covers ``search_window`` segments either side of the last match and is global at
+        the first call, after :meth:`reset`, and when the car is lost (more than 0.5 m away)."""
+        hint = None if self._idx is None else [self._idx]
+        i, t, d2 = self._poly.project(xy[None], hint, self.settings.search_window, lost=0.5)
+        i = self._idx = int(i[0])
+        s = self.s[i] + t[0] * np.sqrt(self._poly.seg_len2[i])
+        g, rel = self._poly.seg[i], xy - self.xy[i]
+        cross = g[0] * rel[1] - g[1] * rel[0]
+        return float(s), float(np.sign(cross) * np.sqrt(d2[0])), i
 
     def reset(self) -> None:
         """Forget the projection hint (call at the start of a race)."""

@@ -12,14 +12,15 @@ Conventions: ``left`` is left of the driving direction (the direction of increas
 
 from __future__ import annotations
 
-from bisect import bisect_right
 import math
+from bisect import bisect_right
 
 import numpy as np
-from scipy.interpolate import CubicSpline, make_smoothing_spline
+from scipy.interpolate import make_smoothing_spline
 from scipy.spatial import cKDTree
 
 from ..errors import TrackError
+from .geometry import ClosedPolyline, chord_knots, periodic_spline, segments_intersect
 
 MIN_POINTS = 10
 """Fewest centre points a track may have."""
@@ -40,47 +41,6 @@ _NEWTON_ITERS = 30
 
 def _fail(where: str, problem: str):
     raise TrackError(f"{where}: {problem}")
-
-
-def _segments_intersect(p: np.ndarray, s: np.ndarray | None = None, period: float = 0.0,
-                        min_sep: float = 0.0) -> tuple[int, int] | None:
-    """First pair ``(i, j)`` of non-adjacent segments of the closed polyline ``p (M, 2)`` that cross
-    (proper crossings or touching), or ``None``. Candidate pairs come from a k-d tree on the segment
-    midpoints, so this is ``O(M log M)`` for well-spread polylines. With ``s (M,)`` (a parameter of
-    period ``period``), pairs closer than ``min_sep`` in ``s`` are ignored (local folds)."""
-    m = len(p)
-    a, b = p, np.roll(p, -1, axis=0)
-    seg_len = np.linalg.norm(b - a, axis=1)
-    mid = 0.5 * (a + b)
-    pairs = cKDTree(mid).query_pairs(float(seg_len.max()) * (1 + 1e-9), output_type="ndarray")
-    if len(pairs) == 0:
-        return None
-    i, j = pairs[:, 0], pairs[:, 1]
-    gap = np.abs(i - j)
-    keep = (gap != 1) & (gap != m - 1)
-    if s is not None and min_sep > 0:
-        sep = np.abs(s[i] - s[j])
-        keep &= np.minimum(sep, period - sep) >= min_sep
-    i, j = i[keep], j[keep]
-    if len(i) == 0:
-        return None
-
-    def orient(o, q, r):
-        return (q[:, 0] - o[:, 0]) * (r[:, 1] - o[:, 1]) - (q[:, 1] - o[:, 1]) * (r[:, 0] - o[:, 0])
-
-    eps = 1e-12 * float(np.max(np.ptp(p, axis=0))) ** 2
-    d1, d2 = orient(a[j], b[j], a[i]), orient(a[j], b[j], b[i])
-    d3, d4 = orient(a[i], b[i], a[j]), orient(a[i], b[i], b[j])
-    hit = (d1 * d2 <= eps) & (d3 * d4 <= eps)
-    # exclude collinear non-overlapping pairs (all four orientations ~0 but disjoint boxes)
-    lo_i, hi_i = np.minimum(a[i], b[i]), np.maximum(a[i], b[i])
-    lo_j, hi_j = np.minimum(a[j], b[j]), np.maximum(a[j], b[j])
-    boxes = np.all((lo_i <= hi_j) & (lo_j <= hi_i), axis=1)
-    hit &= boxes
-    if not np.any(hit):
-        return None
-    k = int(np.argmax(hit))
-    return int(i[k]), int(j[k])
 
 
 def _surface_overlap(c, wl, wr, s, length, min_sep, normal):
@@ -108,11 +68,10 @@ def _surface_overlap(c, wl, wr, s, length, min_sep, normal):
     return int(min(i[k], j[k])), int(max(i[k], j[k])), float(dist[k]), float(wi[k] + wj[k])
 
 
-def _periodic_spline(points: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Coefficients ``(M, 4, 2)`` of the periodic cubic through ``points (M, 2)`` at knots
-    ``u (M+1,)``; on segment ``i`` with ``t = s - u[i]``: ``c = ((a t + b) t + c1) t + d``."""
-    cs = CubicSpline(u, np.vstack([points, points[:1]]), bc_type="periodic", axis=0)
-    return np.ascontiguousarray(np.transpose(cs.c, (1, 0, 2)))
+def _coefficients(points: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """Coefficients ``(M, 4, 2)`` of :func:`periodic_spline` through ``points (M, 2)`` at ``knots``;
+    on segment ``i`` with ``t = s - knots[i]``: ``c = ((a t + b) t + c1) t + d``."""
+    return np.ascontiguousarray(np.transpose(periodic_spline(points, knots).c, (1, 0, 2)))
 
 
 def _segment_arc_lengths(coef: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -163,6 +122,34 @@ def _close_loop(points: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray]
     return points, keep
 
 
+def _checked_widths(w, side: str, n: int, keep: np.ndarray, where: str) -> np.ndarray:
+    """The widths ``w`` (scalar or ``(n,)``) of the centre points kept by :func:`_close_loop`,
+    checked finite and > 0."""
+    w = np.asarray(w, dtype=float)
+    if w.ndim == 0:
+        w = np.full(n, float(w))
+    if w.shape != (n,):
+        _fail(where, f"{side} must have shape ({n},) like the centre line, got {w.shape}")
+    w = w[keep]
+    if not np.all(np.isfinite(w)):
+        _fail(where, f"{side}[{int(np.argmax(~np.isfinite(w)))}] is not finite (NaN or inf)")
+    if np.any(w <= 0):
+        i = int(np.argmax(w <= 0))
+        _fail(where, f"{side}[{i}] = {w[i]:.4g} m: widths must be > 0")
+    return w
+
+
+def _refuse_crossings(poly: np.ndarray, where: str, what: str, s=None, period: float = 0.0,
+                      min_sep: float = 0.0, why: str = "") -> None:
+    """Raise :class:`TrackError` when the closed polyline ``poly`` crosses itself (see
+    :func:`~llampc.tracks.geometry.segments_intersect` for ``s``, ``period``, ``min_sep``)."""
+    hit = segments_intersect(poly, s, period, min_sep)
+    if hit is not None:
+        x, y = poly[hit[0]]
+        _fail(where, f"self-intersecting {what}: segments {hit[0]} and {hit[1]} cross "
+                     f"near ({x:.3f}, {y:.3f}){why}")
+
+
 class Track:
     """A closed race track: centre line, widths to the left and right border, arc length.
 
@@ -180,32 +167,20 @@ class Track:
     """
 
     __slots__ = ("name", "centre", "w_left", "w_right", "s", "length", "_coef", "_coef_rows", "_knots",
-                 "_seg_len", "_win", "_tree", "_cx", "_cy", "_where", "_knots_py", "_w_py")
+                 "_seg_len", "_win", "_poly", "_where", "_knots_py", "_w_py")
 
     def __init__(self, centre, w_left, w_right, name: str = "track", *, where: str | None = None):
         where = where or f"track {name!r}"
         centre = np.asarray(centre, dtype=float)
         points, keep = _close_loop(centre, where)
-        widths = []
-        for side, w in (("w_left", w_left), ("w_right", w_right)):
-            w = np.asarray(w, dtype=float)
-            if w.ndim == 0:
-                w = np.full(len(centre), float(w))
-            if w.shape != (len(centre),):
-                _fail(where, f"{side} must have shape ({len(centre)},) like the centre line, got {w.shape}")
-            w = w[keep]
-            if not np.all(np.isfinite(w)):
-                _fail(where, f"{side}[{int(np.argmax(~np.isfinite(w)))}] is not finite (NaN or inf)")
-            if np.any(w <= 0):
-                i = int(np.argmax(w <= 0))
-                _fail(where, f"{side}[{i}] = {w[i]:.4g} m: widths must be > 0")
-            widths.append(w)
+        w_left, w_right = (_checked_widths(w, side, len(centre), keep, where)
+                           for side, w in (("w_left", w_left), ("w_right", w_right)))
         set_ = object.__setattr__
         set_(self, "_where", where)
         set_(self, "name", str(name))
         coef, knots = self._fit(points)
         m = len(points)
-        self._set_arrays(points, widths[0], widths[1], knots[:-1])
+        self._set_arrays(points, w_left, w_right, knots[:-1])
         set_(self, "length", float(knots[-1]))
         set_(self, "_coef", coef)
         set_(self, "_knots", knots)
@@ -214,31 +189,29 @@ class Track:
         set_(self, "_seg_len", np.diff(knots))
         set_(self, "_coef_rows", [tuple(r) for r in coef.transpose(0, 2, 1).reshape(m, 8).tolist()])
         set_(self, "_win", int(min(m // 2 - 2, math.ceil(_SEARCH_WINDOW_M / float(np.min(np.diff(knots)))))))
-        set_(self, "_tree", None)
-        w = self._win
-        set_(self, "_cx", np.concatenate([points[-w:, 0], points[:, 0], points[:w + 2, 0]]))
-        set_(self, "_cy", np.concatenate([points[-w:, 1], points[:, 1], points[:w + 2, 1]]))
-        hit = _segments_intersect(points)
-        if hit is not None:
-            x, y = points[hit[0]]
-            _fail(where, f"self-intersecting centre line: segments {hit[0]} and {hit[1]} cross "
-                         f"near ({x:.3f}, {y:.3f})")
-        # Borders offset from the centre line fold locally where a bend is tighter than the width
-        # (ETHZ has 0.17 m radii with 0.185 m half-width); only crossings between parts of the
-        # border that are far apart along the track (overlapping track) are refused here.
+        set_(self, "_poly", ClosedPolyline(points))
+        self._refuse_overlaps()
+
+    def _refuse_overlaps(self):
+        """Raise :class:`TrackError` when the centre line, a border or the track surface overlaps
+        itself.
+
+        Borders offset from the centre line fold locally where a bend is tighter than the width
+        (ETHZ has 0.17 m radii with 0.185 m half-width); only crossings between parts of the border
+        that are far apart along the track (overlapping track) are refused."""
+        _refuse_crossings(self.centre, self._where, "centre line")
         left, right = self.border_polylines()
         fold = 4.0 * float(np.max(self.w_left + self.w_right))
         for side, poly in (("left", left), ("right", right)):
-            hit = _segments_intersect(poly, self.s, self.length, fold)
-            if hit is not None:
-                x, y = poly[hit[0]]
-                _fail(where, f"self-intersecting {side} border: segments {hit[0]} and {hit[1]} cross "
-                             f"near ({x:.3f}, {y:.3f}): the track overlaps itself")
-        hit = _surface_overlap(points, self.w_left, self.w_right, self.s, self.length, fold, self.normal(self.s))
+            _refuse_crossings(poly, self._where, f"{side} border", self.s, self.length, fold,
+                              ": the track overlaps itself")
+        hit = _surface_overlap(self.centre, self.w_left, self.w_right, self.s, self.length, fold,
+                               self.normal(self.s))
         if hit is not None:
             i, j, d, w = hit
-            _fail(where, f"self-intersecting track surface: centre points {i} and {j} are {d:.3g} m apart but their "
-                         f"facing half-widths add up to {w:.3g} m: the track overlaps itself")
+            _fail(self._where, f"self-intersecting track surface: centre points {i} and {j} are {d:.3g} m "
+                               f"apart but their facing half-widths add up to {w:.3g} m: the track "
+                               "overlaps itself")
 
     # -- construction helpers -------------------------------------------------------------------
     def _set_arrays(self, centre, w_left, w_right, s):
@@ -251,17 +224,16 @@ class Track:
     def _fit(points: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """Periodic cubic through ``points``, refitted until its parameter is its arc length.
         Returns ``(coef (M,4,2), knots (M+1,))``."""
-        chord = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
-        knots = np.concatenate([[0.0], np.cumsum(chord)])
+        knots = chord_knots(points)
         for _ in range(iterations):
-            coef = _periodic_spline(points, knots)
+            coef = _coefficients(points, knots)
             arcs = _segment_arc_lengths(coef, np.diff(knots))
             new = np.concatenate([[0.0], np.cumsum(arcs)])
             done = np.max(np.abs(new - knots)) < 1e-12 * new[-1]
             knots = new
             if done:
                 break
-        return _periodic_spline(points, knots), knots
+        return _coefficients(points, knots), knots
 
     def __setattr__(self, key, value):
         raise AttributeError(f"Track is immutable (cannot set {key!r})")
@@ -294,7 +266,7 @@ class Track:
         pts, keep = _close_loop(c, where)
         tangent = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
         sides = []
-        for label, b in (("inner", bi[keep]), ("outer", bo[keep])):
+        for b in (bi[keep], bo[keep]):
             off = b - pts
             cross = tangent[:, 0] * off[:, 1] - tangent[:, 1] * off[:, 0]
             sides.append(np.sign(cross))
@@ -310,11 +282,7 @@ class Track:
         w_right = np.linalg.norm(right - c, axis=1)
         track = cls(c, w_left, w_right, name, where=where)
         for label, b in (("inner", bi[keep]), ("outer", bo[keep])):
-            hit = _segments_intersect(b)
-            if hit is not None:
-                x, y = b[hit[0]]
-                _fail(where, f"self-intersecting {label} border: segments {hit[0]} and {hit[1]} cross "
-                             f"near ({x:.3f}, {y:.3f})")
+            _refuse_crossings(b, where, f"{label} border")
         return track
 
     @classmethod
@@ -326,7 +294,7 @@ class Track:
     # -- evaluation -----------------------------------------------------------------------------
     def _locate(self, s):
         s = np.mod(np.asarray(s, dtype=float), self.length)
-        idx = np.clip(np.searchsorted(self._knots, s, side="right") - 1, 0, len(self.centre) - 1)
+        idx = np.minimum(np.maximum(self._knots.searchsorted(s, "right") - 1, 0), len(self.centre) - 1)
         return idx, s - self._knots[idx]
 
     def _eval(self, s, order: int = 1):
@@ -387,131 +355,76 @@ class Track:
         return self.centre + self.w_left[:, None] * nrm, self.centre - self.w_right[:, None] * nrm
 
     # -- projection -----------------------------------------------------------------------------
-    def _newton(self, p, s0):
-        """Vectorised Newton on ``|c(s) - p|^2``: ``p (N, 2)``, ``s0 (N,)`` -> ``s (N,)`` (wrapped)."""
-        s = np.mod(s0, self.length)
-        hmax = float(np.max(self._seg_len))
+    def _newton(self, p: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """Newton on ``|c(s) - p|^2`` for ``p (N, 2)`` from the knots of the centre points ``seg (N,)``
+        -> ``s (N,)`` in ``[0, length)``; steps clipped to twice the length of the start segment.
+
+        The batch iterates until every point's step is below ``1e-12 length``, so a point that has
+        converged may take further sub-ulp steps while others finish: its last bits (a few 1e-16 m)
+        can depend on its batch. Kept so on purpose: the planner's corridor comes from one batch
+        call, and stopping each point on its own moves some of those by an ulp, which changes race
+        results. A single point takes exactly the steps of the per-step (race) path."""
+        L, m, knots = self.length, len(self.centre), self._knots
+        s = knots[seg]
+        hmax = self._seg_len[seg] * 2.0
         for _ in range(_NEWTON_ITERS):
-            pos, d1, d2 = self._eval(s, order=2)
-            r = pos - p
-            g = np.sum(r * d1, axis=-1)
-            v2 = np.sum(d1 * d1, axis=-1)
-            h = v2 + np.sum(r * d2, axis=-1)
-            h = np.where(h > 0.1 * v2, h, v2)
-            step = np.clip(-g / h, -hmax, hmax)
-            s = np.mod(s + step, self.length)
-            if np.max(np.abs(step)) < 1e-12 * self.length:
+            k = np.minimum(np.maximum(knots.searchsorted(s, "right") - 1, 0), m - 1)
+            c = self._coef[k]                                                  # (N, 4, 2)
+            t = (s - knots[k])[:, None]
+            a, b = c[:, 0], c[:, 1]
+            r = ((a * t + b) * t + c[:, 2]) * t + c[:, 3] - p                   # (N, 2): c(s) - p
+            d1 = (3 * a * t + 2 * b) * t + c[:, 2]
+            d2 = 6 * a * t + 2 * b
+            x, y, x1, y1 = r[:, 0], r[:, 1], d1[:, 0], d1[:, 1]
+            v2 = x1 * x1 + y1 * y1
+            h = v2 + x * d2[:, 0] + y * d2[:, 1]
+            h = np.where(h < 0.1 * v2, v2, h)
+            step = np.minimum(np.maximum(-(x * x1 + y * y1) / h, -hmax), hmax)
+            s = np.mod(s + step, L)
+            if np.abs(step).max() < 1e-12 * L:
                 break
         return s
 
-    def _signed(self, p, s):
+    def _signed(self, p: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Signed distance ``(N,)`` of ``p (N, 2)`` from the centre line along the normal at ``s (N,)``
+        (> 0 left). The norm of the tangent is :func:`math.hypot` (correctly rounded, unlike numpy's
+        hypot or norm, so a point gives the same bits alone or in a batch)."""
         pos, d1 = self._eval(s)
-        r = p - pos
-        return (d1[..., 0] * r[..., 1] - d1[..., 1] * r[..., 0]) / np.linalg.norm(d1, axis=-1)
+        x, y = p[:, 0] - pos[:, 0], p[:, 1] - pos[:, 1]
+        x1, y1 = d1[:, 0], d1[:, 1]
+        speed = np.fromiter(map(math.hypot, x1.tolist(), y1.tolist()), dtype=float, count=len(s))
+        return (x1 * y - y1 * x) / speed
 
-    def _nearest_knot(self, px: float, py: float) -> int:
-        if self._tree is None:
-            object.__setattr__(self, "_tree", cKDTree(self.centre))
-        return int(self._tree.query((px, py))[1])
-
-    def _project_one(self, px: float, py: float, s_hint: float | None):
-        """Scalar fast path: nearest centre point (near ``s_hint`` when given), then Newton in plain
-        floats."""
-        m, L, knots = len(self.centre), self.length, self._knots
-        if s_hint is None:
-            seg = self._nearest_knot(px, py)
-        else:
-            i = bisect_right(self._knots_py, s_hint % L) - 1
-            w = self._win
-            # padded copies: window [i - w, i + w + 1] of the loop is the slice [i, i + 2w + 2)
-            cx, cy = self._cx[i:i + 2 * w + 2], self._cy[i:i + 2 * w + 2]
-            dx, dy = cx - px, cy - py
-            j = int(np.argmin(dx * dx + dy * dy))
-            if j == 0 or j == 2 * w + 1:          # hint too far off: search everywhere
-                seg = self._nearest_knot(px, py)
-            else:
-                seg = (i - w + j) % m
-        s = float(knots[seg])
-        rows, kl = self._coef_rows, self._knots_py
-        hmax = float(self._seg_len[seg]) * 2.0
-        for _ in range(_NEWTON_ITERS):
-            k = bisect_right(kl, s) - 1
-            if k >= m:
-                k = m - 1
-            elif k < 0:
-                k = 0
-            ax, bx, cx, dx, ay, by, cy, dy = rows[k]
-            t = s - kl[k]
-            x = ((ax * t + bx) * t + cx) * t + dx - px
-            y = ((ay * t + by) * t + cy) * t + dy - py
-            x1 = (3 * ax * t + 2 * bx) * t + cx
-            y1 = (3 * ay * t + 2 * by) * t + cy
-            x2 = 6 * ax * t + 2 * bx
-            y2 = 6 * ay * t + 2 * by
-            g = x * x1 + y * y1
-            v2 = x1 * x1 + y1 * y1
-            h = v2 + x * x2 + y * y2
-            if h < 0.1 * v2:
-                h = v2
-            step = -g / h
-            if step > hmax:
-                step = hmax
-            elif step < -hmax:
-                step = -hmax
-            s = (s + step) % L
-            if abs(step) < 1e-12 * L:
-                break
-        k = min(max(bisect_right(kl, s) - 1, 0), m - 1)
-        ax, bx, cx, dx, ay, by, cy, dy = rows[k]
-        t = s - kl[k]
-        x = px - (((ax * t + bx) * t + cx) * t + dx)
-        y = py - (((ay * t + by) * t + cy) * t + dy)
-        x1 = (3 * ax * t + 2 * bx) * t + cx
-        y1 = (3 * ay * t + 2 * by) * t + cy
-        return s, (x1 * y - y1 * x) / math.hypot(x1, y1)
-
-    def _project_many(self, p: np.ndarray, s_hint):
-        """``p (N, 2)``, ``s_hint (N,)`` or ``None`` -> ``(s (N,), n (N,))``."""
-        m = len(self.centre)
-        if self._tree is None:
-            object.__setattr__(self, "_tree", cKDTree(self.centre))
-        _, seg = self._tree.query(p)
+    def _project(self, p: np.ndarray, s_hint) -> tuple[np.ndarray, np.ndarray]:
+        """``p (N, 2)``, ``s_hint (N,)`` or ``None`` -> ``(s (N,), n (N,))``: the nearest centre
+        point (in the window around the hint's segment, see :meth:`ClosedPolyline.project`), then
+        Newton on the spline."""
+        hint = None
         if s_hint is not None:
-            # the global nearest centre point is also the nearest in the window when it lies inside
-            # the window; only the other rows need the windowed search
-            sh = np.mod(np.broadcast_to(np.asarray(s_hint, dtype=float), p.shape[:1]), self.length)
-            i = np.clip(np.searchsorted(self._knots, sh, side="right") - 1, 0, m - 1)
-            w = self._win
-            far = np.flatnonzero(np.abs((seg - i + m // 2) % m - m // 2) > w)
-            if len(far):
-                offs = np.arange(-w, w + 2)
-                idx = (i[far, None] + offs[None, :]) % m                           # (F, K)
-                d2 = np.sum((self.centre[idx] - p[far, None, :]) ** 2, axis=-1)
-                j = np.argmin(d2, axis=1)
-                inner = (j > 0) & (j < len(offs) - 1)      # at the window edge: keep the global one
-                seg[far[inner]] = idx[inner, j[inner]]
-        s = self._newton(p, self._knots[seg])
+            hint = np.searchsorted(self._knots, np.mod(s_hint, self.length), side="right") - 1
+        seg, _, _ = self._poly.project(p, hint, self._win, vertices_only=True, edge_is_lost=True)
+        s = self._newton(p, seg)
         return s, self._signed(p, s)
 
     def project(self, xy, s_hint=None):
         """Arc length and signed lateral offset of points ``xy (*S, 2)`` [m] -> ``(s (*S,), n (*S,))``,
         ``s`` in ``[0, length)``, ``n > 0`` left of the centre line. The foot point is the nearest
-        point of the centre line (from the nearest centre point, refined by Newton on the spline).
+        point of the centre line (from the nearest centre point, refined by Newton on the spline);
+        in a batch a point's result can differ from its result alone by a few 1e-16 m (see
+        :meth:`_newton`).
 
         With ``s_hint`` (scalar or ``(*S,)``, e.g. the previous ``s``) the search is local (within
         about 1 m of arc length around the hint) and falls back to a global search when the nearest
-        point lies at the edge of that window; a single point with a hint costs tens of microseconds.
+        centre point lies at the edge of that window (see benchmarks/README.md for its cost).
         """
         xy = np.asarray(xy, dtype=float)
         if xy.shape[-1:] != (2,):
             raise TrackError(f"{self._where}: project() needs points of shape (..., 2), got {xy.shape}")
-        if xy.ndim == 1 and (s_hint is None or np.ndim(s_hint) == 0):
-            s, n = self._project_one(float(xy[0]), float(xy[1]), None if s_hint is None else float(s_hint))
-            return np.float64(s), np.float64(n)
         shape = xy.shape[:-1]
-        p = xy.reshape(-1, 2)
         hint = None if s_hint is None else np.broadcast_to(np.asarray(s_hint, dtype=float), shape).reshape(-1)
-        s, n = self._project_many(p, hint)
+        s, n = self._project(xy.reshape(-1, 2), hint)
+        if not shape:
+            return np.float64(s[0]), np.float64(n[0])
         return s.reshape(shape), n.reshape(shape)
 
     def is_inside(self, xy, half_width: float = 0.0, s_hint=None):
