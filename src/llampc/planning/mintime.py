@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import in_range, positive, setting, validate
 from ..vehicle import ORCA, ORCA_LIMITS, InputLimits, VehicleParams
-from ..vehicle.dynamics import dynamic_bicycle
+from ..vehicle.dynamics import casadi_ops, dynamic_bicycle
 
 
 @dataclass(frozen=True)
@@ -101,17 +101,11 @@ def _spatial_rhs(params: VehicleParams):
     n, chi, vx, vy, om, delta = (z[i] for i in range(6))
     d, r = w[0], w[1]
     x6 = ca.vertcat(0, 0, chi, vx, vy, om)  # position is irrelevant to the body dynamics
-    xdot = dynamic_bicycle(x6, ca.vertcat(d, delta), ca.DM(params.theta), ca.DM(params.fixed), _ops())
+    xdot = dynamic_bicycle(x6, ca.vertcat(d, delta), ca.DM(params.theta), ca.DM(params.fixed), casadi_ops())
     sdot = (vx * ca.cos(chi) - vy * ca.sin(chi)) / (1 - n * kap)
     dz = ca.vertcat((vx * ca.sin(chi) + vy * ca.cos(chi)) / sdot, om / sdot - kap,
                     xdot[3] / sdot, xdot[4] / sdot, xdot[5] / sdot, r / sdot)
     return ca.Function("f_s", [z, w, kap], [dz, 1 / sdot])
-
-
-def _ops():
-    from ..vehicle.dynamics import _casadi_ops
-
-    return _casadi_ops()
 
 
 def _rk4_interval(f, h: float, substeps: int):
@@ -203,3 +197,178 @@ def _lap(track, s, zs, ws, dt, success, status, iters) -> MinTimeLap:
     t = np.concatenate([[0.0], np.cumsum(dt)[:-1]])
     return MinTimeLap(success, status, float(np.sum(dt)), s, zs[:, 0], zs[:, 1], zs[:, 2], zs[:, 3], zs[:, 4],
                       zs[:, 5], ws[:, 0], ws[:, 1], t, xy, heading + zs[:, 1], iters)
+
+
+# ---------------------------------------------------------------------------------------------
+# a library of laps over a friction grid
+# ---------------------------------------------------------------------------------------------
+MU_FACTORS = (1.2, 1.0, 0.85, 0.7, 0.55, 0.4)
+"""Default friction grid of :func:`build_min_time_library`, as factors on the nominal ``Df, Dr``
+(solved in this order, each warm-started from the previous one)."""
+
+
+@dataclass(frozen=True)
+class MinTimeLibrary:
+    """Minimum-time laps for a grid of friction coefficients, on one grid of centre-line nodes.
+
+    ``s (K,)`` centre-line arc length of the nodes [m]; ``centre (K, 2)``, ``normal (K, 2)`` the
+    centre points and left unit normals there; ``length`` [m]; ``mus (L,)`` increasing; ``n (L, K)``
+    lateral offsets [m] and ``v (L, K)`` speeds over ground [m/s] of the laps; ``lap_times (L,)``
+    [s]. The trajectory at any ``mu`` is the linear interpolation in ``mu`` of the neighbouring
+    laps' offsets and speeds, node by node (clamped at the grid's ends), so it moves continuously
+    as a friction estimate moves.
+    """
+
+    s: np.ndarray
+    centre: np.ndarray
+    normal: np.ndarray
+    length: float
+    mus: np.ndarray
+    n: np.ndarray
+    v: np.ndarray
+    lap_times: np.ndarray
+
+    def __post_init__(self):
+        for name in ("s", "centre", "normal", "mus", "n", "v", "lap_times"):
+            a = np.array(getattr(self, name), dtype=float)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        L, K = len(self.mus), len(self.s)
+        if self.n.shape != (L, K) or self.v.shape != (L, K) or self.centre.shape != (K, 2):
+            raise LlampcInputError(f"MinTimeLibrary: need n, v of shape {(L, K)} and centre (K, 2)")
+        if L > 1 and np.any(np.diff(self.mus) <= 0):
+            raise LlampcInputError("MinTimeLibrary.mus must be strictly increasing")
+
+    def interpolation(self, mu: float) -> tuple[int, int, float]:
+        """``(i, j, f)``: the lap at ``mu`` is ``(1 - f) lap[i] + f lap[j]`` (clamped at the ends)."""
+        mu = float(mu)
+        if not math.isfinite(mu):
+            raise LlampcInputError(f"mu must be finite, got {mu!r}")
+        m = self.mus
+        if len(m) == 1 or mu <= m[0]:
+            return 0, 0, 0.0
+        if mu >= m[-1]:
+            return len(m) - 1, len(m) - 1, 0.0
+        j = int(np.searchsorted(m, mu))
+        return j - 1, j, (mu - m[j - 1]) / (m[j] - m[j - 1])
+
+    def trajectory(self, mu: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(xy (K, 2) [m], v (K,) [m/s])`` of the lap at ``mu``."""
+        a, b, f = self.interpolation(mu)
+        n = (1 - f) * self.n[a] + f * self.n[b]
+        v = (1 - f) * self.v[a] + f * self.v[b]
+        return self.centre + n[:, None] * self.normal, v
+
+    def speed(self, mu: float) -> np.ndarray:
+        """Speeds ``(K,)`` of the lap at ``mu`` (the interface of a speed-profile library)."""
+        return self.trajectory(mu)[1]
+
+
+def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
+                           settings: MinTimeSettings = MinTimeSettings(), factors=MU_FACTORS,
+                           progress=None) -> MinTimeLibrary:
+    """Solve :func:`min_time_lap` at each friction factor of ``factors`` (on ``Df, Dr``), each
+    warm-started from the previous. A factor whose solve fails is left out (with a warning); a
+    library needs at least one. ``progress(i, total, text)`` is called after each solve."""
+    import warnings
+
+    laps, mus = [], []
+    warm = None
+    for i, f in enumerate(factors):
+        p = params.scaled(Df=f, Dr=f)
+        lap = min_time_lap(track, p, limits, settings, warm=warm)
+        if not lap.success and warm is not None:  # a poor warm start: try cold once
+            lap = min_time_lap(track, p, limits, settings)
+        if lap.success:
+            laps.append(lap)
+            mus.append(float(p.mu))
+            warm = lap
+        else:
+            warnings.warn(f"minimum-time lap at Df, Dr x {f} did not converge ({lap.status}); left out",
+                          RuntimeWarning, stacklevel=2)
+        if progress is not None:
+            progress(i + 1, len(factors), f"min-time lap at mu = {p.mu:.3f}: {lap.lap_time:.3f} s")
+    if not laps:
+        raise LlampcInputError(f"no minimum-time lap converged on track {getattr(track, 'name', '?')!r}")
+    order = np.argsort(mus)
+    s = laps[0].s
+    centre, _, _, _ = track.interpolate(s)
+    return MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length,
+                          mus=np.asarray(mus)[order], n=np.stack([laps[i].n for i in order]),
+                          v=np.stack([np.hypot(laps[i].vx, laps[i].vy) for i in order]),
+                          lap_times=np.array([laps[i].lap_time for i in order]))
+
+
+MIN_TIME_CACHE_FORMAT = 1
+"""Version of the min-time cache-entry layout (bump to invalidate old entries)."""
+
+
+def min_time_cache_key(track, params: VehicleParams, limits: InputLimits, settings: MinTimeSettings,
+                       factors) -> str:
+    """Hex SHA-256 of every input of :func:`build_min_time_library` and of the package version."""
+    import dataclasses
+    import hashlib
+
+    from .. import __version__
+    from ..settings import to_dict
+    from .cache import _feed
+
+    h = hashlib.sha256()
+    _feed(h, {"kind": "min-time", "format": MIN_TIME_CACHE_FORMAT, "version": __version__})
+    _feed(h, [np.asarray(track.centre), np.asarray(track.w_left), np.asarray(track.w_right)])
+    _feed(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
+    _feed(h, dataclasses.asdict(limits))
+    _feed(h, to_dict(settings))
+    _feed(h, [float(f) for f in factors])
+    return h.hexdigest()
+
+
+_LIB_ARRAYS = ("s", "centre", "normal", "mus", "n", "v", "lap_times")
+
+
+def plan_min_time(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
+                  settings: MinTimeSettings = MinTimeSettings(), factors=MU_FACTORS, use_cache: bool = True,
+                  progress=None) -> MinTimeLibrary:
+    """:func:`build_min_time_library`, from the on-disk cache when an entry for exactly these
+    inputs exists (``$LLAMPC_CACHE_DIR/planning/mintime-*.npz``, written atomically; an entry
+    that cannot be read or is for another key is rebuilt)."""
+    from ..fileio import atomic_write
+    from .cache import cache_dir
+
+    key = min_time_cache_key(track, params, limits, settings, factors)
+    path = cache_dir() / "planning" / f"mintime-{key[:32]}.npz"
+    if use_cache:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return MinTimeLibrary(length=float(z["length"]), **{k: z[k] for k in _LIB_ARRAYS})
+        except Exception:  # missing, corrupt, truncated or foreign: rebuild
+            pass
+    lib = build_min_time_library(track, params, limits, settings, factors, progress)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, lambda f: np.savez(f, key=np.array(key), length=np.array(lib.length),
+                                                  **{k: getattr(lib, k) for k in _LIB_ARRAYS}))
+        except OSError:  # a read-only or full cache folder must not stop a race
+            pass
+    return lib
+
+
+def raceline_of(library: MinTimeLibrary, mu: float):
+    """The lap at ``mu`` as a :class:`~llampc.planning.RaceLine` (its points are the library's
+    nodes, so a planner built on it keeps their indices; ``offset`` is the lateral offset)."""
+    from .raceline import RaceLine
+
+    xy, _ = library.trajectory(mu)
+    closed = np.vstack([xy, xy[:1]])
+    seg = np.diff(closed, axis=0)
+    ds = np.linalg.norm(seg, axis=1)
+    s = np.concatenate([[0.0], np.cumsum(ds[:-1])])
+    psi = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    turn = np.angle(np.exp(1j * (heading - np.roll(heading, 1))))  # turn at each point [rad]
+    kappa = turn / (0.5 * (ds + np.roll(ds, 1)))
+    a, b, f = library.interpolation(mu)
+    offset = (1 - f) * library.n[a] + f * library.n[b]
+    return RaceLine(xy=xy, s=s, psi=psi, kappa=kappa, length=float(ds.sum()), offset=offset)

@@ -105,23 +105,17 @@ class Planner:
             raise ValueError(f"dt must be > 0, got {dt}")
         self.settings = settings
         self.H, self.dt = int(horizon), float(dt)
-        self.xy = np.asarray(raceline.xy, float)
-        self.s = np.asarray(raceline.s, float)
-        self.length = float(raceline.length)
         self.library = library
-        self.K = len(self.s)
-        self._poly = ClosedPolyline(self.xy)
-        # three laps end to end (the reference looks ahead from any point of the first): the hot
-        # path works on a short slice of these, never wraps and never touches the whole lap
-        K, L = self.K, self.length
-        self._s3 = np.concatenate([self.s, self.s + L, self.s + 2 * L, [3 * L]])
-        xyc = self.xy[:, 0] + 1j * self.xy[:, 1]
-        self._xy3 = np.concatenate([xyc, xyc, xyc, xyc[:1]])
-        self._ds3 = np.diff(self._s3)
+        self._set_path(np.asarray(raceline.xy, float), np.asarray(raceline.s, float), float(raceline.length))
+        K = self.K
+        self._moving = callable(getattr(library, "trajectory", None))
+        """A library whose path moves with mu (a :class:`~llampc.planning.mintime.MinTimeLibrary`)."""
+        self._path_mu = None
         self._window = 48
         """Race-line segments of the first look-ahead slice (doubled while too short)."""
-        # corridor of each race-line point, from the track point it projects to
-        s_trk, _ = track.project(self.xy)
+        # corridor of each race-line point, from the track point it projects to (a moving path's
+        # points are offsets of centre-line nodes along the normal: the corridor is the node's)
+        s_trk = np.asarray(library.s, float) if self._moving else track.project(self.xy)[0]
         c, _, wl, wr = track.interpolate(s_trk)
         n = track.normal(s_trk)
         shrink = settings.half_width + settings.boundary_margin
@@ -140,6 +134,27 @@ class Planner:
             self._lib_v3 = None
 
     # -- helpers ----------------------------------------------------------------------------
+    def _set_path(self, xy: np.ndarray, s: np.ndarray, length: float) -> None:
+        """The race-line points ``xy (K, 2)`` at arc lengths ``s (K,)`` of a lap of ``length``, and
+        their three-lap form: the hot path works on a short slice of it (the reference looks ahead
+        from any point of the first lap), never wraps and never touches the whole lap."""
+        self.xy, self.s, self.length, self.K = xy, s, length, len(s)
+        self._poly = ClosedPolyline(xy)
+        self._s3 = np.concatenate([s, s + length, s + 2 * length, [3 * length]])
+        xyc = xy[:, 0] + 1j * xy[:, 1]
+        self._xy3 = np.concatenate([xyc, xyc, xyc, xyc[:1]])
+        self._ds3 = np.diff(self._s3)
+
+    def _follow(self, mu: float) -> None:
+        """Move a moving library's path to ``mu`` (its points keep their indices, so the
+        projection hint stays valid)."""
+        if mu == self._path_mu:
+            return
+        xy, _ = self.library.trajectory(mu)
+        seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+        self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
+        self._path_mu = mu
+
     def _scaled(self, v: np.ndarray) -> np.ndarray:
         """A library speed profile (or a slice of one) as the planner uses it: ``speed_scale`` times,
         at least ``min_speed``."""
@@ -193,6 +208,8 @@ class Planner:
         With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
         segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
         horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
+        if self._moving:
+            self._follow(mu)
         s0, e0, i = self._project(np.asarray(x[:2], float))
         K, H = self.K, self.H
         tk = self.dt * np.arange(1, H + 1)
