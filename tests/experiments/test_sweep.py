@@ -1,7 +1,6 @@
 """The sweep machinery with fake races (dependency injection): grid, ids, filters, resume, failures,
 atomic writes, Ctrl-C, local process pool and Ray."""
 
-import io
 import json
 import os
 import signal
@@ -262,24 +261,77 @@ def test_bad_backend_and_workers(tmp_path):
         sw.run_sweep([], tmp_path, workers=0)
 
 
-class _Tty(io.StringIO):
-    def isatty(self):
-        return True
+def test_progress_reaches_a_log_as_lines_and_can_be_turned_off(tmp_path, capsys):
+    grid = tiny_grid((0,))                                    # 5 controllers, apacrace fails
+    sw.run_sweep([s for s in grid if s.controller_key == "oracle"], tmp_path, run_fn=fake_race)
+    capsys.readouterr()
+    sw.run_sweep(grid, tmp_path, run_fn=crashing_race)       # stderr is not a terminal here
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert "\r" not in err and err.endswith("\n") and len(lines) >= 2
+    assert lines[0].startswith("sweep:   0% 0/4 runs") and "ETA" in lines[0]
+    assert lines[-1].startswith("sweep: 100% 4/4 runs") and "1 failed, +1 already done" in lines[-1]
+    sw.run_sweep(grid, tmp_path, run_fn=crashing_race, progress=False)
+    assert capsys.readouterr().err == ""
 
 
-def test_progress_bar_on_a_terminal_only():
-    s = _Tty()
-    bar = sw.Progress(4, skipped=1, stream=s)
-    bar.update("done")
-    bar.update("failed")
-    bar.close()
-    text = s.getvalue()
-    assert "2/4 runs" in text and "(+1 already done)" in text and "1 failed" in text and "ETA" in text
-    quiet = io.StringIO()  # not a terminal
-    bar = sw.Progress(4, stream=quiet)
-    bar.update("done")
-    bar.close()
-    assert quiet.getvalue() == "" and bar.done == 1
+class _Ref:
+    def __init__(self, value):
+        self.value = value
+
+
+class _FakeRay:
+    """A stand-in for the ``ray`` module: tasks run at once in this process; records ``init``."""
+
+    def __init__(self):
+        self.inits, self.cancelled, self.initialized = [], [], False
+
+    def is_initialized(self):
+        return self.initialized
+
+    def init(self, **kw):
+        from llampc.control.factory import BANK_THREADS_ENV
+
+        self.inits.append((kw, os.environ.get("PYTHONPATH"), os.environ.get(BANK_THREADS_ENV)))
+        self.initialized = True
+
+    def remote(self, **options):
+        def wrap(fn):
+            return SimpleNamespace(remote=lambda *a: _Ref(fn(*a)))
+        return wrap
+
+    def wait(self, refs, num_returns=1):
+        return refs[:num_returns], refs[num_returns:]
+
+    def get(self, ref):
+        return ref.value
+
+    def cancel(self, ref, force=False):
+        self.cancelled.append(ref)
+
+
+def test_ray_backend_with_a_stand_in_for_ray(tmp_path, monkeypatch):
+    from llampc.control.factory import BANK_THREADS_ENV
+
+    fake = _FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.delenv(BANK_THREADS_ENV, raising=False)
+    before = os.environ.get("PYTHONPATH")
+    grid = [s for s in tiny_grid() if s.controller_key in ("oracle", "apacrace")]
+    res = sw.run_sweep(grid, tmp_path / "ray", run_fn=crashing_race, workers=3, backend="ray")
+    assert sorted(res.ran) == sorted(s.run_id for s in grid) and len(res.failed) == 2
+    (kw, pythonpath, threads), = fake.inits
+    assert kw["num_cpus"] == 3 and kw["include_dashboard"] is False and "address" not in kw
+    assert threads == "1" and pythonpath.split(os.pathsep)[0]     # what the local workers inherit
+    assert os.environ.get("PYTHONPATH") == before and BANK_THREADS_ENV not in os.environ  # restored
+    ok = [s for s in grid if s.controller_key == "oracle"]
+    sw.run_sweep(ok, tmp_path / "local", run_fn=fake_race)
+    assert _summaries(tmp_path / "ray", ok) == _summaries(tmp_path / "local", ok)
+    fake = _FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    sw.run_sweep(ok, tmp_path / "cluster", run_fn=fake_race, backend="ray", ray_address="ray://head:10001")
+    (kw, _, threads), = fake.inits
+    assert kw["address"] == "ray://head:10001" and "num_cpus" not in kw and threads is None
 
 
 def test_a_run_shared_by_two_groups_runs_once_and_counts_in_both(tmp_path):

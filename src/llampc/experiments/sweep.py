@@ -18,10 +18,8 @@ N, paper Fig. 2) and :func:`sweep_w_grid` (MPC cost vs look-back window W, paper
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
-import math
 import os
 import signal
 import sys
@@ -34,7 +32,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from ..errors import ConfigError, LlampcInputError
+from ..errors import LlampcInputError
+from ..progress import progress as progress_reporter
 from ..settings import suggest
 from .outputs import write_csv, write_json
 
@@ -339,48 +338,6 @@ def _record_crash(spec: RunSpec, out, message: str) -> dict:
     return {"run_id": spec.run_id, "status": "failed", "wall_s": 0.0, "error": message}
 
 
-# -- progress ----------------------------------------------------------------------------------------
-def _fmt_duration(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(round(s))
-    h, m = divmod(s // 60, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s % 60:02d}s"
-
-
-class Progress:
-    """A one-line progress bar on stderr (runs done, failures, ETA), only on a terminal."""
-
-    def __init__(self, total: int, skipped: int = 0, enabled: bool | None = None, stream=None):
-        self.stream = stream or sys.stderr
-        self.enabled = (self.stream.isatty() if enabled is None else enabled) and total > 0
-        self.total, self.skipped = total, skipped
-        self.done = self.failed = 0
-        self.t0 = time.monotonic()
-
-    def update(self, status: str | None = None) -> None:
-        if status == "done":
-            self.done += 1
-        elif status == "failed":
-            self.failed += 1
-        if not self.enabled:
-            return
-        n = self.done + self.failed
-        el = time.monotonic() - self.t0
-        eta = el / n * (self.total - n) if n else float("nan")
-        width = 28
-        fill = int(width * n / self.total)
-        self.stream.write(f"\r  [{'#' * fill}{'.' * (width - fill)}] {n}/{self.total} runs"
-                          f"{f' (+{self.skipped} already done)' if self.skipped else ''}, "
-                          f"{self.failed} failed, elapsed {_fmt_duration(el)}, ETA {_fmt_duration(eta)}  ")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 # -- backends ----------------------------------------------------------------------------------------
 def _worker_init(bank_threads: int | None = None) -> None:
     # Ctrl-C goes to the whole process group: the driver handles it and stops the workers.
@@ -472,30 +429,7 @@ def _run_ray(todo: list[RunSpec], out, run_fn, workers: int, on_result, address:
     except ImportError:
         raise SweepError("--backend ray needs Ray: pip install 'llampc[ray]' (or pip install 'ray[default]')") from None
     if not ray.is_initialized():
-        kw: dict[str, Any] = {"ignore_reinit_error": True, "log_to_driver": False}
-        if address:
-            kw["address"] = address
-        else:
-            kw["num_cpus"] = max(1, workers)
-            kw["include_dashboard"] = False
-        # Local workers inherit the environment of the Ray processes started here: give them the
-        # driver's import path (for run functions defined outside the package, e.g. in tests).
-        # Each task has one CPU: its bank kernel gets one thread (see control.factory.BANK_THREADS_ENV).
-        from ..control.factory import BANK_THREADS_ENV
-
-        saved = {k: os.environ.get(k) for k in ("PYTHONPATH", BANK_THREADS_ENV)}
-        if not address:
-            os.environ["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
-            os.environ.setdefault(BANK_THREADS_ENV, "1")
-        try:
-            ray.init(**kw)
-        finally:
-            if not address:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
+        _ray_init(ray, workers, address)
     remote = ray.remote(num_cpus=1, max_retries=1)(execute_run)
     out_s = str(Path(out).resolve())
     refs = {}
@@ -522,6 +456,33 @@ def _run_ray(todo: list[RunSpec], out, run_fn, workers: int, on_result, address:
         raise
 
 
+def _ray_init(ray, workers: int, address: str | None) -> None:
+    """Connect to the Ray cluster at ``address``, or start a local one of ``workers`` CPUs.
+
+    Local workers inherit the environment of the Ray processes started here: they get the driver's
+    import path (for run functions defined outside the package, e.g. in tests) and, one CPU per
+    task, one bank-kernel thread (see ``control.factory.BANK_THREADS_ENV``); the driver's own
+    environment is restored afterwards.
+    """
+    from ..control.factory import BANK_THREADS_ENV
+
+    kw: dict[str, Any] = {"ignore_reinit_error": True, "log_to_driver": False}
+    if address:
+        ray.init(address=address, **kw)
+        return
+    saved = {k: os.environ.get(k) for k in ("PYTHONPATH", BANK_THREADS_ENV)}
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+    os.environ.setdefault(BANK_THREADS_ENV, "1")
+    try:
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, **kw)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 # -- the sweep ---------------------------------------------------------------------------------------
 @dataclass
 class SweepOutcome:
@@ -543,7 +504,8 @@ def run_sweep(grid: Sequence[RunSpec], out, *, run_fn: Callable | None = None, w
     ``run_fn(spec) -> RaceResult``-like (``.summary`` dict, ``.trace`` dict of columns); default
     :func:`race_run_fn`. It must be picklable (a module-level function) for ``workers > 1`` and Ray.
     ``workers <= 1`` with the local backend runs in this process. Finished runs (``summary.json``) are
-    skipped unless ``rerun``; failed runs are retried. ``progress``: ``None`` = on a terminal only.
+    skipped unless ``rerun``; failed runs are retried. ``progress``: report on stderr (a bar on a
+    terminal, lines in a log, :func:`llampc.progress.progress`) unless ``False``.
     Ctrl-C stops the workers and raises ``KeyboardInterrupt``; finished runs stay on disk.
     """
     if backend not in BACKENDS:
@@ -562,23 +524,25 @@ def run_sweep(grid: Sequence[RunSpec], out, *, run_fn: Callable | None = None, w
             outcome.skipped.append(spec.run_id)
         else:
             todo.append(spec)
-    bar = Progress(len(todo), len(outcome.skipped), enabled=progress)
     t0 = time.perf_counter()
 
-    def on_result(r: dict) -> None:
-        outcome.ran.append(r["run_id"])
-        if r["status"] == "failed":
-            outcome.failed.append(r["run_id"])
-            outcome.errors[r["run_id"]] = r["error"]
-        bar.update(r["status"])
+    def status() -> str:
+        done = f", +{len(outcome.skipped)} already done" if outcome.skipped else ""
+        return f"{len(outcome.failed)} failed{done}"
 
-    bar.update()
-    try:
-        if backend == "ray":
-            _run_ray(todo, out, run_fn, workers, on_result, ray_address)
-        else:
-            _run_local(todo, out, run_fn, workers, on_result)
-    finally:
-        bar.close()
-        outcome.wall_s = time.perf_counter() - t0
+    with progress_reporter(len(todo), "sweep", unit="runs", status=status, enabled=progress is not False) as bar:
+        def on_result(r: dict) -> None:
+            outcome.ran.append(r["run_id"])
+            if r["status"] == "failed":
+                outcome.failed.append(r["run_id"])
+                outcome.errors[r["run_id"]] = r["error"]
+            bar.update(1)
+
+        try:
+            if backend == "ray":
+                _run_ray(todo, out, run_fn, workers, on_result, ray_address)
+            else:
+                _run_local(todo, out, run_fn, workers, on_result)
+        finally:
+            outcome.wall_s = time.perf_counter() - t0
     return outcome
