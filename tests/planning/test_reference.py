@@ -47,7 +47,7 @@ def test_reference_wraps_across_start_line(setup):
     ref = pl.reference(x, mu=1.0)
     assert ref.s[-1] > rl.length  # unwrapped arc length continues past the line
     step = np.linalg.norm(np.diff(ref.xy, axis=0), axis=1)
-    np.testing.assert_allclose(step, 2.0 * 0.9 * 0.02, rtol=0.05)  # no jump at the start line
+    np.testing.assert_allclose(step, 2.0 * pl.settings.speed_scale * 0.02, rtol=0.05)  # no jump at the start line
 
 
 def test_lateral_error_sign_and_lost_car_recovers(setup):

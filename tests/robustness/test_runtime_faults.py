@@ -1,7 +1,8 @@
 """Faults during a race: each has a documented safe behaviour and is counted in the summary.
 
-* solver failures (injected into the NMPC's QP/NLP call): shifted previous plan, then brake; the
-  race goes on and ``solver_failures`` counts every one;
+* solver failures (injected through the NMPC's public ``solve``: a problem it cannot solve; the
+  solver's own exceptions and failed solves are tested in tests/control/test_mpc.py): shifted previous
+  plan, then brake; the race goes on and ``solver_failures`` counts every one;
 * NaN/inf in the observed state: the look-back rejects the sample and holds its model
   (``rejected_samples``); the planner and NMPC get the predicted state (``substituted_observations``),
   so the NMPC never fails for it;
@@ -27,22 +28,19 @@ def clean_lla():
 
 
 def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
-    original = NMPC._solve_sqp
+    original = NMPC.solve
     calls = {"n": 0, "injected": 0}
     burst = range(30, 55)         # 25 failures in a row: 19 shifted plans (H = 20), then brake
 
-    def flaky(self, xu, P):
+    def flaky(self, x0, u_prev, ref_xy, boundary=None, p=None):
         k = calls["n"]
         calls["n"] += 1
         if k in burst or (k > 60 and k % 9 == 0):
             calls["injected"] += 1
-            if k % 2:
-                raise RuntimeError("injected solver crash")
-            w, ok, status, it, cost = original(self, xu, P)
-            return w, False, "injected timeout", it, cost
-        return original(self, xu, P)
+            ref_xy = np.full(np.shape(ref_xy), np.nan)    # a problem the solver cannot solve
+        return original(self, x0, u_prev, ref_xy, boundary, p)
 
-    monkeypatch.setattr(NMPC, "_solve_sqp", flaky)
+    monkeypatch.setattr(NMPC, "solve", flaky)
     res = run_race(dataclasses.replace(FAST, controller="oracle", max_time=3.0))
     s, tr = res.summary, res.trace
     assert s["end_reason"] == "time_limit" and not s["partial"]

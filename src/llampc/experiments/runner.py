@@ -7,8 +7,8 @@ the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, `
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -19,7 +19,18 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError
-from ..settings import from_mapping, in_range, non_negative, one_of, positive, setting, to_dict, validate
+from ..planning.reference import PlannerSettings
+from ..progress import progress as progress_reporter
+from ..settings import (
+    from_mapping,
+    in_range,
+    non_negative,
+    one_of,
+    positive,
+    setting,
+    to_dict,
+    validate,
+)
 from .metrics import summarize
 from .outputs import write_csv, write_json
 
@@ -47,7 +58,8 @@ class RaceSettings:
     horizon: int = setting(20, "MPC horizon H [steps]", check=in_range(1, 500))
     seed: int = setting(0, "seed of every random choice (bank sampling, noise)", check=non_negative)
     dt: float = setting(0.02, "control period Ts [s]", check=in_range(1e-4, 1.0))
-    speed_scale: float = setting(1.0, "factor on the planned speed profile (the paper uses 0.9 on a less conservative profile)",
+    speed_scale: float = setting(PlannerSettings.speed_scale, "factor on the planned speed profile (the paper uses "
+                                 "0.9 on a less conservative profile; a [planner] table's speed_scale overrides it)",
                                  check=in_range(0.0, 2.0, lo_open=True))
     gamma: float = setting(0.3, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
                            check=in_range(0.0, 1.0, lo_open=True))
@@ -58,9 +70,8 @@ class RaceSettings:
     mpc_solver: str = setting("rti", "NMPC solver: rti | sqp | ipopt")
     plant_substeps: int = setting(10, "RK4 sub-steps of the plant per period", check=in_range(1, 1000))
     mu_top_k: int = setting(100, "lla: friction estimate from the mean mu of the K best models of the window "
-                                 "(1 = the selected model only, as in the paper; at most bank_size are used). "
-                                 "100 halves the mu error without noise and cuts it by ~20 % with realistic "
-                                 "noise (benchmarks/noise_study.py)", check=in_range(1, 10_000_000))
+                                 "(1 = the selected model only, as in the paper; at most bank_size are used; "
+                                 "a smaller mu error, see benchmarks/README.md)", check=in_range(1, 10_000_000))
 
     max_off_track_time: float = setting(5.0, "end the race ('off_track') when the car has been off the track for "
                                              "longer than this without a break [s] (0 = never)", check=non_negative)
@@ -209,8 +220,6 @@ def check_setup(settings: "RaceSettings", tables: dict, track) -> None:
     """Cross-checks of the settings, the tables and the track (:class:`ConfigError`): the ``[mpc]``
     horizon and period must be the race's (they also size the planner and the bank's prediction),
     and the car with its margin must fit inside the narrowest point of the track."""
-    from ..planning.reference import PlannerSettings
-
     mpc = tables.get("mpc", {})
     for key, top, value in (("horizon", "horizon", settings.horizon), ("Ts", "dt", settings.dt)):
         if key in mpc and not math.isclose(float(mpc[key]), float(value), rel_tol=1e-12):
@@ -267,41 +276,316 @@ class RaceFailed(RuntimeError):
         self.result = result
 
 
+@dataclass(frozen=True)
+class RaceSummary:
+    """The identity and the paper's metrics of one race; :meth:`to_dict` is ``summary.json``.
+
+    Times in seconds, distances in metres; ``None`` where a metric is undefined (no lap, no step).
+    The metrics cover the race until the target lap count (see :func:`.metrics.summarize`).
+    """
+
+    track: str
+    """Name of the track raced."""
+    controller: str
+    """Controller: ``lla``, ``oracle``, ``nominal`` or ``apacrace``."""
+    scenario: str
+    """Friction scenario: its name, or the ``kind`` of a ``[scenario]`` table."""
+    seed: int
+    """Seed of every random choice (bank sampling, noise)."""
+    bank_size: int | None
+    """Models N in the LLA bank (``None`` for the other controllers)."""
+    window: int | None
+    """Look-back window W [steps] (``None`` for the other controllers)."""
+    horizon: int
+    """MPC horizon H [steps]."""
+    laps_target: int
+    """Laps the race was to drive."""
+    laps_completed: int
+    """Laps driven (at most ``laps_target``)."""
+    lap_times_s: list[float]
+    """Duration of each completed lap, the first from the standing start [s]."""
+    race_time_s: float | None
+    """Sum of ``lap_times_s`` [s] (``None`` without a completed lap)."""
+    violation_time_s: float
+    """Time with the car off the track [s]."""
+    mean_deviation_m: float | None
+    """Mean absolute lateral distance to the race line [m]."""
+    max_deviation_m: float | None
+    """Largest absolute lateral distance to the race line [m]."""
+    step_time_ms: dict[str, float | None]
+    """Controller time per period [ms]: ``median``, ``p99``, ``max``, ``mean`` (step + preparation)."""
+    mpc_cost_mean: float | None
+    """Mean NMPC cost over the steps with a finite cost."""
+    mu_abs_error_mean: float | None
+    """Mean ``|mu_est - mu_true|`` over the steps where both are finite."""
+    solver_failures: int
+    """Steps whose NMPC solve failed."""
+    rejected_samples: int
+    """Steps whose observation the look-back rejected (non-finite)."""
+    end_reason: str
+    """Why the race ended: ``laps_completed``, ``time_limit``, ``stuck``, ``off_track``, ``spun``,
+    ``simulation_error: ...``, ``interrupted`` or ``error: ...``."""
+    partial: bool
+    """Whether the race was cut short by Ctrl-C or an exception (the trace is what was driven)."""
+    fallbacks: dict[str, int]
+    """Steps the NMPC fell back to its ``shifted`` previous plan or to ``brake``."""
+    substituted_observations: int
+    """Steps with non-finite observed components replaced by the last plan's prediction."""
+    sim_time_s: float
+    """Simulated time at the last recorded step [s]."""
+    wall_time_s: float
+    """Wall time of the closed loop [s] (without setup and planning)."""
+    controller_info: dict
+    """What the controller reports about itself (e.g. the bank kernel backend)."""
+    settings: dict
+    """The :class:`RaceSettings` of the race, ``track`` resolved (so they rerun the same race)."""
+    llampc_version: str
+    """Version of llampc that raced."""
+
+    def to_dict(self) -> dict:
+        """The fields in order, as ``summary.json`` holds them (nested values copied)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, summary: dict) -> "RaceSummary":
+        """The fields of a ``summary.json`` mapping (keys it adds, e.g. ``plots``, are left out)."""
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in summary]
+        if missing:
+            raise ConfigError(f"race summary: missing {', '.join(missing)}")
+        return cls(**{f.name: summary[f.name] for f in dataclasses.fields(cls)})
+
+
 @dataclass
 class RaceResult:
-    """The outcome of a race: ``summary`` (dict, as in summary.json) and ``trace`` (column arrays)."""
+    """The outcome of a race: ``summary`` (dict, as in summary.json: :meth:`RaceSummary.to_dict`),
+    ``trace`` (an array per name of :data:`TRACE_COLUMNS`), the track and race line raced."""
 
     summary: dict
     trace: dict
     track: Any = None
     raceline: Any = None
 
+    @property
+    def outcome(self) -> RaceSummary:
+        """``summary`` as a typed :class:`RaceSummary`."""
+        return RaceSummary.from_dict(self.summary)
 
-TRACE_COLUMNS = ("t", "x", "y", "psi", "vx", "vy", "omega", "d", "delta", "mu_true", "mu_est",
-                 "model_index", "on_track", "step_time_ms", "s", "lap", "v_ref", "deviation",
-                 "mpc_cost", "mpc_success", "fallback", "sample_rejected", "obs_substituted")
+
+_TRACE_SOURCES = {  # trace column -> its value from (plant step result r, diagnostics d, step time [s])
+    "t": lambda r, d, st: r.t, "x": lambda r, d, st: r.x[0], "y": lambda r, d, st: r.x[1],
+    "psi": lambda r, d, st: r.x[2], "vx": lambda r, d, st: r.x[3], "vy": lambda r, d, st: r.x[4],
+    "omega": lambda r, d, st: r.x[5], "d": lambda r, d, st: r.u_applied[0],
+    "delta": lambda r, d, st: r.u_applied[1], "mu_true": lambda r, d, st: r.mu_true,
+    "mu_est": lambda r, d, st: d.mu_est, "model_index": lambda r, d, st: d.model_index,
+    "on_track": lambda r, d, st: r.on_track, "step_time_ms": lambda r, d, st: st * 1e3,
+    "s": lambda r, d, st: r.s, "lap": lambda r, d, st: r.lap, "v_ref": lambda r, d, st: d.v_ref,
+    "deviation": lambda r, d, st: d.deviation, "mpc_cost": lambda r, d, st: d.mpc_cost,
+    "mpc_success": lambda r, d, st: d.mpc_success, "fallback": lambda r, d, st: d.fallback,
+    "sample_rejected": lambda r, d, st: d.sample_rejected,
+    "obs_substituted": lambda r, d, st: getattr(d, "obs_substituted", False),
+}
+TRACE_COLUMNS = tuple(_TRACE_SOURCES)
+"""Columns of a race trace (``trace.csv``): one row per control step, after the plant's step."""
 
 
-class _Progress:
-    """Terminal progress line (only when the output is a terminal)."""
+class TraceRecorder:
+    """The trace of a race: a row per step, a value per name of :data:`TRACE_COLUMNS`."""
 
-    def __init__(self, enabled: bool):
-        self.enabled = enabled and sys.stderr.isatty()
-        self._last = 0.0
+    def __init__(self):
+        self._columns = [(list(), source) for source in _TRACE_SOURCES.values()]
 
-    def update(self, t, lap, laps, v, mu_est, mu_true, force=False):
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if force or now - self._last > 0.2:
-            self._last = now
-            sys.stderr.write(f"\r  t {t:6.2f} s  lap {min(lap + 1, laps)}/{laps}  v {v:4.2f} m/s  "
-                             f"mu est {mu_est:5.3f} true {mu_true:5.3f}   ")
-            sys.stderr.flush()
+    def record(self, res, diag, step_time_s: float) -> None:
+        """Append the row of a step: the plant's result ``res``, the controller's diagnostics
+        ``diag`` and its compute time ``step_time_s`` [s]."""
+        for values, source in self._columns:
+            values.append(source(res, diag, step_time_s))
 
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
+    def last(self) -> dict:
+        """The last complete row (``{}`` before the first)."""
+        n = min(len(values) for values, _ in self._columns)
+        return {k: c[0][n - 1] for k, c in zip(TRACE_COLUMNS, self._columns, strict=True)} if n else {}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The trace as column arrays (complete rows only: an interrupt may stop a row half-way)."""
+        n = min(len(values) for values, _ in self._columns)
+        return {k: np.asarray(c[0][:n]) for k, c in zip(TRACE_COLUMNS, self._columns, strict=True)}
+
+
+STUCK_TIME_S = 3.0
+"""A race ends ``"stuck"`` when the car has not made ``STUCK_PROGRESS_M`` of progress for this long [s]."""
+STUCK_PROGRESS_M = 0.05
+
+
+class RaceEnd:
+    """Whether a race ends after a step, and why: the laps are done, or the car is stuck, off the
+    track or facing backwards for too long (``RaceSettings.max_off_track_time``, ``max_spin_time``)."""
+
+    def __init__(self, settings: RaceSettings, track):
+        self.settings, self.track = settings, track
+        self._progress_t = self._progress_s = 0.0
+        self._off_since = self._spin_since = None
+
+    def check(self, res) -> str | None:
+        """The end reason after the plant's step ``res`` (``StepResult``), or ``None`` to go on."""
+        st = self.settings
+        if res.lap >= st.laps:
+            return "laps_completed"
+        if res.s > self._progress_s + STUCK_PROGRESS_M:
+            self._progress_t, self._progress_s = res.t, res.s
+        elif res.t - self._progress_t > STUCK_TIME_S:
+            return "stuck"
+        self._off_since = self._since(self._off_since, not res.on_track, res.t)
+        if self._too_long(self._off_since, res.t, st.max_off_track_time):
+            return "off_track"
+        heading = float(self.track.interpolate(np.array(res.s))[1])
+        backwards = abs(math.remainder(float(res.x[2]) - heading, 2 * math.pi)) > math.pi / 2
+        self._spin_since = self._since(self._spin_since, backwards, res.t)
+        if self._too_long(self._spin_since, res.t, st.max_spin_time):
+            return "spun"
+        return None
+
+    def _since(self, since, condition: bool, t: float):
+        """Start time of a condition that holds at the end of the step ending at ``t`` (or ``None``)."""
+        return None if not condition else (t - self.settings.dt if since is None else since)
+
+    @staticmethod
+    def _too_long(since, t: float, limit: float) -> bool:
+        return limit > 0 and since is not None and t - since > limit + 1e-9
+
+
+def build_summary(settings: RaceSettings, track, scenario: str, trace: dict, *, end_reason: str,
+                  partial: bool, wall_time_s: float, controller_info: dict) -> RaceSummary:
+    """The :class:`RaceSummary` of a race from its settings, track, scenario name and trace."""
+    import warnings
+
+    lla = settings.controller == "lla"
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        metrics = summarize(trace, track.length, settings.dt, settings.laps)
+    fallback = trace["fallback"].astype(str) if len(trace["t"]) else np.zeros(0, str)
+    return RaceSummary(
+        track=track.name, controller=settings.controller, scenario=scenario, seed=settings.seed,
+        bank_size=settings.bank_size if lla else None, window=settings.window if lla else None,
+        horizon=settings.horizon, laps_target=settings.laps, **metrics,
+        end_reason=end_reason, partial=partial,
+        fallbacks={f: int(np.sum(fallback == f)) for f in ("shifted", "brake")},
+        substituted_observations=int(np.sum(np.asarray(trace["obs_substituted"], bool))),
+        sim_time_s=float(trace["t"][-1]) if len(trace["t"]) else 0.0, wall_time_s=wall_time_s,
+        controller_info=controller_info, settings=dict(to_dict(settings), track=settings.track or track.name),
+        llampc_version=__version__)
+
+
+@dataclass
+class _Race:
+    """What a race needs, built before its first step."""
+
+    track: Any
+    raceline: Any
+    controller: Any
+    sim: Any
+    scenario: str
+    x0: np.ndarray
+
+
+def _build_race(settings: RaceSettings, tables: dict, track) -> _Race:
+    """Check the settings, then load the track and plan it, and build the controller and the plant."""
+    from ..control.factory import build_controller
+    from ..planning import plan_track
+    from ..simulation import (
+        Simulator,
+        scenario_from_config,
+        scenario_from_name,
+        start_state,
+    )
+    from ..tracks import DEFAULT_TRACK, load_track
+    from ..vehicle import ORCA, ORCA_LIMITS
+
+    validate_tables(tables)
+    check_memory(settings)
+    track = track if track is not None else load_track(settings.track or DEFAULT_TRACK)
+    check_setup(settings, tables, track)
+    if "scenario" in tables:
+        schedule = scenario_from_config(tables["scenario"])
+        scenario = getattr(schedule, "name", None) or tables["scenario"].get("kind", "custom")
+    else:
+        schedule = scenario_from_name(settings.scenario, track.name)
+        scenario = settings.scenario
+    raceline, library = plan_track(track)
+    controller = build_controller(settings, tables, track, raceline, library)
+    sim = Simulator(ORCA, ORCA_LIMITS, schedule=schedule, track=track, dt=settings.dt,
+                    substeps=settings.plant_substeps)
+    x0 = start_state(track)
+    sim.reset(x0)
+    controller.reset(x0)
+    return _Race(track, raceline, controller, sim, scenario, x0)
+
+
+class _RaceProgress:
+    """Feeds a progress reporter the race's completion in steps of 0.5 %: the larger of the distance
+    fraction (of ``laps`` laps) and the time fraction (of the time limit). Per step only a few
+    float operations; the reporter is called at each further 0.5 % (see benchmarks/README.md)."""
+
+    SCALE = 200
+
+    def __init__(self, reporter, settings: RaceSettings, length: float):
+        self._update, self._shown, self._next = reporter.update, 0, 1.0
+        self._per_m = self.SCALE / (settings.laps * length)
+        self._per_s = self.SCALE / settings.time_limit
+
+    def __call__(self, res) -> None:
+        by_s, by_t = res.s * self._per_m, res.t * self._per_s
+        if by_s >= self._next or by_t >= self._next:
+            self._advance(by_s if by_s > by_t else by_t)
+
+    def _advance(self, done: float) -> None:
+        n = min(int(done), self.SCALE)
+        self._update(n - self._shown)
+        self._shown, self._next = n, (n + 1.0 if n < self.SCALE else math.inf)
+
+
+def _race_status(recorder: TraceRecorder, laps: int) -> str:
+    """The progress line's status: lap, time, speed and friction of the last step."""
+    r = recorder.last()
+    if not r:
+        return f"lap 1/{laps}"
+    return (f"lap {min(r['lap'] + 1, laps)}/{laps}, t {r['t']:.2f} s, v {r['vx']:.2f} m/s, "
+            f"mu est {r['mu_est']:.3f} true {r['mu_true']:.3f}")
+
+
+def _drive(settings: RaceSettings, race: _Race, recorder: TraceRecorder, tick, observe) -> str:
+    """Step the closed loop until the race ends (recording each step); returns the end reason."""
+    from ..control.controllers import Observation, Truth
+    from ..simulation import SimulationError
+
+    controller, sim = race.controller, race.sim
+    rng = np.random.default_rng([settings.seed, 7])
+    noise = None if settings.state_noise is None else np.asarray(settings.state_noise, float)
+    end = RaceEnd(settings, race.track)
+    x, u_prev = race.x0.copy(), np.zeros(2)
+    truth = Truth(sim.true_theta(), sim.true_mu(), sim.params) if controller.needs_truth else None
+    for k in range(settings.run_steps):
+        x_obs = x if noise is None else x + noise * rng.standard_normal(6)
+        if observe is not None:
+            x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
+        obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev, truth=truth)
+        t0 = time.perf_counter()
+        u = controller.step(obs)
+        controller.prepare_next()  # the preparation phase (a real car: while waiting for the next state)
+        step_time = time.perf_counter() - t0  # the controller's whole work per period
+        diag = controller.diagnostics
+        try:
+            res = sim.step(u)
+        except SimulationError as e:
+            return f"simulation_error: {e}"
+        x, u_prev = res.x, res.u_applied
+        if controller.needs_truth:  # only the Oracle may read the plant's truth
+            truth = Truth(sim.true_theta(), sim.true_mu(), sim.params)
+        recorder.record(res, diag, step_time)
+        tick(res)
+        reason = end.check(res)
+        if reason is not None:
+            return reason
+    return "time_limit"
 
 
 def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None, *,
@@ -323,138 +607,32 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
     * Ctrl-C: raises :class:`RaceInterrupted`, an exception of the controller: :class:`RaceFailed`,
       both carrying the partial result (``summary['partial'] = True``).
 
+    ``progress``: report the race's progress on stderr (:func:`llampc.progress.progress`).
     ``observe(k, x_obs) -> x_obs`` (optional, for fault injection) may change the state the
     controller observes at step ``k`` (after the noise of ``settings.state_noise``).
     """
-    from ..control.factory import build_controller
-    from ..planning import plan_track
-    from ..simulation import SimulationError, Simulator, scenario_from_config, scenario_from_name, start_state
-    from ..tracks import DEFAULT_TRACK, load_track
-    from ..vehicle import ORCA, ORCA_LIMITS
-
     tables = dict(tables or {})
-    validate_tables(tables)
-    check_memory(settings)
-    track = track if track is not None else load_track(settings.track or DEFAULT_TRACK)
-    check_setup(settings, tables, track)
-    if "scenario" in tables:
-        schedule = scenario_from_config(tables["scenario"])
-        scenario_name = getattr(schedule, "name", None) or tables["scenario"].get("kind", "custom")
-    else:
-        schedule = scenario_from_name(settings.scenario, track.name)
-        scenario_name = settings.scenario
-    raceline, library = plan_track(track)
-    controller = build_controller(settings, tables, track, raceline, library)
-    sim = Simulator(ORCA, ORCA_LIMITS, schedule=schedule, track=track, dt=settings.dt,
-                    substeps=settings.plant_substeps)
-    x0 = start_state(track)
-    sim.reset(x0)
-    controller.reset(x0)
-    rng = np.random.default_rng([settings.seed, 7])
-    noise = None if settings.state_noise is None else np.asarray(settings.state_noise, float)
-    n_max = settings.run_steps
-    cols = {k: [] for k in TRACE_COLUMNS}
-    prog = _Progress(progress)
-    from ..control.controllers import Observation, Truth
-
-    x, u_prev = x0.copy(), np.zeros(2)
-    truth = Truth(sim.true_theta(), sim.true_mu(), sim.params) if controller.needs_truth else None
-    end_reason = "time_limit"
-    last_progress_t, last_progress_s = 0.0, 0.0
-    off_since = spin_since = None
-    abort: BaseException | None = None
+    race = _build_race(settings, tables, track)
+    recorder = TraceRecorder()
+    end_reason, abort = "time_limit", None
     t_wall = time.perf_counter()
-    try:
-        for k in range(n_max):
-            x_obs = x if noise is None else x + noise * rng.standard_normal(6)
-            if observe is not None:
-                x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
-            obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev,
-                              truth=truth)
-            t0 = time.perf_counter()
-            u = controller.step(obs)
-            controller.prepare_next()  # the preparation phase (a real car: while waiting for the next state)
-            step_time = time.perf_counter() - t0  # the controller's whole work per period
-            diag = controller.diagnostics
-            try:
-                res = sim.step(u)
-            except SimulationError as e:
-                end_reason = f"simulation_error: {e}"
-                break
-            x, u_prev = res.x, res.u_applied
-            if controller.needs_truth:  # only the Oracle may read the plant's truth
-                truth = Truth(sim.true_theta(), sim.true_mu(), sim.params)
-            for key, val in (("t", res.t), ("x", x[0]), ("y", x[1]), ("psi", x[2]), ("vx", x[3]), ("vy", x[4]),
-                             ("omega", x[5]), ("d", u_prev[0]), ("delta", u_prev[1]), ("mu_true", res.mu_true),
-                             ("mu_est", diag.mu_est), ("model_index", diag.model_index), ("on_track", res.on_track),
-                             ("step_time_ms", step_time * 1e3), ("s", res.s), ("lap", res.lap),
-                             ("v_ref", diag.v_ref), ("deviation", diag.deviation), ("mpc_cost", diag.mpc_cost),
-                             ("mpc_success", diag.mpc_success), ("fallback", diag.fallback),
-                             ("sample_rejected", diag.sample_rejected),
-                             ("obs_substituted", getattr(diag, "obs_substituted", False))):
-                cols[key].append(val)
-            prog.update(res.t, res.lap, settings.laps, x[3], diag.mu_est, res.mu_true)
-            if res.lap >= settings.laps:
-                end_reason = "laps_completed"
-                break
-            if res.s > last_progress_s + 0.05:
-                last_progress_t, last_progress_s = res.t, res.s
-            elif res.t - last_progress_t > 3.0:
-                end_reason = "stuck"
-                break
-            off_since = None if res.on_track else (res.t - settings.dt if off_since is None else off_since)
-            if settings.max_off_track_time > 0 and off_since is not None \
-                    and res.t - off_since > settings.max_off_track_time + 1e-9:
-                end_reason = "off_track"
-                break
-            heading = float(track.interpolate(np.array(res.s))[1])
-            backwards = abs(math.remainder(float(x[2]) - heading, 2 * math.pi)) > math.pi / 2
-            spin_since = None if not backwards else (res.t - settings.dt if spin_since is None else spin_since)
-            if settings.max_spin_time > 0 and spin_since is not None \
-                    and res.t - spin_since > settings.max_spin_time + 1e-9:
-                end_reason = "spun"
-                break
-    except KeyboardInterrupt as e:
-        abort, end_reason = e, "interrupted"
-    except Exception as e:  # noqa: BLE001 - kept as a partial result, re-raised as RaceFailed
-        abort, end_reason = e, f"error: {type(e).__name__}: {e}"
-    finally:
-        prog.close()
-    n = min(len(v) for v in cols.values())  # an interrupt between two appends leaves a ragged row
-    trace = {k: np.asarray(v[:n]) for k, v in cols.items()}
-    fallback = trace["fallback"].astype(str) if n else np.zeros(0, str)
-    summary = {
-        "track": track.name,
-        "controller": settings.controller,
-        "scenario": scenario_name,
-        "seed": settings.seed,
-        "bank_size": settings.bank_size if settings.controller == "lla" else None,
-        "window": settings.window if settings.controller == "lla" else None,
-        "horizon": settings.horizon,
-        "laps_target": settings.laps,
-    }
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            summary.update(summarize(trace, track.length, settings.dt, settings.laps))
-    summary.update({
-        "end_reason": end_reason,
-        "partial": abort is not None,
-        "fallbacks": {f: int(np.sum(fallback == f)) for f in ("shifted", "brake")},
-        "substituted_observations": int(np.sum(np.asarray(trace["obs_substituted"], bool))),
-        "sim_time_s": float(trace["t"][-1]) if len(trace["t"]) else 0.0,
-        "wall_time_s": time.perf_counter() - t_wall,
-        "controller_info": getattr(controller, "info", {}),
-        "settings": to_dict(settings),
-        "llampc_version": __version__,
-    })
-    result = RaceResult(summary, trace, track, raceline)
+    with progress_reporter(_RaceProgress.SCALE, f"race {race.track.name} {settings.controller}",
+                           status=lambda: _race_status(recorder, settings.laps), enabled=progress) as bar:
+        try:
+            end_reason = _drive(settings, race, recorder, _RaceProgress(bar, settings, race.track.length), observe)
+        except KeyboardInterrupt as e:
+            abort, end_reason = e, "interrupted"
+        except Exception as e:  # noqa: BLE001 - kept as a partial result, re-raised as RaceFailed
+            abort, end_reason = e, f"error: {type(e).__name__}: {e}"
+    trace = recorder.arrays()
+    summary = build_summary(settings, race.track, race.scenario, trace, end_reason=end_reason,
+                            partial=abort is not None, wall_time_s=time.perf_counter() - t_wall,
+                            controller_info=getattr(race.controller, "info", {}))
+    result = RaceResult(summary.to_dict(), trace, race.track, race.raceline)
     if isinstance(abort, KeyboardInterrupt):
         raise RaceInterrupted(result) from abort
     if abort is not None:
-        raise RaceFailed(f"the race stopped at t = {summary['sim_time_s']:.2f} s: {end_reason}", result) from abort
+        raise RaceFailed(f"the race stopped at t = {summary.sim_time_s:.2f} s: {end_reason}", result) from abort
     return result
 
 

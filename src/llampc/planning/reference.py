@@ -27,7 +27,7 @@ from ..settings import in_range, non_negative, positive, setting, validate
 class PlannerSettings:
     """Settings of the reference planner."""
 
-    speed_scale: float = setting(0.9, "factor on the planned speed profile (the paper uses 0.9)",
+    speed_scale: float = setting(1.0, "factor on the planned speed profile (the paper uses 0.9)",
                                  check=in_range(0.0, 2.0, lo_open=True))
     boundary_margin: float = setting(0.01, "extra margin [m] of the MPC corridor beyond the car's half-width",
                                      check=non_negative)
