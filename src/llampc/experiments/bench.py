@@ -218,9 +218,12 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
 
     ``steps`` timed steps after ``warmup`` untimed ones; ``track`` a track name or CSV path
     (None: :func:`default_track`); ``mpc`` a ``[mpc]`` settings table (e.g. ``{"solver": "sqp"}``);
-    ``memory`` also measures each configuration's peak RSS and setup time in a subprocess.
+    ``memory`` also measures each configuration's peak RSS and setup time in a subprocess;
+    ``progress(message)`` (optional) is told what is being done.
     """
+    from ..control.mpc import MPCSettings
     from ..planning import plan_track
+    from ..settings import from_mapping, to_dict
     from ..tracks import DEFAULT_TRACK, load_track
     from .runner import RaceSettings
 
@@ -229,6 +232,7 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
     cfgs = [c if isinstance(c, BenchConfig) else parse_config(c) for c in configs]
     if not cfgs:
         raise LlampcInputError("bench: no configuration given")
+    say = progress or (lambda message: None)
     track = default_track() if track is None else track
     tables = {"mpc": dict(mpc)} if mpc else {}
     base = RaceSettings(track=track, scenario=scenario, seed=seed, bank_backend=bank_backend,
@@ -237,43 +241,50 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
     raceline, library = plan_track(trk)
     loops = []
     for c in cfgs:
-        if progress:
-            progress(f"setting up {c.name}")
+        say(f"setting up {c.name}")
         loops.append(_Loop(c, base, tables, trk, raceline, library))
-    rng = np.random.default_rng([seed, 11])
     t_run = time.perf_counter()
+    _step_interleaved(loops, warmup, steps, seed, say)
+    results = [_loop_report(lp) for lp in loops]
+    if memory:
+        for r, c in zip(results, cfgs, strict=True):
+            say(f"memory of {c.name}")
+            r.update(_memory_subprocess(c, track, scenario, seed, tables, bank_backend))
+    _add_ratio_to_oracle(results)
+    ms = from_mapping(MPCSettings, dict(tables.get("mpc", {})), where="[mpc]")
+    return {"track": trk.name, "scenario": scenario, "steps": steps, "warmup": warmup, "seed": seed,
+            "mpc": to_dict(ms), "run_wall_s": time.perf_counter() - t_run, "results": results}
+
+
+def _step_interleaved(loops: list[_Loop], warmup: int, steps: int, seed: int, say) -> None:
+    """Step every loop ``warmup + steps`` times, in a fresh seeded random order each step
+    (recording after the warm-up), so machine load hits all configurations alike."""
+    rng = np.random.default_rng([seed, 11])
     for k in range(warmup + steps):
         for i in rng.permutation(len(loops)):
             loops[i].step(record=k >= warmup)
-        if progress and (k + 1) % 50 == 0:
-            progress(f"step {k + 1}/{warmup + steps}")
-    results = []
-    for lp in loops:
-        c = lp.controller
-        r = {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
-             "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
-             "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()}, "prep_ms": _stats_ms(lp.prep),
-             "total_ms": _stats_ms(np.add(lp.wall, lp.prep)),
-             "setup_s": lp.setup_s, "jit_wait_s": lp.jit_wait_s, "solver_setup_s": lp.solver_setup_s,
-             "mpc_failures": lp.failures, "ended": lp.ended or "ok",
-             "bank_backend": getattr(c, "info", {}).get("bank_backend"), "mpc_overrides": dict(lp.cfg.mpc),
-             "lookback_overrides": dict(lp.cfg.lookback)}
-        results.append(r)
-    if memory:
-        for r, c in zip(results, cfgs):
-            if progress:
-                progress(f"memory of {c.name}")
-            r.update(_memory_subprocess(c, track, scenario, seed, tables, bank_backend))
+        if (k + 1) % 50 == 0:
+            say(f"step {k + 1}/{warmup + steps}")
+
+
+def _loop_report(lp: _Loop) -> dict:
+    """The report entry of one configuration: step, CPU, phase and preparation times, setup."""
+    return {"name": lp.cfg.name, "controller": lp.cfg.controller, "bank_size": lp.cfg.bank_size or None,
+            "steps": len(lp.wall), "step_ms": _stats_ms(lp.wall), "cpu_ms": _stats_ms(lp.cpu),
+            "phases_ms": {k: _stats_ms(v) for k, v in lp.phases.items()}, "prep_ms": _stats_ms(lp.prep),
+            "total_ms": _stats_ms(np.add(lp.wall, lp.prep)),
+            "setup_s": lp.setup_s, "jit_wait_s": lp.jit_wait_s, "solver_setup_s": lp.solver_setup_s,
+            "mpc_failures": lp.failures, "ended": lp.ended or "ok",
+            "bank_backend": getattr(lp.controller, "info", {}).get("bank_backend"),
+            "mpc_overrides": dict(lp.cfg.mpc), "lookback_overrides": dict(lp.cfg.lookback)}
+
+
+def _add_ratio_to_oracle(results: list[dict]) -> None:
+    """``ratio_to_oracle``: each median step time over the oracle's (when the oracle was measured)."""
     oracle = next((r for r in results if r["name"] == "oracle"), None)
     if oracle:
         for r in results:
             r["ratio_to_oracle"] = r["step_ms"]["median"] / oracle["step_ms"]["median"]
-    from ..control.mpc import MPCSettings
-    from ..settings import from_mapping, to_dict
-
-    ms = from_mapping(MPCSettings, dict(tables.get("mpc", {})), where="[mpc]")
-    return {"track": trk.name, "scenario": scenario, "steps": steps, "warmup": warmup, "seed": seed,
-            "mpc": to_dict(ms), "run_wall_s": time.perf_counter() - t_run, "results": results}
 
 
 def _memory_subprocess(cfg: BenchConfig, track, scenario, seed, tables, bank_backend) -> dict:

@@ -32,7 +32,7 @@ def lap_crossing_times(t, s, length: float, t0: float = 0.0, dt: float | None = 
 def lap_times(crossings: list[float], t0: float = 0.0) -> list[float]:
     """Lap durations from crossing times (lap 1 from the standing start at ``t0``)."""
     edges = [t0] + list(crossings)
-    return [b - a for a, b in zip(edges[:-1], edges[1:])]
+    return [b - a for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def step_time_stats(step_time_s) -> dict:
