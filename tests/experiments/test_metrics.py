@@ -3,8 +3,18 @@ import json
 import numpy as np
 import pytest
 
-from llampc.experiments.metrics import lap_crossing_times, lap_times, step_time_stats, summarize
-from llampc.experiments.outputs import atomic_write_text, read_csv, write_csv, write_json
+from llampc.experiments.metrics import (
+    lap_crossing_times,
+    lap_times,
+    step_time_stats,
+    summarize,
+)
+from llampc.experiments.outputs import (
+    atomic_write_text,
+    read_csv,
+    write_csv,
+    write_json,
+)
 
 
 def test_lap_crossings_interpolated_within_step():
