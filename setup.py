@@ -3,9 +3,12 @@
 All project metadata lives in ``pyproject.toml``; this file only declares the C extension.  The
 extension is ``optional``: without a working C compiler the package still installs and
 ``llampc.adaptation`` falls back to its numpy float32 kernel.  With gcc/clang it is compiled with
-``-O3 -ffast-math`` (needed for glibc's vector math library, libmvec) and OpenMP when available
-(retried without OpenMP otherwise).  No ``-march=native``: AVX2 is dispatched at run time inside the
-C file (``target_clones``), so the built module runs on any x86-64.
+``-O3 -ffast-math`` and OpenMP when available (retried without OpenMP otherwise).  ``-ffast-math`` is
+part of the kernel's float32 arithmetic, not only of its speed: under ``-std=c99`` it is what lets gcc
+contract ``a * b + c`` into FMA (the inline atan/sin polynomials are fitted for that) and call glibc's
+libmvec SIMD ``tanhf`` on the low-speed path; the model the look-back selects can change with these
+flags, so they stay as they are.  No ``-march=native``: AVX-512 and AVX2 are dispatched at run time
+inside the C file (``target_clones``), so the built module runs on any x86-64.
 """
 
 from setuptools import Extension, setup

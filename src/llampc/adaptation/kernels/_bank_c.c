@@ -1,5 +1,6 @@
 /* Compiled bank kernel: one RK4 step of the dynamic bicycle model for all N models of a bank and
- * the weighted squared one-step prediction error of each, in float32.
+ * the weighted squared one-step prediction error of each, in float32, plus the look-back window's
+ * bookkeeping (running sums, non-finite counts, argmin, top-K) in the same pass.
  *
  * The equations are those of llampc.vehicle.dynamics.dynamic_bicycle (including its low-speed
  * handling: V_SLIP_MIN floor in the slip angles, steering scaled by clip(vx / V_SLIP_MIN, 0, 1),
@@ -9,12 +10,14 @@
  * float64); the kernel accumulates the RK4 increment in float32 and compares increments, so float32
  * resolves sub-micrometre errors whatever the position on the track.
  *
- * Vectorisation: the loop over models is written for gcc's auto-vectoriser with glibc's vector
- * math library (libmvec: atan2f, atanf, sinf, tanhf have SIMD variants under -ffast-math).  cos is
- * written as sin(a + pi/2): gcc would otherwise fuse sin(a) and cos(a) into sincos, whose scalar
- * call stops the loop from vectorising.  On x86-64 with gcc the loop is compiled twice
- * (target_clones: x86-64-v4 = AVX-512, x86-64-v3 = AVX2+FMA, and baseline SSE2) and the loader
- * picks one at run time (AVX-512 vs AVX2: 1.4x at N = 2e4, 1.6x at N = 1e6 on this machine class).
+ * Vectorisation: the loops over models are written for gcc's auto-vectoriser.  atan and sin are inline
+ * float32 polynomials (fast_atan, fast_atan_ratio, fast_sin, small_sincos below: no library call, so
+ * every loop vectorises); the one libm function left in a loop is tanhf, on the low-speed path only
+ * (some |vx| < 0.1 in a chunk; glibc's libmvec gives it SIMD variants under -ffast-math).  On x86-64
+ * with gcc the hot loops are compiled three times (target_clones: x86-64-v4 = AVX-512, x86-64-v3 =
+ * AVX2+FMA, baseline SSE2) and the loader picks one at run time; the float32 results, and with them
+ * the model the look-back selects, are those of the clone this CPU runs.  OpenMP splits the models
+ * into chunks of CHUNK.  Figures: benchmarks/README.md.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -156,14 +159,8 @@ rhs_shared(const consts_t *c, float psi, float vx, float vy, float om, const int
 {
     float vx_s = fmaxf(vx, V_SLIP_MIN);  /* > 0: atan2(y, vx_s) = atan(y / vx_s) */
     float steer = c->delta * fminf(fmaxf(vx * (1.0f / V_SLIP_MIN), 0.0f), 1.0f);
-#ifndef BANK_OLD_SLIP
     sh->af = steer - fast_atan_ratio(om * c->lf + vy, vx_s);
     sh->ar = fast_atan_ratio(om * c->lr - vy, vx_s);
-#else
-    float inv_vx = 1.0f / vx_s;
-    sh->af = steer - fast_atan((om * c->lf + vy) * inv_vx);
-    sh->ar = fast_atan((om * c->lr - vy) * inv_vx);
-#endif
     if (exact_tanh) {
         sh->tt = tanhf(fminf(fmaxf(vx * (1.0f / V_ROLL), -10.0f), 10.0f));
     } else {
@@ -251,7 +248,6 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
             else { bp[j] = psi0 + ip[j]; bu[j] = vx0 + iu[j]; bv[j] = vy0 + iv[j]; bw[j] = om0 + iw[j]; }
             sp[j] = bp[j]; su[j] = bu[j]; sv[j] = bv[j]; sw[j] = bw[j];
         }
-#ifndef BANK_OLD_PSI
         if (with_xy) {  /* the stages' sin/cos psi = sin/cos(bp + d) by angle addition */
             if (first)
                 for (Py_ssize_t j = 0; j < m; ++j) { sb[j] = s1.spsi; cb[j] = s1.cpsi; }
@@ -259,14 +255,10 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
                 for (Py_ssize_t j = 0; j < m; ++j) { sb[j] = fast_sin(bp[j]); cb[j] = fast_sin(bp[j] + HALF_PI_F); }
             for (Py_ssize_t j = 0; j < m; ++j) dd[j] = 0.0f;  /* stage 1: d = 0, sin/cos psi = sb, cb exactly */
         }
-#endif
         int far = 0;  /* some |d| > D_MAX in this block at this stage: sin/cos psi directly, as before */
         for (int st = 0; st < 4; ++st) {
             const float cn = cnext[st], ws = wst[st];
             const int pre = first && st == 0;  /* the shared part is s1 */
-#ifdef BANK_OLD_PSI
-            far = 1;
-#endif
             if (!pre && with_xy && !far) {
                 for (Py_ssize_t j = 0; j < m; ++j) {  /* pass 1, as below with sin/cos psi by angle addition */
                     shared_t sh;
