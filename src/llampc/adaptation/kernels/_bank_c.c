@@ -88,18 +88,24 @@ typedef struct {
 #define CD_C3 -0.0013888889f
 #define CD_C4 2.4801588e-05f
 
-static inline __attribute__((always_inline)) float fast_atan(float x)
+/* atan(z) for z in [0, 1] by the polynomial, pi/2 - that where big (z is the reciprocal of the argument's
+ * magnitude), with the sign of s. */
+static inline __attribute__((always_inline)) float atan_reduced(float z, int big, float s)
 {
-    float a = fabsf(x);
-    int big = a > 1.0f;
-    float z = big ? 1.0f / a : a;  /* inf -> 0 (atan = pi/2); NaN stays NaN */
     float t = z * z;
     float p = ATAN_C8;
     p = p * t + ATAN_C7; p = p * t + ATAN_C6; p = p * t + ATAN_C5; p = p * t + ATAN_C4;
     p = p * t + ATAN_C3; p = p * t + ATAN_C2; p = p * t + ATAN_C1;
     p = z + z * t * p;
     float r = big ? HALF_PI_F - p : p;
-    return copysignf(r, x);
+    return copysignf(r, s);
+}
+
+static inline __attribute__((always_inline)) float fast_atan(float x)
+{
+    float a = fabsf(x);
+    int big = a > 1.0f;
+    return atan_reduced(big ? 1.0f / a : a, big, x);  /* inf -> 0 (atan = pi/2); NaN stays NaN */
 }
 
 /* atan(y / x) for x > 0 (the slip angles, x = max(vx, V_SLIP_MIN)) with one division: the atan2-style
@@ -110,14 +116,7 @@ static inline __attribute__((always_inline)) float fast_atan_ratio(float y, floa
 {
     float a = fabsf(y);
     int big = a > x;
-    float z = (big ? x : a) / (big ? a : x);
-    float t = z * z;
-    float p = ATAN_C8;
-    p = p * t + ATAN_C7; p = p * t + ATAN_C6; p = p * t + ATAN_C5; p = p * t + ATAN_C4;
-    p = p * t + ATAN_C3; p = p * t + ATAN_C2; p = p * t + ATAN_C1;
-    p = z + z * t * p;
-    float r = big ? HALF_PI_F - p : p;
-    return copysignf(r, y);
+    return atan_reduced((big ? x : a) / (big ? a : x), big, y);
 }
 
 static inline __attribute__((always_inline)) float fast_sin(float x)
@@ -150,7 +149,7 @@ static inline __attribute__((always_inline)) void small_sincos(float d, float *s
 /* The part of the right-hand side that does not depend on the model's parameters: slip angles,
  * sin/cos psi, rolling-resistance sign.  exact_tanh = 0: tanh(vx / V_ROLL) replaced by sign(vx), exact
  * in float32 for |vx| >= 0.1 (tanh(t) rounds to +-1 for |t| >= 9.1); *slow is set where |vx| < 0.1 and
- * the caller then recomputes with exact_tanh = 1 (libmvec tanhf, clamped at +-10 as before). */
+ * the caller then recomputes with exact_tanh = 1 (tanhf, clamped at +-10). */
 typedef struct { float af, ar, tt, spsi, cpsi; } shared_t;
 
 static inline __attribute__((always_inline)) void
@@ -205,16 +204,19 @@ forces(const consts_t *c, float gf, float gr, float df, float dr, float cr0, flo
  * model-independent part, one for the tire forces) instead of one loop doing all four stages: the
  * four stages form one long dependency chain (divisions, polynomials), and a loop body of ~1000
  * vector instructions per model vector is latency-bound (the out-of-order window cannot reach the
- * next, independent, iteration).  Short passes keep many independent iterations in flight (1.6x
- * at N = 2e4 on AVX-512).  The operations and their order per model are those of one fused RK4 step.
+ * next, independent, iteration); short passes keep many independent iterations in flight.  The
+ * operations and their order per model are those of one fused RK4 step.
  *
  * first = 1 (first substep: inc is 0, every model starts from s0): the shared part of the first stage
  * comes precomputed in *sh0.  sin/cos psi of the stages: psi = bp + d with bp the substep's start heading
  * (sin/cos bp shared by all models in the first substep, two fast_sin per model in later ones) and
- * d = c h omega, by angle addition with small_sincos(d) (6 fast_sin per model and substep fewer:
- * 1.04-1.06x at N = 2e4); where some |d| of a block exceeds D_MAX at a stage (|omega| > 25 rad/s at
- * h = 0.02), that block's stage takes sin/cos of psi directly.  Returns whether some stage speed had |vx| < 0.1 (only tracked when
- * exact_tanh = 0; the caller then recomputes the chunk with exact_tanh = 1). */
+ * d = c h omega, by angle addition with small_sincos(d) (6 fast_sin per model and substep fewer); where
+ * some |d| of a block exceeds D_MAX at a stage (|omega| > 25 rad/s at h = 0.02), that block's stage
+ * takes sin/cos of psi directly.  Returns whether some stage speed had |vx| < 0.1 (only tracked when
+ * exact_tanh = 0; the caller then recomputes the chunk with exact_tanh = 1).  Speed-ups of the block
+ * passes and the angle addition: benchmarks/README.md.  One function of ~100 lines on purpose: the passes
+ * share the block buffers on the stack and are specialised together by the constant flags, and the
+ * compiled float32 arithmetic (which the look-back's argmin sees) stays as it is. */
 #ifndef BLK
 #define BLK 128
 #endif
@@ -255,7 +257,7 @@ bank_substep_impl(const float *restrict th, Py_ssize_t n, Py_ssize_t lo, Py_ssiz
                 for (Py_ssize_t j = 0; j < m; ++j) { sb[j] = fast_sin(bp[j]); cb[j] = fast_sin(bp[j] + HALF_PI_F); }
             for (Py_ssize_t j = 0; j < m; ++j) dd[j] = 0.0f;  /* stage 1: d = 0, sin/cos psi = sb, cb exactly */
         }
-        int far = 0;  /* some |d| > D_MAX in this block at this stage: sin/cos psi directly, as before */
+        int far = 0;  /* some |d| > D_MAX in this block at this stage: sin/cos psi directly */
         for (int st = 0; st < 4; ++st) {
             const float cn = cnext[st], ws = wst[st];
             const int pre = first && st == 0;  /* the shared part is s1 */
@@ -353,14 +355,51 @@ static void bank_error(Py_ssize_t m, float (*restrict inc)[CHUNK], const float o
     }
 }
 
-/* Look-back window bookkeeping of one chunk, fused with the kernel (LookBack.update, see lookback.py):
- * the leaving row's finite values are subtracted from the float64 running sum (non-finite ones decrement
- * the per-model count `bad`), the new errors are stored in the ring row (non-finite -> +inf, counted in
- * `bad`, kept out of the sum), and the argmin of the sum over models with bad == 0 is tracked (ties: the
- * lowest index).  Compiled without fast math: the operations, their order and their rounding are those
- * of the numpy code it replaces (sum - old, then + new), and the inf/NaN tests are real. */
+/* The end of chunk c (models c * CHUNK .. chunk_hi - 1) of n models. */
+static inline Py_ssize_t chunk_hi(Py_ssize_t c, Py_ssize_t n)
+{
+    return c * CHUNK + CHUNK < n ? c * CHUNK + CHUNK : n;
+}
+
+/* Threads for a pass over nchunks chunks with `requested` threads (at least 1; 1 without OpenMP). */
+static int pass_threads(Py_ssize_t nchunks, int requested)
+{
+#ifdef _OPENMP
+    int nt = nchunks < requested ? (int)nchunks : requested;
+    return nt < 1 ? 1 : nt;
+#else
+    (void)nchunks; (void)requested;
+    return 1;
+#endif
+}
+
+/* One chunk of a pass: chunk c on thread t (0 <= t < the pass's thread count). */
+typedef void (*chunk_fn)(void *ctx, Py_ssize_t c, int t);
+
+/* The chunk loop of every pass: chunks 0..nchunks-1 split statically over nt threads (nt = 1: all on the
+ * caller's thread), each thread's chunks in increasing order.  Called without the GIL. */
+static void for_each_chunk(Py_ssize_t nchunks, int nt, chunk_fn fn, void *ctx)
+{
+#ifdef _OPENMP
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        const int t = omp_get_thread_num();
+#pragma omp for schedule(static)
+        for (Py_ssize_t c = 0; c < nchunks; ++c) fn(ctx, c, t);
+    }
+#else
+    (void)nt;
+    for (Py_ssize_t c = 0; c < nchunks; ++c) fn(ctx, c, 0);
+#endif
+}
+
+/* What window_chunk returns for one chunk: the smallest window sum over its models with bad == 0, and how
+ * many of its new errors were non-finite. */
 typedef struct { double best; Py_ssize_t nbad; } chunk_res_t;
 
+/* The sum update (window_chunk_update) is compiled without fast math: the operations, their order and
+ * their rounding are those of the numpy code it replaces (sum - old, then + new), and the inf/NaN tests
+ * are real. */
 #if defined(__GNUC__) && !defined(__clang__)
 #define NO_FAST_MATH __attribute__((optimize("no-fast-math")))
 #else
@@ -432,45 +471,24 @@ static Py_ssize_t window_argmin(const chunk_res_t *res, Py_ssize_t nchunks, Py_s
     for (Py_ssize_t c = 0; c < nchunks; ++c)
         if (res[c].best < best) { best = res[c].best; cb = c; }
     if (cb < 0) return -1;
-    const Py_ssize_t lo = cb * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-    for (Py_ssize_t j = lo; j < hi; ++j)
+    for (Py_ssize_t j = cb * CHUNK; j < chunk_hi(cb, n); ++j)
         if (bad[j] == 0 && sum[j] == best) return j;
     return -1;  /* not reached */
 }
 
-/* The RK4 increments inc[6][0..hi-lo) of the models lo..hi-1 (hi - lo <= CHUNK): the prediction half of
- * bank_chunk (predict_dynamic stores them, window_pred_dynamic compares them later). */
-static void bank_increments(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
-                            const float s0[4], const shared_t *sh0, float h, int substeps, int with_xy,
-                            int force_exact, float (*inc)[CHUNK])
-{
-    const Py_ssize_t m = hi - lo;
-    for (int exact = force_exact ? 1 : 0; exact < 2; ++exact) {
-        for (int i = 0; i < 6; ++i)
-            for (Py_ssize_t j = 0; j < m; ++j) inc[i][j] = 0.0f;
-        int slow = 0;
-        for (int s = 0; s < substeps; ++s)
-            slow |= SUBSTEPS[with_xy ? 1 : 0][s == 0][exact](th, n, lo, hi, c, s0, sh0, h, inc);
-        if (!slow) break;  /* sign(vx) was tanh(vx / V_ROLL) exactly at every stage of every model */
-    }
-}
-
-static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const consts_t *c,
-                       const float s0[4], const shared_t *sh0, const float ob[6], const float wf[6], float h,
-                       int substeps, int with_xy, int force_exact, float *out)
-{
-    float inc[6][CHUNK];
-    bank_increments(th, n, lo, hi, c, s0, sh0, h, substeps, with_xy, force_exact, inc);
-    bank_error(hi - lo, inc, ob, wf, out);
-}
-
-/* Shared argument parsing of step_dynamic and lookback_dynamic. */
+/* One call's inputs as the kernel uses them (make_job). */
 typedef struct {
     consts_t c;
     float s0[4], ob[6], wf[6], h;
     shared_t sh0;  /* the shared part of the first RK4 stage (same start state for every model) */
     int substeps, nthreads, with_xy, force_exact;
 } job_t;
+
+/* The observed increment and the weights in float32 (make_job, window_pred_dynamic). */
+static void set_obs(job_t *jb, const double dobs[6], const double w[6])
+{
+    for (int i = 0; i < 6; ++i) { jb->ob[i] = (float)dobs[i]; jb->wf[i] = (float)w[i]; }
+}
 
 static int make_job(job_t *jb, const double cs[6], const double st[4], const double u[2], const double dobs[6],
                     const double w[6], double dt, int substeps, int nthreads)
@@ -487,7 +505,7 @@ static int make_job(job_t *jb, const double cs[6], const double st[4], const dou
     /* psi only enters through sin/cos: wrap it so float32 keeps its resolution */
     jb->s0[0] = (float)remainder(st[0], 6.283185307179586476925);
     jb->s0[1] = (float)st[1]; jb->s0[2] = (float)st[2]; jb->s0[3] = (float)st[3];
-    for (int i = 0; i < 6; ++i) { jb->ob[i] = (float)dobs[i]; jb->wf[i] = (float)w[i]; }
+    set_obs(jb, dobs, w);
     jb->h = (float)(dt / substeps);
     jb->substeps = substeps;
     jb->nthreads = nthreads < 1 ? 1 : nthreads;
@@ -511,44 +529,88 @@ static int make_job(job_t *jb, const double cs[6], const double st[4], const dou
     return 0;
 }
 
-#define PARSE_FMT "y*n(dddddd)(dddd)(dd)(dddddd)(dddddd)dii"
-#define PARSE_ARGS &theta, &n, &cs[0], &cs[1], &cs[2], &cs[3], &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3], \
-                   &u[0], &u[1], &dobs[0], &dobs[1], &dobs[2], &dobs[3], &dobs[4], &dobs[5], \
-                   &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &dt, &substeps, &nthreads
+/* The RK4 increments inc[6][0..hi-lo) of the models lo..hi-1 (hi - lo <= CHUNK): the prediction half of
+ * bank_chunk (predict_dynamic stores them, window_pred_dynamic compares them later). */
+static void bank_increments(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const job_t *jb,
+                            float (*inc)[CHUNK])
+{
+    const Py_ssize_t m = hi - lo;
+    for (int exact = jb->force_exact ? 1 : 0; exact < 2; ++exact) {
+        for (int i = 0; i < 6; ++i)
+            for (Py_ssize_t j = 0; j < m; ++j) inc[i][j] = 0.0f;
+        int slow = 0;
+        for (int s = 0; s < jb->substeps; ++s)
+            slow |= SUBSTEPS[jb->with_xy ? 1 : 0][s == 0][exact](th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->h, inc);
+        if (!slow) break;  /* sign(vx) was tanh(vx / V_ROLL) exactly at every stage of every model */
+    }
+}
 
+/* The weighted squared errors out[0..hi-lo) of the models lo..hi-1 (hi - lo <= CHUNK). */
+static void bank_chunk(const float *th, Py_ssize_t n, Py_ssize_t lo, Py_ssize_t hi, const job_t *jb, float *out)
+{
+    float inc[6][CHUNK];
+    bank_increments(th, n, lo, hi, jb, inc);
+    bank_error(hi - lo, inc, jb->ob, jb->wf, out);
+}
+
+/* Size in float32 of the prediction buffer of n models: (nchunks, 6, CHUNK). */
+static Py_ssize_t pred_len(Py_ssize_t n) { return ((n + CHUNK - 1) / CHUNK) * 6 * CHUNK; }
+
+/* PyArg_ParseTuple pieces of the entry points that take a bank: theta_soa, n, consts6, state4, u2
+ * (JOB_HEAD), dobs6 (JOB_DOBS, not in predict_dynamic), weights6, dt, substeps, nthreads (JOB_TAIL). */
+#define JOB_HEAD_FMT "y*n(dddddd)(dddd)(dd)"
+#define JOB_HEAD_ARGS &theta, &n, &cs[0], &cs[1], &cs[2], &cs[3], &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3], \
+                      &u[0], &u[1]
+#define JOB_DOBS_FMT "(dddddd)"
+#define JOB_DOBS_ARGS &dobs[0], &dobs[1], &dobs[2], &dobs[3], &dobs[4], &dobs[5]
+#define JOB_TAIL_FMT "(dddddd)dii"
+#define JOB_TAIL_ARGS &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &dt, &substeps, &nthreads
+
+/* What model_pass writes per chunk: the errors (step_dynamic) or the increments (predict_dynamic). */
+enum { PASS_ERRORS, PASS_INCREMENTS };
+
+typedef struct { const job_t *jb; const float *th; Py_ssize_t n; float *out; int errors; } model_ctx_t;
+
+static void model_chunk(void *ctx, Py_ssize_t c, int t)
+{
+    const model_ctx_t *x = (const model_ctx_t *)ctx;
+    if (x->errors)
+        bank_chunk(x->th, x->n, c * CHUNK, chunk_hi(c, x->n), x->jb, x->out + c * CHUNK);
+    else
+        bank_increments(x->th, x->n, c * CHUNK, chunk_hi(c, x->n), x->jb, (float (*)[CHUNK])(x->out + c * 6 * CHUNK));
+}
+
+/* step_dynamic and predict_dynamic: parse, check the buffers, then every chunk of models on the
+ * OpenMP threads (each chunk's result depends on that chunk only, so on no thread count). */
 static PyObject *
-step_dynamic(PyObject *self, PyObject *args)
+model_pass(PyObject *args, int what)
 {
     Py_buffer theta = {0}, out = {0};
     Py_ssize_t n;
-    double cs[6], st[4], u[2], dobs[6], w[6], dt;
+    double cs[6], st[4], u[2], dobs[6] = {0, 0, 0, 0, 0, 0}, w[6], dt;
     int substeps, nthreads, exact_tanh = 0;
-    if (!PyArg_ParseTuple(args, PARSE_FMT "w*|p", PARSE_ARGS, &out, &exact_tanh))
+    const int errors = what == PASS_ERRORS;
+    if (errors ? !PyArg_ParseTuple(args, JOB_HEAD_FMT JOB_DOBS_FMT JOB_TAIL_FMT "w*|p", JOB_HEAD_ARGS, JOB_DOBS_ARGS,
+                                   JOB_TAIL_ARGS, &out, &exact_tanh)
+               : !PyArg_ParseTuple(args, JOB_HEAD_FMT JOB_TAIL_FMT "w*", JOB_HEAD_ARGS, JOB_TAIL_ARGS, &out))
         return NULL;
     PyObject *ret = NULL;
     job_t jb;
-    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float)) || out.len != (Py_ssize_t)(n * sizeof(float))) {
-        PyErr_SetString(PyExc_ValueError, "step_dynamic: theta must hold 8*n float32, out n float32");
+    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float))
+        || out.len != (Py_ssize_t)((errors ? n : pred_len(n)) * sizeof(float))) {
+        PyErr_SetString(PyExc_ValueError, errors ? "step_dynamic: theta must hold 8*n float32, out n float32"
+                                                 : "predict_dynamic: theta must hold 8*n float32, pred "
+                                                   "ceil(n/1024)*6*1024 float32");
         goto done;
     }
     if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
     jb.force_exact = exact_tanh;
     {
-        const float *th = (const float *)theta.buf;
-        float *o = (float *)out.buf;
+        model_ctx_t x = {&jb, (const float *)theta.buf, n, (float *)out.buf, errors};
         const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
         Py_BEGIN_ALLOW_THREADS
-#ifdef _OPENMP
-#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
-#endif
-        for (Py_ssize_t k = 0; k < nchunks; ++k) {
-            Py_ssize_t lo = k * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_chunk(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.ob, jb.wf, jb.h, jb.substeps, jb.with_xy,
-                       jb.force_exact, o + lo);
-        }
+        for_each_chunk(nchunks, pass_threads(nchunks, jb.nthreads), model_chunk, &x);
         Py_END_ALLOW_THREADS
-        (void)nt;
     }
     Py_INCREF(Py_None);
     ret = Py_None;
@@ -557,6 +619,13 @@ done:
     PyBuffer_Release(&out);
     return ret;
 }
+
+static PyObject *step_dynamic(PyObject *self, PyObject *args) { return model_pass(args, PASS_ERRORS); }
+
+/* The prediction half of lookback_dynamic: the RK4 increments of all n models from (state, u), written to
+ * pred laid out as (nchunks, 6, CHUNK) float32 (model j, component i at [j / CHUNK][i][j % CHUNK]; the
+ * tail of the last chunk is not written). */
+static PyObject *predict_dynamic(PyObject *self, PyObject *args) { return model_pass(args, PASS_INCREMENTS); }
 
 /* Exact top-K of a float64 array (LookBack.best_k): the k smallest keys in the order (key, index), where
  * a model is left out when its key is not finite or (when `bad` is given) bad[j] != 0.  Parallel over
@@ -637,29 +706,66 @@ static int kv_cmp(const void *a, const void *b)
     return kv_less(x, y) ? -1 : (kv_less(y, x) ? 1 : 0);
 }
 
+/* The per-thread heaps of a top-K pass: nt heaps of capacity k, all empty; -1 (MemoryError set) when out of
+ * memory (what was allocated is freed by the caller's PyMem_RawFree of both). */
+static int heaps_new(int nt, Py_ssize_t k, kv_t **heaps, Py_ssize_t **sizes)
+{
+    *heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
+    *sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
+    if (*heaps == NULL || *sizes == NULL) { PyErr_NoMemory(); return -1; }
+    return 0;
+}
+
+/* Merge the per-thread heaps (heaps + t * k, sizes[t] entries each, t < nt): pack them, sort by
+ * (key, index), write the indices of the first min(k, total) to out; returns how many. */
+static Py_ssize_t merge_heaps(kv_t *heaps, const Py_ssize_t *sizes, int nt, Py_ssize_t k, long long *out)
+{
+    Py_ssize_t m = 0;
+    for (int t = 0; t < nt; ++t) {
+        for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
+        m += sizes[t];
+    }
+    qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
+    if (m > k) m = k;
+    for (Py_ssize_t i = 0; i < m; ++i) out[i] = (long long)heaps[i].idx;
+    return m;
+}
+
+/* The inputs and outputs of window_pass (see there), k and the per-thread heaps only with top-K. */
+typedef struct {
+    const job_t *jb;
+    const float *th, *pred;
+    Py_ssize_t n, k;
+    float *rw;
+    double *sm;
+    int *bd, subtract_old;
+    kv_t *heaps;
+    Py_ssize_t *sizes;
+    chunk_res_t *res;
+} window_ctx_t;
+
+/* One chunk of window_pass: the errors (from pred, or the fused kernel), the window bookkeeping, and the
+ * top-K of the updated sums into thread t's heap (with top-K) while they are in cache (each thread sees its
+ * chunks in increasing order, as topk_range expects). */
+static void window_one_chunk(void *ctx, Py_ssize_t c, int t)
+{
+    const window_ctx_t *x = (const window_ctx_t *)ctx;
+    float e[CHUNK];
+    const Py_ssize_t lo = c * CHUNK, hi = chunk_hi(c, x->n);
+    if (x->pred != NULL)
+        bank_error(hi - lo, (float (*)[CHUNK])(x->pred + c * 6 * CHUNK), x->jb->ob, x->jb->wf, e);
+    else
+        bank_chunk(x->th, x->n, lo, hi, x->jb, e);
+    window_chunk(lo, hi - lo, e, x->rw, x->sm, x->bd, x->subtract_old, &x->res[c]);
+    if (x->heaps != NULL) topk_range(x->sm, x->bd, lo, hi, x->k, x->heaps + (Py_ssize_t)t * x->k, x->sizes + t);
+}
+
 /* The window pass shared by lookback_dynamic (pred == NULL: the errors of each chunk computed from theta by
  * bank_chunk, fused) and window_pred_dynamic (pred != NULL: the errors from the increments predict_dynamic
  * stored, by the same bank_error, so the same float32 arithmetic on the same values: bit-identical).  Then
- * window_chunk, the optional top-K, the argmin over chunks.  Called with the buffers validated and the GIL
- * held (released around the parallel part).  Returns the tuple of lookback_dynamic or NULL. */
-/* One chunk of window_pass: the errors (from pred, or the fused kernel), the window bookkeeping, and the
- * top-K of the updated sums into the heap h (when not NULL) while they are in cache (each thread sees its
- * chunks in increasing order, as topk_range expects). */
-static inline void window_one_chunk(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw,
-                                    double *sm, int *bd, int subtract_old, Py_ssize_t c, Py_ssize_t k, kv_t *h,
-                                    Py_ssize_t *hsize, chunk_res_t *res)
-{
-    float e[CHUNK];
-    Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-    if (pred != NULL)
-        bank_error(hi - lo, (float (*)[CHUNK])(pred + c * 6 * CHUNK), jb->ob, jb->wf, e);
-    else
-        bank_chunk(th, n, lo, hi, &jb->c, jb->s0, &jb->sh0, jb->ob, jb->wf, jb->h, jb->substeps, jb->with_xy,
-                   jb->force_exact, e);
-    window_chunk(lo, hi - lo, e, rw, sm, bd, subtract_old, &res[c]);
-    if (h != NULL) topk_range(sm, bd, lo, hi, k, h, hsize);
-}
-
+ * window_chunk, the optional top-K (k of them into tk_out), the argmin over chunks.  Called with the buffers
+ * validated and the GIL held (released around the parallel part).  Returns the tuple of lookback_dynamic or
+ * NULL. */
 static PyObject *
 window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw, double *sm, int *bd,
             int subtract_old, long long *tk_out, Py_ssize_t k)
@@ -667,49 +773,17 @@ window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, f
     PyObject *ret = NULL;
     const int have_tk = tk_out != NULL;
     const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-    int nt = nchunks < jb->nthreads ? (int)nchunks : jb->nthreads;
-#ifndef _OPENMP
-    nt = 1;
-#endif
-    if (nt < 1) nt = 1;
+    const int nt = pass_threads(nchunks, jb->nthreads);
     chunk_res_t *res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
     kv_t *heaps = NULL;
     Py_ssize_t *sizes = NULL;
-    if (have_tk) {
-        heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
-        sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
-    }
-    if (res == NULL || (have_tk && (heaps == NULL || sizes == NULL))) { PyErr_NoMemory(); goto done; }
+    if (res == NULL) { PyErr_NoMemory(); goto done; }
+    if (have_tk && heaps_new(nt, k, &heaps, &sizes) < 0) goto done;
     Py_ssize_t m = 0;
+    window_ctx_t x = {jb, th, pred, n, k, rw, sm, bd, subtract_old, heaps, sizes, res};
     Py_BEGIN_ALLOW_THREADS
-    if (nt == 1) {  /* no OpenMP region: its set-up costs ~10-20 us when the caches are cold */
-        for (Py_ssize_t c = 0; c < nchunks; ++c)
-            window_one_chunk(jb, th, pred, n, rw, sm, bd, subtract_old, c, k, have_tk ? heaps : NULL, sizes, res);
-    } else {
-#ifdef _OPENMP
-#pragma omp parallel num_threads(nt)
-#endif
-        {
-#ifdef _OPENMP
-            const int t = omp_get_thread_num();
-#pragma omp for schedule(static)
-#else
-            const int t = 0;
-#endif
-            for (Py_ssize_t c = 0; c < nchunks; ++c)
-                window_one_chunk(jb, th, pred, n, rw, sm, bd, subtract_old, c, k,
-                                 have_tk ? heaps + (Py_ssize_t)t * k : NULL, sizes + t, res);
-        }
-    }
-    if (have_tk) {  /* merge as topk_f64 does */
-        for (int t = 0; t < nt; ++t) {
-            for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
-            m += sizes[t];
-        }
-        qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
-        if (m > k) m = k;
-        for (Py_ssize_t i = 0; i < m; ++i) tk_out[i] = (long long)heaps[i].idx;
-    }
+    for_each_chunk(nchunks, nt, window_one_chunk, &x);
+    if (have_tk) m = merge_heaps(heaps, sizes, nt, k, tk_out);
     Py_END_ALLOW_THREADS
     {
         Py_ssize_t nbad = 0;
@@ -724,142 +798,81 @@ done:
     return ret;
 }
 
-static int check_window_buffers(const char *who, Py_ssize_t n, const Py_buffer *row, const Py_buffer *sum,
-                                const Py_buffer *bad, int have_tk, const Py_buffer *tko, Py_ssize_t *k)
+/* The window part shared by lookback_dynamic and window_pred_dynamic: the optional topk_out buffer, the
+ * checks of the window buffers, window_pass (see there for th and pred). */
+static PyObject *
+window_call(const char *who, const job_t *jb, const float *th, const float *pred, Py_ssize_t n, Py_buffer *row,
+            Py_buffer *sum, Py_buffer *bad, int subtract_old, PyObject *tk_obj)
 {
-    *k = have_tk ? tko->len / (Py_ssize_t)sizeof(long long) : 0;
+    Py_buffer tko = {0};
+    const int have_tk = tk_obj != Py_None;
+    if (have_tk && PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) return NULL;
+    const Py_ssize_t k = have_tk ? tko.len / (Py_ssize_t)sizeof(long long) : 0;
+    PyObject *ret = NULL;
     if (n < 0 || row->len != (Py_ssize_t)(n * sizeof(float)) || sum->len != (Py_ssize_t)(n * sizeof(double))
         || bad->len != (Py_ssize_t)(n * sizeof(int))
-        || (have_tk && (*k < 1 || *k > n || tko->len != *k * (Py_ssize_t)sizeof(long long)))) {
+        || (have_tk && (k < 1 || k > n || tko.len != k * (Py_ssize_t)sizeof(long long)))) {
         PyErr_Format(PyExc_ValueError, "%s: row must hold n float32, sum n float64, bad n int32, topk_out 1..n int64",
                      who);
-        return -1;
+    } else {
+        ret = window_pass(jb, th, pred, n, (float *)row->buf, (double *)sum->buf, (int *)bad->buf, subtract_old,
+                          have_tk ? (long long *)tko.buf : NULL, k);
     }
-    return 0;
+    if (have_tk) PyBuffer_Release(&tko);
+    return ret;
 }
 
+/* lookback_dynamic (from_pred = 0: the errors computed from theta, fused) and window_pred_dynamic
+ * (from_pred = 1: the errors from the increments predict_dynamic stored in pred): parse, check the source
+ * buffer, then window_call. */
 static PyObject *
-lookback_dynamic(PyObject *self, PyObject *args)
+window_entry(PyObject *args, int from_pred)
 {
-    Py_buffer theta = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
+    Py_buffer theta = {0}, pred = {0}, row = {0}, sum = {0}, bad = {0};
     PyObject *tk_obj = Py_None;
-    int have_tk = 0;
-    Py_ssize_t n, k = 0;
+    Py_ssize_t n;
     double cs[6], st[4], u[2], dobs[6], w[6], dt;
     int substeps, nthreads, subtract_old;
-    if (!PyArg_ParseTuple(args, PARSE_FMT "w*w*w*p|O", PARSE_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
-        return NULL;
-    PyObject *ret = NULL;
-    job_t jb;
-    if (tk_obj != Py_None) {
-        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
-        have_tk = 1;
-    }
-    if (theta.len != (Py_ssize_t)(8 * n * sizeof(float))) {
-        PyErr_SetString(PyExc_ValueError, "lookback_dynamic: theta must hold 8*n float32");
-        goto done;
-    }
-    if (check_window_buffers("lookback_dynamic", n, &row, &sum, &bad, have_tk, &tko, &k) < 0) goto done;
-    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
-    ret = window_pass(&jb, (const float *)theta.buf, NULL, n, (float *)row.buf, (double *)sum.buf, (int *)bad.buf,
-                      subtract_old, have_tk ? (long long *)tko.buf : NULL, k);
-done:
-    if (have_tk) PyBuffer_Release(&tko);
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&row);
-    PyBuffer_Release(&sum);
-    PyBuffer_Release(&bad);
-    return ret;
-}
-
-/* Size in float32 of the prediction buffer of n models: (nchunks, 6, CHUNK). */
-static Py_ssize_t pred_len(Py_ssize_t n) { return ((n + CHUNK - 1) / CHUNK) * 6 * CHUNK; }
-
-/* The prediction half of lookback_dynamic: the RK4 increments of all n models from (state, u), written to
- * pred laid out as (nchunks, 6, CHUNK) float32 (model j, component i at [j / CHUNK][i][j % CHUNK]; the
- * tail of the last chunk is not written). */
-static PyObject *
-predict_dynamic(PyObject *self, PyObject *args)
-{
-    Py_buffer theta = {0}, pred = {0};
-    Py_ssize_t n;
-    double cs[6], st[4], u[2], w[6], dt, dobs[6] = {0, 0, 0, 0, 0, 0};
-    int substeps, nthreads;
-    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddd)(dd)(dddddd)diiw*", &theta, &n, &cs[0], &cs[1], &cs[2], &cs[3],
-                          &cs[4], &cs[5], &st[0], &st[1], &st[2], &st[3], &u[0], &u[1], &w[0], &w[1], &w[2], &w[3],
-                          &w[4], &w[5], &dt, &substeps, &nthreads, &pred))
-        return NULL;
-    PyObject *ret = NULL;
-    job_t jb;
-    if (n < 0 || theta.len != (Py_ssize_t)(8 * n * sizeof(float))
-        || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))) {
-        PyErr_SetString(PyExc_ValueError, "predict_dynamic: theta must hold 8*n float32, pred "
-                                          "ceil(n/1024)*6*1024 float32");
-        goto done;
-    }
-    if (make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) < 0) goto done;
-    {
-        const float *th = (const float *)theta.buf;
-        float *pr = (float *)pred.buf;
-        const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        int nt = nchunks < jb.nthreads ? (int)nchunks : jb.nthreads;
-        Py_BEGIN_ALLOW_THREADS
-#ifdef _OPENMP
-#pragma omp parallel for num_threads(nt) schedule(static) if (nt > 1)
-#endif
-        for (Py_ssize_t c = 0; c < nchunks; ++c) {
-            Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-            bank_increments(th, n, lo, hi, &jb.c, jb.s0, &jb.sh0, jb.h, jb.substeps, jb.with_xy, jb.force_exact,
-                            (float (*)[CHUNK])(pr + c * 6 * CHUNK));
-        }
-        Py_END_ALLOW_THREADS
-        (void)nt;
-    }
-    Py_INCREF(Py_None);
-    ret = Py_None;
-done:
-    PyBuffer_Release(&theta);
-    PyBuffer_Release(&pred);
-    return ret;
-}
-
-/* The feedback half: lookback_dynamic's window pass with the errors from the increments in pred (of
- * predict_dynamic with the same weights) against dobs. */
-static PyObject *
-window_pred_dynamic(PyObject *self, PyObject *args)
-{
-    Py_buffer pred = {0}, row = {0}, sum = {0}, bad = {0}, tko = {0};
-    PyObject *tk_obj = Py_None;
-    int have_tk = 0, nthreads, subtract_old;
-    Py_ssize_t n, k = 0;
-    double dobs[6], w[6];
-    if (!PyArg_ParseTuple(args, "y*n(dddddd)(dddddd)iw*w*w*p|O", &pred, &n, &dobs[0], &dobs[1], &dobs[2], &dobs[3],
-                          &dobs[4], &dobs[5], &w[0], &w[1], &w[2], &w[3], &w[4], &w[5], &nthreads, &row, &sum, &bad,
-                          &subtract_old, &tk_obj))
+    if (from_pred ? !PyArg_ParseTuple(args, "y*n" JOB_DOBS_FMT "(dddddd)iw*w*w*p|O", &pred, &n, JOB_DOBS_ARGS, &w[0],
+                                      &w[1], &w[2], &w[3], &w[4], &w[5], &nthreads, &row, &sum, &bad, &subtract_old,
+                                      &tk_obj)
+                  : !PyArg_ParseTuple(args, JOB_HEAD_FMT JOB_DOBS_FMT JOB_TAIL_FMT "w*w*w*p|O", JOB_HEAD_ARGS,
+                                      JOB_DOBS_ARGS, JOB_TAIL_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
         return NULL;
     PyObject *ret = NULL;
     job_t jb;
     memset(&jb, 0, sizeof jb);
-    if (tk_obj != Py_None) {
-        if (PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) goto done;
-        have_tk = 1;
+    if (from_pred) {  /* only the observation, the weights and the threads matter */
+        set_obs(&jb, dobs, w);
+        jb.nthreads = nthreads < 1 ? 1 : nthreads;
     }
-    if (n < 0 || pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))) {
-        PyErr_SetString(PyExc_ValueError, "window_pred_dynamic: pred must hold ceil(n/1024)*6*1024 float32");
-        goto done;
-    }
-    if (check_window_buffers("window_pred_dynamic", n, &row, &sum, &bad, have_tk, &tko, &k) < 0) goto done;
-    for (int i = 0; i < 6; ++i) { jb.ob[i] = (float)dobs[i]; jb.wf[i] = (float)w[i]; }  /* as make_job */
-    jb.nthreads = nthreads < 1 ? 1 : nthreads;
-    ret = window_pass(&jb, NULL, (const float *)pred.buf, n, (float *)row.buf, (double *)sum.buf, (int *)bad.buf,
-                      subtract_old, have_tk ? (long long *)tko.buf : NULL, k);
-done:
-    if (have_tk) PyBuffer_Release(&tko);
+    if (n < 0 || (from_pred ? pred.len != (Py_ssize_t)(pred_len(n) * sizeof(float))
+                            : theta.len != (Py_ssize_t)(8 * n * sizeof(float))))
+        PyErr_SetString(PyExc_ValueError, from_pred ? "window_pred_dynamic: pred must hold ceil(n/1024)*6*1024 float32"
+                                                    : "lookback_dynamic: theta must hold 8*n float32");
+    else if (from_pred || make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) == 0)
+        ret = window_call(from_pred ? "window_pred_dynamic" : "lookback_dynamic", &jb, (const float *)theta.buf,
+                          (const float *)pred.buf, n, &row, &sum, &bad, subtract_old, tk_obj);
+    PyBuffer_Release(&theta);
     PyBuffer_Release(&pred);
     PyBuffer_Release(&row);
     PyBuffer_Release(&sum);
     PyBuffer_Release(&bad);
     return ret;
+}
+
+static PyObject *lookback_dynamic(PyObject *self, PyObject *args) { return window_entry(args, 0); }
+
+/* The feedback half: lookback_dynamic's window pass with the errors from the increments in pred (of
+ * predict_dynamic with the same weights) against dobs. */
+static PyObject *window_pred_dynamic(PyObject *self, PyObject *args) { return window_entry(args, 1); }
+
+typedef struct { const double *e; const int *bad; Py_ssize_t n, k; kv_t *heaps; Py_ssize_t *sizes; } topk_ctx_t;
+
+static void topk_chunk(void *ctx, Py_ssize_t c, int t)
+{
+    const topk_ctx_t *x = (const topk_ctx_t *)ctx;
+    topk_range(x->e, x->bad, c * CHUNK, chunk_hi(c, x->n), x->k, x->heaps + (Py_ssize_t)t * x->k, x->sizes + t);
 }
 
 static PyObject *
@@ -868,9 +881,8 @@ topk_f64(PyObject *self, PyObject *args)
     Py_buffer e = {0}, out = {0};
     PyObject *bad_obj;
     Py_buffer bad = {0};
-    int have_bad = 0;
+    int have_bad = 0, nthreads;
     Py_ssize_t k;
-    int nthreads;
     if (!PyArg_ParseTuple(args, "y*Oniw*", &e, &bad_obj, &k, &nthreads, &out))
         return NULL;
     PyObject *ret = NULL;
@@ -896,43 +908,15 @@ topk_f64(PyObject *self, PyObject *args)
     }
     if (n == 0) { ret = PyLong_FromLong(0); goto done; }
     {
-        const double *ev = (const double *)e.buf;
-        const int *bd = have_bad ? (const int *)bad.buf : NULL;
         const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
-        int nt = nthreads < 1 ? 1 : nthreads;
-        if (nchunks < 2 * (Py_ssize_t)nt) nt = 1;  /* small arrays: one thread */
-#ifndef _OPENMP
-        nt = 1;
-#endif
-        heaps = (kv_t *)PyMem_RawMalloc((size_t)nt * (size_t)k * sizeof(kv_t));
-        sizes = (Py_ssize_t *)PyMem_RawCalloc((size_t)nt, sizeof(Py_ssize_t));
-        if (heaps == NULL || sizes == NULL) { PyErr_NoMemory(); goto done; }
-        Py_ssize_t m = 0;
+        /* small arrays (under two chunks per thread): one thread */
+        const int nt = nchunks < 2 * (Py_ssize_t)nthreads ? 1 : pass_threads(nchunks, nthreads);
+        if (heaps_new(nt, k, &heaps, &sizes) < 0) goto done;
+        topk_ctx_t x = {(const double *)e.buf, have_bad ? (const int *)bad.buf : NULL, n, k, heaps, sizes};
+        Py_ssize_t m;
         Py_BEGIN_ALLOW_THREADS
-        if (nt == 1) {
-            topk_range(ev, bd, 0, n, k, heaps, &sizes[0]);
-        } else {
-#ifdef _OPENMP
-#pragma omp parallel num_threads(nt)
-            {
-                int t = omp_get_thread_num();
-#pragma omp for schedule(static)
-                for (Py_ssize_t c = 0; c < nchunks; ++c) {
-                    Py_ssize_t lo = c * CHUNK, hi = lo + CHUNK < n ? lo + CHUNK : n;
-                    topk_range(ev, bd, lo, hi, k, heaps + (Py_ssize_t)t * k, &sizes[t]);
-                }
-            }
-#endif
-        }
-        /* merge: pack the heaps, sort by (key, index), keep the first k */
-        for (int t = 0; t < nt; ++t) {
-            for (Py_ssize_t i = 0; i < sizes[t]; ++i) heaps[m + i] = heaps[(Py_ssize_t)t * k + i];
-            m += sizes[t];
-        }
-        qsort(heaps, (size_t)m, sizeof(kv_t), kv_cmp);
-        if (m > k) m = k;
-        long long *o = (long long *)out.buf;
-        for (Py_ssize_t i = 0; i < m; ++i) o[i] = (long long)heaps[i].idx;
+        for_each_chunk(nchunks, nt, topk_chunk, &x);
+        m = merge_heaps(heaps, sizes, nt, k, (long long *)out.buf);
         Py_END_ALLOW_THREADS
         ret = PyLong_FromSsize_t(m);
     }
