@@ -22,7 +22,7 @@ Backends (:func:`available_backends`):
 * ``"numpy64"`` (alias ``"numpy"``): float64 reference, every structure, exactly
   :func:`llampc.vehicle.rk4` on :data:`llampc.vehicle.MODELS`.
 * ``"numpy32"``: the same equations in float32 numpy (fallback when the C module is missing).
-* ``"c"``: compiled float32 kernel (``_bank_c``, OpenMP threads, libmvec SIMD) for the
+* ``"c"``: compiled float32 kernel (``_bank_c``, OpenMP threads, SIMD clones) for the
   ``"dynamic"`` structure; the models of any other structure in a mixed bank go through the
   ``numpy32`` path and their errors are scattered into the same output.
 * ``"auto"``: ``"c"`` when the compiled module imports, else ``"numpy32"``; the chosen kernel's
@@ -43,12 +43,9 @@ from ...vehicle.dynamics import NUMPY_OPS
 
 OMP_WAIT_POLICY_DEFAULT = "PASSIVE"
 """``OMP_WAIT_POLICY`` set for the process before the kernel (and with it libgomp) loads, unless the
-environment already sets it. OpenMP's default spin-waiting made the kernel fall over on a loaded
-machine (``llampc bench --configs lla-2e4 oracle`` with one busy process beside it, three runs:
-lla-2e4 median 3.8-4.2 ms, p99 15.7-15.8 ms; passive: 2.07-2.19 / 2.44-3.25 ms) and is about as fast
-on a quiet one (median 1.62-1.78 ms spinning, 1.64-1.86 passive, four runs each; the bank phase
-~0.05 ms more when passive: its threads sleep between steps). It applies to every OpenMP library of the process
-that loads libgomp after this module (none of llampc's other dependencies does); set
+environment already sets it: spinning idle threads slow the kernel down badly on a loaded machine and
+gain little on a quiet one (see benchmarks/README.md). It applies to every OpenMP library of the
+process that loads libgomp after this module (none of llampc's other dependencies does); set
 ``OMP_WAIT_POLICY=active`` to keep spinning."""
 os.environ.setdefault("OMP_WAIT_POLICY", OMP_WAIT_POLICY_DEFAULT)
 
@@ -61,9 +58,8 @@ except ImportError as exc:  # pragma: no cover - depends on the build
 
 COMPARE_PARALLEL_MIN_MODELS = 200_000
 """Bank size from which :meth:`CKernel.window_from_prediction` (the look-back's comparison with a prepared
-prediction) runs on the kernel's threads; below, on one. Measured here (2 cores, passive OpenMP waiting),
-``LookBack.update`` with a prepared prediction after 0.5 ms asleep, 1 / 2 threads: N = 2e4 0.10 / 0.18 ms,
-1e5 0.24 / 0.34, 2e5 0.47 / 0.49, 5e5 1.26 / 0.78, 1e6 3.2 / 1.7 ms."""
+prediction) runs on the kernel's threads; below, on one: waking a second thread for this memory pass
+costs more than it saves on smaller banks (see benchmarks/README.md)."""
 
 BACKENDS = ("auto", "numpy64", "numpy", "numpy32", "c")
 """Backend names :func:`make_kernel` accepts."""
@@ -257,7 +253,6 @@ class CKernel(BankKernel):
         if topk_out is None:
             return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old))
         return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old), topk_out)
-
 
     # -- preparation phase (LookBack.prepare): the prediction split from the comparison -------------
     def prediction_buffer(self) -> np.ndarray:
