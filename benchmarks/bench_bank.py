@@ -26,7 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from llampc.adaptation import LookBack, c_available, c_build_info, make_kernel, sample_bank
+from llampc.adaptation import (
+    LookBack,
+    c_available,
+    c_build_info,
+    make_kernel,
+    sample_bank,
+)
 from llampc.adaptation.kernels import CKernel
 from llampc.vehicle import ORCA, get_model, rk4
 
