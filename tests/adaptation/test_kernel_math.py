@@ -48,20 +48,21 @@ def test_sin_matches_float64_in_absolute_terms_after_range_reduction():
 @pytest.mark.parametrize("substeps", [1, 2])
 @pytest.mark.parametrize("vx", [3.0, 0.3, 0.12, 0.1, 0.05, 0.0, -0.02])
 def test_sign_shortcut_for_tanh_is_exact(vx, substeps):
-    # the fast path replaces tanh(vx / V_ROLL) by sign(vx) and falls back per chunk where |vx| < 0.1:
-    # bit-identical to forcing the exact tanhf path everywhere
+    # the kernel's step replaces tanh(vx / V_ROLL) by sign(vx) and falls back per chunk where |vx| < 0.1:
+    # bit-identical to the compiled module's forced exact tanhf path (step_dynamic(..., exact_tanh=True))
     from llampc.adaptation.kernels import _bank_c
 
     rng = np.random.default_rng(3)
     bank = sample_bank(2500, None, rng)
-    k = make_kernel(bank, np.ones(6), "c", substeps=substeps).parts[0][1]
     x = np.array([1.0, -2.0, 0.7, vx, 0.05, 1.5])
     u = np.array([0.3 if vx > V_SLIP_MIN else 0.0, 0.2])
-    dobs = np.array([0.02 * vx, 0.001, 0.03, 0.01, 0.0, 0.02])
-    args = k._args(x, u, dobs, 0.02)
-    fast, exact = np.empty(bank.n, np.float32), np.empty(bank.n, np.float32)
-    _bank_c.step_dynamic(*args, fast)
-    _bank_c.step_dynamic(*args, exact, True)
+    x_obs = x + np.array([0.02 * vx, 0.001, 0.03, 0.01, 0.0, 0.02])
+    fast = make_kernel(bank, np.ones(6), "c", substeps=substeps).step(x, u, x_obs, 0.02)
+    exact = np.empty(bank.n, np.float32)
+    _bank_c.step_dynamic(np.ascontiguousarray(bank.theta.T, np.float32), bank.n, tuple(bank.consts.tolist()),
+                         tuple(x[2:].tolist()), tuple(u.tolist()), tuple((x_obs - x).tolist()), (1.0,) * 6, 0.02,
+                         substeps, 2, exact, True)
+    assert np.all(np.isfinite(fast))
     np.testing.assert_array_equal(fast, exact)
 
 

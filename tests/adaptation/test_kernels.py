@@ -1,8 +1,14 @@
 import numpy as np
 import pytest
 
-from llampc.adaptation import (ModelBank, available_backends, c_available, make_kernel, resolve_backend,
-                               sample_bank)
+from llampc.adaptation import (
+    ModelBank,
+    available_backends,
+    c_available,
+    make_kernel,
+    resolve_backend,
+    sample_bank,
+)
 from llampc.errors import LlampcInputError
 from llampc.vehicle import ORCA, get_model, rk4
 from llampc.vehicle.dynamics import V_SLIP_MIN
@@ -35,7 +41,7 @@ def test_numpy64_equals_per_model_rk4_oracle():
     rng = np.random.default_rng(0)
     bank = sample_bank(40, None, rng, structures=("dynamic", "kinematic"))
     w = rng.uniform(0.1, 2, 6)
-    for x, u, xo in zip(*random_cases(rng, 4)):
+    for x, u, xo in zip(*random_cases(rng, 4), strict=True):
         for sub in (1, 3):
             e = make_kernel(bank, w, "numpy64", substeps=sub).step(x, u, xo, 0.02)
             np.testing.assert_allclose(e, brute_force_errors(bank, x, u, xo, w, 0.02, sub), rtol=1e-9, atol=1e-15)
@@ -56,7 +62,7 @@ def test_float32_backends_agree_with_float64(backend, low_speed, substeps):
     ref_k = make_kernel(bank, UNIT, "numpy64", substeps=substeps)
     k = make_kernel(bank, UNIT, backend, substeps=substeps)
     assert k.dtype == np.float32
-    for x, u, xo in zip(*random_cases(rng, 6, low_speed)):
+    for x, u, xo in zip(*random_cases(rng, 6, low_speed), strict=True):
         _agree(k.step(x, u, xo, 0.02), ref_k.step(x, u, xo, 0.02), 1e-5)
 
 
@@ -70,7 +76,7 @@ def test_c_kernel_mixed_structures_agree_with_float64():
         k = make_kernel(b, UNIT, "c")
         assert k.name == "c-float32+numpy-float32"
         ref = make_kernel(b, UNIT, "numpy64")
-        for x, u, xo in zip(*random_cases(rng, 3)):
+        for x, u, xo in zip(*random_cases(rng, 3), strict=True):
             _agree(k.step(x, u, xo, 0.02), ref.step(x, u, xo, 0.02), 1e-5)
 
 
@@ -137,3 +143,61 @@ def test_without_the_compiled_module_auto_falls_back_to_numpy32(monkeypatch):
     assert "c" not in available_backends()
     with pytest.raises(LlampcInputError, match="not available"):
         make_kernel(bank, UNIT, "c")
+
+
+@needs_c
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_c_kernel_results_do_not_depend_on_the_thread_count(substeps):
+    # 5 chunks of 1024 models, the last one partial: every pass (errors, prediction, window with top-K)
+    # splits them over 1, 2 or 3 threads; each chunk's result is its own, so the bytes are the same,
+    # and equal window sums in different chunks still give the lowest index first
+    from llampc.adaptation.kernels import CKernel
+
+    rng = np.random.default_rng(11)
+    bank = sample_bank(4500, None, rng)
+    x, u, xo = (v[0] for v in random_cases(rng, 1))
+    best = int(np.argmin(CKernel(bank.theta, "dynamic", bank.consts, UNIT, substeps, 1).step(x, u, xo, 0.02)))
+    ties = sorted((best + 1024 * i) % bank.n for i in range(4))  # the best model in four chunks
+    theta = bank.theta.copy()
+    theta[ties] = theta[best]
+    got = []
+    for threads in (1, 2, 3):
+        k = CKernel(theta, "dynamic", bank.consts, UNIT, substeps, threads)
+        pred = k.prediction_buffer()
+        k.predict(x, u, 0.02, pred)
+        row, wsum, bad = np.full(bank.n, 0.5, np.float32), np.ones(bank.n), np.zeros(bank.n, np.int32)
+        row[::9] = np.inf
+        bad[::9] = 1
+        row[ties], bad[ties] = 0.5, 0
+        top = np.empty(40, np.int64)
+        r = k.window_step(x, u, xo, 0.02, row, wsum, bad, True, top)
+        written = np.concatenate([pred[:-1].ravel(), pred[-1, :, : bank.n % 1024].ravel()])
+        got.append((k.step(x, u, xo, 0.02), written, r, row, wsum, bad, top))
+    assert got[0][2] == (ties[0], 0, 40)  # ties: the lowest index
+    assert list(got[0][6][:4]) == ties
+    for other in got[1:]:
+        for a, b in zip(got[0], other, strict=True):
+            assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+@needs_c
+def test_c_kernel_buffers_of_the_wrong_size_raise_naming_the_entry_point():
+    from llampc.adaptation.kernels import CKernel
+
+    bank = sample_bank(1500, None, np.random.default_rng(4))
+    k = CKernel(bank.theta, "dynamic", bank.consts, UNIT)
+    x, u, xo = np.array([0, 0, 0.1, 2.0, 0, 0.5]), np.array([0.5, 0.1]), np.array([0.04, 0, 0.11, 2.0, 0, 0.5])
+    n = bank.n
+    with pytest.raises(ValueError, match="predict_dynamic: theta must hold 8[*]n float32, pred"):
+        k.predict(x, u, 0.02, np.empty((1, 6, 1024), np.float32))
+    with pytest.raises(ValueError, match="lookback_dynamic: row must hold n float32"):
+        k.window_step(x, u, xo, 0.02, np.zeros(n - 1, np.float32), np.zeros(n), np.zeros(n, np.int32), False)
+    with pytest.raises(ValueError, match="lookback_dynamic: .*topk_out 1..n int64"):
+        k.window_step(x, u, xo, 0.02, np.zeros(n, np.float32), np.zeros(n), np.zeros(n, np.int32), False,
+                      np.zeros(n + 1, np.int64))
+    with pytest.raises(ValueError, match="window_pred_dynamic: pred must hold"):
+        k.window_from_prediction(np.zeros((1, 6, 1024), np.float32), x, xo, np.zeros(n, np.float32), np.zeros(n),
+                                 np.zeros(n, np.int32), False)
+    with pytest.raises(ValueError, match="window_pred_dynamic: row must hold"):
+        k.window_from_prediction(k.prediction_buffer(), x, xo, np.zeros(n, np.float32), np.zeros(n),
+                                 np.zeros(n, np.int16), False)
