@@ -41,16 +41,10 @@ SRC = Path(__file__).resolve().parents[1] / "src/llampc/adaptation/kernels/_bank
 
 def baseline_module():
     """The C kernel compiled without target_clones (SSE2 baseline only), or None."""
-    tmp = Path(tempfile.mkdtemp())
-    so = tmp / ("_bank_c" + sysconfig.get_config_var("EXT_SUFFIX"))
-    cmd = ["gcc", "-O3", "-ffast-math", "-fopenmp", "-fPIC", "-shared", "-DBANK_NO_CLONES",
-           f"-I{sysconfig.get_paths()['include']}", str(SRC), "-o", str(so), "-lm"]
-    if subprocess.run(cmd, capture_output=True).returncode != 0:
+    try:
+        return build_module(SRC.read_text(), "_bank_c_sse2", ("-DBANK_NO_CLONES",))
+    except subprocess.CalledProcessError:
         return None
-    spec = importlib.util.spec_from_file_location("_bank_c", so)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def build_module(src_text: str, name: str, extra=()):
@@ -114,13 +108,8 @@ def ab_lookback(rev: str, sizes, budget: float, junk_kb: int = 300):
 class BaselineCKernel(CKernel):
     def __init__(self, mod, *a, **kw):
         super().__init__(*a, **kw)
-        self._mod = mod
+        self._mod = mod  # CKernel calls the compiled module through _mod
         self.name = "c-sse2"
-
-    def errors(self, x_prev, u_prev, dobs, dt, out):
-        self._mod.step_dynamic(self._soa, self.n, self._consts, tuple(float(v) for v in x_prev[2:]),
-                               (float(u_prev[0]), float(u_prev[1])), tuple(float(v) for v in dobs), self._w,
-                               dt, self.substeps, self.threads, out)
 
 
 def samples(k):
