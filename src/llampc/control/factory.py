@@ -53,13 +53,20 @@ def lookback_settings(settings, tables):
     return from_mapping(LookBackSettings, table, where="[lookback]")
 
 
-def build_planner(settings, tables, track, raceline, library):
-    from ..planning.reference import Planner, PlannerSettings
+def planner_settings(settings, tables):
+    """The :class:`~llampc.planning.reference.PlannerSettings` of a race: the ``[planner]`` table
+    with the race's ``speed_scale`` unless the table sets it."""
+    from ..planning.reference import PlannerSettings
 
-    ps = dict(tables.get("planner", {}))
+    ps = dict((tables or {}).get("planner", {}))
     ps.setdefault("speed_scale", settings.speed_scale)
-    return Planner(raceline, library, track, settings.horizon, settings.dt,
-                   from_mapping(PlannerSettings, ps, where="[planner]"))
+    return from_mapping(PlannerSettings, ps, where="[planner]")
+
+
+def build_planner(settings, tables, track, raceline, library):
+    from ..planning.reference import Planner
+
+    return Planner(raceline, library, track, settings.horizon, settings.dt, planner_settings(settings, tables))
 
 
 def build_controller(settings, tables, track, raceline, library):

@@ -458,10 +458,10 @@ class _Race:
     x0: np.ndarray
 
 
-def _build_race(settings: RaceSettings, tables: dict, track) -> _Race:
+def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = False) -> _Race:
     """Check the settings, then load the track and plan it, and build the controller and the plant."""
-    from ..control.factory import build_controller
-    from ..planning import plan_track
+    from ..control.factory import build_controller, planner_settings
+    from ..planning.mintime import plan_reference
     from ..simulation import (
         Simulator,
         scenario_from_config,
@@ -481,7 +481,7 @@ def _build_race(settings: RaceSettings, tables: dict, track) -> _Race:
     else:
         schedule = scenario_from_name(settings.scenario, track.name)
         scenario = settings.scenario
-    raceline, library = plan_track(track)
+    raceline, library = plan_reference(track, planner_settings(settings, tables), progress=progress)
     controller = build_controller(settings, tables, track, raceline, library)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=schedule, track=track, dt=settings.dt,
                     substeps=settings.plant_substeps)
@@ -583,7 +583,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
     controller observes at step ``k`` (after the noise of ``settings.state_noise``).
     """
     tables = dict(tables or {})
-    race = _build_race(settings, tables, track)
+    race = _build_race(settings, tables, track, progress)
     recorder = TraceRecorder()
     end_reason, abort = "time_limit", None
     t_wall = time.perf_counter()

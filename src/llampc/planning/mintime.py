@@ -372,3 +372,28 @@ def raceline_of(library: MinTimeLibrary, mu: float):
     a, b, f = library.interpolation(mu)
     offset = (1 - f) * library.n[a] + f * library.n[b]
     return RaceLine(xy=xy, s=s, psi=psi, kappa=kappa, length=float(ds.sum()), offset=offset)
+
+
+def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
+                   progress: bool = False):
+    """``(raceline, library)`` of the planner's reference mode (``settings``: a
+    :class:`~llampc.planning.reference.PlannerSettings`, default its defaults):
+
+    * ``"min-time"``: :func:`plan_min_time` with the car body of ``settings.half_width`` (and
+      :class:`MinTimeSettings`' half length) kept ``settings.allowance`` inside the borders; the
+      race line is the lap at the nominal friction (for plots and metrics), the library the laps;
+    * ``"min-curvature"``: :func:`~llampc.planning.plan_track` (race line + speed-profile library).
+
+    ``progress``: report the planning of laps not found in the cache on stderr."""
+    from ..progress import progress as reporter
+    from .cache import plan_track
+    from .reference import PlannerSettings
+
+    settings = settings or PlannerSettings()
+    if settings.reference == "min-curvature":
+        return plan_track(track, params=params, limits=limits)
+    mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance)
+    with reporter(len(MU_FACTORS), f"planning min-time laps of {getattr(track, 'name', 'track')}",
+                  unit="laps", enabled=progress) as bar:
+        lib = plan_min_time(track, params, limits, mt, progress=lambda i, n, text: bar.update(1))
+    return raceline_of(lib, float(params.mu)), lib
