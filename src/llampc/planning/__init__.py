@@ -4,10 +4,26 @@ The MPC reference planner lives in :mod:`llampc.planning.reference`.
 """
 
 from .cache import PlanningSettings, cache_dir, plan_arrays, plan_track
-from .raceline import (DEFAULT_LENGTH_WEIGHT, DEFAULT_MARGIN, RaceLine, RaceLineSettings, centre_line,
-                       distance_to_polyline, min_border_distance, min_curvature_line)
-from .speed_profile import (CorneringTable, SpeedProfileLibrary, SpeedProfileSettings, braking_deceleration,
-                            build_library, cornering_table, motor_acceleration, steady_state_corner)
+from .raceline import (
+                       DEFAULT_LENGTH_WEIGHT,
+                       DEFAULT_MARGIN,
+                       RaceLine,
+                       RaceLineSettings,
+                       centre_line,
+                       distance_to_polyline,
+                       min_border_distance,
+                       min_curvature_line,
+)
+from .speed_profile import (
+                       CorneringTable,
+                       SpeedProfileLibrary,
+                       SpeedProfileSettings,
+                       braking_deceleration,
+                       build_library,
+                       cornering_table,
+                       motor_acceleration,
+                       steady_state_corner,
+)
 
 __all__ = [
     "DEFAULT_LENGTH_WEIGHT", "DEFAULT_MARGIN", "CorneringTable", "PlanningSettings", "RaceLine",

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fileio import atomic_write
-
 from .. import __version__
+from ..fileio import atomic_write
 from ..settings import setting, to_dict, validate
 from ..vehicle import ORCA, ORCA_LIMITS, InputLimits, VehicleParams
 from .raceline import RaceLine, RaceLineSettings, min_curvature_line

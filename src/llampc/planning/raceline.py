@@ -46,12 +46,10 @@ The car's half-width is ``ORCA_HALF_WIDTH = 0.023`` m; a good MPC tracks the lin
 DEFAULT_LENGTH_WEIGHT = 3.0
 """Default weight [1/m^2] of the length term (0: the paper's pure minimum-curvature line).
 
-A small weight pulls the line a little towards the shortest path (Braghin et al. 2008). On ETHZ
-weight 3 gives 15.94 m (curvature integral 46.7 1/m, centre line 112) and plans 8.18 s at
-nominal grip against 16.66 m (44.6 1/m) and 8.19 s for weight 0; ETHZMobil 5.92 s either way.
-The closed-loop Oracle follows it much more closely (mean deviation on the built-in oval 0.3 cm
-against 4.8 cm for weight 0, same lap time), because the pure line runs wide where the MPC's
-horizon prefers to cut. Set 0 for the pure minimum-curvature line."""
+A small weight pulls the line a little towards the shortest path (Braghin et al. 2008): about the
+same planned lap, and a line the closed-loop MPC follows much more closely, because the pure line
+runs wide where the MPC's horizon prefers to cut (figures: benchmarks/README.md). Set 0 for the
+pure minimum-curvature line."""
 
 
 @dataclass(frozen=True)
@@ -396,6 +394,43 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
     """
     settings = settings or RaceLineSettings()
     margin = settings.margin if margin is None else float(margin)
+    centre, w_left, w_right = _checked_track(centre, w_left, w_right, margin)
+    c, n, lb, ub = _corridor(centre, w_left, w_right, settings.step, margin)
+    if borders is None:
+        left_border, right_border = _implied_borders(centre, w_left, w_right, settings.step, 4 * len(c))
+    else:
+        left_border, right_border = (np.asarray(b, float) for b in borders)
+
+    alpha = np.clip(np.zeros(len(c)), lb, ub)
+    total_it = 0
+    for lam in settings.homotopy:
+        if lam > settings.length_weight:
+            alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, lam)
+            total_it += it
+    rounds = 0
+    while True:
+        alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, settings.length_weight)
+        total_it += it
+        line = RaceLine.from_points(c + alpha[:, None] * n, settings.step, offset_nodes=alpha)
+        dl = distance_to_polyline(line.xy, left_border)
+        dr = distance_to_polyline(line.xy, right_border)
+        d = np.minimum(dl, dr)
+        if d.min() >= margin or rounds == _MAX_TIGHTENING:
+            break
+        _tighten(c, line.xy, alpha, lb, ub, dl, dr, margin)
+        alpha = np.clip(alpha, lb, ub)
+        rounds += 1
+    info = RaceLineResult(iterations=total_it, tightening_rounds=rounds, min_margin=float(d.min()))
+    return (line, info) if return_info else line
+
+
+_MAX_TIGHTENING = 5
+"""Most rounds of bound tightening after the first convergence of :func:`min_curvature_line`."""
+
+
+def _checked_track(centre, w_left, w_right, margin: float):
+    """``(centre, w_left, w_right)`` as float arrays of a closed track without a repeated end point;
+    :class:`TrackError` / :class:`LlampcInputError` for bad shapes, widths or margin."""
     if not (np.isfinite(margin) and margin >= 0):
         raise LlampcInputError(f"margin must be a finite number >= 0, got {margin!r}")
     centre = np.asarray(centre, float)
@@ -409,56 +444,51 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
         raise TrackError("track widths w_left and w_right must be > 0 everywhere")
     if np.linalg.norm(centre[0] - centre[-1]) < 1e-9:
         centre, w_left, w_right = centre[:-1], w_left[:-1], w_right[:-1]
-    centre = _as_closed_xy(centre)
+    return _as_closed_xy(centre), w_left, w_right
 
-    # uniform resampling of the centre line and its widths
-    c, s_c, length, u, spline = resample_closed(centre, settings.step)
+
+def _resampled_widths(centre, w_left, w_right, step: float, n: int | None = None):
+    """The centre line resampled uniformly (:func:`resample_closed`), with ``(points, s, unit left
+    normals, w_left, w_right)`` at the new points (widths linear in the spline parameter)."""
+    c, s, _, u, spline = resample_closed(centre, step, n)
     _, t = _periodic_spline(centre)
     wl = np.interp(u, t, np.r_[w_left, w_left[0]])
     wr = np.interp(u, t, np.r_[w_right, w_right[0]])
-    n = _normals(spline(u, 1))
+    return c, s, _normals(spline(u, 1)), wl, wr
+
+
+def _corridor(centre, w_left, w_right, step: float, margin: float):
+    """Nodes ``c (K, 2)``, unit left normals ``n (K, 2)`` and offset bounds ``lb, ub (K,)`` that keep
+    ``margin`` to the implied borders; :class:`TrackError` where the track is narrower than that."""
+    c, s_c, n, wl, wr = _resampled_widths(centre, w_left, w_right, step)
     lb, ub = -(wr - margin), wl - margin
     if np.any(lb > ub):
         i = int(np.argmax(lb - ub))
         raise TrackError(f"track is narrower than 2 x margin = {2 * margin:.3f} m at s = {s_c[i]:.2f} m "
                          f"(width {wl[i] + wr[i]:.3f} m)")
-    if borders is None:  # implied borders centre +- w n, sampled 4x finer than the nodes
-        cf, _, _, uf, _ = resample_closed(centre, settings.step, 4 * len(c))
-        nf = _normals(spline(uf, 1))
-        wlf = np.interp(uf, t, np.r_[w_left, w_left[0]])
-        wrf = np.interp(uf, t, np.r_[w_right, w_right[0]])
-        left_border, right_border = cf + wlf[:, None] * nf, cf - wrf[:, None] * nf
-    else:
-        left_border, right_border = (np.asarray(b, float) for b in borders)
+    return c, n, lb, ub
 
-    alpha = np.clip(np.zeros(len(c)), lb, ub)
-    total_it, rounds = 0, 0
-    for lam in settings.homotopy:
-        if lam > settings.length_weight:
-            alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, lam)
-            total_it += it
-    for rounds in range(6):
-        alpha, it = _gauss_newton(c, n, lb, ub, alpha, settings, settings.length_weight)
-        total_it += it
-        line = RaceLine.from_points(c + alpha[:, None] * n, settings.step, offset_nodes=alpha)
-        dl = distance_to_polyline(line.xy, left_border)
-        dr = distance_to_polyline(line.xy, right_border)
-        d = np.minimum(dl, dr)
-        if d.min() >= margin:
-            break
-        # tighten the bounds of the nodes nearest to the offending line points
-        bad = np.flatnonzero(d < margin)
-        node = np.argmin(np.sum((c[None, :, :] - line.xy[bad, None, :]) ** 2, -1), axis=1)
-        for b_i, j in zip(bad, node):
-            deficit = margin - d[b_i] + 1e-4
-            for jj in ((j - 1) % len(c), j, (j + 1) % len(c)):
-                if dl[b_i] < dr[b_i]:
-                    ub[jj] = max(lb[jj], min(ub[jj], alpha[jj] - deficit))
-                else:
-                    lb[jj] = min(ub[jj], max(lb[jj], alpha[jj] + deficit))
-        alpha = np.clip(alpha, lb, ub)
-    info = RaceLineResult(iterations=total_it, tightening_rounds=rounds, min_margin=float(d.min()))
-    return (line, info) if return_info else line
+
+def _implied_borders(centre, w_left, w_right, step: float, n: int):
+    """The borders ``centre +- w n`` sampled at ``n`` points: ``(left (n, 2), right (n, 2))``."""
+    cf, _, nf, wlf, wrf = _resampled_widths(centre, w_left, w_right, step, n)
+    return cf + wlf[:, None] * nf, cf - wrf[:, None] * nf
+
+
+def _tighten(c, xy, alpha, lb, ub, dl, dr, margin: float) -> None:
+    """Tighten in place the bounds ``lb, ub`` of the nodes nearest to the line points ``xy`` that
+    come closer than ``margin`` to a border (``dl``, ``dr``: their distances to the left / right)."""
+    d = np.minimum(dl, dr)
+    bad = np.flatnonzero(d < margin)
+    node = np.argmin(np.sum((c[None, :, :] - xy[bad, None, :]) ** 2, -1), axis=1)
+    m = len(c)
+    for b_i, j in zip(bad, node, strict=True):
+        deficit = margin - d[b_i] + 1e-4
+        for jj in ((j - 1) % m, j, (j + 1) % m):
+            if dl[b_i] < dr[b_i]:
+                ub[jj] = max(lb[jj], min(ub[jj], alpha[jj] - deficit))
+            else:
+                lb[jj] = min(ub[jj], max(lb[jj], alpha[jj] + deficit))
 
 
 __all__ = ["DEFAULT_MARGIN", "RaceLine", "RaceLineResult", "RaceLineSettings", "centre_line",

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..errors import LlampcInputError
 from ..settings import in_range, positive, setting, validate
-from ..vehicle import G, ORCA, ORCA_LIMITS, InputLimits, VehicleParams
+from ..vehicle import ORCA, ORCA_LIMITS, G, InputLimits, VehicleParams
 from .raceline import RaceLine
 
 
@@ -56,7 +56,7 @@ class SpeedProfileSettings:
                               "motor shortfall only shows as a deceleration)")
     corner_drag_braking: bool = setting(False, "count the steady-state cornering resistance as extra "
                                         "deceleration when braking (off: straight-line actuator "
-                                        "braking only, conservative; on: ~4-7 % faster laps but "
+                                        "braking only, conservative; on: faster laps but "
                                         "profiles no longer monotone in mu)")
     v_max: float = setting(5.0, "top of the speed grid of the cornering analysis [m/s]", check=positive)
     n_speed: int = setting(100, "points of the speed grid of the cornering analysis", check=positive)
@@ -233,15 +233,15 @@ def cornering_table(mus, params: VehicleParams = ORCA, limits: InputLimits = ORC
     v_grid = np.linspace(V_MIN_GRID, st.v_max, st.n_speed)
     kappa_max = np.empty((len(mus), len(v_grid)))
     F = np.empty((len(mus), len(v_grid), n_r))
-    for l in range(len(mus)):
-        order = np.argsort(V_lim[l])
-        kappa_max[l] = np.interp(v_grid, V_lim[l][order], k_lim[l][order])
+    for q_mu in range(len(mus)):
+        order = np.argsort(V_lim[q_mu])
+        kappa_max[q_mu] = np.interp(v_grid, V_lim[q_mu][order], k_lim[q_mu][order])
         Fr = np.empty((len(vx), n_r))
         for i in range(len(vx)):
-            k_row = ss_q["kappa"][l, i]
-            Fr[i] = np.interp(r * k_row[-1], k_row, ss_q["F_corner"][l, i])
+            k_row = ss_q["kappa"][q_mu, i]
+            Fr[i] = np.interp(r * k_row[-1], k_row, ss_q["F_corner"][q_mu, i])
         for j in range(n_r):
-            F[l, :, j] = np.interp(v_grid, vx, Fr[:, j])
+            F[q_mu, :, j] = np.interp(v_grid, vx, Fr[:, j])
     return CorneringTable(mus=mus, v=v_grid, kappa_max=kappa_max, r=r, F_corner=F)
 
 
@@ -325,69 +325,76 @@ def profile_lap_time(v, length: float) -> float:
     return np.sum(2.0 * ds / (v + np.roll(v, -1, axis=-1)), axis=-1)
 
 
-def _passes(kappa, ds, v_corner, table: CorneringTable, params, limits, st: SpeedProfileSettings):
-    """Periodic forward (acceleration) then backward (braking) passes for all L profiles."""
-    mus = table.mus
-    K = len(kappa)
-    grip = mus * G
-    p = params
+class _Rates:
+    """Longitudinal limits along the line for all ``L`` profiles at once: ``acc(v, kappa)`` (full
+    throttle less the cornering resistance) and ``dec(v, kappa)`` (actuator braking) [m/s^2]."""
 
-    def lat_use(v, k):
-        return np.clip(np.abs(k) / np.maximum(table.kappa_max_at(v), 1e-9), 0.0, 1.0)
+    def __init__(self, table: CorneringTable, params: VehicleParams, limits: InputLimits,
+                 st: SpeedProfileSettings):
+        self.table, self.p, self.limits, self.st = table, params, limits, st
+        self.grip = table.mus * G
 
-    def acc(v, k):
+    def lat_use(self, v, k):
+        return np.clip(np.abs(k) / np.maximum(self.table.kappa_max_at(v), 1e-9), 0.0, 1.0)
+
+    def acc(self, v, k):
         v = np.maximum(v, V_MIN_GRID)
-        r = lat_use(v, k)
-        a = motor_acceleration(v, p, limits.d_max, limits) - table.corner_force_at(v, r) / p.m
-        if st.friction_ellipse:
-            a = np.minimum(a, grip * np.sqrt(1.0 - r ** 2))
+        r = self.lat_use(v, k)
+        a = motor_acceleration(v, self.p, self.limits.d_max, self.limits) - self.table.corner_force_at(v, r) / self.p.m
+        if self.st.friction_ellipse:
+            a = np.minimum(a, self.grip * np.sqrt(1.0 - r ** 2))
         return a
 
-    def dec(v, k):
+    def dec(self, v, k):
         v = np.maximum(v, V_MIN_GRID)
-        b = braking_deceleration(v, p, limits)
-        if st.corner_drag_braking:
-            b = b + table.corner_force_at(v, lat_use(v, k)) / p.m
-        if st.friction_ellipse:
-            b = np.minimum(b, grip * np.sqrt(1.0 - lat_use(v, k) ** 2))
+        b = braking_deceleration(v, self.p, self.limits)
+        if self.st.corner_drag_braking:
+            b = b + self.table.corner_force_at(v, self.lat_use(v, k)) / self.p.m
+        if self.st.friction_ellipse:
+            b = np.minimum(b, self.grip * np.sqrt(1.0 - self.lat_use(v, k) ** 2))
         return b
 
-    def integrate(v0, k0, k1, rate):
-        """RK4 on w = v^2 over one segment: dw/ds = 2 rate(sqrt(w), kappa(s))."""
-        w = v0 ** 2
-        h = ds / st.substeps
-        for m in range(st.substeps):
-            ka, kb = k0 + (k1 - k0) * m / st.substeps, k0 + (k1 - k0) * (m + 1) / st.substeps
-            km = 0.5 * (ka + kb)
-            f1 = 2 * rate(np.sqrt(np.maximum(w, 0)), ka)
-            f2 = 2 * rate(np.sqrt(np.maximum(w + 0.5 * h * f1, 0)), km)
-            f3 = 2 * rate(np.sqrt(np.maximum(w + 0.5 * h * f2, 0)), km)
-            f4 = 2 * rate(np.sqrt(np.maximum(w + h * f3, 0)), kb)
-            w = w + h / 6 * (f1 + 2 * f2 + 2 * f3 + f4)
-        return np.sqrt(np.maximum(w, V_MIN_GRID ** 2))
 
-    # periodic passes: repeat laps until the profile at the start line stops changing
-    v_f = v_corner.copy()
-    v = v_corner[:, 0].copy()
+def _rk4_segment(v0, k0, k1, rate, ds: float, substeps: int):
+    """Speed at the end of one segment of length ``ds``: RK4 on ``w = v^2``,
+    ``dw/ds = 2 rate(sqrt(w), kappa(s))`` with the curvature linear from ``k0`` to ``k1``."""
+    w = v0 ** 2
+    h = ds / substeps
+    for m in range(substeps):
+        ka, kb = k0 + (k1 - k0) * m / substeps, k0 + (k1 - k0) * (m + 1) / substeps
+        km = 0.5 * (ka + kb)
+        f1 = 2 * rate(np.sqrt(np.maximum(w, 0)), ka)
+        f2 = 2 * rate(np.sqrt(np.maximum(w + 0.5 * h * f1, 0)), km)
+        f3 = 2 * rate(np.sqrt(np.maximum(w + 0.5 * h * f2, 0)), km)
+        f4 = 2 * rate(np.sqrt(np.maximum(w + h * f3, 0)), kb)
+        w = w + h / 6 * (f1 + 2 * f2 + 2 * f3 + f4)
+    return np.sqrt(np.maximum(w, V_MIN_GRID ** 2))
+
+
+def _periodic_pass(cap, kappa, rate, ds: float, substeps: int, forward: bool):
+    """One periodic pass ``(L, K)`` under the speed cap ``cap (L, K)``, from point 0 forwards
+    (accelerating, ``rate = acc``) or backwards (braking, ``rate = dec``), repeated lap after lap
+    until the speed at the start line stops changing (at most :data:`MAX_LAPS`)."""
+    K = len(kappa)
+    pairs = ([(k, (k + 1) % K) for k in range(K)] if forward
+             else [(k % K, (k - 1) % K) for k in range(K, 0, -1)])
+    out = cap.copy()
+    v = cap[:, 0].copy()
     for lap in range(MAX_LAPS):
         v_start = v.copy()
-        for k in range(K):
-            kn = (k + 1) % K
-            v = np.minimum(integrate(v, kappa[k], kappa[kn], acc), v_corner[:, kn])
-            v_f[:, kn] = v
+        for a, b in pairs:
+            v = np.minimum(_rk4_segment(v, kappa[a], kappa[b], rate, ds, substeps), cap[:, b])
+            out[:, b] = v
         if lap >= 1 and np.max(np.abs(v - v_start)) < 1e-10:
             break
-    v_b = v_f.copy()
-    v = v_f[:, 0].copy()
-    for lap in range(MAX_LAPS):
-        v_start = v.copy()
-        for k in range(K, 0, -1):
-            kp = (k - 1) % K
-            v = np.minimum(integrate(v, kappa[k % K], kappa[kp], dec), v_f[:, kp])
-            v_b[:, kp] = v
-        if lap >= 1 and np.max(np.abs(v - v_start)) < 1e-10:
-            break
-    return v_b
+    return out
+
+
+def _passes(kappa, ds, v_corner, table: CorneringTable, params, limits, st: SpeedProfileSettings):
+    """Periodic forward (acceleration) then backward (braking) passes for all L profiles."""
+    rates = _Rates(table, params, limits, st)
+    v_f = _periodic_pass(v_corner, kappa, rates.acc, ds, st.substeps, forward=True)
+    return _periodic_pass(v_f, kappa, rates.dec, ds, st.substeps, forward=False)
 
 
 def build_library(raceline: RaceLine, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
