@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from llampc.errors import LlampcInputError
 from llampc.planning.raceline import centre_line
 from llampc.planning.reference import Planner, PlannerSettings
 from llampc.tracks import DEFAULT_TRACK, load_track
@@ -62,10 +63,12 @@ def test_lateral_error_sign_and_lost_car_recovers(setup):
     assert e == pytest.approx(-0.03, abs=2e-3)  # far jump: global search finds it
 
 
-def test_planner_rejects_bad_horizon(setup):
+def test_planner_rejects_bad_horizon_and_dt(setup):
     track, rl = setup
-    with pytest.raises(ValueError):
+    with pytest.raises(LlampcInputError, match="horizon"):
         Planner(rl, ConstantLibrary(len(rl.s), 1.0), track, horizon=0, dt=0.02)
+    with pytest.raises(LlampcInputError, match="dt"):
+        Planner(rl, ConstantLibrary(len(rl.s), 1.0), track, horizon=5, dt=0.0)
 
 
 def _global_reference(pl, s0, mu):
@@ -131,17 +134,27 @@ def test_library_slice_path_is_bit_identical_to_whole_profiles(setup):
     K = len(rl.s)
     grid = np.array([0.3, 0.6, 0.9, 1.2])
     v = np.stack([2.0 * m + 0.3 * np.sin(2 * np.pi * rl.s / rl.length * (3 + i)) for i, m in enumerate(grid)])
-    lib = SpeedProfileLibrary(grid, rl.s, rl.length, v, v)
+    class CountingLibrary(SpeedProfileLibrary):
+        whole = [0]                      # calls of speed(mu): the whole profile at mu
+
+        def speed(self, mu):
+            self.whole[0] += 1
+            return super().speed(mu)
+
+    lib = CountingLibrary(grid, rl.s, rl.length, v, v)
     settings = PlannerSettings(speed_scale=0.9, min_speed=0.8)
     fast = Planner(rl, lib, track, horizon=20, dt=0.05, settings=settings)
     slow = Planner(rl, SpeedOnly(lib), track, horizon=20, dt=0.05, settings=settings)
-    assert fast._lib_v3 is not None and slow._lib_v3 is None
     rng = np.random.default_rng(5)
     for k in list(range(K - 60, K, 3)) + list(range(0, 60, 3)) + list(rng.integers(0, K, 20)):
         mu = float(rng.choice([rng.uniform(0.1, 1.5), 0.3, 1.2, 0.2, 2.0]))
         x = np.r_[rl.xy[k] + rng.normal(0, 0.01, 2), 0, 1, 0, 0]
-        a, b = fast.reference(x, mu), slow.reference(x, mu)
+        before = lib.whole[0]
+        a = fast.reference(x, mu)
+        assert lib.whole[0] == before        # the slice path never asks for a whole profile
+        b = slow.reference(x, mu)
         for name in ("xy", "s", "v"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
         assert a.s0 == b.s0 and a.e0 == b.e0
         assert np.array_equal(a.corridor.lo, b.corridor.lo) and np.array_equal(a.corridor.hi, b.corridor.hi)
+    assert lib.whole[0] > 0                  # the other path does

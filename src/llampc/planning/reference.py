@@ -2,8 +2,8 @@
 current friction estimate, plus the local track corridor for the boundary constraints.
 
 Per step (the hot path) the planner does a local projection of the car onto the race line (a
-window of race-line points around the previous match, so a step costs tens of microseconds and
-wraps across the start line), then places the ``H`` reference points where a car driving the
+window of race-line points around the previous match, wrapping across the start line; its cost:
+see benchmarks/README.md), then places the ``H`` reference points where a car driving the
 speed profile from there would be after ``Ts, 2 Ts, ..., H Ts``: with the profile's travel time
 ``T(s) = int ds / v`` (trapezoidal in ``1/v``), ``s_k = T^-1(T(s0) + k Ts)``, vectorised, exact for
 the piecewise profile and wrapping across the start line. ``v`` is the library's profile
@@ -99,10 +99,10 @@ class Planner:
 
     def __init__(self, raceline, library, track, horizon: int, dt: float,
                  settings: PlannerSettings = PlannerSettings()):
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if not horizon >= 1:
+            raise LlampcInputError(f"Planner: horizon must be >= 1, got {horizon!r}")
         if not dt > 0:
-            raise ValueError(f"dt must be > 0, got {dt}")
+            raise LlampcInputError(f"Planner: dt must be > 0, got {dt!r}")
         self.settings = settings
         self.H, self.dt = int(horizon), float(dt)
         self.xy = np.asarray(raceline.xy, float)
