@@ -440,9 +440,9 @@ class Track:
 
         The new centre line is a periodic smoothing spline of ``x(s), y(s)``: the penalised
         cubic spline of :func:`scipy.interpolate.make_smoothing_spline` with weight ``smoothing``
-        (``lam`` [m^3]; 0: this track's interpolating spline, 1e-5: moves the ETHZ line by < 1 mm,
-        1e-3: by ~1 cm and lowers its peak curvature), made periodic by fitting a copy padded with a
-        third of the loop on each side. Widths are interpolated at the new points' arc lengths."""
+        (``lam`` [m^3]; 0: this track's interpolating spline; larger values move the line more and
+        lower its peak curvature, figures in benchmarks/README.md), made periodic by fitting a copy
+        padded with a third of the loop on each side. Widths are interpolated at the new points' arc lengths."""
         if not (isinstance(ds, (int, float)) and math.isfinite(ds) and ds > 0):
             raise TrackError(f"{self._where}: resampled(ds={ds!r}): ds must be a finite number > 0")
         if not (isinstance(smoothing, (int, float)) and math.isfinite(smoothing) and smoothing >= 0):
