@@ -2,7 +2,12 @@ import numpy as np
 import pytest
 
 import llampc.planning.cache as cache
-from llampc.planning import PlanningSettings, RaceLineSettings, SpeedProfileSettings, plan_arrays
+from llampc.planning import (
+    PlanningSettings,
+    RaceLineSettings,
+    SpeedProfileSettings,
+    plan_arrays,
+)
 
 
 def small_track():
@@ -55,7 +60,7 @@ def test_any_input_change_misses(cache_dir):
 
 
 @pytest.mark.parametrize("garbage", [b"", b"not a zip file", b"PK\x03\x04truncated"])
-def test_corrupt_entry_is_rebuilt(cache_dir, garbage):
+def test_corrupt_entry_is_rebuilt(cache_dir, garbage, monkeypatch):
     rl, lib = plan_arrays(*small_track(), settings=FAST)
     (path,) = cache_dir.glob("*.npz")
     path.write_bytes(garbage)
@@ -63,7 +68,9 @@ def test_corrupt_entry_is_rebuilt(cache_dir, garbage):
     np.testing.assert_array_equal(lib2.v, lib.v)
     np.testing.assert_array_equal(rl2.xy, rl.xy)
     assert path.stat().st_size > 1000                          # rewritten, readable again
-    assert cache._load(path, cache.cache_key(*small_track(), None, cache.ORCA, cache.ORCA_LIMITS, FAST))
+    _forbid_planning(monkeypatch)
+    rl3, lib3 = plan_arrays(*small_track(), settings=FAST)
+    np.testing.assert_array_equal(lib3.v, lib.v)
 
 
 def test_unwritable_cache_does_not_fail(tmp_path, monkeypatch):

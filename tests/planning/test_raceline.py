@@ -2,8 +2,14 @@ import numpy as np
 import pytest
 
 from llampc.errors import TrackError
-from llampc.planning import (DEFAULT_MARGIN, RaceLine, RaceLineSettings, centre_line, min_border_distance,
-                             min_curvature_line)
+from llampc.planning import (
+    DEFAULT_MARGIN,
+    RaceLine,
+    RaceLineSettings,
+    centre_line,
+    min_border_distance,
+    min_curvature_line,
+)
 
 
 def annulus(r_in=0.5, r_out=1.0, m=200):

@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 from scipy.optimize import fsolve
 
-from llampc.planning import RaceLine, SpeedProfileSettings, braking_deceleration, build_library, cornering_table
+from llampc.planning import (
+    RaceLine,
+    SpeedProfileSettings,
+    braking_deceleration,
+    build_library,
+    cornering_table,
+)
 from llampc.vehicle import ORCA, ORCA_LIMITS, get_model, rk4
 
 F = get_model("dynamic")
@@ -94,8 +100,7 @@ def test_planned_lap_vs_physical_limit(planned, ethz_csv, ethzmobil_csv, which, 
 def test_decelerations_within_actuator_limit(planned, ethz_csv):
     _, rl, lib = planned(ethz_csv)
     ds = rl.ds
-    for i, mu in enumerate(lib.mus):
-        v = lib.v[i]
+    for v in lib.v:
         vn = np.roll(v, -1)
         dec = (v ** 2 - vn ** 2) / (2 * ds)
         vm = 0.5 * (v + vn)

@@ -158,7 +158,7 @@ def test_curvature_sign_and_heading_continuity():
     assert np.max(np.abs(np.angle(np.exp(1j * np.diff(h))))) < 0.01
 
 
-def test_scalar_fast_paths_agree_with_the_vectorised_ones():
+def test_single_points_agree_with_batches():
     t = load_track("switchback")
     rng = np.random.default_rng(11)
     s = np.concatenate([rng.uniform(-2 * t.length, 3 * t.length, 200), t.s[:5], [t.length, -1e-12, 0.0]])
@@ -168,8 +168,12 @@ def test_scalar_fast_paths_agree_with_the_vectorised_ones():
         np.testing.assert_allclose(a[0], xy[k], atol=1e-12)
         assert np.cos(a[1] - h[k]) == pytest.approx(1.0, abs=1e-12)
         assert a[2] == pytest.approx(wl[k], abs=1e-12) and a[3] == pytest.approx(wr[k], abs=1e-12)
+    # projection: one implementation; in a batch Newton runs until all points have converged, which
+    # may move a point's last bits, never by more than 1e-12
     p = xy + rng.uniform(-0.15, 0.15, xy.shape)
-    s_v, n_v = t.project(p)
-    for k in range(len(s)):
-        s1, n1 = t.project(p[k])
-        assert abs(wrap(s1 - s_v[k], t.length)) < 1e-9 and n1 == pytest.approx(n_v[k], abs=1e-9)
+    hint = s + rng.uniform(-0.3, 0.3, len(s))
+    for h in (None, hint):
+        s_v, n_v = t.project(p, s_hint=h)
+        for k in range(len(s)):
+            s1, n1 = t.project(p[k], s_hint=None if h is None else float(h[k]))
+            assert abs(wrap(s1 - s_v[k], t.length)) < 1e-12 and abs(n1 - n_v[k]) < 1e-12
