@@ -74,3 +74,74 @@ def test_less_grip_is_slower_and_warm_start_is_cheaper(ethzmobil_lap):
     track, lap = ethzmobil_lap
     low = min_time_lap(track, ORCA.scaled(Df=0.8, Dr=0.8), settings=LIMIT, warm=lap)
     assert low.success and lap.lap_time < low.lap_time < 1.25 * lap.lap_time
+
+
+# -- the library over a friction grid, and the planner following it -----------------------------
+def synthetic_library(track, K=200):
+    """Two laps on the centre-line grid: at mu 0.5 on the centre, at mu 1.0 10 mm to the left and faster."""
+    from llampc.planning.mintime import MinTimeLibrary
+
+    s = np.arange(K) * track.length / K
+    centre, _, _, _ = track.interpolate(s)
+    return MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length,
+                          mus=[0.5, 1.0], n=np.stack([np.zeros(K), np.full(K, 0.01)]),
+                          v=np.stack([np.full(K, 1.0), np.full(K, 2.0)]), lap_times=[10.0, 5.0])
+
+
+def test_library_interpolates_node_by_node_and_clamps():
+    track = load_track("oval")
+    lib = synthetic_library(track)
+    xy_lo, v_lo = lib.trajectory(0.5)
+    xy_hi, v_hi = lib.trajectory(1.0)
+    xy_mid, v_mid = lib.trajectory(0.75)
+    np.testing.assert_allclose(xy_mid, 0.5 * (xy_lo + xy_hi), atol=1e-12)
+    np.testing.assert_allclose(v_mid, 1.5)
+    np.testing.assert_array_equal(lib.trajectory(0.1)[1], v_lo)   # clamped below
+    np.testing.assert_array_equal(lib.trajectory(3.0)[1], v_hi)   # and above
+    np.testing.assert_allclose(np.linalg.norm(xy_hi - xy_lo, axis=1), 0.01, atol=1e-12)
+    with pytest.raises(Exception, match="finite"):
+        lib.trajectory(float("nan"))
+
+
+def test_planner_follows_a_library_whose_path_moves_with_mu():
+    from llampc.planning.mintime import raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    lib = synthetic_library(track)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02)
+    x = np.array([*lib.centre[0], 0.0, 1.0, 0.0, 0.0])
+    for mu, offset, v in ((1.0, 0.01, 2.0), (0.5, 0.0, 1.0), (0.75, 0.005, 1.5)):
+        ref = pl.reference(x, mu)
+        s_trk, n = track.project(ref.xy)
+        np.testing.assert_allclose(n, offset, atol=2e-4)  # on the lap of that mu (chords of the oval)
+        np.testing.assert_allclose(ref.v, v, rtol=1e-9)
+        assert ref.e0 == pytest.approx(-offset, abs=2e-4)  # the car sits on the centre line
+
+
+def test_fixed_path_library_is_one_path_and_slower_with_less_grip(ethzmobil_csv, tmp_path, monkeypatch):
+    from llampc.planning import mintime
+
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    track = load_track(str(ethzmobil_csv))
+    st = MinTimeSettings(intervals=200)
+    lib = mintime.plan_min_time(track, settings=st, factors=(1.0, 0.8))
+    assert list(lib.mus) == pytest.approx([0.8 * ORCA.mu, ORCA.mu])
+    np.testing.assert_array_equal(lib.n[0], lib.n[1])  # one path
+    assert lib.lap_times[0] > lib.lap_times[1]
+    # cached: a second call solves nothing
+    monkeypatch.setattr(mintime, "build_min_time_library", lambda *a, **k: pytest.fail("not cached"))
+    again = mintime.plan_min_time(track, settings=st, factors=(1.0, 0.8))
+    np.testing.assert_array_equal(again.v, lib.v)
+
+
+def test_min_curvature_reference_is_the_paper_plan():
+    from llampc.planning import plan_track
+    from llampc.planning.mintime import plan_reference
+    from llampc.planning.reference import PlannerSettings
+
+    track = load_track("oval")
+    rl, lib = plan_reference(track, PlannerSettings(reference="min-curvature"))
+    rl2, lib2 = plan_track(track)
+    np.testing.assert_array_equal(rl.xy, rl2.xy)
+    np.testing.assert_array_equal(lib.v, lib2.v)

@@ -48,6 +48,10 @@ class MinTimeSettings:
                             "interval is inaccurate, and the optimiser exploits the error)", check=in_range(1, 100))
     max_heading_error: float = setting(1.0, "bound on |psi - psi_centre| [rad]", check=in_range(0.05, math.pi))
     v_min: float = setting(0.3, "lowest longitudinal speed [m/s] (keeps the slip angles regular)", check=positive)
+    path: str = setting("fixed", "library: 'fixed' (one path, the nominal friction's lap; the other laps are "
+                        "the fastest along it, so a changing estimate changes only the speed) or 'per-mu' "
+                        "(each friction's own lap, interpolated)", check=lambda v: None if v in ("fixed", "per-mu")
+                        else "must be 'fixed' or 'per-mu'")
     max_iter: int = setting(3000, "most IPOPT iterations", check=in_range(1, 100_000))
     tol: float = setting(1e-8, "IPOPT tolerance", check=positive)
 
@@ -135,10 +139,13 @@ def _initial_guess(kappa: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray
 
 
 def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
-                 settings: MinTimeSettings = MinTimeSettings(), warm: MinTimeLap | None = None) -> MinTimeLap:
+                 settings: MinTimeSettings = MinTimeSettings(), warm: MinTimeLap | None = None,
+                 path_n: np.ndarray | None = None) -> MinTimeLap:
     """Solve the minimum-lap-time problem of the module docstring on ``track`` for ``params``.
 
     ``warm``: a solution on the same grid to start from (e.g. the neighbouring friction's).
+    ``path_n (K,)``: fix the lateral offsets (the fastest way along a given path) instead of
+    choosing them.
     Returns a :class:`MinTimeLap`; ``success`` is false when IPOPT did not converge (the iterate
     it stopped at is returned, never a silent wrong answer: check ``success``).
     """
@@ -175,6 +182,8 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     x = ca.vertcat(ca.vec(Z), ca.vec(W))
     lbx = np.concatenate([np.tile(zlo, K), np.tile(wlo, K)])
     ubx = np.concatenate([np.tile(zhi, K), np.tile(whi, K)])
+    if path_n is not None:
+        lbx[0:6 * K:6] = ubx[0:6 * K:6] = np.asarray(path_n, float)
     z0, w0 = (warm.z, warm.w) if warm is not None else _initial_guess(kap[:, 0], 1.0)
     x0 = np.concatenate([z0.reshape(-1), w0.reshape(-1)])
 
@@ -273,16 +282,20 @@ def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLim
     import warnings
 
     laps, mus = [], []
-    warm = None
+    warm, path_n = None, None
+    if settings.path == "fixed":  # the nominal lap first: its path is every lap's
+        factors = sorted(factors, key=lambda f: (abs(f - 1.0), -f))
     for i, f in enumerate(factors):
         p = params.scaled(Df=f, Dr=f)
-        lap = min_time_lap(track, p, limits, settings, warm=warm)
+        lap = min_time_lap(track, p, limits, settings, warm=warm, path_n=path_n)
         if not lap.success and warm is not None:  # a poor warm start: try cold once
-            lap = min_time_lap(track, p, limits, settings)
+            lap = min_time_lap(track, p, limits, settings, path_n=path_n)
         if lap.success:
             laps.append(lap)
             mus.append(float(p.mu))
             warm = lap
+            if settings.path == "fixed" and path_n is None:
+                path_n = lap.n
         else:
             warnings.warn(f"minimum-time lap at Df, Dr x {f} did not converge ({lap.status}); left out",
                           RuntimeWarning, stacklevel=2)

@@ -36,9 +36,10 @@ class PlannerSettings:
     min_speed: float = setting(0.3, "lowest reference speed [m/s] (so the reference always moves on)",
                                check=positive)
     search_window: int = setting(40, "race-line points searched either side of the last match", check=positive)
-    reference: str = setting("min-time", "the reference: 'min-time' (minimum-lap-time laps of the MPC's model "
-                             "for a friction grid, llampc.planning.mintime) or 'min-curvature' (the paper's "
-                             "minimum-curvature line with a quasi-steady-state speed profile)",
+    reference: str = setting("min-curvature", "the reference: 'min-curvature' (the paper's minimum-curvature "
+                             "line with a quasi-steady-state speed profile) or 'min-time' (minimum-lap-time "
+                             "laps of the MPC's model for a friction grid along one path, "
+                             "llampc.planning.mintime; experimental: see benchmarks/README.md)",
                              check=one_of("min-time", "min-curvature"))
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
