@@ -20,8 +20,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from llampc.experiments.runner import RaceSettings, run_race
 from llampc.tracks import shared_dir
 

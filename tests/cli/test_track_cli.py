@@ -102,3 +102,39 @@ def test_track_figure_has_labelled_equal_axes_start_and_direction(cache):
     # it points the way the car drives: along the track's direction at the start
     assert np.dot(np.subtract(arrows[0].xy, arrows[0].xyann), track.centre[5] - track.centre[0]) > 0
     assert any("planned speed [m/s]" in a.get_ylabel() for a in fig.axes[1:])  # the colour bar
+
+
+def test_export_writes_the_reference_one_row_per_node(tmp_path):
+    import csv
+
+    from llampc.cli.main import main
+    from llampc.planning import plan_track
+    from llampc.tracks import load_track
+
+    out = tmp_path / "oval.csv"
+    assert main(["track", "export", "oval", "--out", str(out), "--mu", "0.7"]) == 0
+    rows = list(csv.reader(out.open()))
+    assert rows[0] == ["s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps"]
+    data = np.array(rows[1:], float)
+    line, lib = plan_track(load_track("oval"))
+    assert data.shape == (len(line.s), 6)
+    np.testing.assert_allclose(data[:, 1:3], line.xy, rtol=1e-15)
+    np.testing.assert_allclose(data[:, 5], lib.speed(0.7), rtol=1e-15)
+    # a wider clearance moves the line inwards from the borders
+    assert main(["track", "export", "oval", "--out", str(out), "--margin", "0.15"]) == 0
+    wide = np.array(list(csv.reader(out.open()))[1:], float)
+    assert not np.allclose(wide[: len(data), 1:3], data[: len(wide), 1:3])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--out", "x.txt"], "must be a .csv file"),
+    (["--out", "missing/x.csv"], "does not exist"),
+    (["--out", "x.csv", "--margin", "-1"], "--margin -1.0: must be >= 0"),
+])
+def test_export_bad_arguments_are_one_line(argv, message, tmp_path, monkeypatch, capsys):
+    from llampc.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["track", "export", "oval", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err

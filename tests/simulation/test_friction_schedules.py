@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 
 from llampc.errors import ConfigError, LlampcInputError
-from llampc.simulation import (FACTOR_NAMES, FrictionPatch, FrictionSchedule, Onset, list_scenarios,
-                               scenario_from_config, scenario_from_name)
+from llampc.simulation import (
+    FACTOR_NAMES,
+    FrictionPatch,
+    FrictionSchedule,
+    Onset,
+    list_scenarios,
+    scenario_from_config,
+    scenario_from_name,
+)
 from llampc.vehicle import ORCA
 
 DF = FACTOR_NAMES.index("Df")

@@ -3,9 +3,15 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from llampc.errors import LlampcInputError
-from llampc.simulation import (FrictionSchedule, SimulationError, Simulator, make_stepper, scenario_from_name,
-                               start_state)
-from llampc.vehicle import G, ORCA, ORCA_LIMITS, get_model, rk4
+from llampc.simulation import (
+    FrictionSchedule,
+    SimulationError,
+    Simulator,
+    make_stepper,
+    scenario_from_name,
+    start_state,
+)
+from llampc.vehicle import ORCA, ORCA_LIMITS, get_model, rk4
 
 DT = 0.02
 
@@ -28,7 +34,7 @@ def reference():
     f = get_model("dynamic").numpy
     xs, x = [x0], x0
     for u in us:
-        sol = solve_ivp(lambda t, z: f(z, u, ORCA.theta, ORCA.fixed), (0, DT), x, method="DOP853",
+        sol = solve_ivp(lambda t, z, u=u: f(z, u, ORCA.theta, ORCA.fixed), (0, DT), x, method="DOP853",
                         rtol=1e-11, atol=1e-12)
         x = sol.y[:, -1]
         xs.append(x)
@@ -150,7 +156,7 @@ def test_progress_laps_and_track_limits_on_a_circle(circle):
     sim.reset(x0)
     # drive the circle kinematically: steer for radius R (understeer makes the car drift out slowly)
     res = []
-    for k in range(2500):
+    for _k in range(2500):
         r = sim.step([0.25, np.arctan(ORCA.wheelbase / circle.R) * 1.15])
         res.append(r)
         if r.lap >= 2:

@@ -95,7 +95,7 @@ def test_progress_matches_tracks_progress_tracker(ethzmobil_csv):
     s0, _ = tracker.update(x0[:2])
     assert sim.s == pytest.approx(s0) and s0 == pytest.approx(-0.4, abs=1e-6)
     x = x0
-    for k in range(1100):
+    for _k in range(1100):
         r = sim.step(pursuit(track, x, sim.s % track.length, v_ref=1.5))
         x = r.x
         s_ref, lap_ref = tracker.update(x[:2])

@@ -1,7 +1,8 @@
 """``llampc track``: list the built-in tracks, show a track's planning figures, plot its race line.
 
 ``llampc track list``; ``llampc track show TRACK [--json]``;
-``llampc track plot TRACK [--out FILE|DIR] [--mu MU]``.
+``llampc track plot TRACK [--out FILE|DIR] [--mu MU]``;
+``llampc track export TRACK --out FILE.csv [--margin M] [--mu MU] [--reference min-curvature|min-time]``.
 TRACK is a built-in name or a CSV path. Planning goes through the on-disk cache
 (:func:`llampc.planning.plan_track`).
 """
@@ -17,6 +18,8 @@ from ..errors import LlampcInputError
 
 SHOW_MUS = (0.5, 0.7, 0.909, 1.0)
 """Friction values whose planned lap times ``show`` prints."""
+EXPORT_COLUMNS = ("s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps")
+"""Columns of ``llampc track export``."""
 
 
 def register(sub) -> None:
@@ -38,6 +41,18 @@ def register(sub) -> None:
                          "[default: TRACKNAME.png in the current folder]")
     pp.add_argument("--mu", type=float, default=0.909, help="friction of the speed colouring (default 0.909)")
     pp.set_defaults(func=_plot)
+    pe = tsub.add_parser("export", help="write the reference (path and planned speed) as CSV, one row per node",
+                         description="Write the planner's reference at friction MU: columns "
+                                     + ",".join(EXPORT_COLUMNS) + ".")
+    pe.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
+    pe.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV file (written atomically)")
+    pe.add_argument("--margin", type=float, default=None, metavar="M",
+                    help="clearance of the line (min-curvature) or of the car body (min-time) to each "
+                         "border [m] [default: the planner's]")
+    pe.add_argument("--mu", type=float, default=0.909, help="friction of the speed (default 0.909)")
+    pe.add_argument("--reference", choices=("min-curvature", "min-time"), default="min-curvature",
+                    help="the reference to export (default min-curvature)")
+    pe.set_defaults(func=_export)
     p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
 
 
@@ -124,5 +139,47 @@ def _plot(args) -> int:
         raise LlampcInputError(f"--out {out}: cannot write: {e.strerror or e}") from None
     finally:
         pyplot().close(fig)
+    print(out)
+    return 0
+
+
+def reference_rows(track, reference: str = "min-curvature", mu: float = 0.909, margin: float | None = None) -> dict:
+    """The columns :data:`EXPORT_COLUMNS` of the planner's reference on ``track`` at friction ``mu``."""
+    from ..planning import PlanningSettings, RaceLineSettings, plan_track
+    from ..planning.mintime import plan_reference, raceline_of
+    from ..planning.reference import PlannerSettings
+
+    if reference == "min-time":
+        ps = PlannerSettings(reference="min-time", **({} if margin is None else {"allowance": margin}))
+        _, library = plan_reference(track, ps, progress=True)
+        line = raceline_of(library, mu)
+        v = library.speed(mu)
+    else:
+        settings = None if margin is None else PlanningSettings(raceline=RaceLineSettings(margin=margin))
+        line, library = plan_track(track, settings)
+        v = library.speed(mu)
+    return dict(zip(EXPORT_COLUMNS, (line.s, line.xy[:, 0], line.xy[:, 1], line.psi, line.kappa, v)))
+
+
+def _export(args) -> int:
+    from ..experiments.outputs import write_csv
+    from ..tracks import load_track
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".csv":
+        raise LlampcInputError(f"--out {out}: must be a .csv file")
+    if out.is_dir():
+        raise LlampcInputError(f"--out {out}: is a folder, not a file")
+    if not out.parent.is_dir():
+        raise LlampcInputError(f"--out {out}: the folder {out.parent} does not exist")
+    if args.margin is not None and not (args.margin >= 0):
+        raise LlampcInputError(f"--margin {args.margin}: must be >= 0")
+    if not (np.isfinite(args.mu) and args.mu > 0):
+        raise LlampcInputError(f"--mu {args.mu}: must be > 0")
+    cols = reference_rows(load_track(args.track), args.reference, args.mu, args.margin)
+    try:
+        write_csv(out, {k: np.asarray(v, float) for k, v in cols.items()})
+    except OSError as e:
+        raise LlampcInputError(f"--out {out}: cannot write: {e.strerror or e}") from None
     print(out)
     return 0

@@ -31,13 +31,26 @@ import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from .. import __version__
-from .outputs import atomic_write_bytes, atomic_write_text, read_csv, write_csv, write_json
-from .paper import COMPUTE_METRIC, METRIC_LABELS, METRICS, PAPER_COLUMNS, paper_table, paper_value
+from .outputs import (
+    atomic_write_bytes,
+    atomic_write_text,
+    read_csv,
+    write_csv,
+    write_json,
+)
+from .paper import (
+    COMPUTE_METRIC,
+    METRIC_LABELS,
+    METRICS,
+    PAPER_COLUMNS,
+    paper_table,
+    paper_value,
+)
 from .provenance import fingerprint
 from .sweep import RunSpec, dedupe, run_dir
 
@@ -237,7 +250,7 @@ def compute_tables(records: Sequence[RunRecord]) -> list[Table]:
                 cells[c] = Cell(mean, std, len(vals), len(sel), paper_value(track, exp, metric, c),
                                 paper_has_column=c in PAPER_COLUMNS and any(k[0] == track for k in paper_table()))
             o = cells.get("oracle")
-            for c, cell in cells.items():
+            for cell in cells.values():
                 if o is not None and o.mean and cell.mean is not None:
                     cell.ratio = cell.mean / o.mean
                 if o is not None and o.paper and cell.paper is not None:

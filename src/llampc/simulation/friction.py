@@ -59,7 +59,15 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import ConfigError, LlampcInputError
-from ..settings import from_mapping, in_range, one_of, positive, setting, suggest, validate
+from ..settings import (
+    from_mapping,
+    in_range,
+    one_of,
+    positive,
+    setting,
+    suggest,
+    validate,
+)
 from ..vehicle import VehicleParams
 
 FACTOR_NAMES: tuple[str, ...] = ("Bf", "Br", "Cf", "Cr", "Df", "Dr")

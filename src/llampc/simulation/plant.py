@@ -27,7 +27,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..vehicle import G, NX, ORCA, ORCA_HALF_WIDTH, ORCA_LIMITS, InputLimits, VehicleParams, get_model, rk4
+from ..vehicle import (
+    NX,
+    ORCA,
+    ORCA_HALF_WIDTH,
+    ORCA_LIMITS,
+    G,
+    InputLimits,
+    VehicleParams,
+    get_model,
+    rk4,
+)
 from .friction import FrictionSchedule, apply_factors
 
 BACKENDS = ("casadi", "numpy")
