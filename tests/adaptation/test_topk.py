@@ -67,7 +67,7 @@ def test_c_topk_ties_across_thread_chunks_keep_the_lowest_indices():
 
 
 def test_topk_rejects_bad_input():
-    with pytest.raises(LlampcInputError, match="k >= 1"):
+    with pytest.raises(LlampcInputError, match="topk: k = .*: must be an integer >= 1"):
         topk(np.zeros(3), 0)
     with pytest.raises(LlampcInputError, match="float64"):
         topk(np.zeros(3, np.float32), 1)

@@ -83,17 +83,16 @@ def reruns(shared):
 def test_rerun_of_a_committed_cell_gives_its_numbers(pattern, reruns):
     committed, fresh = reruns(pattern)
     assert fresh["laps_completed"] == committed["laps_completed"]
-    if _committed_fingerprint() == fingerprint():
-        assert fresh["lap_times_s"] == pytest.approx(committed["lap_times_s"], rel=1e-9)
-        for key in ("violation_time_s", "mean_deviation_m", "mu_abs_error_mean", "mpc_cost_mean"):
-            assert fresh[key] == pytest.approx(committed[key], rel=1e-9, abs=1e-12), key
-        return
     got, want = compared(fresh), compared(committed)
-    for key, (kind, tol) in CROSS_PLATFORM.items():
+    for key, (kind, tol) in CROSS_PLATFORM.items():  # holds on any machine
         if kind == "rel":
             assert got[key] == pytest.approx(want[key], rel=tol), key
         else:
             assert got[key] == pytest.approx(want[key], abs=tol), key
+    if _committed_fingerprint() == fingerprint():  # the same arithmetic: the same numbers
+        assert fresh["lap_times_s"] == pytest.approx(committed["lap_times_s"], rel=1e-9)
+        for key in ("violation_time_s", "mean_deviation_m", "mu_abs_error_mean", "mpc_cost_mean"):
+            assert fresh[key] == pytest.approx(committed[key], rel=1e-9, abs=1e-12), key
 
 
 def test_manifest_records_the_fingerprint_of_the_committed_numbers():

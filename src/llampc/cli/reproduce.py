@@ -66,17 +66,16 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _repo_root() -> Path:
-    import llampc
-
-    return Path(llampc.__file__).resolve().parents[2]
-
-
 def tracks_dir_candidates(tracks_dir: Path | None) -> list[Path]:
-    """Where the paper's track CSV files are looked for, in order."""
+    """Where the paper's track CSV files are looked for: ``--tracks-dir``, else the shared data
+    folder's ``tracks/`` (:func:`llampc.tracks.shared_dir`: ``$LLAMPC_SHARED`` or, in a source
+    checkout, ``shared/`` beside the repository)."""
+    from ..tracks import shared_dir
+
     if tracks_dir is not None:
         return [Path(tracks_dir)]
-    return [Path.cwd() / ".." / "shared" / "tracks", _repo_root() / ".." / "shared" / "tracks"]
+    shared = shared_dir()
+    return [] if shared is None else [shared / "tracks"]
 
 
 def resolve_tracks(names: list[str], tracks_dir: Path | None) -> dict[str, str]:
@@ -102,7 +101,8 @@ def resolve_tracks(names: list[str], tracks_dir: Path | None) -> dict[str, str]:
                 out[name] = str((d / f"{name}.csv").resolve())
                 break
         else:
-            raise TrackError(f"track {name!r}: {name}.csv not found in {', '.join(str(d.resolve()) for d in tried)}"
+            where = ", ".join(str(d.resolve()) for d in tried) or "no shared data folder (LLAMPC_SHARED is not set)"
+            raise TrackError(f"track {name!r}: {name}.csv not found in {where}"
                              f" (pass --tracks-dir DIR, the folder of the paper's ethz.csv and ethzmobil.csv;"
                              f" built-in tracks: {', '.join(list_tracks())})")
     return out

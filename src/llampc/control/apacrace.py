@@ -21,8 +21,8 @@ Where this baseline differs from the APACRace paper / reference code, and why
    lr 0.002) through a two-substep Euler rollout. We fix the hidden layer (as the ELM of the
    paper) and solve for the output weights exactly: with the midpoint relation over one step
    the targets are linear in them, so ridge least squares over the window is the global optimum
-   of the same loss family, deterministic, and about a millisecond. SGD would only add tuning
-   noise to the comparison.
+   of the same loss family, deterministic and cheap. SGD would only add tuning noise to the
+   comparison.
 2. *Hidden layer*: 30 odd-symmetric tanh features per tire (``F(-alpha) = -F(alpha)``) instead of
    6 ReLU units with hand-set biases; the symmetry is a tire fact and halves the data needed.
 3. *Slip clipping*: the ELM's slip inputs are clipped to the range the window covered (the
@@ -42,10 +42,9 @@ Where this baseline differs from the APACRace paper / reference code, and why
 8. *Collection speed*: the paper starts both methods at ``mu = 1``. With ``mu = 1`` the
    kinematic NMPC of this package leaves the ETHZ track in the first hairpin (0.5 s in, stuck
    at 6 s: the kinematic model has no friction limit and the shared planner's speeds at
-   ``mu = 1`` are near the limit). Measured on ETHZ, paper-exp2, 3 laps: collection ``mu`` 0.4
-   / 0.6 / 0.7 / 0.8 complete the race with 0.24 / 0.40 / 1.34 / 1.76 s off track. We use
-   0.6 (``collect_mu``; the reported ``mu_est`` is what the planner gets); ``collect_mu = 1``
-   restores the paper's setting.
+   ``mu = 1`` are near the limit). We use 0.6, chosen by a study of the collection ``mu`` on
+   ETHZ (see benchmarks/README.md, "APACRace"); ``collect_mu`` (the reported ``mu_est`` is what
+   the planner gets); ``collect_mu = 1`` restores the paper's setting.
 
 Diagnostics: ``model_index`` is -1 in the collection phase and 0 with the ELM model; timings
 ``bank`` = ELM update, ``window`` = parameter vector and mu estimate.

@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..settings import check_value, integer
 from ..vehicle import NTHETA, NU, NX, ORCA, get_model, rk4
 
 
@@ -41,10 +42,8 @@ class PredictionModel:
     """Optional default parameter vector ``(n_p,)`` (e.g. the nominal ORCA ``theta``)."""
 
     def __post_init__(self):
-        if not (isinstance(self.n_p, (int, np.integer)) and self.n_p >= 0):
-            raise LlampcInputError(f"PredictionModel.n_p must be an int >= 0, got {self.n_p!r}")
-        if not (isinstance(self.substeps, (int, np.integer)) and self.substeps >= 1):
-            raise LlampcInputError(f"PredictionModel.substeps must be an int >= 1, got {self.substeps!r}")
+        check_value("PredictionModel.n_p", self.n_p, integer(0))
+        check_value("PredictionModel.substeps", self.substeps, integer(1))
         if self.p_nominal is not None:
             p = np.asarray(self.p_nominal, float).reshape(-1)
             if p.shape != (self.n_p,) or not np.all(np.isfinite(p)):

@@ -13,8 +13,7 @@ import functools
 import io
 from importlib import resources
 
-PAPER_TRACKS = ("ethz", "ethzmobil")
-"""Tracks of the paper's tables (names of the CSV files in ``shared/tracks``)."""
+from ..tracks import PAPER_TRACKS  # noqa: F401 - the tracks of the paper's tables, re-exported
 
 EXPERIMENTS = {1: "paper-exp1", 2: "paper-exp2", 3: "paper-exp3"}
 """Experiment number of the paper -> scenario name (see ``llampc race --list-scenarios``)."""

@@ -38,8 +38,10 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from ...errors import LlampcInputError
+from ...settings import check_value, integer
 from ...vehicle import MODELS, rk4
 from ...vehicle.dynamics import NUMPY_OPS
+from .interface import weights_array
 
 OMP_WAIT_POLICY_DEFAULT = "PASSIVE"
 """``OMP_WAIT_POLICY`` set for the process before the kernel (and with it libgomp) loads, unless the
@@ -96,13 +98,6 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
-def _check_weights(weights) -> np.ndarray:
-    w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (6,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
-        raise LlampcInputError(f"weights must be 6 finite values >= 0, not all 0, got {weights!r}")
-    return w
-
-
 def _check_inputs(x_prev, u_prev, x_obs, dt):
     x_prev = np.asarray(x_prev, dtype=np.float64)
     u_prev = np.asarray(u_prev, dtype=np.float64)
@@ -126,11 +121,10 @@ class BankKernel(ABC):
     def __init__(self, theta: np.ndarray, structure: str, consts: np.ndarray, weights, substeps: int = 1):
         if structure not in MODELS:
             raise LlampcInputError(f"unknown model structure {structure!r}; known: {', '.join(MODELS)}")
-        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-            raise LlampcInputError(f"substeps must be an integer >= 1, got {substeps!r}")
+        check_value("substeps", substeps, integer(1))
         self.n = int(theta.shape[0])
         self.structure = structure
-        self.weights = _check_weights(weights)
+        self.weights = weights_array(weights)
         self.substeps = int(substeps)
         self.consts = np.asarray(consts, np.float64)
 
@@ -202,8 +196,7 @@ class CKernel(BankKernel):
         if structure != "dynamic":
             raise LlampcInputError(f"the C kernel implements the 'dynamic' structure only, not {structure!r}")
         super().__init__(theta, structure, consts, weights, substeps)
-        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-            raise LlampcInputError(f"threads must be an integer >= 1, got {threads!r}")
+        check_value("threads", threads, integer(1))
         self.threads = int(threads)
         self.name = "c-float32"
         with np.errstate(over="ignore"):
@@ -287,7 +280,7 @@ class GroupedKernel(BankKernel):
     def __init__(self, bank, weights, backend: str = "auto", substeps: int = 1, threads: int = 2):
         self.backend = resolve_backend(backend)
         self.n = bank.n
-        self.weights = _check_weights(weights)
+        self.weights = weights_array(weights)
         self.substeps = substeps
         self.parts: list[tuple[slice | np.ndarray, BankKernel]] = []
         for name, idx in bank.groups():
@@ -349,8 +342,7 @@ def topk(e: np.ndarray, k: int, bad: np.ndarray | None = None, threads: int = 1)
     1024 models, one bounded heap of ``k`` per thread). Falls back to :func:`topk_numpy` when the
     compiled module is missing. Returns int64 ``(m,)``, ``m <= min(k, n)``.
     """
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise LlampcInputError(f"topk needs an integer k >= 1, got {k!r}")
+    check_value("topk: k", k, integer(1))
     if (not isinstance(e, np.ndarray) or e.dtype != np.float64 or e.ndim != 1 or not e.flags.c_contiguous):
         raise LlampcInputError("topk needs e as a contiguous 1-D float64 array")
     if bad is not None and (not isinstance(bad, np.ndarray) or bad.dtype != np.int32 or bad.shape != e.shape
