@@ -79,3 +79,16 @@ def test_unwritable_cache_does_not_fail(tmp_path, monkeypatch):
     monkeypatch.setenv("LLAMPC_CACHE_DIR", str(blocker))       # a file, not a folder
     rl, lib = plan_arrays(*small_track(), settings=FAST)
     assert lib.v.shape == (2, len(rl.s))
+
+
+def test_planning_reports_progress_only_when_it_plans(tmp_path, monkeypatch, capsys):
+    from llampc.planning import plan_track
+    from llampc.tracks import load_track
+
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    track = load_track("oval")
+    plan_track(track, progress=True)
+    err = capsys.readouterr().err
+    assert "planning race line" in err and "100%" in err
+    plan_track(track, progress=True)  # from the cache: nothing to report
+    assert capsys.readouterr().err == ""

@@ -68,7 +68,7 @@ def track_summary(track, mus=SHOW_MUS) -> dict:
     """The figures ``llampc track show`` prints, as a plain dict."""
     from ..planning import centre_line, min_border_distance, plan_track
 
-    raceline, library = plan_track(track)
+    raceline, library = plan_track(track, progress=True)
     left, right = track.border_polylines()
     width = np.asarray(track.w_left) + np.asarray(track.w_right)
     return {
@@ -109,7 +109,7 @@ def track_figure(track, mu: float = 0.909):
     from ..experiments.plots import colorbar, draw_track, mark_start, pyplot
     from ..planning import plan_track
 
-    raceline, library = plan_track(track)
+    raceline, library = plan_track(track, progress=True)
     fig, ax = pyplot().subplots(figsize=(8, 7))
     draw_track(ax, track)
     xy = np.vstack([raceline.xy, raceline.xy[:1]])
@@ -156,7 +156,7 @@ def reference_rows(track, reference: str = "min-curvature", mu: float = 0.909, m
         v = library.speed(mu)
     else:
         settings = None if margin is None else PlanningSettings(raceline=RaceLineSettings(margin=margin))
-        line, library = plan_track(track, settings)
+        line, library = plan_track(track, settings, progress=True)
         v = library.speed(mu)
     return dict(zip(EXPORT_COLUMNS, (line.s, line.xy[:, 0], line.xy[:, 1], line.psi, line.kappa, v)))
 

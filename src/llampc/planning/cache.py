@@ -101,8 +101,11 @@ def _load(path: Path, key: str):
 
 def plan_arrays(centre, w_left, w_right, borders=None, settings: PlanningSettings | None = None,
                 params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
-                use_cache: bool = True) -> tuple[RaceLine, SpeedProfileLibrary]:
-    """Race line and speed-profile library of a track given as arrays (see :func:`plan_track`)."""
+                use_cache: bool = True, progress: bool = False) -> tuple[RaceLine, SpeedProfileLibrary]:
+    """Race line and speed-profile library of a track given as arrays (see :func:`plan_track`).
+    ``progress``: when the plan is not in the cache, report its two stages on stderr."""
+    from ..progress import progress as reporter
+
     settings = settings or PlanningSettings()
     key = cache_key(centre, w_left, w_right, borders, params, limits, settings)
     path = cache_dir() / "planning" / f"{key[:32]}.npz"
@@ -110,8 +113,12 @@ def plan_arrays(centre, w_left, w_right, borders=None, settings: PlanningSetting
         hit = _load(path, key)
         if hit is not None:
             return hit
-    rl = min_curvature_line(centre, w_left, w_right, settings=settings.raceline, borders=borders)
-    lib = build_library(rl, params, limits, settings=settings.speed)
+    with reporter(2, "planning race line and speed profiles (not in the cache)", unit="stages",
+                  enabled=progress) as bar:
+        rl = min_curvature_line(centre, w_left, w_right, settings=settings.raceline, borders=borders)
+        bar.update(1)
+        lib = build_library(rl, params, limits, settings=settings.speed)
+        bar.update(1)
     if use_cache:
         try:
             _save(path, key, rl, lib)
@@ -121,14 +128,14 @@ def plan_arrays(centre, w_left, w_right, borders=None, settings: PlanningSetting
 
 
 def plan_track(track, settings: PlanningSettings | None = None, params: VehicleParams = ORCA,
-               limits: InputLimits = ORCA_LIMITS, use_cache: bool = True
+               limits: InputLimits = ORCA_LIMITS, use_cache: bool = True, progress: bool = False
                ) -> tuple[RaceLine, SpeedProfileLibrary]:
     """Race line and per-mu speed library of a :class:`~llampc.tracks.Track` (or any object with
     ``centre``, ``w_left``, ``w_right`` and optionally ``border_polylines()``), from the on-disk
     cache when an entry for exactly these inputs exists (repeated runs start instantly)."""
     borders = track.border_polylines() if hasattr(track, "border_polylines") else None
     return plan_arrays(track.centre, track.w_left, track.w_right, borders, settings, params, limits,
-                       use_cache)
+                       use_cache, progress)
 
 
 __all__ = ["CACHE_FORMAT", "PlanningSettings", "cache_dir", "cache_key", "plan_arrays", "plan_track"]

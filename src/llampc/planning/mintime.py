@@ -404,7 +404,7 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
 
     settings = settings or PlannerSettings()
     if settings.reference == "min-curvature":
-        return plan_track(track, params=params, limits=limits)
+        return plan_track(track, params=params, limits=limits, progress=progress)
     mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance)
     with reporter(len(MU_FACTORS), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:
