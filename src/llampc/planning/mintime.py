@@ -211,9 +211,12 @@ def _lap(track, s, zs, ws, dt, success, status, iters) -> MinTimeLap:
 # ---------------------------------------------------------------------------------------------
 # a library of laps over a friction grid
 # ---------------------------------------------------------------------------------------------
-MU_FACTORS = (1.2, 1.0, 0.85, 0.7, 0.55, 0.4)
-"""Default friction grid of :func:`build_min_time_library`, as factors on the nominal ``Df, Dr``
-(solved in this order, each warm-started from the previous one)."""
+MU_FACTORS = (1.0, 0.85, 0.7, 0.55, 0.4)
+"""Default friction grid of :func:`build_min_time_library`, as factors on the nominal ``Df, Dr``.
+Above the nominal friction the library holds the nominal lap (the trajectory is clamped at the
+grid's ends): along the nominal lap's path IPOPT reported the lap at x1.2 infeasible after 300-400
+iterations (a local failure: more grip cannot make a path infeasible), and racing an estimate
+above the nominal grip at the nominal lap's speed is the safe side."""
 
 
 @dataclass(frozen=True)
@@ -277,23 +280,25 @@ def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLim
                            settings: MinTimeSettings = MinTimeSettings(), factors=MU_FACTORS,
                            progress=None) -> MinTimeLibrary:
     """Solve :func:`min_time_lap` at each friction factor of ``factors`` (on ``Df, Dr``), each
-    warm-started from the previous. A factor whose solve fails is left out (with a warning); a
+    warm-started from the solved one nearest to it. A factor whose solve fails is left out (with a warning); a
     library needs at least one. ``progress(i, total, text)`` is called after each solve."""
     import warnings
 
-    laps, mus = [], []
-    warm, path_n = None, None
+    laps, mus, solved = [], [], {}
+    path_n = None
     if settings.path == "fixed":  # the nominal lap first: its path is every lap's
         factors = sorted(factors, key=lambda f: (abs(f - 1.0), -f))
     for i, f in enumerate(factors):
         p = params.scaled(Df=f, Dr=f)
+        # warm start from the solved friction nearest to this one (a far one can leave IPOPT infeasible)
+        warm = solved[min(solved, key=lambda g: abs(g - f))] if solved else None
         lap = min_time_lap(track, p, limits, settings, warm=warm, path_n=path_n)
         if not lap.success and warm is not None:  # a poor warm start: try cold once
             lap = min_time_lap(track, p, limits, settings, path_n=path_n)
         if lap.success:
             laps.append(lap)
             mus.append(float(p.mu))
-            warm = lap
+            solved[f] = lap
             if settings.path == "fixed" and path_n is None:
                 path_n = lap.n
         else:
