@@ -30,6 +30,7 @@ _OPTIONS = {
     "--state-noise": ("state_noise", dict(type=float, nargs=6,
                                           metavar=("SX", "SY", "SPSI", "SVX", "SVY", "SOMEGA"))),
     "--mu-top-k": ("mu_top_k", dict(metavar="K")),
+    "--model-top-k": ("model_top_k", dict(metavar="K")),
     "--bank-backend": ("bank_backend", dict(choices=("auto", "c", "numpy32", "numpy64"))),
     "--mpc-solver": ("mpc_solver", dict(choices=("rti", "sqp", "ipopt"))),
 }

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..settings import check_value, integer
 from ..vehicle import ORCA, VehicleParams
 
 
@@ -206,6 +207,10 @@ class LLAController(MPCController):
     lookback: a :class:`~llampc.adaptation.LookBack` over the model bank.
     estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
     nominal: parameters used while fewer than W samples are in the window.
+    model_top_k: the MPC's parameters are the mean ``theta`` of the ``model_top_k`` best models of
+    the window (1: the selected model, as in the paper). The best models all predicted the window
+    about as well; their mean is a smoother, less noisy choice than the single argmin, whose
+    identity can change from step to step.
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -216,8 +221,10 @@ class LLAController(MPCController):
 
     name = "lla"
 
-    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA):
+    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA, model_top_k: int = 1):
         super().__init__(nmpc, planner)
+        check_value("LLAController: model_top_k", model_top_k, integer(1))
+        self.model_top_k = int(model_top_k)
         self.lookback = lookback
         self.estimator = estimator
         self.nominal_theta = nominal.theta
@@ -265,6 +272,8 @@ class LLAController(MPCController):
         mu = self.estimator.update_from(self.lookback)
         if best is None:
             theta, index = self.nominal_theta, -1
+        elif self.model_top_k > 1:
+            theta, index = self.lookback.bank.theta[self.lookback.best_k(self.model_top_k)].mean(axis=0), int(best)
         else:
             theta, index = self.lookback.bank.theta[best], int(best)
         diag.timings["bank"] = t1 - t0

@@ -100,7 +100,8 @@ def build_controller(settings, tables, track, raceline, library):
             lb = dataclasses.replace(lb, threads=bank_threads_from_env())
         lookback = LookBack.from_settings(bank, lb)
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
-        ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA)
+        ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA,
+                             model_top_k=min(settings.model_top_k, settings.bank_size))
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl
     raise ConfigError(f"unknown controller {name!r}")

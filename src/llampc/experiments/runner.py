@@ -71,6 +71,9 @@ class RaceSettings:
     mu_top_k: int = setting(100, "lla: friction estimate from the mean mu of the K best models of the window "
                                  "(1 = the selected model only, as in the paper; at most bank_size are used; "
                                  "a smaller mu error, see benchmarks/README.md)", check=in_range(1, 10_000_000))
+    model_top_k: int = setting(1, "lla: the MPC's model parameters: the mean theta of the K best models of the "
+                                  "window (1 = the selected model, as in the paper; at most bank_size are used)",
+                               check=in_range(1, 10_000_000))
 
     max_off_track_time: float = setting(5.0, "end the race ('off_track') when the car has been off the track for "
                                              "longer than this without a break [s] (0 = never)", check=non_negative)
