@@ -1,0 +1,64 @@
+"""The minimum-time reference on the paper's grid: Oracle and LLA-MPC (N = 20000) on ETHZ and
+ETHZMobil, paper-exp1/2/3 and constant grip, LLA-MPC over seeds, with the MPC's model either the
+selected model (``model_top_k = 1``, the paper's) or the mean of the K best.
+
+    python benchmarks/mintime_grid.py [--tracks ethz,ethzmobil] [--seeds 10] [--model-top-k 1 100]
+
+Prints one row per (track, scenario, controller): laps (mean over seeds), lap 2 against the
+published limit, the LLA / Oracle lap ratio range, the worst time off track and how many runs left
+the track. The min-time library is planned once per track (cached on disk).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from llampc.experiments.runner import RaceSettings, run_race
+from llampc.tracks import shared_dir
+
+LIMIT = {"ethz": 7.34, "ethzmobil": 5.32}
+"""Time-optimal flying laps at nominal grip [s] (shared/reference/time_optimal_laps.md)."""
+TABLES = {"planner": {"reference": "min-time"}}
+
+
+def race(track: str, controller: str, scenario: str, seed: int, model_top_k: int) -> dict:
+    s = RaceSettings(track=track, controller=controller, scenario=scenario, laps=3, seed=seed,
+                     model_top_k=model_top_k)
+    return run_race(s, TABLES).summary
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tracks", default="ethz,ethzmobil")
+    ap.add_argument("--scenarios", default="constant,paper-exp1,paper-exp2,paper-exp3")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--model-top-k", type=int, nargs="+", default=[1, 100])
+    args = ap.parse_args(argv)
+    shared = shared_dir()
+    if shared is None:
+        sys.exit("needs the paper tracks: set LLAMPC_SHARED to the folder holding tracks/ethz.csv")
+    print("track      scenario    controller        laps (mean)              lap2/limit  lla/oracle per lap   off max  runs off")
+    for name in args.tracks.split(","):
+        path = str(shared / "tracks" / f"{name}.csv")
+        for sc in args.scenarios.split(","):
+            oracle = race(path, "oracle", sc, 0, 1)
+            o = np.array(oracle["lap_times_s"])
+            print(f"{name:10s} {sc:11s} {'oracle':17s} {np.round(o, 3)!s:24s} {o[1] / LIMIT[name] if len(o) > 1 else np.nan:10.4f}"
+                  f" {'':20s} {oracle['violation_time_s']:7.2f} {int(oracle['violation_time_s'] > 0):5d}/1", flush=True)
+            for k in args.model_top_k:
+                runs = [race(path, "lla", sc, seed, k) for seed in range(args.seeds)]
+                done = [np.array(r["lap_times_s"]) for r in runs if len(r["lap_times_s"]) == 3]
+                laps = np.mean(done, axis=0) if done else np.full(3, np.nan)
+                ratio = np.array([d / o for d in done]) if done and len(o) == 3 else np.full((1, 3), np.nan)
+                off = [r["violation_time_s"] for r in runs]
+                print(f"{name:10s} {sc:11s} {f'lla model_top_k={k}':17s} {np.round(laps, 3)!s:24s} {laps[1] / LIMIT[name]:10.4f}"
+                      f" {ratio.min():8.4f}-{ratio.max():.4f}   {max(off):7.2f} {sum(v > 0 for v in off):5d}/{len(runs)}"
+                      + ("" if len(done) == len(runs) else f"  ({len(runs) - len(done)} did not finish)"), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
