@@ -46,7 +46,9 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "llampc"
 
 
-def _feed(h, obj):
+def feed_digest(h, obj):
+    """Feed ``obj`` into the hash ``h``: arrays (or lists of arrays) by shape and float64 bytes,
+    anything else as sorted JSON; a separator after each. The cache keys are built from it."""
     if isinstance(obj, np.ndarray) or isinstance(obj, (list, tuple)) and obj and isinstance(obj[0], np.ndarray):
         for a in (obj if isinstance(obj, (list, tuple)) else [obj]):
             a = np.ascontiguousarray(np.asarray(a, dtype=float))
@@ -61,12 +63,12 @@ def cache_key(centre, w_left, w_right, borders, params: VehicleParams, limits: I
               settings: PlanningSettings) -> str:
     """Hex SHA-256 of every input of the planning (see the module docstring)."""
     h = hashlib.sha256()
-    _feed(h, {"format": CACHE_FORMAT, "version": __version__})
-    _feed(h, [np.asarray(centre), np.asarray(w_left), np.asarray(w_right)])
-    _feed(h, [np.asarray(b) for b in borders] if borders is not None else "no-borders")
-    _feed(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
-    _feed(h, dataclasses.asdict(limits))
-    _feed(h, to_dict(settings))
+    feed_digest(h, {"format": CACHE_FORMAT, "version": __version__})
+    feed_digest(h, [np.asarray(centre), np.asarray(w_left), np.asarray(w_right)])
+    feed_digest(h, [np.asarray(b) for b in borders] if borders is not None else "no-borders")
+    feed_digest(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
+    feed_digest(h, dataclasses.asdict(limits))
+    feed_digest(h, to_dict(settings))
     return h.hexdigest()
 
 

@@ -329,15 +329,15 @@ def min_time_cache_key(track, params: VehicleParams, limits: InputLimits, settin
 
     from .. import __version__
     from ..settings import to_dict
-    from .cache import _feed
+    from .cache import feed_digest
 
     h = hashlib.sha256()
-    _feed(h, {"kind": "min-time", "format": MIN_TIME_CACHE_FORMAT, "version": __version__})
-    _feed(h, [np.asarray(track.centre), np.asarray(track.w_left), np.asarray(track.w_right)])
-    _feed(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
-    _feed(h, dataclasses.asdict(limits))
-    _feed(h, to_dict(settings))
-    _feed(h, [float(f) for f in factors])
+    feed_digest(h, {"kind": "min-time", "format": MIN_TIME_CACHE_FORMAT, "version": __version__})
+    feed_digest(h, [np.asarray(track.centre), np.asarray(track.w_left), np.asarray(track.w_right)])
+    feed_digest(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
+    feed_digest(h, dataclasses.asdict(limits))
+    feed_digest(h, to_dict(settings))
+    feed_digest(h, [float(f) for f in factors])
     return h.hexdigest()
 
 
