@@ -145,3 +145,22 @@ def test_min_curvature_reference_is_the_paper_plan():
     rl2, lib2 = plan_track(track)
     np.testing.assert_array_equal(rl.xy, rl2.xy)
     np.testing.assert_array_equal(lib.v, lib2.v)
+
+
+def test_one_path_library_keeps_the_planner_path_and_moves_only_the_speed():
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    moving = synthetic_library(track)
+    one = MinTimeLibrary(s=moving.s, centre=moving.centre, normal=moving.normal, length=moving.length,
+                         mus=moving.mus, n=np.stack([moving.n[1], moving.n[1]]), v=moving.v,
+                         lap_times=moving.lap_times)
+    assert moving.path_moves and not one.path_moves
+    pl = Planner(raceline_of(one, 1.0), one, track, horizon=10, dt=0.02)
+    x = np.array([*one.centre[0], 0.0, 1.0, 0.0, 0.0])
+    path = pl.xy
+    ref_hi, ref_lo = pl.reference(x, 1.0), pl.reference(x, 0.5)
+    assert pl.xy is path  # never rebuilt
+    np.testing.assert_allclose(track.project(ref_lo.xy)[1], 0.01, atol=2e-4)
+    np.testing.assert_allclose(ref_hi.v, 2.0) and np.testing.assert_allclose(ref_lo.v, 1.0)

@@ -325,8 +325,8 @@ def tables_markdown(tables: Sequence[Table]) -> str:
     return "\n".join(lines)
 
 
-HEADLINE_CONTROLLERS = ("oracle", "lla20k", "apacrace")
-"""Controllers of the report's headline (those with a flying lap in the paper)."""
+HEADLINE_CONTROLLERS = {"oracle": "Oracle", "lla20k": "LLA-MPC N=20K", "apacrace": "APACRace"}
+"""Controllers of the report's headline (those with a flying lap in the paper) and their labels."""
 
 
 def headline_rows(tables: Sequence[Table]) -> list[tuple[str, list[str]]]:
@@ -362,17 +362,15 @@ def _ms_cell(cell: Cell) -> str:
 
 def headline_markdown(tables: Sequence[Table]) -> str:
     """:func:`headline_rows` as a markdown table (the first thing ``tables.md`` shows)."""
-    labels = {"oracle": "Oracle", "lla20k": "LLA-MPC N=20K", "apacrace": "APACRace"}
     ctrls = [c for c in HEADLINE_CONTROLLERS if tables and c in tables[0].controllers]
-    lines = ["| | " + " | ".join(labels[c] for c in ctrls) + " |", "|---|" + "---|" * len(ctrls)]
+    lines = ["| | " + " | ".join(HEADLINE_CONTROLLERS[c] for c in ctrls) + " |", "|---|" + "---|" * len(ctrls)]
     lines += [f"| {label} | " + " | ".join(vals) + " |" for label, vals in headline_rows(tables)]
     return "\n".join(lines)
 
 
 def headline_html(tables: Sequence[Table]) -> str:
-    labels = {"oracle": "Oracle", "lla20k": "LLA-MPC N=20K", "apacrace": "APACRace"}
     ctrls = [c for c in HEADLINE_CONTROLLERS if tables and c in tables[0].controllers]
-    parts = ["<table><tr><th></th>" + "".join(f"<th>{labels[c]}</th>" for c in ctrls) + "</tr>"]
+    parts = ["<table><tr><th></th>" + "".join(f"<th>{HEADLINE_CONTROLLERS[c]}</th>" for c in ctrls) + "</tr>"]
     parts += [f"<tr><td>{html.escape(label)}</td>" + "".join(f"<td>{html.escape(v)}</td>" for v in vals) + "</tr>"
               for label, vals in headline_rows(tables)]
     return "".join(parts) + "</table>"

@@ -253,16 +253,14 @@ class MinTimeLibrary:
 
     def interpolation(self, mu: float) -> tuple[int, int, float]:
         """``(i, j, f)``: the lap at ``mu`` is ``(1 - f) lap[i] + f lap[j]`` (clamped at the ends)."""
-        mu = float(mu)
-        if not math.isfinite(mu):
-            raise LlampcInputError(f"mu must be finite, got {mu!r}")
-        m = self.mus
-        if len(m) == 1 or mu <= m[0]:
-            return 0, 0, 0.0
-        if mu >= m[-1]:
-            return len(m) - 1, len(m) - 1, 0.0
-        j = int(np.searchsorted(m, mu))
-        return j - 1, j, (mu - m[j - 1]) / (m[j] - m[j - 1])
+        from .speed_profile import grid_interpolation
+
+        return grid_interpolation(self.mus, mu)
+
+    @property
+    def path_moves(self) -> bool:
+        """Whether the path depends on mu (false for a one-path library: only the speed does)."""
+        return bool(np.any(self.n != self.n[:1]))
 
     def trajectory(self, mu: float) -> tuple[np.ndarray, np.ndarray]:
         """``(xy (K, 2) [m], v (K,) [m/s])`` of the lap at ``mu``."""

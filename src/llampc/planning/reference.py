@@ -115,14 +115,15 @@ class Planner:
         self.library = library
         self._set_path(np.asarray(raceline.xy, float), np.asarray(raceline.s, float), float(raceline.length))
         K = self.K
-        self._moving = callable(getattr(library, "trajectory", None))
-        """A library whose path moves with mu (a :class:`~llampc.planning.mintime.MinTimeLibrary`)."""
+        nodes = callable(getattr(library, "trajectory", None))  # laps on centre-line nodes (min-time)
+        self._moving = nodes and bool(getattr(library, "path_moves", True))
+        """A library whose path moves with mu: the path is recomputed when mu changes."""
         self._path_mu = None
         self._window = 48
         """Race-line segments of the first look-ahead slice (doubled while too short)."""
         # corridor of each race-line point, from the track point it projects to (a moving path's
         # points are offsets of centre-line nodes along the normal: the corridor is the node's)
-        s_trk = np.asarray(library.s, float) if self._moving else track.project(self.xy)[0]
+        s_trk = np.asarray(library.s, float) if nodes else track.project(self.xy)[0]
         c, _, wl, wr = track.interpolate(s_trk)
         n = track.normal(s_trk)
         shrink = settings.half_width + settings.boundary_margin

@@ -265,6 +265,20 @@ def braking_deceleration(v, params: VehicleParams = ORCA, limits: InputLimits = 
 # ---------------------------------------------------------------------------------------------
 # library
 # ---------------------------------------------------------------------------------------------
+def grid_interpolation(mus: np.ndarray, mu: float) -> tuple[int, int, float]:
+    """``(i, j, f)`` of linear interpolation at ``mu`` on the increasing grid ``mus (L,)``: the value
+    is ``(1 - f) a[i] + f a[j]``, clamped at the grid's ends (:class:`LlampcInputError` if not finite)."""
+    mu = float(mu)
+    if not np.isfinite(mu):
+        raise LlampcInputError(f"mu must be finite, got {mu!r}")
+    if len(mus) == 1 or mu <= mus[0]:
+        return 0, 0, 0.0
+    if mu >= mus[-1]:
+        return len(mus) - 1, len(mus) - 1, 0.0
+    j = int(np.searchsorted(mus, mu)) - 1
+    return j, j + 1, (mu - mus[j]) / (mus[j + 1] - mus[j])
+
+
 @dataclass(frozen=True)
 class SpeedProfileLibrary:
     """Speed profiles along a race line for a grid of friction coefficients.
@@ -293,15 +307,7 @@ class SpeedProfileLibrary:
 
     def interpolation(self, mu: float) -> tuple[int, int, float]:
         """``(i, j, f)``: the profile at ``mu`` is ``(1 - f) v[i] + f v[j]`` (clamped at the grid ends)."""
-        mu = float(mu)
-        if not np.isfinite(mu):
-            raise LlampcInputError(f"mu must be finite, got {mu!r}")
-        if len(self.mus) == 1 or mu <= self.mus[0]:
-            return 0, 0, 0.0
-        if mu >= self.mus[-1]:
-            return len(self.mus) - 1, len(self.mus) - 1, 0.0
-        j = int(np.searchsorted(self.mus, mu)) - 1
-        return j, j + 1, (mu - self.mus[j]) / (self.mus[j + 1] - self.mus[j])
+        return grid_interpolation(self.mus, mu)
 
     def speed(self, mu: float) -> np.ndarray:
         """Profile ``(K,)`` [m/s] for friction ``mu``: linear in mu, clamped at the grid ends."""
