@@ -1,8 +1,8 @@
 """The minimum-time reference on the paper's grid: Oracle and LLA-MPC (N = 20000) on ETHZ and
-ETHZMobil, paper-exp1/2/3 and constant grip, LLA-MPC over seeds, with the MPC's model either the
+ETHZMobil, paper-exp1/2/3, constant grip and constant Df, Dr x 0.6 (``grip-0.6``), LLA-MPC over seeds, with the MPC's model either the
 selected model (``model_top_k = 1``, the paper's) or the mean of the K best.
 
-    python benchmarks/mintime_grid.py [--tracks ethz,ethzmobil] [--seeds 10] [--model-top-k 1 100]
+    python benchmarks/mintime_grid.py [--tracks ethz,ethzmobil] [--seeds 10] [--model-top-k 1 100] [--reference min-time]
 
 Prints one row per (track, scenario, controller): laps (mean over seeds), lap 2 against the
 published limit, the LLA / Oracle lap ratio range, the worst time off track and how many runs left
@@ -21,19 +21,26 @@ from llampc.tracks import shared_dir
 
 LIMIT = {"ethz": 7.34, "ethzmobil": 5.32}
 """Time-optimal flying laps at nominal grip [s] (shared/reference/time_optimal_laps.md)."""
-TABLES = {"planner": {"reference": "min-time"}}
+LOW_GRIP = {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03, "name": "grip-0.6"}
+"""Scenario ``grip-0.6``: Df, Dr x 0.6 from the second step on (one sudden step of 0.6 at t = 0.02 s)."""
+LIMIT_LOW = {"ethz": 8.51, "ethzmobil": 6.09}
+"""Time-optimal flying laps at Df, Dr x 0.6 [s] (same source)."""
 
 
-def race(track: str, controller: str, scenario: str, seed: int, model_top_k: int) -> dict:
-    s = RaceSettings(track=track, controller=controller, scenario=scenario, laps=3, seed=seed,
-                     model_top_k=model_top_k)
-    return run_race(s, TABLES).summary
+def race(track: str, controller: str, scenario: str, seed: int, model_top_k: int, reference: str) -> dict:
+    s = RaceSettings(track=track, controller=controller, scenario="constant" if scenario == "grip-0.6" else scenario,
+                     laps=3, seed=seed, model_top_k=model_top_k)
+    tables = {"planner": {"reference": reference}}
+    if scenario == "grip-0.6":
+        tables["scenario"] = LOW_GRIP
+    return run_race(s, tables).summary
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tracks", default="ethz,ethzmobil")
-    ap.add_argument("--scenarios", default="constant,paper-exp1,paper-exp2,paper-exp3")
+    ap.add_argument("--scenarios", default="constant,grip-0.6,paper-exp1,paper-exp2,paper-exp3")
+    ap.add_argument("--reference", default="min-time", choices=["min-time", "min-curvature"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--model-top-k", type=int, nargs="+", default=[1, 100])
     args = ap.parse_args(argv)
@@ -44,17 +51,18 @@ def main(argv=None) -> int:
     for name in args.tracks.split(","):
         path = str(shared / "tracks" / f"{name}.csv")
         for sc in args.scenarios.split(","):
-            oracle = race(path, "oracle", sc, 0, 1)
+            oracle = race(path, "oracle", sc, 0, 1, args.reference)
+            limit = (LIMIT_LOW if sc == "grip-0.6" else LIMIT)[name]
             o = np.array(oracle["lap_times_s"])
-            print(f"{name:10s} {sc:11s} {'oracle':17s} {np.round(o, 3)!s:24s} {o[1] / LIMIT[name] if len(o) > 1 else np.nan:10.4f}"
+            print(f"{name:10s} {sc:11s} {'oracle':17s} {np.round(o, 3)!s:24s} {o[1] / limit if len(o) > 1 else np.nan:10.4f}"
                   f" {'':20s} {oracle['violation_time_s']:7.2f} {int(oracle['violation_time_s'] > 0):5d}/1", flush=True)
             for k in args.model_top_k:
-                runs = [race(path, "lla", sc, seed, k) for seed in range(args.seeds)]
+                runs = [race(path, "lla", sc, seed, k, args.reference) for seed in range(args.seeds)]
                 done = [np.array(r["lap_times_s"]) for r in runs if len(r["lap_times_s"]) == 3]
                 laps = np.mean(done, axis=0) if done else np.full(3, np.nan)
                 ratio = np.array([d / o for d in done]) if done and len(o) == 3 else np.full((1, 3), np.nan)
                 off = [r["violation_time_s"] for r in runs]
-                print(f"{name:10s} {sc:11s} {f'lla model_top_k={k}':17s} {np.round(laps, 3)!s:24s} {laps[1] / LIMIT[name]:10.4f}"
+                print(f"{name:10s} {sc:11s} {f'lla model_top_k={k}':17s} {np.round(laps, 3)!s:24s} {laps[1] / limit:10.4f}"
                       f" {ratio.min():8.4f}-{ratio.max():.4f}   {max(off):7.2f} {sum(v > 0 for v in off):5d}/{len(runs)}"
                       + ("" if len(done) == len(runs) else f"  ({len(runs) - len(done)} did not finish)"), flush=True)
     return 0

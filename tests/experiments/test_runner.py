@@ -236,7 +236,9 @@ def test_race_progress_reaches_a_log_as_lines(capsys):
     err = capsys.readouterr().err                            # stderr is not a terminal here
     lines = err.splitlines()
     assert "\r" not in err and err.endswith("\n") and len(lines) >= 2
-    assert lines[0].startswith("race oval nominal:   0%") and "ETA" in lines[0]
+    first = next(i for i, line in enumerate(lines) if line.startswith("race "))
+    assert all(line.startswith("planning ") for line in lines[:first])  # a cold plan cache plans first
+    assert lines[first].startswith("race oval nominal:   0%") and "ETA" in lines[first]
     assert lines[-1].startswith("race oval nominal: 100%") and "lap 1/1, t 0.40 s" in lines[-1]
     run_race(dataclasses.replace(FAST, controller="nominal", max_time=0.1))
     assert capsys.readouterr().err == ""                     # progress is off by default

@@ -57,6 +57,21 @@ def test_paper_grid_has_every_cell_once_with_distinct_ids():
     RaceSettings(**lla[0].settings)
 
 
+def test_paper_method_columns_carry_their_settings_over_the_grids():
+    ctrls = sw.paper_controllers((20000, 10000), min_curvature=True)
+    assert [c.key for c in ctrls][-2:] == ["oracle-mc", "lla20k-mc"]
+    grid = sw.paper_grid({"ethz": "/x/ethz.csv"}, seeds=(0,), experiments=(1,), controllers=ctrls,
+                         base={"max_time": 5.0}, tables={"planner": {"speed_scale": 0.9}, "mpc": {"horizon": 20}})
+    by = {s.controller_key: s for s in grid}
+    mc, lla = by["lla20k-mc"], by["lla20k"]
+    assert mc.tables["planner"] == {"speed_scale": 0.9, "reference": "min-curvature"}  # merged per table
+    assert mc.tables["mpc"] == {"horizon": 20} and mc.settings["max_time"] == 5.0
+    assert mc.settings["model_top_k"] == 1 and mc.settings["gamma"] == 0.3
+    assert lla.tables == {"planner": {"speed_scale": 0.9}, "mpc": {"horizon": 20}}  # the others untouched
+    assert "model_top_k" not in lla.settings and by["oracle-mc"].tables["planner"]["reference"] == "min-curvature"
+    assert len({s.run_id for s in grid}) == len(grid)
+
+
 def test_run_id_names_the_run_and_changes_with_any_setting():
     a = sw.paper_grid({"ethz": "ethz.csv"}, seeds=[3], experiments=(2,))[1]
     assert a.controller_key == "lla20k"

@@ -40,6 +40,28 @@ def test_reference_points_spaced_by_speed_times_dt(setup):
     np.testing.assert_allclose(np.linalg.norm(ref.corridor.n, axis=1), 1.0, atol=1e-9)
 
 
+def test_launch_cap_places_the_reference_at_the_speed_reachable_from_the_car(setup):
+    track, rl = setup
+    lib = ConstantLibrary(len(rl.s), 3.0)
+    free = Planner(rl, lib, track, horizon=20, dt=0.02)
+    capped = Planner(rl, lib, track, horizon=20, dt=0.02, settings=PlannerSettings(launch_accel=5.0))
+    slow = np.r_[rl.xy[10], 0, 0.5, 0, 0]
+    r0, r1 = free.reference(slow, mu=1.0), capped.reference(slow, mu=1.0)
+    s0 = r1.s0
+    # the capped points follow v(s) = sqrt(0.5^2 + 2 a (s - s0)), reached at t = (v - 0.5) / a: the
+    # speeds to the linear interpolation between 4 cm nodes, the times to the planner's trapezoidal
+    # quadrature of 1/v on them (steep in the first node interval)
+    v = np.sqrt(0.25 + 10.0 * (r1.s - s0))
+    np.testing.assert_allclose(r1.v, v, rtol=3e-2)       # up to 3 % below it in the first interval
+    np.testing.assert_allclose(r1.v[5:], v[5:], rtol=5e-3)
+    np.testing.assert_allclose((v - 0.5) / 5.0, 0.02 * np.arange(1, 21), atol=6e-3)
+    assert np.all(r1.s < r0.s) and np.all(np.diff(r1.s, 2) >= -1e-12)  # accelerating, behind the free one
+    fast = np.r_[rl.xy[10], 0, 3.0, 0, 0]   # at the profile's speed the cap does not bind: same reference
+    a, b = free.reference(fast, mu=1.0), capped.reference(fast, mu=1.0)
+    np.testing.assert_array_equal(a.s, b.s)
+    np.testing.assert_array_equal(a.v, b.v)
+
+
 def test_reference_wraps_across_start_line(setup):
     track, rl = setup
     lib = ConstantLibrary(len(rl.s), 2.0)

@@ -29,14 +29,14 @@ def clean_lla():
 
 def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
     original = NMPC.solve
-    calls = {"n": 0, "injected": 0}
+    calls = {"n": 0, "steps": []}
     burst = range(30, 55)         # 25 failures in a row: 19 shifted plans (H = 20), then brake
 
     def flaky(self, x0, u_prev, ref_xy, boundary=None, p=None):
         k = calls["n"]
         calls["n"] += 1
         if k in burst or (k > 60 and k % 9 == 0):
-            calls["injected"] += 1
+            calls["steps"].append(k)
             ref_xy = np.full(np.shape(ref_xy), np.nan)    # a problem the solver cannot solve
         return original(self, x0, u_prev, ref_xy, boundary, p)
 
@@ -45,7 +45,10 @@ def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
     s, tr = res.summary, res.trace
     assert s["end_reason"] == "time_limit" and not s["partial"]
     assert len(tr["t"]) == 150                               # the race went on to the time limit
-    assert s["solver_failures"] == calls["injected"] > 25
+    failed = np.flatnonzero(~tr["mpc_success"].astype(bool))
+    assert set(calls["steps"]) <= set(failed) and len(calls["steps"]) > 25  # every injected one fails
+    assert s["solver_failures"] == failed.size       # and every failure is counted (also a genuine
+    assert failed.size <= len(calls["steps"]) + 2    # one, far off the track after 0.5 s open loop)
     fb = tr["fallback"].astype(str)
     assert list(fb[30:49]) == ["shifted"] * 19 and list(fb[49:55]) == ["brake"] * 6
     assert s["fallbacks"] == {"shifted": int(np.sum(fb == "shifted")), "brake": 6}

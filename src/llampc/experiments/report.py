@@ -213,6 +213,8 @@ def _stats(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def _label(key: str, spec: RunSpec) -> str:
+    if key.endswith("-mc"):  # the paper's method (experiments.sweep.PAPER_METHOD_TABLES)
+        return _label(key[:-3], spec) + " (min-curv.)"
     if key == "oracle":
         return "Oracle"
     if key == "apacrace":

@@ -60,7 +60,7 @@ class RaceSettings:
     speed_scale: float = setting(PlannerSettings.speed_scale, "factor on the planned speed profile (the paper uses "
                                  "0.9 on a less conservative profile; a [planner] table's speed_scale overrides it)",
                                  check=in_range(0.0, 2.0, lo_open=True))
-    gamma: float = setting(0.3, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
+    gamma: float = setting(0.6, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
                            check=in_range(0.0, 1.0, lo_open=True))
     max_time: float = setting(0.0, "time limit [s] (0 = 20 s per lap)", check=non_negative)
     state_noise: list[float] | None = setting(None, "std. dev. of Gaussian noise on the observed "
@@ -71,8 +71,9 @@ class RaceSettings:
     mu_top_k: int = setting(100, "lla: friction estimate from the mean mu of the K best models of the window "
                                  "(1 = the selected model only, as in the paper; at most bank_size are used; "
                                  "a smaller mu error, see benchmarks/README.md)", check=in_range(1, 10_000_000))
-    model_top_k: int = setting(1, "lla: the MPC's model parameters: the mean theta of the K best models of the "
-                                  "window (1 = the selected model, as in the paper; at most bank_size are used)",
+    model_top_k: int = setting(100, "lla: the MPC's model parameters: the mean theta of the K best models of the "
+                                    "window (1 = the selected model, as in the paper; at most bank_size are used; "
+                                    "at the limit the mean keeps the car on track, see benchmarks/README.md)",
                                check=in_range(1, 10_000_000))
 
     max_off_track_time: float = setting(5.0, "end the race ('off_track') when the car has been off the track for "
@@ -484,11 +485,13 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     else:
         schedule = scenario_from_name(settings.scenario, track.name)
         scenario = settings.scenario
-    raceline, library = plan_reference(track, planner_settings(settings, tables), progress=progress)
+    psettings = planner_settings(settings, tables)
+    raceline, library = plan_reference(track, psettings, progress=progress)
     controller = build_controller(settings, tables, track, raceline, library)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=schedule, track=track, dt=settings.dt,
                     substeps=settings.plant_substeps)
-    x0 = start_state(track)
+    # a min-time lap's path may start near a border: the car starts on it (the paper's mode: on the centre)
+    x0 = start_state(track, path=raceline if psettings.reference == "min-time" else None)
     sim.reset(x0)
     controller.reset(x0)
     return _Race(track, raceline, controller, sim, scenario, x0)

@@ -67,6 +67,10 @@ class ControllerSpec:
     controller: str
     bank_size: int | None = None
     label: str = ""
+    settings: dict = field(default_factory=dict)
+    """RaceSettings fields of this column, over the grid's (e.g. the paper's ``model_top_k = 1``)."""
+    tables: dict = field(default_factory=dict)
+    """Config tables of this column, merged per table over the grid's (e.g. ``{"planner": {...}}``)."""
 
 
 def lla_key(n: int) -> str:
@@ -74,13 +78,27 @@ def lla_key(n: int) -> str:
     return f"lla{n // 1000}k" if n >= 1000 and n % 1000 == 0 else f"lla{n}"
 
 
-def paper_controllers(bank_sizes: Sequence[int] = (20000, 10000)) -> tuple[ControllerSpec, ...]:
-    """The table columns: oracle, LLA-MPC at each bank size, APACRace, nominal (ours, not in the paper)."""
+PAPER_METHOD_TABLES = {"planner": {"reference": "min-curvature"}}
+PAPER_METHOD_SETTINGS = {"model_top_k": 1, "gamma": 0.3}
+"""The paper's method, our defaults before the min-time reference: the minimum-curvature line with its
+speed profile, the MPC on the window's argmin model, the friction estimate smoothed with gamma 0.3."""
+
+
+def paper_controllers(bank_sizes: Sequence[int] = (20000, 10000),
+                      min_curvature: bool = False) -> tuple[ControllerSpec, ...]:
+    """The table columns: oracle, LLA-MPC at each bank size, APACRace, nominal (ours, not in the paper);
+    with ``min_curvature`` also the Oracle and LLA-MPC (first bank size) in the paper's method
+    (:data:`PAPER_METHOD_TABLES`, :data:`PAPER_METHOD_SETTINGS`), keys ``oracle-mc``, ``lla20k-mc``."""
     out = [ControllerSpec("oracle", "oracle", None, "Oracle")]
     for n in bank_sizes:
         out.append(ControllerSpec(lla_key(n), "lla", int(n), f"LLA-MPC N={n}"))
     out += [ControllerSpec("apacrace", "apacrace", None, "APACRace"),
             ControllerSpec("nominal", "nominal", None, "Nominal MPC")]
+    if min_curvature:
+        out += [ControllerSpec("oracle-mc", "oracle", None, "Oracle (min-curvature)", tables=PAPER_METHOD_TABLES),
+                ControllerSpec(lla_key(bank_sizes[0]) + "-mc", "lla", int(bank_sizes[0]),
+                               f"LLA-MPC N={bank_sizes[0]} (min-curvature)", settings=PAPER_METHOD_SETTINGS,
+                               tables=PAPER_METHOD_TABLES)]
     keys = [c.key for c in out]
     if len(set(keys)) != len(keys):
         raise SweepError(f"bank sizes {list(bank_sizes)} give duplicate controller columns")
@@ -153,6 +171,10 @@ class RunSpec:
 
 def _spec(track_name, track_ref, scenario, ctrl: ControllerSpec, seed, laps, window, group, base, tables):
     settings = dict(base or {})
+    settings.update(ctrl.settings)
+    tables = {k: dict(v) for k, v in (tables or {}).items()}
+    for name, table in ctrl.tables.items():
+        tables[name] = {**tables.get(name, {}), **table}
     settings.update(track=str(track_ref), controller=ctrl.controller, scenario=scenario, laps=int(laps),
                     seed=int(seed))
     if ctrl.controller == "lla":

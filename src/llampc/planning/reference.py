@@ -36,11 +36,14 @@ class PlannerSettings:
     min_speed: float = setting(0.3, "lowest reference speed [m/s] (so the reference always moves on)",
                                check=positive)
     search_window: int = setting(40, "race-line points searched either side of the last match", check=positive)
-    reference: str = setting("min-curvature", "the reference: 'min-curvature' (the paper's minimum-curvature "
-                             "line with a quasi-steady-state speed profile) or 'min-time' (minimum-lap-time "
-                             "laps of the MPC's model for a friction grid along one path, "
-                             "llampc.planning.mintime; experimental: see benchmarks/README.md)",
+    reference: str = setting("min-time", "the reference: 'min-time' (minimum-lap-time laps of the MPC's model "
+                             "for a friction grid along one path, llampc.planning.mintime; the car starts on "
+                             "its path) or 'min-curvature' (the paper's: the minimum-curvature line with a "
+                             "quasi-steady-state speed profile; the car starts on the centre line)",
                              check=one_of("min-time", "min-curvature"))
+    launch_accel: float = setting(0.0, "cap the reference speed ahead of the car by sqrt(vx^2 + 2 a ds), the "
+                                  "speed reachable from the car's own with acceleration a [m/s^2] (a standing "
+                                  "start, a slow car after a spin); 0: off", check=non_negative)
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
 
@@ -220,12 +223,15 @@ class Planner:
             self._follow(mu)
         s0, e0, i = self._project(np.asarray(x[:2], float))
         K, H = self.K, self.H
+        a_launch = self.settings.launch_accel
         tk = self.dt * np.arange(1, H + 1)
         m = self._window
         while True:
             hi = min(i + m, 3 * K)
             s_w = self._s3[i:hi + 1]
             v_w, inv = self._speed_slice(mu, i, hi + 1)
+            if a_launch > 0:
+                v_w, inv = _launch_cap(v_w, inv, s_w - s0, x[3], a_launch)
             T = np.zeros(hi + 1 - i)
             np.cumsum(self._ds3[i:hi] * 0.5 * (inv[1:] + inv[:-1]), out=T[1:])
             t = np.interp(s0, s_w, T) + tk
@@ -245,3 +251,13 @@ class Planner:
         pick = (i + j) % K
         corridor = Boundary(self._c[pick], self._n[pick], self._lo[pick], self._hi[pick])
         return Reference(xy, s, v, s0 % self.length, e0, corridor)
+
+
+def _launch_cap(v, inv, ds, vx, accel):
+    """``v`` capped by ``sqrt(vx^2 + 2 accel ds)`` (``ds``: arc length ahead of the car, clipped at 0),
+    and its inverse; ``(v, inv)`` themselves where the cap does not bind."""
+    cap = np.sqrt(max(float(vx), 0.0) ** 2 + 2.0 * accel * np.maximum(ds, 0.0))
+    if np.all(v <= cap):
+        return v, inv
+    v = np.minimum(v, cap)
+    return v, 1.0 / v

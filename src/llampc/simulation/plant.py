@@ -148,8 +148,12 @@ class _Progress:
         return max(0, int(math.floor(self.s / self.length)))
 
 
-def start_state(track, v0: float = 0.1) -> np.ndarray:
-    """State ``(6,)`` at the track's first centre point, heading along the track, ``vx = v0`` [m/s]."""
+def start_state(track, v0: float = 0.1, path=None) -> np.ndarray:
+    """State ``(6,)`` at the track's first centre point, heading along the track, ``vx = v0`` [m/s];
+    with ``path`` (a race line: ``xy (K, 2)``, ``psi (K,)``), at its first point along its heading."""
+    if path is not None:
+        xy, heading = np.asarray(path.xy[0], float), float(np.asarray(path.psi)[0])
+        return np.array([xy[0], xy[1], heading, float(v0), 0.0, 0.0])
     xy, heading, _, _ = track.interpolate(np.array(0.0))
     xy = np.asarray(track.centre[0], float)
     return np.array([xy[0], xy[1], float(heading), float(v0), 0.0, 0.0])
