@@ -164,3 +164,22 @@ def test_one_path_library_keeps_the_planner_path_and_moves_only_the_speed():
     assert pl.xy is path  # never rebuilt
     np.testing.assert_allclose(track.project(ref_lo.xy)[1], 0.01, atol=2e-4)
     np.testing.assert_allclose(ref_hi.v, 2.0) and np.testing.assert_allclose(ref_lo.v, 1.0)
+
+
+def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(monkeypatch):
+    from llampc.planning import mintime
+    from llampc.planning.reference import PlannerSettings
+
+    track = load_track("oval")
+    seen = {}
+
+    def fake(track, params, limits, settings, factors, progress=None):
+        seen.update(settings=settings, factors=factors)
+        return synthetic_library(track)
+
+    monkeypatch.setattr(mintime, "plan_min_time", fake)
+    mintime.plan_reference(track, PlannerSettings(path="per-mu", mu_factors=[1.0, 0.6], allowance=0.03))
+    assert seen["factors"] == (1.0, 0.6) and seen["settings"].path == "per-mu"
+    assert seen["settings"].allowance == 0.03
+    with pytest.raises(Exception, match="mu_factors"):
+        PlannerSettings(mu_factors=[1.0, -0.5])

@@ -408,8 +408,9 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
     settings = settings or PlannerSettings()
     if settings.reference == "min-curvature":
         return plan_track(track, params=params, limits=limits, progress=progress)
-    mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance)
-    with reporter(len(MU_FACTORS), f"planning min-time laps of {getattr(track, 'name', 'track')}",
+    mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path)
+    factors = settings.mu_factors
+    with reporter(len(factors), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:
-        lib = plan_min_time(track, params, limits, mt, progress=lambda i, n, text: bar.update(1))
+        lib = plan_min_time(track, params, limits, mt, factors, progress=lambda i, n, text: bar.update(1))
     return raceline_of(lib, float(params.mu)), lib

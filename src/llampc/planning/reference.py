@@ -22,6 +22,17 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import in_range, non_negative, one_of, positive, setting, validate
 from ..tracks.geometry import ClosedPolyline
+from .mintime import MU_FACTORS
+
+
+def _factors(v):
+    try:
+        f = [float(x) for x in v]
+    except (TypeError, ValueError):
+        return "must be a list of numbers"
+    if not f or not all(0 < x <= 10 and np.isfinite(x) for x in f) or len(set(f)) != len(f):
+        return "must be distinct factors in (0, 10]"
+    return None
 
 
 @dataclass(frozen=True)
@@ -44,10 +55,17 @@ class PlannerSettings:
     launch_accel: float = setting(0.0, "cap the reference speed ahead of the car by sqrt(vx^2 + 2 a ds), the "
                                   "speed reachable from the car's own with acceleration a [m/s^2] (a standing "
                                   "start, a slow car after a spin); 0: off", check=non_negative)
+    path: str = setting("fixed", "min-time: 'fixed' (one path, the nominal friction's lap; the other laps are the "
+                        "fastest along it) or 'per-mu' (each friction's own lap, interpolated)",
+                        check=one_of("fixed", "per-mu"))
+    mu_factors: tuple[float, ...] = setting(MU_FACTORS, "min-time: the friction grid, factors "
+                                            "on the nominal Df, Dr", check=_factors)
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
 
     def __post_init__(self):
+        if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
+            object.__setattr__(self, "mu_factors", tuple(float(x) for x in self.mu_factors))
         validate(self)
 
 
