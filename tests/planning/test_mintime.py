@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from llampc.planning.mintime import MinTimeSettings, min_time_lap
+from llampc.planning.reference import PlannerSettings
 from llampc.tracks import load_track
 from llampc.vehicle import ORCA, ORCA_LIMITS
 from llampc.vehicle.dynamics import dynamic_bicycle
@@ -109,7 +110,7 @@ def test_planner_follows_a_library_whose_path_moves_with_mu():
 
     track = load_track("oval")
     lib = synthetic_library(track)
-    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.0))
     x = np.array([*lib.centre[0], 0.0, 1.0, 0.0, 0.0])
     for mu, offset, v in ((1.0, 0.01, 2.0), (0.5, 0.0, 1.0), (0.75, 0.005, 1.5)):
         ref = pl.reference(x, mu)
@@ -117,6 +118,33 @@ def test_planner_follows_a_library_whose_path_moves_with_mu():
         np.testing.assert_allclose(n, offset, atol=2e-4)  # on the lap of that mu (chords of the oval)
         np.testing.assert_allclose(ref.v, v, rtol=1e-9)
         assert ref.e0 == pytest.approx(-offset, abs=2e-4)  # the car sits on the centre line
+
+
+def test_held_path_never_moves_under_the_car_and_reaches_the_new_lap_ahead():
+    from llampc.planning.mintime import raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    lib = synthetic_library(track)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    node = 20
+    x = np.array([*(lib.centre[node] + 0.01 * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])  # on the mu = 1 lap
+    before = pl.reference(x, 1.0)
+    after = pl.reference(x, 0.5)                 # the estimate drops: 0.4 s x 1 m/s held, ramp to 0.8 m
+    ahead = (lib.s - lib.s[node]) % lib.length
+    n = track.project(pl.xy)[1]
+    near = np.minimum(ahead, lib.length - ahead)  # either side; +- one node (the car's segment's start)
+    held, new = near < 0.4 - 0.07, near > 0.8 + 0.07
+    np.testing.assert_allclose(n[held], 0.01, atol=2e-4)    # under and just ahead of the car: held
+    np.testing.assert_allclose(n[new], 0.0, atol=2e-4)      # further on: the new lap's path
+    assert after.e0 == pytest.approx(before.e0, abs=1e-12) and after.s0 == pytest.approx(before.s0, abs=1e-12)
+    np.testing.assert_allclose(after.v, 1.0)                 # the lower speeds at once, everywhere
+    step = np.linalg.norm(np.diff(np.vstack([pl.xy, pl.xy[:1]]), axis=0), axis=1)
+    assert step.max() < 1.1 * step.min() + 1e-3             # no jump in the path
+    # driving on at the new estimate, the held part is handed over: after a lap, all of it is the new lap's
+    for k in range(0, len(lib.s), 5):
+        pl.reference(np.array([*lib.centre[(node + k) % len(lib.s)], 0.0, 1.0, 0.0, 0.0]), 0.5)
+    np.testing.assert_allclose(track.project(pl.xy)[1], 0.0, atol=2e-4)
 
 
 def test_fixed_path_library_is_one_path_and_slower_with_less_grip(ethzmobil_csv, tmp_path, monkeypatch):

@@ -60,6 +60,11 @@ class PlannerSettings:
                         check=one_of("fixed", "per-mu"))
     mu_factors: tuple[float, ...] = setting(MU_FACTORS, "min-time: the friction grid, factors "
                                             "on the nominal Df, Dr", check=_factors)
+    path_lock: float = setting(0.4, "per-mu min-time path: when the friction estimate moves, the path is held "
+                               "for this travel time [s] ahead of (and behind) the car and blended into the new "
+                               "mu's path over as much again, the speeds taken at once where lower (so the "
+                               "path never jumps under the car); 0: the whole path moves at once",
+                               check=non_negative)
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
 
@@ -140,6 +145,9 @@ class Planner:
         self._moving = nodes and bool(getattr(library, "path_moves", True))
         """A library whose path moves with mu: the path is recomputed when mu changes."""
         self._path_mu = None
+        self._blend = self._moving and settings.path_lock > 0
+        """Hold the path near the car and blend it into the new mu's path further ahead (:meth:`_blend_to`)."""
+        self._n_cur = self._v_cur = None
         self._window = 48
         """Race-line segments of the first look-ahead slice (doubled while too short)."""
         # corridor of each race-line point, from the track point it projects to (a moving path's
@@ -184,6 +192,31 @@ class Planner:
         self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
         self._path_mu = mu
 
+    def _blend_to(self, mu: float, i: int, vx: float) -> None:
+        """Move the held path (offsets and speeds of the nodes) towards the lap at ``mu``: nodes within
+        ``L = path_lock * vx`` of the car's node ``i`` (either side) keep their offsets, nodes beyond ``2 L``
+        take the new lap's, linearly in between; every node's speed is at most the new lap's."""
+        lib = self.library
+        a, b, f = lib.interpolation(mu)
+        n_t = (1 - f) * lib.n[a] + f * lib.n[b]
+        v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
+        if self._n_cur is None:
+            n, v = n_t, v_t
+        else:
+            if self._path_mu == mu and np.array_equal(self._n_cur, n_t) and np.array_equal(self._v_cur, v_t):
+                return
+            ahead = (lib.s - lib.s[i]) % lib.length
+            lock = max(float(vx), self.settings.min_speed) * self.settings.path_lock
+            w = np.clip((np.minimum(ahead, lib.length - ahead) - lock) / lock, 0.0, 1.0)
+            n = self._n_cur + w * (n_t - self._n_cur)
+            v = np.minimum(self._v_cur + w * (v_t - self._v_cur), v_t)
+        self._n_cur, self._v_cur, self._path_mu = n, v, mu
+        xy = lib.centre + n[:, None] * lib.normal
+        seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+        self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
+        self._v3 = np.concatenate([v, v, v, v[:1]])
+        self._inv3 = 1.0 / self._v3
+
     def _scaled(self, v: np.ndarray) -> np.ndarray:
         """A library speed profile (or a slice of one) as the planner uses it: ``speed_scale`` times,
         at least ``min_speed``."""
@@ -201,6 +234,8 @@ class Planner:
     def _speed_slice(self, mu: float, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
         """Speed profile at ``mu`` and its inverse on the three-lap points ``lo..hi-1``: the elements of
         ``speed_profile(mu)``'s three-lap arrays, by the same operations (bit-identical)."""
+        if self._blend:  # the held speeds (set with the path by _blend_to)
+            return self._v3[lo:hi], self._inv3[lo:hi]
         if self._lib_v3 is None:
             self.speed_profile(mu)
             return self._v3[lo:hi], self._inv3[lo:hi]
@@ -227,8 +262,10 @@ class Planner:
         return float(s), float(np.sign(cross) * np.sqrt(d2[0])), i
 
     def reset(self) -> None:
-        """Forget the projection hint (call at the start of a race)."""
+        """Forget the projection hint and the held path (call at the start of a race)."""
         self._idx = None
+        self._n_cur = self._v_cur = None
+        self._path_mu = None
 
     # -- the reference ----------------------------------------------------------------------
     def reference(self, x, mu: float) -> Reference:
@@ -237,9 +274,15 @@ class Planner:
         With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
         segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
         horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
-        if self._moving:
-            self._follow(mu)
-        s0, e0, i = self._project(np.asarray(x[:2], float))
+        if self._blend:
+            if self._n_cur is None:
+                self._blend_to(mu, 0, 0.0)
+            s0, e0, i = self._project(np.asarray(x[:2], float))
+            self._blend_to(mu, i, x[3])  # the path near the car is held: s0, e0 and i stay valid
+        else:
+            if self._moving:
+                self._follow(mu)
+            s0, e0, i = self._project(np.asarray(x[:2], float))
         K, H = self.K, self.H
         a_launch = self.settings.launch_accel
         tk = self.dt * np.arange(1, H + 1)
