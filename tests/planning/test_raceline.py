@@ -9,6 +9,7 @@ from llampc.planning import (
     centre_line,
     min_border_distance,
     min_curvature_line,
+    resolve_settings,
 )
 
 
@@ -43,7 +44,7 @@ def test_length_weight_moves_annulus_line_inwards():
 
 def test_ethz_line_beats_centre_line_and_keeps_margin(planned, ethz_csv):
     track, line, _ = planned(ethz_csv)       # plan_track: min_curvature_line with the track's borders
-    st = RaceLineSettings()
+    st = resolve_settings(RaceLineSettings(), track.centre, track.w_left, track.w_right)
     left, right = track.border_polylines()
     centre = centre_line(track.centre, st.step)
     assert line.curvature_cost < 0.6 * centre.curvature_cost

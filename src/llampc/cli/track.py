@@ -1,6 +1,6 @@
 """``llampc track``: list the built-in tracks, show a track's planning figures, plot its race line.
 
-``llampc track list``; ``llampc track show TRACK [--json]``;
+``llampc track list``; ``llampc track show TRACK [--json] [--margin M]``;
 ``llampc track plot TRACK [--out FILE|DIR] [--mu MU]``;
 ``llampc track export TRACK --out FILE.csv [--margin M] [--mu MU] [--reference min-curvature|min-time]``.
 TRACK is a built-in name or a CSV path. Planning goes through the on-disk cache
@@ -32,6 +32,9 @@ def register(sub) -> None:
     ps = tsub.add_parser("show", help="print a track's figures (length, widths, race line, lap times)")
     ps.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
     ps.add_argument("--json", action="store_true", help="print one JSON object")
+    ps.add_argument("--margin", type=float, default=None, metavar="M",
+                    help="clearance of the race line to each border [m] (e.g. 0.62 on a full-size "
+                         "circuit, TUM's) [default: the planner's, 0.04, for the 1:43 car]")
     ps.set_defaults(func=_show)
     pp = tsub.add_parser("plot", help="plot borders, centre line and race line coloured by speed")
     pp.add_argument("track", metavar="TRACK", help="built-in name or CSV path")
@@ -64,11 +67,23 @@ def _list(args) -> int:
     return 0
 
 
-def track_summary(track, mus=SHOW_MUS) -> dict:
-    """The figures ``llampc track show`` prints, as a plain dict."""
+def _margin_settings(margin: float | None):
+    """Planning settings with the race line's clearance ``margin`` [m] (None: the defaults)."""
+    from ..planning import PlanningSettings, RaceLineSettings
+
+    if margin is None:
+        return None
+    if not (np.isfinite(margin) and margin >= 0):
+        raise LlampcInputError(f"--margin {margin}: must be a finite number >= 0")
+    return PlanningSettings(raceline=RaceLineSettings(margin=margin))
+
+
+def track_summary(track, mus=SHOW_MUS, margin: float | None = None) -> dict:
+    """The figures ``llampc track show`` prints, as a plain dict; ``margin``: the race line's
+    clearance to each border [m] (default: the planner's)."""
     from ..planning import centre_line, min_border_distance, plan_track
 
-    raceline, library = plan_track(track, progress=True)
+    raceline, library = plan_track(track, _margin_settings(margin), progress=True)
     left, right = track.border_polylines()
     width = np.asarray(track.w_left) + np.asarray(track.w_right)
     return {
@@ -87,7 +102,7 @@ def track_summary(track, mus=SHOW_MUS) -> dict:
 def _show(args) -> int:
     from ..tracks import load_track
 
-    summary = track_summary(load_track(args.track))
+    summary = track_summary(load_track(args.track), margin=args.margin)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -145,7 +160,7 @@ def _plot(args) -> int:
 
 def reference_rows(track, reference: str = "min-curvature", mu: float = 0.909, margin: float | None = None) -> dict:
     """The columns :data:`EXPORT_COLUMNS` of the planner's reference on ``track`` at friction ``mu``."""
-    from ..planning import PlanningSettings, RaceLineSettings, plan_track
+    from ..planning import plan_track
     from ..planning.mintime import plan_reference, raceline_of
     from ..planning.reference import PlannerSettings
 
@@ -155,10 +170,9 @@ def reference_rows(track, reference: str = "min-curvature", mu: float = 0.909, m
         line = raceline_of(library, mu)
         v = library.speed(mu)
     else:
-        settings = None if margin is None else PlanningSettings(raceline=RaceLineSettings(margin=margin))
-        line, library = plan_track(track, settings, progress=True)
+        line, library = plan_track(track, _margin_settings(margin), progress=True)
         v = library.speed(mu)
-    return dict(zip(EXPORT_COLUMNS, (line.s, line.xy[:, 0], line.xy[:, 1], line.psi, line.kappa, v)))
+    return dict(zip(EXPORT_COLUMNS, (line.s, line.xy[:, 0], line.xy[:, 1], line.psi, line.kappa, v), strict=True))
 
 
 def _export(args) -> int:

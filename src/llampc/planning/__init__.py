@@ -13,6 +13,8 @@ from .raceline import (
                        distance_to_polyline,
                        min_border_distance,
                        min_curvature_line,
+                       resolve_settings,
+                       track_scale,
 )
 from .speed_profile import (
                        CorneringTable,
@@ -30,5 +32,5 @@ __all__ = [
     "RaceLineSettings", "SpeedProfileLibrary", "SpeedProfileSettings", "braking_deceleration",
     "build_library", "cache_dir", "centre_line", "cornering_table", "distance_to_polyline",
     "min_border_distance", "min_curvature_line", "motor_acceleration", "plan_arrays", "plan_track",
-    "steady_state_corner",
+    "resolve_settings", "steady_state_corner", "track_scale",
 ]

@@ -22,7 +22,13 @@ from .. import __version__
 from ..fileio import atomic_write
 from ..settings import setting, to_dict, validate
 from ..vehicle import ORCA, ORCA_LIMITS, InputLimits, VehicleParams
-from .raceline import RaceLine, RaceLineSettings, min_curvature_line
+from .raceline import (
+    RaceLine,
+    RaceLineSettings,
+    min_curvature_line,
+    resolve_settings,
+    track_scale,
+)
 from .speed_profile import SpeedProfileLibrary, SpeedProfileSettings, build_library
 
 CACHE_FORMAT = 1
@@ -109,14 +115,19 @@ def plan_arrays(centre, w_left, w_right, borders=None, settings: PlanningSetting
     from ..progress import progress as reporter
 
     settings = settings or PlanningSettings()
+    # the key holds the resolved values: "auto" and the same explicit numbers share an entry
+    rls = resolve_settings(settings.raceline, centre, w_left, w_right)
+    settings = dataclasses.replace(settings, raceline=rls)
     key = cache_key(centre, w_left, w_right, borders, params, limits, settings)
     path = cache_dir() / "planning" / f"{key[:32]}.npz"
     if use_cache:
         hit = _load(path, key)
         if hit is not None:
             return hit
-    with reporter(2, "planning race line and speed profiles (not in the cache)", unit="stages",
-                  enabled=progress) as bar:
+    nodes = max(8, round(_loop_length(centre) / rls.step))
+    desc = (f"planning race line (~{nodes} nodes, track scale {track_scale(centre, w_left, w_right):g}) "
+            "and speed profiles (not in the cache)")
+    with reporter(2, desc, unit="stages", enabled=progress) as bar:
         rl = min_curvature_line(centre, w_left, w_right, settings=settings.raceline, borders=borders)
         bar.update(1)
         lib = build_library(rl, params, limits, settings=settings.speed)
@@ -127,6 +138,12 @@ def plan_arrays(centre, w_left, w_right, borders=None, settings: PlanningSetting
         except OSError:  # a read-only or full cache folder must not stop a race
             pass
     return rl, lib
+
+
+def _loop_length(centre) -> float:
+    """Length [m] of the closed polygon through ``centre (M, 2)``."""
+    c = np.asarray(centre, float)
+    return float(np.sum(np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)))
 
 
 def plan_track(track, settings: PlanningSettings | None = None, params: VehicleParams = ORCA,

@@ -24,14 +24,15 @@ border polylines is checked, and nodes that come closer than ``margin`` get tigh
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from ..errors import LlampcInputError, TrackError
-from ..settings import positive, setting, validate
+from ..settings import one_of, positive, setting, validate
 from ..tracks.geometry import ClosedPolyline, chord_knots, periodic_spline
 
 DEFAULT_MARGIN = 0.04
@@ -52,28 +53,99 @@ runs wide where the MPC's horizon prefers to cut (figures: benchmarks/README.md)
 pure minimum-curvature line."""
 
 
+REFERENCE_SCALE_M = 2.45
+"""Square root of the surface area [m] of the 1:43 tracks the defaults were tuned on (2.2-2.7 m:
+the built-in ones and the paper's ETHZ and ETHZMobil); see :func:`track_scale`."""
+
+DEFAULT_MAX_NODES = 1200
+"""Most nodes the automatic node spacing gives (see :attr:`RaceLineSettings.step`): the QP's
+conditioning, and with it OSQP's time per iteration, grows quickly with the node count."""
+
+# the defaults in track units (metres on a track of scale 1, see track_scale)
+_UNIT_STEP, _UNIT_TRUST, _UNIT_TOL = 0.04, 0.05, 1e-4
+_UNIT_HOMOTOPY = (3.0, 0.3)
+
+
+def _nonneg(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+def _nonneg_all(v):
+    return None if all(x >= 0 for x in v) else "must all be >= 0"
+
+
 @dataclass(frozen=True)
 class RaceLineSettings:
-    """Settings of :func:`min_curvature_line`."""
+    """Settings of :func:`min_curvature_line`.
 
-    margin: float = setting(DEFAULT_MARGIN, "clearance of the line to each border [m]",
-                            check=lambda v: None if v >= 0 else "must be >= 0")
-    step: float = setting(0.04, "node spacing of the resampled centre line and of the output [m]",
-                          check=positive)
+    ``None`` (the default of the length-dimensioned fields) resolves from the track's scale
+    ``sigma`` (:func:`track_scale`, 1 on the 1:43 tracks) in :func:`resolve_settings`; on the 1:43
+    tracks the resolved values are exactly the former constants 0.04 m, 0.05 m, 1e-4 m, 3.0 and
+    (3.0, 0.3) 1/m^2. Explicit values are in metres (1/m^2 for the weights) on any track."""
+
+    margin: float = setting(DEFAULT_MARGIN, "clearance of the line to each border [m]", check=_nonneg)
+    step: float | None = setting(None, "node spacing of the resampled centre line and of the output "
+                                 "[m]; None: 0.04 sigma, widened where needed to keep at most "
+                                 "max_nodes nodes", check=positive)
     max_iter: int = setting(60, "most Gauss-Newton QP iterations", check=positive)
-    tol: float = setting(1e-4, "stop when the offsets change by less than this [m]", check=positive)
-    trust: float = setting(0.05, "largest offset change per iteration [m]", check=positive)
-    homotopy: tuple[float, ...] = setting((3.0, 0.3), "length weights solved first, in "
-                                          "order, each warm-starting the next (those above "
-                                          "length_weight only): a continuation from near the "
-                                          "shortest path that avoids poor local minima")
-    length_weight: float = setting(DEFAULT_LENGTH_WEIGHT, "weight lambda [1/m^2] of the length term "
-                                   "lambda L^2 / L_centre added to the curvature integral "
-                                   "(0 = pure minimum curvature)",
-                                   check=lambda v: None if v >= 0 else "must be >= 0")
+    tol: float | None = setting(None, "stop when the offsets change by less than this [m]; "
+                                "None: 1e-4 sigma", check=positive)
+    trust: float | None = setting(None, "largest offset change per iteration [m]; None: 0.05 sigma",
+                                  check=positive)
+    homotopy: tuple[float, ...] | None = setting(
+        None, "length weights [1/m^2] solved first, in order, each warm-starting the next (those "
+        "above length_weight only): a continuation from near the shortest path that avoids poor "
+        "local minima; None: (3.0, 0.3) / sigma^3", check=_nonneg_all)
+    length_weight: float | None = setting(
+        None, "weight lambda [1/m^2] of the length term lambda L^2 / L_centre added to the "
+        "curvature integral (0 = pure minimum curvature); None: "
+        "DEFAULT_LENGTH_WEIGHT / sigma^3", check=_nonneg)
+    qp_solver: str | None = setting(None, "solver of each Gauss-Newton QP: 'osqp' (ADMM) or "
+                                    "'active-set' (exact sparse solves, far faster on long "
+                                    "tracks); None: 'osqp' at sigma = 1, where the committed "
+                                    "results were made with it, else 'active-set'",
+                                    check=one_of("osqp", "active-set"))
+    max_nodes: int = setting(DEFAULT_MAX_NODES, "most nodes of the automatic node spacing "
+                             "(step = None)", check=positive)
 
     def __post_init__(self):
         validate(self)
+
+
+def track_scale(centre, w_left, w_right) -> float:
+    """The track's scale ``sigma``: ``sqrt(area) / REFERENCE_SCALE_M`` rounded to a power of two.
+
+    ``area`` is the centre polygon's length times the mean width. The automatic settings are
+    today's 1:43 constants in units of ``sigma`` metres, and the optimiser works in those units, so
+    a track scaled by a power of two plans to exactly the scaled line. Rounding keeps all 1:43
+    tracks (sqrt(area) 2.2-2.7 m) at ``sigma = 1``, where the settings are the former constants."""
+    c = np.asarray(centre, float)
+    seg = np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)
+    area = float(np.sum(seg)) * float(np.mean(np.asarray(w_left, float) + np.asarray(w_right, float)))
+    if not (np.isfinite(area) and area > 0):
+        raise TrackError(f"track scale: the track's area must be finite and > 0, got {area!r}")
+    return float(2.0 ** round(np.log2(np.sqrt(area) / REFERENCE_SCALE_M)))
+
+
+def _pick(value, auto):
+    return auto if value is None else value
+
+
+def resolve_settings(settings: RaceLineSettings, centre, w_left, w_right) -> RaceLineSettings:
+    """``settings`` with every ``None`` replaced by its value for this track (see
+    :class:`RaceLineSettings`); the margin and explicit values are kept as given."""
+    sigma = track_scale(centre, w_left, w_right)
+    lam = DEFAULT_LENGTH_WEIGHT / sigma ** 3
+    step = settings.step
+    if step is None:
+        c = np.asarray(centre, float)
+        length = float(np.sum(np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)))
+        step = max(_UNIT_STEP * sigma, length / settings.max_nodes)
+    return replace(settings, step=step, tol=_pick(settings.tol, _UNIT_TOL * sigma),
+                   trust=_pick(settings.trust, _UNIT_TRUST * sigma),
+                   length_weight=_pick(settings.length_weight, lam),
+                   homotopy=_pick(settings.homotopy, tuple(h / sigma ** 3 for h in _UNIT_HOMOTOPY)),
+                   qp_solver=_pick(settings.qp_solver, "osqp" if sigma == 1.0 else "active-set"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -315,6 +387,44 @@ _POLISH = "polishing" if _OSQP_MAJOR >= 1 else "polish"      # renamed in OSQP 1
 _SOLVE_KW = {"raise_error": False} if _OSQP_MAJOR >= 1 else {}
 
 
+def _osqp_box_qp(P, q, lo, hi, eye):
+    """``argmin 1/2 x'Px + q'x`` over ``lo <= x <= hi`` with OSQP (the 1:43 tracks' solver)."""
+    prob = osqp.OSQP()
+    prob.setup(sp.triu(P, format="csc"), q, eye, lo, hi, verbose=False, eps_abs=1e-6,
+               eps_rel=1e-6, max_iter=4000, **{_POLISH: True})
+    res = prob.solve(**_SOLVE_KW)
+    return np.clip(np.nan_to_num(np.asarray(res.x, float)), lo, hi)
+
+
+_BOX_QP_MAX_ITER = 60
+"""Most active-set changes of :func:`_box_qp` before it gives up (then OSQP solves the QP)."""
+
+
+def _box_qp(P, q, lo, hi):
+    """``argmin 1/2 x'Px + q'x`` over ``lo <= x <= hi`` (P sparse positive definite) by a
+    primal-dual active-set method (Hintermueller, Ito & Kunisch 2002): exact sparse solves on the
+    free set until the active sets repeat; ``None`` when they do not settle."""
+    P = sp.csr_matrix(P)
+    d = P.diagonal()
+    x = np.clip(np.zeros_like(q), lo, hi)
+    g = P @ x + q
+    seen = None
+    for _ in range(_BOX_QP_MAX_ITER):
+        z = x - g / d
+        at_hi, at_lo = z >= hi, z <= lo
+        key = (at_hi.tobytes(), at_lo.tobytes())
+        if key == seen:
+            return np.clip(x, lo, hi)
+        seen = key
+        free = ~(at_hi | at_lo)
+        x = np.where(at_hi, hi, lo)
+        if free.any():
+            Pf = P[free]
+            x[free] = spla.spsolve(Pf[:, free].tocsc(), -(q[free] + Pf[:, ~free] @ x[~free]))
+        g = P @ x + q
+    return None
+
+
 def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings, length_weight: float):
     """Gauss-Newton / OSQP iterations on the offsets; returns ``(alpha, iterations)``."""
     m = len(c)
@@ -339,11 +449,9 @@ def _gauss_newton(c, n, lb, ub, alpha, settings: RaceLineSettings, length_weight
             q = q + 2.0 * lam_h * (Bx.T @ (dc[:, 0] + Bx @ alpha) + By.T @ (dc[:, 1] + By @ alpha))
         lo = np.maximum(lb - alpha, -trust)
         hi = np.minimum(ub - alpha, trust)
-        prob = osqp.OSQP()
-        prob.setup(sp.triu(P, format="csc"), q, eye, lo, hi, verbose=False, eps_abs=1e-6,
-                   eps_rel=1e-6, max_iter=4000, **{_POLISH: True})
-        res = prob.solve(**_SOLVE_KW)
-        step = np.clip(np.nan_to_num(np.asarray(res.x, float)), lo, hi)
+        step = _box_qp(P, q, lo, hi) if settings.qp_solver == "active-set" else None
+        if step is None:
+            step = _osqp_box_qp(P, q, lo, hi, eye)
         t, accepted = 1.0, False
         for _ in range(12):
             f_new = _cost(c, n, alpha + t * step, lam_h)
@@ -395,11 +503,31 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
     settings = settings or RaceLineSettings()
     margin = settings.margin if margin is None else float(margin)
     centre, w_left, w_right = _checked_track(centre, w_left, w_right, margin)
+    settings = resolve_settings(settings, centre, w_left, w_right)
+    sigma = track_scale(centre, w_left, w_right)
+    if borders is not None:
+        borders = tuple(np.asarray(b, float) for b in borders)
+    if sigma == 1.0:
+        line, info = _solve(centre, w_left, w_right, margin, settings, borders)
+    else:  # solve in track units (exact for a power of two), so OSQP sees a 1:43-sized problem
+        unit = replace(settings, step=settings.step / sigma, tol=settings.tol / sigma,
+                       trust=settings.trust / sigma, length_weight=settings.length_weight * sigma ** 2,
+                       homotopy=tuple(h * sigma ** 2 for h in settings.homotopy))
+        line, info = _solve(centre / sigma, w_left / sigma, w_right / sigma, margin / sigma, unit,
+                            None if borders is None else tuple(b / sigma for b in borders))
+        line = RaceLine(xy=line.xy * sigma, s=line.s * sigma, psi=line.psi, kappa=line.kappa / sigma,
+                        length=line.length * sigma, offset=line.offset * sigma)
+        info = replace(info, min_margin=info.min_margin * sigma)
+    return (line, info) if return_info else line
+
+
+def _solve(centre, w_left, w_right, margin: float, settings: RaceLineSettings, borders):
+    """:func:`min_curvature_line` on a checked track with resolved settings: ``(line, info)``."""
     c, n, lb, ub = _corridor(centre, w_left, w_right, settings.step, margin)
     if borders is None:
         left_border, right_border = _implied_borders(centre, w_left, w_right, settings.step, 4 * len(c))
     else:
-        left_border, right_border = (np.asarray(b, float) for b in borders)
+        left_border, right_border = borders
 
     alpha = np.clip(np.zeros(len(c)), lb, ub)
     total_it = 0
@@ -420,8 +548,7 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
         _tighten(c, line.xy, alpha, lb, ub, dl, dr, margin)
         alpha = np.clip(alpha, lb, ub)
         rounds += 1
-    info = RaceLineResult(iterations=total_it, tightening_rounds=rounds, min_margin=float(d.min()))
-    return (line, info) if return_info else line
+    return line, RaceLineResult(iterations=total_it, tightening_rounds=rounds, min_margin=float(d.min()))
 
 
 _MAX_TIGHTENING = 5
@@ -492,4 +619,5 @@ def _tighten(c, xy, alpha, lb, ub, dl, dr, margin: float) -> None:
 
 
 __all__ = ["DEFAULT_MARGIN", "RaceLine", "RaceLineResult", "RaceLineSettings", "centre_line",
-           "distance_to_polyline", "min_border_distance", "min_curvature_line", "resample_closed"]
+           "distance_to_polyline", "min_border_distance", "min_curvature_line", "resample_closed",
+           "resolve_settings", "track_scale"]
