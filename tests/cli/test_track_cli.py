@@ -138,3 +138,52 @@ def test_export_bad_arguments_are_one_line(argv, message, tmp_path, monkeypatch,
     assert main(["track", "export", "oval", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
+
+
+def _tum_format_csv(path, name="kidney", factor=64.0):
+    """A built-in track scaled to full size, written in the TUM format (comment header)."""
+    from llampc.tracks import load_track
+
+    t = load_track(name)
+    data = np.column_stack([t.centre * factor, np.asarray(t.w_right) * factor, np.asarray(t.w_left) * factor])
+    np.savetxt(path, data, delimiter=",", header="x_m,y_m,w_tr_right_m,w_tr_left_m", fmt="%.9f")
+    return path
+
+
+def test_track_show_a_full_size_tum_file_with_margin(cache, capsys, tmp_path):
+    csv = _tum_format_csv(tmp_path / "Big.csv")
+    assert main(["track", "show", str(csv), "--json", "--margin", "1.5"]) == 0
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)
+    for key in ("length_m", "min_width_m", "raceline_length_m", "raceline_min_margin_m",
+                "raceline_curvature_cost", "centerline_curvature_cost", "planned_lap_time_s",
+                "planned_top_speed_mps"):
+        assert key in data
+    assert data["length_m"] == pytest.approx(64 * 10.866, rel=1e-3)
+    assert data["raceline_min_margin_m"] >= 1.5 - 1e-6
+    assert data["raceline_curvature_cost"] < 0.8 * data["centerline_curvature_cost"]
+    assert "planning race line" in captured.err and "track scale 64" in captured.err
+    # a wider clearance: the line keeps it
+    assert main(["track", "show", str(csv), "--json", "--margin", "4"]) == 0
+    assert json.loads(capsys.readouterr().out)["raceline_min_margin_m"] >= 4 - 1e-6
+
+
+def test_track_export_a_full_size_tum_file(cache, tmp_path):
+    import csv as csvmod
+
+    src = _tum_format_csv(tmp_path / "Big.csv")
+    out = tmp_path / "ref.csv"
+    assert main(["track", "export", str(src), "--out", str(out), "--margin", "1.5"]) == 0
+    rows = list(csvmod.reader(out.open()))
+    assert rows[0] == ["s_m", "x_m", "y_m", "psi_rad", "kappa_radpm", "vx_mps"]
+    data = np.array(rows[1:], float)
+    # nodes every 0.04 sigma = 2.56 m (the track's scale is 64), positive planned speeds
+    np.testing.assert_allclose(np.diff(data[:, 0]), 0.04 * 64, rtol=0.03)
+    assert np.all(data[:, 5] > 0)
+
+
+@pytest.mark.parametrize("margin", ["-1", "nan"])
+def test_track_show_bad_margin_is_one_line(margin, capsys):
+    assert main(["track", "show", "oval", "--margin", margin]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--margin" in err and "\n" not in err

@@ -81,3 +81,121 @@ def test_bad_input():
         min_curvature_line(c, w[:-1], w)
     with pytest.raises(TrackError, match="> 0"):
         min_curvature_line(c, -w, w)
+
+
+# ---------------------------------------------------------------------------------------------
+# planning at any scale
+# ---------------------------------------------------------------------------------------------
+def _small_tracks():
+    from llampc.tracks import list_tracks, load_track, shared_file
+
+    tracks = [load_track(n) for n in list_tracks()]
+    tracks += [load_track(p) for p in (shared_file("tracks", "ethz.csv"), shared_file("tracks", "ethzmobil.csv"))
+               if p is not None]
+    return tracks
+
+
+def _scaled(track, factor):
+    from llampc.tracks import Track
+
+    return Track(track.centre * factor, np.asarray(track.w_left) * factor,
+                 np.asarray(track.w_right) * factor, f"{track.name}x{factor:g}")
+
+
+def _plan(track, margin, settings=None):
+    return min_curvature_line(track.centre, track.w_left, track.w_right, margin=margin,
+                              settings=settings, borders=track.border_polylines())
+
+
+def test_defaults_resolve_to_the_former_constants_on_the_1_43_tracks():
+    from llampc.planning import track_scale
+
+    for track in _small_tracks():
+        assert track_scale(track.centre, track.w_left, track.w_right) == 1.0, track.name
+        st = resolve_settings(RaceLineSettings(), track.centre, track.w_left, track.w_right)
+        assert (st.step, st.trust, st.tol, st.length_weight, st.homotopy, st.qp_solver) == \
+            (0.04, 0.05, 1e-4, 3.0, (3.0, 0.3), "osqp"), track.name
+
+
+def test_defaults_follow_the_track_scale():
+    from llampc.planning import track_scale
+    from llampc.tracks import load_track
+
+    big = _scaled(load_track("kidney"), 43.0)        # 43 rounds to the power of two 32
+    assert track_scale(big.centre, big.w_left, big.w_right) == 32.0
+    st = resolve_settings(RaceLineSettings(), big.centre, big.w_left, big.w_right)
+    assert st.step == pytest.approx(0.04 * 32) and st.trust == pytest.approx(0.05 * 32)
+    assert st.tol == pytest.approx(1e-4 * 32) and st.length_weight == pytest.approx(3.0 / 32 ** 3)
+    assert st.homotopy == pytest.approx((3.0 / 32 ** 3, 0.3 / 32 ** 3)) and st.qp_solver == "active-set"
+    # explicit values are kept as given; a long track's automatic spacing keeps <= max_nodes nodes
+    explicit = RaceLineSettings(step=0.5, trust=2.0, tol=1e-3, length_weight=0.0, homotopy=(), qp_solver="osqp")
+    assert resolve_settings(explicit, big.centre, big.w_left, big.w_right) == explicit
+    capped = resolve_settings(RaceLineSettings(max_nodes=100), big.centre, big.w_left, big.w_right)
+    assert capped.step == pytest.approx(big.length / 100, rel=0.01)
+
+
+@pytest.mark.parametrize("bad", [dict(step=0.0), dict(trust=-1.0), dict(tol=0.0), dict(length_weight=-1.0),
+                                 dict(homotopy=(1.0, -0.5)), dict(qp_solver="ipopt"), dict(max_nodes=0)])
+def test_bad_scale_settings_are_rejected(bad):
+    from llampc.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        RaceLineSettings(**bad)
+
+
+def test_a_track_scaled_by_a_power_of_two_plans_to_exactly_the_scaled_line():
+    from llampc.tracks import load_track
+
+    small = load_track("kidney")
+    st = RaceLineSettings(qp_solver="active-set", length_weight=3.0, homotopy=(3.0, 0.3))
+    line = _plan(small, 0.04, st)
+    big = _plan(_scaled(small, 64.0), 0.04 * 64,
+                RaceLineSettings(qp_solver="active-set", length_weight=3.0 / 64 ** 2,
+                                 homotopy=(3.0 / 64 ** 2, 0.3 / 64 ** 2)))
+    np.testing.assert_allclose(big.xy, 64 * line.xy, rtol=0, atol=1e-9 * 64)
+    assert big.curvature_cost * 64 == pytest.approx(line.curvature_cost, rel=1e-9)
+
+
+def test_the_active_set_qp_reaches_the_osqp_line_on_a_1_43_track():
+    from llampc.tracks import load_track
+
+    track = load_track("switchback")
+    a = _plan(track, 0.04)
+    b = _plan(track, 0.04, RaceLineSettings(qp_solver="active-set"))
+    assert b.curvature_cost == pytest.approx(a.curvature_cost, rel=0.01)
+    assert np.max(np.abs(b.offset - a.offset)) < 0.1 * 0.42      # a tenth of the width
+    assert min_border_distance(b.xy, *track.border_polylines()) >= 0.04 - 1e-9
+
+
+def test_defaults_on_a_track_scaled_x43_give_the_pure_minimum_curvature_line():
+    # the length weight fades with the scale (lambda sigma^2 = 3 / sigma): the x43 line is the
+    # scaled pure minimum-curvature line of the original, within 1 %
+    from llampc.tracks import load_track
+
+    small = load_track("sprint")
+    pure = _plan(small, 0.04, RaceLineSettings(length_weight=0.0, homotopy=()))
+    default = _plan(small, 0.04)
+    big = _plan(_scaled(small, 43.0), 0.04 * 43)
+    assert big.curvature_cost * 43 == pytest.approx(pure.curvature_cost, rel=0.01)
+    assert big.curvature_cost * 43 < default.curvature_cost
+    assert min_border_distance(big.xy, *_scaled(small, 43.0).border_polylines()) >= 0.04 * 43 - 1e-6
+
+
+def test_a_tum_circuit_plans_fast_below_tums_published_line():
+    import time
+
+    from llampc.tracks import load_track, shared_file
+
+    csv, ref = shared_file("tracks", "tum", "BrandsHatch.csv"), shared_file("tracks", "tum", "racelines", "BrandsHatch.csv")
+    if csv is None or ref is None:
+        pytest.skip("no shared/tracks/tum/BrandsHatch.csv")
+    track = load_track(csv)
+    t0 = time.perf_counter()
+    line = _plan(track, 0.62)
+    assert time.perf_counter() - t0 < 60          # ~1.5 s; generous for a loaded machine
+    tum = np.loadtxt(ref, delimiter=",", comments="#")
+    ours = RaceLine.from_points(line.xy, step=2.0).curvature_cost
+    assert ours <= RaceLine.from_points(tum, step=2.0).curvature_cost
+    assert ours < 0.7 * RaceLine.from_points(track.centre, step=2.0).curvature_cost
+    assert min_border_distance(line.xy, *track.border_polylines()) >= 0.62 - 1e-6
+    assert 800 <= len(line.s) <= 1200

@@ -203,3 +203,15 @@ def test_an_installed_package_without_shared_data_gives_the_clear_error(tmp_path
     where, found, msg = out.stdout.splitlines()
     assert Path(where).is_relative_to(site) and found == "None"
     assert msg.startswith("track 'ethz' is a paper track whose data is not shipped (no shared data folder)")
+
+
+def test_a_bare_name_is_also_looked_up_among_the_tum_circuits(monkeypatch, tmp_path):
+    (tmp_path / "tracks" / "tum").mkdir(parents=True)
+    kidney = load_track("kidney")
+    rows = "\n".join(f"{x},{y},{r},{lw}" for (x, y), r, lw in
+                     zip(kidney.centre * 64, np.asarray(kidney.w_right) * 64,
+                         np.asarray(kidney.w_left) * 64, strict=True))
+    (tmp_path / "tracks" / "tum" / "Ring.csv").write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + rows + "\n")
+    monkeypatch.setenv(SHARED_ENV, str(tmp_path))
+    t = load_track("Ring")
+    assert t.name == "Ring" and t.length == pytest.approx(64 * kidney.length, rel=1e-6)

@@ -18,7 +18,11 @@ periodic tridiagonal) and solves the convex QP ``min sum_i ds_i (kappa_i + J_i d
 linear term corrected to the exact gradient, which includes ``d ds_i / d alpha``) over the
 step ``dalpha`` inside the offset bounds and a trust region, with OSQP (sparse). A backtracking line
 search on the true ``F`` keeps every accepted step a descent step; iterations stop when the offsets
-change by less than ``tol``. After convergence the distance of the (spline-interpolated) line to the
+change by less than ``tol``. The optimiser works in track units (lengths divided by the track's
+scale ``sigma``, :func:`track_scale`), where every track looks 1:43-sized; on 1:43 tracks
+(``sigma = 1``) each QP is solved with OSQP as the committed results were, elsewhere with an exact
+primal-dual active-set method (OSQP stalls at its iteration cap on the long, ill-conditioned QPs of
+full-size circuits). After convergence the distance of the (spline-interpolated) line to the
 border polylines is checked, and nodes that come closer than ``margin`` get tightened bounds.
 """
 
@@ -50,7 +54,13 @@ DEFAULT_LENGTH_WEIGHT = 3.0
 A small weight pulls the line a little towards the shortest path (Braghin et al. 2008): about the
 same planned lap, and a line the closed-loop MPC follows much more closely, because the pure line
 runs wide where the MPC's horizon prefers to cut (figures: benchmarks/README.md). Set 0 for the
-pure minimum-curvature line."""
+pure minimum-curvature line.
+
+This is the value on 1:43 tracks (track scale ``sigma = 1``); the automatic weight is
+``DEFAULT_LENGTH_WEIGHT / sigma^3``, i.e. a dimensionless weight ``lambda sigma^2 = 3 / sigma`` that
+fades with the scale: the term is a tracking aid for the small car's MPC, and on full-size
+circuits (corners far wider than the track) even ``lambda sigma^2 = 3`` gives away the curvature a
+minimum-curvature line is for (Brands Hatch above TUM's line; see benchmarks/README.md)."""
 
 
 REFERENCE_SCALE_M = 2.45
@@ -495,7 +505,8 @@ def min_curvature_line(centre, w_left, w_right, margin: float | None = None,
 
     Returns
     -------
-    :class:`RaceLine` sampled every ``settings.step`` metres (and the info when asked).
+    :class:`RaceLine` sampled every ``settings.step`` metres (resolved from the track by
+    :func:`resolve_settings` when None), and the info when asked.
     The offset bounds use ``centre +- w n`` (n the unit left normal); after convergence the
     distance of the line to the border polylines is checked and, where it is below ``margin``,
     the bounds of the nearby nodes are tightened and the QP iterations resumed (<= 5 rounds).

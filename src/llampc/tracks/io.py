@@ -198,8 +198,9 @@ def _paper_track_missing(name: str) -> TrackError:
 def load_track(name_or_path) -> Track:
     """A built-in track by name (see :func:`list_tracks`) or a track CSV file by path.
 
-    A bare name that is not built in is also looked up as ``tracks/<name>.csv`` in the shared data
-    folder (:func:`shared_dir`): ``load_track("ethz")`` for the paper's tracks (:data:`PAPER_TRACKS`),
+    A bare name that is not built in is also looked up as ``tracks/<name>.csv``, then
+    ``tracks/tum/<name>.csv`` (the full-size TUM circuits), in the shared data folder
+    (:func:`shared_dir`): ``load_track("ethz")`` for the paper's tracks (:data:`PAPER_TRACKS`),
     which raise a :class:`TrackError` saying how to pass the file when it is not there."""
     from .builtin import builtin_track, list_tracks
 
@@ -209,7 +210,7 @@ def load_track(name_or_path) -> Track:
     if text in list_tracks():
         return builtin_track(text)
     if re.fullmatch(r"[A-Za-z0-9_-]+", text):
-        found = shared_file("tracks", f"{text}.csv")
+        found = shared_file("tracks", f"{text}.csv") or shared_file("tracks", "tum", f"{text}.csv")
         if found is not None:
             return read_track_csv(found)
         if text in PAPER_TRACKS and not Path(text).exists():
