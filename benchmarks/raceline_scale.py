@@ -32,14 +32,14 @@ EVAL_STEP = 2.0
 FINE = RaceLineSettings(step=2.0, trust=2.0, length_weight=0.0, homotopy=())
 
 
-def generated_circuit(length_m: float = 5000.0, width_m: float = 12.0, seed: int = 7) -> Track:
-    """A smooth closed circuit (radius a sum of random harmonics) of ``length_m`` and constant
-    ``width_m``, never seen while the defaults were chosen."""
+def generated_circuit(length_m: float = 5000.0, width_m: float = 12.0, seed: int = 3) -> Track:
+    """A closed circuit (radius a sum of random harmonics 2-10, hairpins down to ~9 m radius) of
+    ``length_m`` and constant ``width_m``, never seen while the defaults were chosen."""
     rng = np.random.default_rng(seed)
     th = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
     r = np.ones_like(th)
-    for k in range(2, 7):
-        r += rng.uniform(0.03, 0.12) / k ** 0.5 * np.cos(k * th + rng.uniform(0, 2 * np.pi))
+    for k in range(2, 11):
+        r += rng.uniform(0.3, 1.0) * 0.7 / k * np.cos(k * th + rng.uniform(0, 2 * np.pi))
     xy = np.column_stack([r * np.cos(th), r * np.sin(th)])
     xy *= length_m / np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1))
     w = np.full(len(xy), width_m / 2)
@@ -75,7 +75,7 @@ def circuits(root, only):
     ethz = None if root is None else root / "tracks" / "ethz.csv"
     if ethz is not None and ethz.is_file():
         out.append((scaled(load_track(ethz), 43.0), None))
-    out += [(generated_circuit(5000.0, 12.0, 7), None), (generated_circuit(3500.0, 10.0, 11), None)]
+    out += [(generated_circuit(5000.0, 12.0, 3), None), (generated_circuit(3500.0, 10.0, 5), None)]
     return [(t, r) for t, r in out if not only or t.name in only]
 
 

@@ -199,3 +199,25 @@ def test_a_tum_circuit_plans_fast_below_tums_published_line():
     assert ours < 0.7 * RaceLine.from_points(track.centre, step=2.0).curvature_cost
     assert min_border_distance(line.xy, *track.border_polylines()) >= 0.62 - 1e-6
     assert 800 <= len(line.s) <= 1200
+
+
+def test_from_points_without_a_step_keeps_the_inputs_point_count():
+    c, _ = annulus(m=200)
+    for factor in (1.0, 1000.0):
+        line = RaceLine.from_points(c * factor)
+        assert len(line.s) == 200
+        assert line.ds == pytest.approx(2 * np.pi * 0.75 * factor / 200, rel=1e-3)
+        assert centre_line(c * factor).length == pytest.approx(line.length, rel=1e-12)
+
+
+def test_scale_settings_are_config_keys():
+    from llampc.errors import ConfigError
+    from llampc.planning import PlanningSettings
+    from llampc.settings import from_mapping
+
+    ps = from_mapping(PlanningSettings, {"raceline": {"step": 2, "trust": 2.0, "length_weight": 0,
+                                                      "homotopy": [], "qp_solver": "active-set"}})
+    assert (ps.raceline.step, ps.raceline.trust, ps.raceline.length_weight) == (2.0, 2.0, 0.0)
+    assert ps.raceline.homotopy == () and ps.raceline.tol is None
+    with pytest.raises(ConfigError, match="max_nodes"):
+        from_mapping(PlanningSettings, {"raceline": {"max_nodes": -3}})

@@ -241,11 +241,14 @@ class RaceLine:
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
-    def from_points(cls, xy, step: float = 0.04, offset_nodes=None, n: int | None = None) -> "RaceLine":
+    def from_points(cls, xy, step: float | None = None, offset_nodes=None, n: int | None = None) -> "RaceLine":
         """Race line through the closed polygon ``xy (M,2)`` (periodic cubic spline), resampled at
-        ``step`` [m] (or to ``n`` points). ``offset_nodes (M,)`` are lateral offsets at the input
+        ``step`` [m] (or to ``n`` points; neither: to as many points as ``xy`` has, a spacing that
+        follows the input's scale). ``offset_nodes (M,)`` are lateral offsets at the input
         points, interpolated along the line (zeros when omitted)."""
         xy = _as_closed_xy(xy, "xy")
+        if step is None and n is None:
+            n = len(xy)
         pts, s, length, u, spline = resample_closed(xy, step, n)
         d1, d2 = spline(u, 1), spline(u, 2)
         psi = np.unwrap(np.arctan2(d1[:, 1], d1[:, 0]))
@@ -310,8 +313,9 @@ class RaceLine:
         return self.wrap(self.s[i] + t * self.ds).reshape(xy.shape[:-1])
 
 
-def centre_line(centre, step: float = 0.04) -> RaceLine:
-    """The centre line itself as a :class:`RaceLine` (offset 0), for comparisons."""
+def centre_line(centre, step: float | None = None) -> RaceLine:
+    """The centre line itself as a :class:`RaceLine` (offset 0), for comparisons; ``step`` [m]
+    as in :meth:`RaceLine.from_points` (None: as many points as ``centre``)."""
     return RaceLine.from_points(centre, step)
 
 
