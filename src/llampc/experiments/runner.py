@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..adaptation.friction import DEFAULT_GAMMA
 from ..errors import ConfigError
 from ..planning.reference import PlannerSettings
 from ..progress import progress as progress_reporter
@@ -61,7 +60,9 @@ class RaceSettings:
     speed_scale: float = setting(PlannerSettings.speed_scale, "factor on the planned speed profile (the paper uses "
                                  "0.9 on a less conservative profile; a [planner] table's speed_scale overrides it)",
                                  check=in_range(0.0, 2.0, lo_open=True))
-    gamma: float = setting(DEFAULT_GAMMA, "exponential smoothing of the friction estimate (0 < gamma <= 1)",
+    gamma: float = setting(0.6, "exponential smoothing of the friction estimate (0 < gamma <= 1); 0.6 with "
+                                "the mean of mu_top_k models (the estimator's own default, 0.3, is for the "
+                                "paper's single model: see benchmarks/README.md)",
                            check=in_range(0.0, 1.0, lo_open=True))
     max_time: float = setting(0.0, "time limit [s] (0 = 20 s per lap)", check=non_negative)
     state_noise: list[float] | None = setting(None, "std. dev. of Gaussian noise on the observed "
