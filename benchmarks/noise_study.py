@@ -33,8 +33,12 @@ code) adapts too slowly to the sudden drop (cars spun or got stuck at every leve
 the seed spread of W = 10. Realistic noise (1x) costs ~0.4 s over two laps (+3 %) and ~0.03 s off
 track.
 
+The results above are without the state estimator (``--estimator off``, the default here);
+benchmarks/noise_robustness.py measures it on the paper's grid.
+
 Usage::
 
+    python benchmarks/noise_study.py --estimator auto     # with the state estimator
     python benchmarks/noise_study.py                      # the full study (2 processes)
     python benchmarks/noise_study.py --levels 0 1 --variants W10K1 W10K50 --seeds 0 --jobs 2
     python benchmarks/noise_study.py --json results.json  # also write every race's numbers
@@ -69,7 +73,8 @@ def one_race(job):
     settings = RaceSettings(track=args["track"], controller="lla", scenario=args["scenario"], laps=args["laps"],
                             bank_size=args["bank_size"], seed=seed, state_noise=noise, **parse_variant(variant))
     t0 = time.perf_counter()
-    s = run_race(settings).summary
+    mode = args["estimator"] if noise is not None else "off"  # nothing to filter without noise
+    s = run_race(settings, {"estimator": {"mode": mode}}).summary
     lap_times = s["lap_times_s"]
     return {
         "variant": variant, "level": level, "seed": seed,
@@ -91,9 +96,12 @@ def main():
     ap.add_argument("--variants", nargs="+", default=["W10K1", "W10K50", "W25K1", "W25K50"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--estimator", choices=("auto", "on", "off"), default="off",
+                    help="[estimator] mode (off: the raw observations, as in the results above)")
     ap.add_argument("--json", help="write every race's numbers to this file")
     a = ap.parse_args()
-    args = {"track": a.track, "scenario": a.scenario, "laps": a.laps, "bank_size": a.bank_size}
+    args = {"track": a.track, "scenario": a.scenario, "laps": a.laps, "bank_size": a.bank_size,
+            "estimator": a.estimator}
     jobs = [(v, lv, sd, args) for v in a.variants for lv in a.levels for sd in a.seeds]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.jobs) as ex:

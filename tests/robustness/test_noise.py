@@ -54,3 +54,23 @@ def test_lla_races_with_realistic_noise(top_k):
     assert noisy["end_reason"] == "time_limit" and noisy["violation_time_s"] <= 0.1
     assert noisy["mu_abs_error_mean"] < 0.2
     assert noisy["mean_deviation_m"] < clean["mean_deviation_m"] + 0.05
+
+
+def test_the_estimator_is_on_with_noise_by_default_and_can_be_turned_off():
+    s = dataclasses.replace(FAST, controller="oracle", state_noise=REALISTIC, max_time=0.4)
+    assert run_race(s).summary["controller_info"]["estimator"] == "dynamic"
+    assert "estimator" not in run_race(s, {"estimator": {"mode": "off"}}).summary["controller_info"]
+    assert "estimator" not in run_race(dataclasses.replace(s, state_noise=None)).summary["controller_info"]
+
+
+@pytest.mark.parametrize("toml,phrase", [
+    ('[estimator]\nmode = "on"\n', "[estimator] mode = 'on' needs measurement_std"),
+    ('[estimator]\nmode = "sometimes"\n', "[estimator]: EstimatorSettings.mode = 'sometimes': must be one of"),
+    ('[estimator]\nprocess_std = [0.1, 0.1]\n', "process_std = [0.1, 0.1]: must be 6 finite"),
+    ('[estimator]\nwindow = 3\n', "[estimator]: unknown key 'window'"),
+])
+def test_bad_estimator_config_is_one_line(cli_error, tmp_path, toml, phrase):
+    cfg = tmp_path / "race.toml"
+    cfg.write_text('track = "oval"\nlaps = 1\nmax_time = 0.2\nscenario = "constant"\n' + toml)
+    msg = cli_error("race", "--config", cfg, "--out", tmp_path / "out", "--no-plots")
+    assert phrase in msg, msg

@@ -70,12 +70,12 @@ def register(sub) -> None:
                        description="Race a controller for a number of laps and write summary.json, "
                                    "trace.csv and plots into --out.",
                        epilog=f"The other race settings ({', '.join(config_only)}) and the [mpc], "
-                              "[planner], [bank], [lookback], [scenario], [apacrace] tables are set "
+                              "[planner], [bank], [lookback], [scenario], [apacrace], [estimator] tables are set "
                               "in the --config file; options given here override it.")
     _add_setting_options(p)
     p.add_argument("--config", type=Path, metavar="FILE.toml",
                    help="TOML file with race settings and [mpc]/[planner]/[bank]/[lookback]/[scenario]/"
-                        "[apacrace] tables [default: none]")
+                        "[apacrace]/[estimator] tables [default: none]")
     p.add_argument("--out", type=Path, metavar="DIR", help=OUT_HELP)
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--list-scenarios", action="store_true", help="list the friction scenarios and exit")

@@ -2,7 +2,8 @@
 metrics and the outputs ``summary.json``, ``trace.csv`` and plots.
 
 ``RaceSettings`` is the whole configuration of one race (also a TOML file: top-level keys are
-the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, ``[scenario]``, ``[apacrace]``).
+the fields below; tables ``[mpc]``, ``[planner]``, ``[bank]``, ``[lookback]``, ``[scenario]``, ``[apacrace]``,
+``[estimator]``).
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ def check_memory(settings: "RaceSettings", available: int | None = None) -> None
                           f"{avail / 2**30:.3g} GiB of memory available; use a smaller bank or window")
 
 
-TABLES = ("mpc", "planner", "bank", "lookback", "scenario", "apacrace")
+TABLES = ("mpc", "planner", "bank", "lookback", "scenario", "apacrace", "estimator")
 """Tables a race configuration may have."""
 
 _TOP_LEVEL_IN_TABLE = {"lookback": {"window": "window", "dt": "dt", "backend": "bank_backend"}}
@@ -160,11 +161,12 @@ def _table_settings() -> dict[str, type]:
     """The settings class of every table but ``[scenario]`` (a schedule: ``scenario_from_config``)."""
     from ..adaptation import BankBounds, LookBackSettings
     from ..control.apacrace import APACRaceSettings
+    from ..control.estimation import EstimatorSettings
     from ..control.mpc import MPCSettings
     from ..planning.reference import PlannerSettings
 
     return {"mpc": MPCSettings, "planner": PlannerSettings, "bank": BankBounds, "lookback": LookBackSettings,
-            "apacrace": APACRaceSettings}
+            "apacrace": APACRaceSettings, "estimator": EstimatorSettings}
 
 
 def validate_tables(tables: dict, where: str = "") -> None:
@@ -461,10 +463,14 @@ class _Race:
     sim: Any
     scenario: str
     x0: np.ndarray
+    estimator: Any = None
+    """The state estimator between the observation and the controller (None: off)."""
 
 
 def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = False) -> _Race:
-    """Check the settings, then load the track and plan it, and build the controller and the plant."""
+    """Check the settings, then load the track and plan it, and build the controller, the state
+    estimator (``[estimator]``, :func:`~llampc.control.estimation.build_estimator`) and the plant."""
+    from ..control.estimation import EstimatorSettings, build_estimator
     from ..control.factory import build_controller, planner_settings
     from ..planning.mintime import plan_reference
     from ..simulation import (
@@ -486,6 +492,8 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     else:
         schedule = scenario_from_name(settings.scenario, track.name)
         scenario = settings.scenario
+    estimator = build_estimator(from_mapping(EstimatorSettings, tables.get("estimator", {}), where="[estimator]"),
+                                settings.state_noise, settings.dt)
     psettings = planner_settings(settings, tables)
     raceline, library = plan_reference(track, psettings, progress=progress)
     controller = build_controller(settings, tables, track, raceline, library)
@@ -495,7 +503,9 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     x0 = start_state(track, path=raceline if psettings.reference == "min-time" else None)
     sim.reset(x0)
     controller.reset(x0)
-    return _Race(track, raceline, controller, sim, scenario, x0)
+    if estimator is not None:
+        controller.info = dict(getattr(controller, "info", {}), estimator=estimator.settings.model)
+    return _Race(track, raceline, controller, sim, scenario, x0, estimator)
 
 
 class _RaceProgress:
@@ -530,6 +540,12 @@ def _race_status(recorder: TraceRecorder, laps: int) -> str:
             f"mu est {r['mu_est']:.3f} true {r['mu_true']:.3f}")
 
 
+def _start(estimator, x_obs):
+    """Start the estimator at the first observation (finite components; the rest from zero)."""
+    estimator.reset(np.where(np.isfinite(x_obs), x_obs, 0.0))
+    return x_obs
+
+
 def _drive(settings: RaceSettings, race: _Race, recorder: TraceRecorder, tick, observe) -> str:
     """Step the closed loop until the race ends (recording each step); returns the end reason."""
     from ..control.controllers import Observation, Truth
@@ -545,8 +561,10 @@ def _drive(settings: RaceSettings, race: _Race, recorder: TraceRecorder, tick, o
         x_obs = x if noise is None else x + noise * rng.standard_normal(6)
         if observe is not None:
             x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
-        obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev, truth=truth)
         t0 = time.perf_counter()
+        if race.estimator is not None:  # the car's state estimator (controller side, timed with it)
+            x_obs = race.estimator.update(x_obs, u_prev) if k else _start(race.estimator, x_obs)
+        obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev, truth=truth)
         u = controller.step(obs)
         controller.prepare_next()  # the preparation phase (a real car: while waiting for the next state)
         step_time = time.perf_counter() - t0  # the controller's whole work per period

@@ -1,0 +1,161 @@
+"""State estimation: an extended Kalman filter between the (noisy) observed state and the controller.
+
+A real car never feeds raw sensor readings to its MPC: the ORCA test bed's vision system itself
+estimates positions and velocities. :class:`StateEstimator` filters the observed
+``[x, y, psi, vx, vy, omega]`` with one of two process models:
+
+* ``kinematic``: position and heading integrate the estimated velocities (midpoint heading);
+  ``vx, vy, omega`` follow a random walk. No tyre model, so a wrong friction cannot bias it.
+* ``dynamic``: the nominal dynamic bicycle (the ORCA parameters), driven by the applied input.
+
+The measurement is the full state (``H = I``) with the noise std ``measurement_std``. It runs on
+the controller side (the Oracle and LLA-MPC get the same one); the race runner puts it between the
+observation and the controller when ``[estimator] mode`` asks for it (see :func:`build_estimator`).
+Figures of its effect: benchmarks/README.md and ``benchmarks/noise_robustness.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..settings import one_of, setting, validate
+from ..vehicle import ORCA
+from ..vehicle.dynamics import dynamic_bicycle
+from ..vehicle.integrators import rk4
+
+MODES = ("auto", "on", "off")
+MODELS = ("kinematic", "dynamic")
+DEFAULT_PROCESS_STD = {"dynamic": (0.001, 0.001, 0.002, 0.03, 0.05, 0.25),
+                       "kinematic": (0.002, 0.002, 0.004, 0.15, 0.15, 0.6)}
+"""Process noise per model when ``process_std`` is not set: chosen on a recorded noisy race (the
+filter's error against the plant; see benchmarks/README.md). The dynamic model predicts the
+velocities from the input, the kinematic one does not, so its velocities need a larger one."""
+MIN_STD = 1e-6
+"""Floor on every measurement std in the filter (a zero-noise component is taken as exact but
+keeps the innovation covariance invertible)."""
+
+
+def _stds(v, n: int = 6):
+    if v is None:
+        return None
+    if len(v) != n or any(not math.isfinite(x) or x < 0 for x in v):
+        return f"must be {n} finite standard deviations >= 0 for [x, y, psi, vx, vy, omega]"
+    return None
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The ``[estimator]`` table of a race: the state estimator in front of the controller."""
+
+    mode: str = setting("auto", "state estimator between the observation and the controller: auto (on when "
+                                "state_noise is set, off otherwise) | on | off", check=one_of(*MODES))
+    model: str = setting("dynamic", "process model: kinematic (the pose integrates the velocities, vx, vy, "
+                                      "omega a random walk: no tyre model) | dynamic (the nominal dynamic "
+                                      "bicycle driven by the applied input)", check=one_of(*MODELS))
+    measurement_std: list[float] | None = setting(None, "std. dev. of the measurement noise on [x, y, psi, vx, "
+                                                        "vy, omega] the filter assumes (none = the race's "
+                                                        "state_noise)", check=_stds)
+    process_std: list[float] | None = setting(None, "std. dev. of the process noise per control step on [x, y, psi, "
+                                                    "vx, vy, omega]: what the process model cannot predict in one "
+                                                    "step (none = DEFAULT_PROCESS_STD of the model)", check=_stds)
+
+    def __post_init__(self):
+        validate(self)
+
+    def enabled(self, state_noise) -> bool:
+        """Whether the estimator runs in a race with observation noise ``state_noise`` (None: none)."""
+        return self.mode == "on" or (self.mode == "auto" and state_noise is not None)
+
+
+def _kinematic_step(X: np.ndarray, u, dt: float) -> np.ndarray:
+    """One step of the kinematic process model for a batch of states ``X (n, 6)``."""
+    psi_m = X[:, 2] + 0.5 * dt * X[:, 5]
+    c, s = np.cos(psi_m), np.sin(psi_m)
+    out = X.copy()
+    out[:, 0] += dt * (X[:, 3] * c - X[:, 4] * s)
+    out[:, 1] += dt * (X[:, 3] * s + X[:, 4] * c)
+    out[:, 2] += dt * X[:, 5]
+    return out
+
+
+class StateEstimator:
+    """Extended Kalman filter of the car's state from full-state observations.
+
+    ``reset(x0)`` starts it at ``x0``; ``update(z, u_prev)`` predicts over one period with the input
+    ``u_prev`` applied over it and corrects with the observation ``z``, returning the estimate.
+    Non-finite components of ``z`` are not used, and stay non-finite in the returned state (so the
+    controller's own handling of a missing observation still applies).
+    """
+
+    def __init__(self, settings: EstimatorSettings, measurement_std, dt: float, params=ORCA, substeps: int = 2):
+        r = np.maximum(np.asarray(measurement_std, float), MIN_STD)
+        self.settings, self.dt = settings, float(dt)
+        self.R = np.diag(r ** 2)
+        q = settings.process_std if settings.process_std is not None else DEFAULT_PROCESS_STD[settings.model]
+        self.Q = np.diag(np.asarray(q, float) ** 2)
+        self._theta, self._consts, self._substeps = params.theta, params.fixed, int(substeps)
+        self.x = None
+        self.P = None
+
+    def reset(self, x0) -> None:
+        self.x = np.array(x0, float)
+        self.P = self.R.copy()
+
+    def _predict_batch(self, X: np.ndarray, u) -> np.ndarray:
+        if self.settings.model == "kinematic":
+            return _kinematic_step(X, u, self.dt)
+        return rk4(dynamic_bicycle, X, np.asarray(u, float), self._theta, self._consts, self.dt, self._substeps)
+
+    def _predict(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """The predicted state and the Jacobian of the one-step model (forward differences)."""
+        eps = 1e-6
+        X = np.repeat(self.x[None, :], 7, axis=0)
+        X[1:] += eps * np.eye(6)
+        Y = self._predict_batch(X, u)
+        return Y[0], ((Y[1:] - Y[0]) / eps).T
+
+    def update(self, z, u_prev) -> np.ndarray:
+        if self.x is None:
+            raise RuntimeError("StateEstimator.update before reset")
+        z = np.asarray(z, float)
+        u = np.asarray(u_prev, float)
+        if np.all(np.isfinite(self.x)) and np.all(np.isfinite(u)):
+            x_pred, F = self._predict(u)
+        else:  # no usable prediction: the observation alone
+            x_pred, F = self.x, np.eye(6)
+        P = F @ self.P @ F.T + self.Q
+        ok = np.isfinite(z)
+        if np.any(ok):
+            y = (z - x_pred)[ok]
+            if ok[2]:
+                y[int(np.sum(ok[:2]))] = math.remainder(float(z[2] - x_pred[2]), 2 * math.pi)
+            Pi = P[:, ok]
+            S = Pi[ok] + self.R[np.ix_(ok, ok)]
+            K = np.linalg.solve(S, Pi.T).T
+            x_pred = x_pred + K @ y
+            P = P - K @ Pi.T
+            P = 0.5 * (P + P.T)
+            if ok[2]:  # the heading on the observation's branch (it is not wrapped)
+                x_pred[2] = z[2] - math.remainder(float(z[2] - x_pred[2]), 2 * math.pi)
+        if not np.all(np.isfinite(x_pred)):  # diverged (never seen): restart from the observation
+            x_pred, P = np.where(ok, z, 0.0), self.R.copy()
+        self.x, self.P = x_pred, P
+        return np.where(ok, x_pred, z)
+
+
+def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:
+    """The race's estimator, or ``None`` when it is off (:meth:`EstimatorSettings.enabled`).
+
+    The filter assumes ``measurement_std``, else the race's ``state_noise``; ``mode = "on"`` with
+    neither is refused (:class:`ConfigError`): a filter of exact observations would do nothing.
+    """
+    if not settings.enabled(state_noise):
+        return None
+    std = settings.measurement_std if settings.measurement_std is not None else state_noise
+    if std is None:
+        raise ConfigError("[estimator] mode = 'on' needs measurement_std (the race has no state_noise)")
+    return StateEstimator(settings, std, dt)

@@ -1,0 +1,117 @@
+"""The state estimator in front of the controller: it reduces the observation error against the true
+plant state, its settings are strict, it is deterministic, and it is off in noise-free races."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from llampc.control.estimation import EstimatorSettings, StateEstimator, build_estimator
+from llampc.errors import ConfigError
+from llampc.experiments.runner import RaceSettings, load_config, run_race
+from llampc.settings import from_mapping
+
+NOISE = [0.01, 0.01, math.radians(1.0), 0.05, 0.05, 0.1]
+FAST = RaceSettings(track="oval", laps=1, bank_size=1000, scenario="constant", max_time=3.0, controller="oracle")
+COLS = ("x", "y", "psi", "vx", "vy", "omega")
+
+
+def recorded_race(settings, tables=None):
+    """(observations before the estimator, true plant states, inputs applied) of a race."""
+    seen = []
+    res = run_race(settings, tables, observe=lambda k, x: seen.append(x.copy()) or x)
+    return np.array(seen), np.column_stack([res.trace[c] for c in COLS]), np.column_stack(
+        [res.trace["d"], res.trace["delta"]]), res
+
+
+@pytest.fixture(scope="module")
+def noisy_race():
+    return recorded_race(dataclasses.replace(FAST, state_noise=NOISE), {"estimator": {"mode": "off"}})
+
+
+@pytest.mark.parametrize("model", ["dynamic", "kinematic"])
+def test_the_estimate_is_closer_to_the_plant_than_the_observation(noisy_race, model):
+    obs, x_true, u, _ = noisy_race
+    est = StateEstimator(EstimatorSettings(model=model), NOISE, FAST.dt)
+    est.reset(obs[0])
+    # observation k >= 1 is of the plant state after step k - 1, with the input of step k - 1
+    x_est = np.array([est.update(obs[k], u[k - 1]) for k in range(1, len(x_true))])
+    truth, raw = x_true[:-1], obs[1:len(x_true)]
+    rms_raw = np.sqrt(np.mean((raw - truth) ** 2, axis=0))
+    rms_est = np.sqrt(np.mean((x_est - truth) ** 2, axis=0))
+    ratio = rms_est / rms_raw
+    assert np.all(ratio[:2] < 0.6), ratio           # position: integrated velocities
+    if model == "dynamic":                            # heading and velocities need the tyre model
+        assert ratio[2] < 0.7 and np.all(ratio[3:5] < 0.9) and ratio[5] < 1.05, ratio
+    else:                                             # the kinematic model only helps the position
+        assert np.all(ratio[2:] < 1.15), ratio
+
+
+def test_non_finite_components_are_not_used_and_stay_missing():
+    est = StateEstimator(EstimatorSettings(), NOISE, 0.02)
+    est.reset([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    z = np.array([0.02, 0.0, 0.0, np.nan, 0.0, np.inf])
+    x = est.update(z, [0.2, 0.0])
+    assert np.isnan(x[3]) and np.isinf(x[5]) and np.all(np.isfinite(x[[0, 1, 2, 4]]))
+    x2 = est.update([0.04, 0.0, 0.0, 1.0, 0.0, 0.0], [0.2, 0.0])   # the filter itself kept going
+    assert np.all(np.isfinite(x2)) and 0.5 < x2[3] < 1.5
+
+
+def test_the_heading_stays_on_the_observation_branch():
+    est = StateEstimator(EstimatorSettings(), NOISE, 0.02)
+    est.reset([0.0, 0.0, math.pi - 0.001, 1.0, 0.0, 0.0])
+    x = est.update([0.0, 0.0, -math.pi + 0.001 + 2 * math.pi * 3, 1.0, 0.0, 0.0], [0.0, 0.0])
+    assert abs(x[2] - (math.pi + 0.001 + 2 * math.pi * 2)) < 0.01
+
+
+def test_race_with_the_estimator_is_deterministic_and_uses_it(noisy_race):
+    s = dataclasses.replace(FAST, state_noise=NOISE)
+    a = run_race(s)                                   # mode "auto": on, because there is noise
+    b = run_race(s, {"estimator": {"mode": "on"}})
+    off = noisy_race[3]
+    assert a.summary["controller_info"]["estimator"] == "dynamic"
+    assert "estimator" not in off.summary["controller_info"]
+    for c in COLS + ("d", "delta"):
+        np.testing.assert_array_equal(a.trace[c], b.trace[c])
+    assert not np.array_equal(a.trace["delta"], off.trace["delta"])
+    # the controller steers from the estimate: the car follows the race line more closely
+    assert a.summary["mean_deviation_m"] < off.summary["mean_deviation_m"]
+
+
+def test_no_noise_no_estimator():
+    s = dataclasses.replace(FAST, max_time=0.6)
+    a, b = run_race(s), run_race(s, {"estimator": {"mode": "off", "model": "kinematic"}})
+    assert "estimator" not in a.summary["controller_info"]
+    for c in COLS + ("d", "delta"):
+        np.testing.assert_array_equal(a.trace[c], b.trace[c])
+    with pytest.raises(ConfigError, match=r"\[estimator\] mode = 'on' needs measurement_std"):
+        run_race(s, {"estimator": {"mode": "on"}})
+    # with an assumed measurement noise it runs on exact observations too
+    on = run_race(s, {"estimator": {"mode": "on", "measurement_std": NOISE}})
+    assert on.summary["controller_info"]["estimator"] == "dynamic"
+
+
+@pytest.mark.parametrize("table,phrase", [
+    ({"mode": "always"}, "mode = 'always': must be one of"),
+    ({"model": "ekf"}, "model = 'ekf': must be one of"),
+    ({"process_std": [0.1] * 5}, "process_std"),
+    ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}, "measurement_std"),
+    ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),
+    ({"gain": 1.0}, "unknown key 'gain'"),
+])
+def test_bad_settings_are_refused(table, phrase):
+    with pytest.raises(ConfigError, match=phrase.replace("[", r"\[").replace("(", r"\(")):
+        from_mapping(EstimatorSettings, table, where="[estimator]")
+
+
+def test_config_file_table(tmp_path):
+    f = tmp_path / "race.toml"
+    f.write_text('[estimator]\nmode = "on"\nprocss_std = [0.1]\n')
+    with pytest.raises(ConfigError, match="unknown key 'procss_std' \\(did you mean 'process_std'\\?\\)"):
+        load_config(f)
+    f.write_text('state_noise = [0.01, 0.01, 0.01, 0.05, 0.05, 0.1]\n[estimator]\nmodel = "kinematic"\n')
+    settings, tables = load_config(f)
+    est = build_estimator(from_mapping(EstimatorSettings, tables["estimator"]), settings.state_noise, settings.dt)
+    assert est is not None and est.settings.model == "kinematic"
+    assert build_estimator(EstimatorSettings(), None, 0.02) is None
