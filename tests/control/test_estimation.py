@@ -11,6 +11,7 @@ from llampc.control.estimation import EstimatorSettings, StateEstimator, build_e
 from llampc.errors import ConfigError
 from llampc.experiments.runner import RaceSettings, load_config, run_race
 from llampc.settings import from_mapping
+from llampc.vehicle import ORCA
 
 NOISE = [0.01, 0.01, math.radians(1.0), 0.05, 0.05, 0.1]
 FAST = RaceSettings(track="oval", laps=1, bank_size=1000, scenario="constant", max_time=3.0, controller="oracle")
@@ -46,6 +47,23 @@ def test_the_estimate_is_closer_to_the_plant_than_the_observation(noisy_race, mo
         assert ratio[2] < 0.7 and np.all(ratio[3:5] < 0.9) and ratio[5] < 1.05, ratio
     else:                                             # the kinematic model only helps the position
         assert np.all(ratio[2:] < 1.15), ratio
+
+
+def test_the_dynamic_model_predicts_with_the_controllers_parameters(noisy_race):
+    obs, x_true, u, _ = noisy_race
+    wrong = ORCA.theta.copy()
+    wrong[4:6] *= 0.5                                 # half the peak tyre forces
+
+    def rms(settings, theta):
+        est = StateEstimator(settings, NOISE, FAST.dt)
+        est.reset(obs[0])
+        x = np.array([est.update(obs[k], u[k - 1], theta) for k in range(1, len(x_true))])
+        return np.sqrt(np.mean((x - x_true[:-1]) ** 2, axis=0))
+
+    right = rms(EstimatorSettings(), ORCA.theta)      # the plant's (constant, nominal) parameters
+    np.testing.assert_array_equal(right, rms(EstimatorSettings(), None))
+    assert np.sum(rms(EstimatorSettings(), wrong)[3:] / right[3:]) > 6   # a wrong model: worse velocities
+    np.testing.assert_array_equal(right, rms(EstimatorSettings(theta="nominal"), wrong))  # ignored
 
 
 def test_non_finite_components_are_not_used_and_stay_missing():
@@ -95,6 +113,7 @@ def test_no_noise_no_estimator():
 @pytest.mark.parametrize("table,phrase", [
     ({"mode": "always"}, "mode = 'always': must be one of"),
     ({"model": "ekf"}, "model = 'ekf': must be one of"),
+    ({"theta": "true"}, "theta = 'true': must be one of"),
     ({"process_std": [0.1] * 5}, "process_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}, "measurement_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),

@@ -120,6 +120,8 @@ class MPCController(Controller):
         self._diag = StepDiagnostics()
         self.failures = 0
         self._x_pred = None   # the state the last plan predicts for the next observation
+        self.model_theta = None
+        """The prediction-model parameters ``theta (8,)`` of the last step (a state estimator's model)."""
 
     @property
     def diagnostics(self) -> StepDiagnostics:
@@ -148,6 +150,7 @@ class MPCController(Controller):
         diag = StepDiagnostics()
         timings = diag.timings
         p, mu, index = self.adapt(obs, diag)
+        self.model_theta = np.array(p, float)
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
         if not np.all(np.isfinite(x)):  # never feed NaN to the planner / NMPC: use the prediction

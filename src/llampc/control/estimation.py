@@ -6,7 +6,9 @@ estimates positions and velocities. :class:`StateEstimator` filters the observed
 
 * ``kinematic``: position and heading integrate the estimated velocities (midpoint heading);
   ``vx, vy, omega`` follow a random walk. No tyre model, so a wrong friction cannot bias it.
-* ``dynamic``: the nominal dynamic bicycle (the ORCA parameters), driven by the applied input.
+* ``dynamic``: the dynamic bicycle driven by the applied input, with the parameters the controller
+  predicted with in its last step (``theta = "controller"``: the Oracle's true ones, LLA-MPC's
+  selected models) or the nominal ORCA ones (``theta = "nominal"``).
 
 The measurement is the full state (``H = I``) with the noise std ``measurement_std``. It runs on
 the controller side (the Oracle and LLA-MPC get the same one); the race runner puts it between the
@@ -29,7 +31,7 @@ from ..vehicle.integrators import rk4
 
 MODES = ("auto", "on", "off")
 MODELS = ("kinematic", "dynamic")
-DEFAULT_PROCESS_STD = {"dynamic": (0.001, 0.001, 0.002, 0.03, 0.05, 0.25),
+DEFAULT_PROCESS_STD = {"dynamic": (0.001, 0.001, 0.002, 0.02, 0.02, 0.1),
                        "kinematic": (0.002, 0.002, 0.004, 0.15, 0.15, 0.6)}
 """Process noise per model when ``process_std`` is not set: chosen on a recorded noisy race (the
 filter's error against the plant; see benchmarks/README.md). The dynamic model predicts the
@@ -56,6 +58,9 @@ class EstimatorSettings:
     model: str = setting("dynamic", "process model: kinematic (the pose integrates the velocities, vx, vy, "
                                       "omega a random walk: no tyre model) | dynamic (the nominal dynamic "
                                       "bicycle driven by the applied input)", check=one_of(*MODELS))
+    theta: str = setting("controller", "parameters of the dynamic model: controller (those the controller predicted "
+                                       "with in its last step: the Oracle's truth, LLA-MPC's selected models) | "
+                                       "nominal (the ORCA parameters)", check=one_of("controller", "nominal"))
     measurement_std: list[float] | None = setting(None, "std. dev. of the measurement noise on [x, y, psi, vx, "
                                                         "vy, omega] the filter assumes (none = the race's "
                                                         "state_noise)", check=_stds)
@@ -98,6 +103,7 @@ class StateEstimator:
         q = settings.process_std if settings.process_std is not None else DEFAULT_PROCESS_STD[settings.model]
         self.Q = np.diag(np.asarray(q, float) ** 2)
         self._theta, self._consts, self._substeps = params.theta, params.fixed, int(substeps)
+        self._step_theta = self._theta
         self.x = None
         self.P = None
 
@@ -108,7 +114,7 @@ class StateEstimator:
     def _predict_batch(self, X: np.ndarray, u) -> np.ndarray:
         if self.settings.model == "kinematic":
             return _kinematic_step(X, u, self.dt)
-        return rk4(dynamic_bicycle, X, np.asarray(u, float), self._theta, self._consts, self.dt, self._substeps)
+        return rk4(dynamic_bicycle, X, np.asarray(u, float), self._step_theta, self._consts, self.dt, self._substeps)
 
     def _predict(self, u) -> tuple[np.ndarray, np.ndarray]:
         """The predicted state and the Jacobian of the one-step model (forward differences)."""
@@ -118,11 +124,15 @@ class StateEstimator:
         Y = self._predict_batch(X, u)
         return Y[0], ((Y[1:] - Y[0]) / eps).T
 
-    def update(self, z, u_prev) -> np.ndarray:
+    def update(self, z, u_prev, theta=None) -> np.ndarray:
+        """The estimate after the observation ``z``; ``theta``: the dynamic model's parameters for the
+        step just made (with ``theta = "controller"``; None: the nominal ones)."""
         if self.x is None:
             raise RuntimeError("StateEstimator.update before reset")
         z = np.asarray(z, float)
         u = np.asarray(u_prev, float)
+        use = self.settings.theta == "controller" and theta is not None and np.all(np.isfinite(theta))
+        self._step_theta = np.asarray(theta, float) if use else self._theta
         if np.all(np.isfinite(self.x)) and np.all(np.isfinite(u)):
             x_pred, F = self._predict(u)
         else:  # no usable prediction: the observation alone

@@ -563,7 +563,8 @@ def _drive(settings: RaceSettings, race: _Race, recorder: TraceRecorder, tick, o
             x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
         t0 = time.perf_counter()
         if race.estimator is not None:  # the car's state estimator (controller side, timed with it)
-            x_obs = race.estimator.update(x_obs, u_prev) if k else _start(race.estimator, x_obs)
+            x_obs = (race.estimator.update(x_obs, u_prev, getattr(controller, "model_theta", None)) if k
+                     else _start(race.estimator, x_obs))
         obs = Observation(t=sim.t, x=x_obs, u_prev=u_prev, truth=truth)
         u = controller.step(obs)
         controller.prepare_next()  # the preparation phase (a real car: while waiting for the next state)

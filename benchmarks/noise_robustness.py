@@ -1,0 +1,136 @@
+"""Observation noise on the paper's grid: the Oracle and LLA-MPC with and without the state estimator.
+
+For every track (ETHZ, ETHZMobil) and scenario (paper-exp1/2/3) it races
+
+* ``oracle clean``: the Oracle without noise (the reference; seed-independent),
+* ``oracle raw`` / ``lla raw``: seeded Gaussian noise on the observed state, no estimator
+  (``[estimator] mode = "off"``),
+* ``oracle ekf`` / ``lla ekf``: the same noise (same seeds: the same noise draws) through the
+  state estimator (``[estimator] mode = "on"``, :mod:`llampc.control.estimation`),
+
+and prints per cell and variant the race time (all laps) and its excess over the clean Oracle, the
+excess of LLA over the Oracle under the same noise and estimator, and the off-track time (mean and
+max over the seeds). ``--defaults new`` races with ``model_top_k = 100`` and the min-time reference
+(``[planner] reference = "min-time"``), ``today`` with the package defaults.
+
+Noise levels (``--level``; std of [x, y, psi, vx, vy, omega]):
+
+* ``legacy``: [1 cm, 1 cm, 1 deg, 0.05 m/s, 0.05 m/s, 0.1 rad/s] (benchmarks/noise_study.py);
+* ``orca``: [2 mm, 2 mm, 1 deg, 0.05 m/s, 0.05 m/s, 0.02 rad/s] (ORCA's camera tracking and an
+  onboard gyro: see benchmarks/README.md, "Observation noise and the state estimator").
+
+Usage::
+
+    python benchmarks/noise_robustness.py --seeds 0 1                     # the full table
+    python benchmarks/noise_robustness.py --tracks ethz --scenarios paper-exp2 --seeds 0 --defaults today
+    python benchmarks/noise_robustness.py --json rows.json --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+LEVELS = {
+    "legacy": (0.01, 0.01, math.radians(1.0), 0.05, 0.05, 0.1),
+    "orca": (0.002, 0.002, math.radians(1.0), 0.05, 0.05, 0.02),
+}
+TRACKS = {"ethz": "/work/shared/tracks/ethz.csv", "ethzmobil": "/work/shared/tracks/ethzmobil.csv"}
+VARIANTS = ("oracle clean", "oracle raw", "lla raw", "oracle ekf", "lla ekf")
+
+
+def tables_for(defaults: str, variant: str) -> tuple[dict, dict]:
+    """(RaceSettings overrides, tables) of a variant under ``defaults`` ('today' or 'new')."""
+    top, tables = {}, {}
+    if defaults == "new":
+        top["model_top_k"] = 100
+        tables["planner"] = {"reference": "min-time"}
+    if variant != "oracle clean":
+        tables["estimator"] = {"mode": "on" if variant.endswith("ekf") else "off"}
+    return top, tables
+
+
+def one_race(job):
+    from llampc.experiments.runner import RaceSettings, run_race
+
+    track, scenario, variant, seed, a = job
+    top, tables = tables_for(a["defaults"], variant)
+    noise = None if variant == "oracle clean" else list(LEVELS[a["level"]])
+    settings = RaceSettings(track=TRACKS.get(track, track), controller=variant.split()[0], scenario=scenario,
+                            laps=a["laps"], bank_size=a["bank_size"], seed=seed, state_noise=noise, **top)
+    t0 = time.perf_counter()
+    s = run_race(settings, tables).summary
+    return {"track": track, "scenario": scenario, "variant": variant, "seed": seed,
+            "laps_completed": s["laps_completed"], "lap_times_s": s["lap_times_s"],
+            "race_time_s": s["race_time_s"] if s["laps_completed"] == a["laps"] else None,
+            "violation_time_s": s["violation_time_s"], "mu_abs_error_mean": s["mu_abs_error_mean"],
+            "end_reason": s["end_reason"], "wall_s": time.perf_counter() - t0}
+
+
+def _mean(vals):
+    vals = [v for v in vals if v is not None]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def print_table(rows, a) -> None:
+    print(f"# noise level {a.level} = [{', '.join(f'{v:.4g}' for v in LEVELS[a.level])}], defaults {a.defaults}, "
+          f"N = {a.bank_size}, {a.laps} laps, seeds {a.seeds}")
+    print("# race = all laps [s] (mean over seeds); vs clean = excess over the noise-free Oracle; "
+          "vs oracle = LLA over the Oracle with the same noise and estimator; off = off-track time mean/max [s]")
+    print(f"{'track':10s} {'scenario':10s} {'variant':13s} {'race [s]':>9s} {'vs clean':>9s} {'vs oracle':>9s} "
+          f"{'off mean':>8s} {'off max':>8s}  laps")
+    for track in a.tracks:
+        for sc in a.scenarios:
+            cell = [r for r in rows if r["track"] == track and r["scenario"] == sc]
+            clean = _mean([r["race_time_s"] for r in cell if r["variant"] == "oracle clean"])
+            for v in VARIANTS:
+                rs = [r for r in cell if r["variant"] == v]
+                if not rs:
+                    continue
+                race = _mean([r["race_time_s"] for r in rs])
+                oracle = _mean([r["race_time_s"] for r in cell if r["variant"] == v.replace("lla", "oracle")])
+                vs_o = f"{100 * (race / oracle - 1):+8.2f}%" if v.startswith("lla") else f"{'':9s}"
+                off = [r["violation_time_s"] for r in rs]
+                laps = ",".join(str(r["laps_completed"]) for r in rs)
+                print(f"{track:10s} {sc:10s} {v:13s} {race:9.3f} {100 * (race / clean - 1):+8.2f}% {vs_o} "
+                      f"{np.mean(off):8.3f} {np.max(off):8.3f}  {laps}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tracks", nargs="+", default=list(TRACKS), help="track names of TRACKS or CSV paths")
+    ap.add_argument("--scenarios", nargs="+", default=["paper-exp1", "paper-exp2", "paper-exp3"])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--level", choices=sorted(LEVELS), default="legacy")
+    ap.add_argument("--defaults", choices=("today", "new"), default="new")
+    ap.add_argument("--laps", type=int, default=3)
+    ap.add_argument("--bank-size", type=int, default=20000)
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--json", help="write every race's numbers to this file")
+    a = ap.parse_args()
+    args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size}
+    jobs = [(t, sc, v, sd, args) for t in a.tracks for sc in a.scenarios for v in a.variants
+            for sd in (a.seeds[:1] if v == "oracle clean" else a.seeds)]
+    t0 = time.perf_counter()
+    rows = []
+    with ProcessPoolExecutor(a.jobs) as ex:
+        for r in ex.map(one_race, jobs):
+            rows.append(r)
+            print(f"# {r['track']} {r['scenario']} {r['variant']} seed {r['seed']}: laps {r['lap_times_s']}, "
+                  f"off {r['violation_time_s']:.2f} s, mu err {r['mu_abs_error_mean']}, {r['end_reason']}, "
+                  f"{r['wall_s']:.0f} s", flush=True)
+    print(f"# {len(rows)} races in {time.perf_counter() - t0:.0f} s")
+    print_table(rows, a)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
