@@ -3,6 +3,7 @@ plant state, its settings are strict, it is deterministic, and it is off in nois
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -60,10 +61,13 @@ def test_the_dynamic_model_predicts_with_the_controllers_parameters(noisy_race):
         x = np.array([est.update(obs[k], u[k - 1], theta) for k in range(1, len(x_true))])
         return np.sqrt(np.mean((x - x_true[:-1]) ** 2, axis=0))
 
-    right = rms(EstimatorSettings(), ORCA.theta)      # the plant's (constant, nominal) parameters
-    np.testing.assert_array_equal(right, rms(EstimatorSettings(), None))
-    assert np.sum(rms(EstimatorSettings(), wrong)[3:] / right[3:]) > 6   # a wrong model: worse velocities
-    np.testing.assert_array_equal(right, rms(EstimatorSettings(theta="nominal"), wrong))  # ignored
+    fixed = EstimatorSettings(adapt_steps=0)           # a fixed process noise
+    right = rms(fixed, ORCA.theta)                    # the plant's (constant, nominal) parameters
+    np.testing.assert_array_equal(right, rms(fixed, None))
+    assert np.sum(rms(fixed, wrong)[3:] / right[3:]) > 6   # a wrong model: worse velocities
+    np.testing.assert_array_equal(right, rms(dataclasses.replace(fixed, theta="nominal"), wrong))  # ignored
+    # the innovation matching opens the filter to the observations when the model is wrong
+    assert np.all(rms(EstimatorSettings(), wrong)[4:] < 0.8 * rms(fixed, wrong)[4:])
 
 
 def test_non_finite_components_are_not_used_and_stay_missing():
@@ -114,13 +118,14 @@ def test_no_noise_no_estimator():
     ({"mode": "always"}, "mode = 'always': must be one of"),
     ({"model": "ekf"}, "model = 'ekf': must be one of"),
     ({"theta": "true"}, "theta = 'true': must be one of"),
+    ({"adapt_steps": 0.5}, "adapt_steps = 0.5: must be 0 (off) or >= 1"),
     ({"process_std": [0.1] * 5}, "process_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}, "measurement_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),
     ({"gain": 1.0}, "unknown key 'gain'"),
 ])
 def test_bad_settings_are_refused(table, phrase):
-    with pytest.raises(ConfigError, match=phrase.replace("[", r"\[").replace("(", r"\(")):
+    with pytest.raises(ConfigError, match=re.escape(phrase)):
         from_mapping(EstimatorSettings, table, where="[estimator]")
 
 

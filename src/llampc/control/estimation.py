@@ -49,6 +49,10 @@ def _stds(v, n: int = 6):
     return None
 
 
+def _zero_or_at_least_one(v):
+    return None if v == 0 or v >= 1 else "must be 0 (off) or >= 1"
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
     """The ``[estimator]`` table of a race: the state estimator in front of the controller."""
@@ -67,6 +71,11 @@ class EstimatorSettings:
     process_std: list[float] | None = setting(None, "std. dev. of the process noise per control step on [x, y, psi, "
                                                     "vx, vy, omega]: what the process model cannot predict in one "
                                                     "step (none = DEFAULT_PROCESS_STD of the model)", check=_stds)
+
+    adapt_steps: float = setting(10.0, "time constant [steps] of the innovation matching that raises the process noise "
+                                      "of a velocity component whose recent innovations are larger than the filter expects "
+                                      "(a model gone wrong: a friction drop the controller has not caught yet); "
+                                      "0 = a fixed process noise", check=_zero_or_at_least_one)
 
     def __post_init__(self):
         validate(self)
@@ -110,6 +119,8 @@ class StateEstimator:
     def reset(self, x0) -> None:
         self.x = np.array(x0, float)
         self.P = self.R.copy()
+        self._q = np.diag(self.Q).copy()                    # the process noise variance in use
+        self._c = np.diag(self.Q + 2 * self.R).copy()       # mean squared innovation (EMA)
 
     def _predict_batch(self, X: np.ndarray, u) -> np.ndarray:
         if self.settings.model == "kinematic":
@@ -137,24 +148,35 @@ class StateEstimator:
             x_pred, F = self._predict(u)
         else:  # no usable prediction: the observation alone
             x_pred, F = self.x, np.eye(6)
-        P = F @ self.P @ F.T + self.Q
+        P = F @ self.P @ F.T + np.diag(self._q)
         ok = np.isfinite(z)
         if np.any(ok):
-            y = (z - x_pred)[ok]
-            if ok[2]:
-                y[int(np.sum(ok[:2]))] = math.remainder(float(z[2] - x_pred[2]), 2 * math.pi)
-            Pi = P[:, ok]
-            S = Pi[ok] + self.R[np.ix_(ok, ok)]
-            K = np.linalg.solve(S, Pi.T).T
-            x_pred = x_pred + K @ y
-            P = P - K @ Pi.T
-            P = 0.5 * (P + P.T)
-            if ok[2]:  # the heading on the observation's branch (it is not wrapped)
-                x_pred[2] = z[2] - math.remainder(float(z[2] - x_pred[2]), 2 * math.pi)
+            x_pred, P = self._correct(x_pred, P, z, ok)
         if not np.all(np.isfinite(x_pred)):  # diverged (never seen): restart from the observation
             x_pred, P = np.where(ok, z, 0.0), self.R.copy()
         self.x, self.P = x_pred, P
         return np.where(ok, x_pred, z)
+
+    def _correct(self, x_pred, P, z, ok):
+        """The Kalman update with the finite components ``ok`` of ``z``, and the innovation matching."""
+        y = (z - x_pred)[ok]
+        if ok[2]:
+            y[int(np.sum(ok[:2]))] = math.remainder(float(z[2] - x_pred[2]), 2 * math.pi)
+        Pi = P[:, ok]
+        S = Pi[ok] + self.R[np.ix_(ok, ok)]
+        K = np.linalg.solve(S, Pi.T).T
+        x_new = x_pred + K @ y
+        P = P - K @ Pi.T
+        if ok[2]:  # the heading on the observation's branch (it is not wrapped)
+            x_new[2] = z[2] - math.remainder(float(z[2] - x_new[2]), 2 * math.pi)
+        tau = self.settings.adapt_steps
+        if tau > 0:  # covariance matching: the process noise that explains the recent innovations
+            a, c, q = 1.0 / tau, self._c[ok], self._q[ok]
+            c = (1 - a) * c + a * y ** 2
+            v = int(np.sum(ok[:3]))  # only the velocities: the pose follows them by kinematics, whatever the tyres
+            q[v:] = np.maximum(np.diag(self.Q)[ok][v:], c[v:] - (np.diag(S)[v:] - q[v:]))
+            self._c[ok], self._q[ok] = c, q
+        return x_new, 0.5 * (P + P.T)
 
 
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:
