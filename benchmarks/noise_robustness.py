@@ -2,7 +2,8 @@
 
 For every track (ETHZ, ETHZMobil) and scenario (paper-exp1/2/3) it races
 
-* ``oracle clean``: the Oracle without noise (the reference; seed-independent),
+* ``oracle clean``: the Oracle without noise (the reference; seed-independent), ``lla clean``:
+  LLA-MPC without noise (its bank depends on the seed),
 * ``oracle raw`` / ``lla raw``: seeded Gaussian noise on the observed state, no estimator
   (``[estimator] mode = "off"``),
 * ``oracle ekf`` / ``lla ekf``: the same noise (same seeds: the same noise draws) through the
@@ -41,7 +42,7 @@ LEVELS = {
     "orca": (0.002, 0.002, math.radians(1.0), 0.05, 0.05, 0.02),
 }
 TRACKS = {"ethz": "/work/shared/tracks/ethz.csv", "ethzmobil": "/work/shared/tracks/ethzmobil.csv"}
-VARIANTS = ("oracle clean", "oracle raw", "lla raw", "oracle ekf", "lla ekf")
+VARIANTS = ("oracle clean", "lla clean", "oracle raw", "lla raw", "oracle ekf", "lla ekf")
 
 
 def tables_for(defaults: str, variant: str) -> tuple[dict, dict]:
@@ -50,7 +51,7 @@ def tables_for(defaults: str, variant: str) -> tuple[dict, dict]:
     if defaults == "new":
         top["model_top_k"] = 100
         tables["planner"] = {"reference": "min-time"}
-    if variant != "oracle clean":
+    if not variant.endswith("clean"):
         tables["estimator"] = {"mode": "on" if variant.endswith("ekf") else "off"}
     return top, tables
 
@@ -60,7 +61,7 @@ def one_race(job):
 
     track, scenario, variant, seed, a = job
     top, tables = tables_for(a["defaults"], variant)
-    noise = None if variant == "oracle clean" else list(LEVELS[a["level"]])
+    noise = None if variant.endswith("clean") else list(LEVELS[a["level"]])
     settings = RaceSettings(track=TRACKS.get(track, track), controller=variant.split()[0], scenario=scenario,
                             laps=a["laps"], bank_size=a["bank_size"], seed=seed, state_noise=noise, **top)
     t0 = time.perf_counter()
@@ -94,6 +95,8 @@ def print_table(rows, a) -> None:
                     continue
                 race = _mean([r["race_time_s"] for r in rs])
                 oracle = _mean([r["race_time_s"] for r in cell if r["variant"] == v.replace("lla", "oracle")])
+                if v == "lla clean":
+                    oracle = clean
                 vs_o = f"{100 * (race / oracle - 1):+8.2f}%" if v.startswith("lla") else f"{'':9s}"
                 off = [r["violation_time_s"] for r in rs]
                 laps = ",".join(str(r["laps_completed"]) for r in rs)
@@ -113,7 +116,14 @@ def main():
     ap.add_argument("--bank-size", type=int, default=20000)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--json", help="write every race's numbers to this file")
+    ap.add_argument("--from-json", nargs="+", metavar="FILE", help="print the table of earlier --json files "
+                    "(merged) instead of racing")
     a = ap.parse_args()
+    if a.from_json:
+        rows = [r for f in a.from_json for r in json.load(open(f))]
+        a.seeds = sorted({r["seed"] for r in rows if r["variant"] != "oracle clean"})
+        print_table(rows, a)
+        return
     args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size}
     jobs = [(t, sc, v, sd, args) for t in a.tracks for sc in a.scenarios for v in a.variants
             for sd in (a.seeds[:1] if v == "oracle clean" else a.seeds)]

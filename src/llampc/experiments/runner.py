@@ -606,7 +606,8 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
 
     ``progress``: report the race's progress on stderr (:func:`llampc.progress.progress`).
     ``observe(k, x_obs) -> x_obs`` (optional, for fault injection) may change the state the
-    controller observes at step ``k`` (after the noise of ``settings.state_noise``).
+    controller observes at step ``k`` (after the noise of ``settings.state_noise``, before the state
+    estimator of the ``[estimator]`` table, which runs by default when there is noise).
     """
     tables = dict(tables or {})
     race = _build_race(settings, tables, track, progress)
