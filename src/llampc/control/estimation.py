@@ -31,7 +31,7 @@ from ..vehicle.integrators import rk4
 
 MODES = ("auto", "on", "off")
 MODELS = ("kinematic", "dynamic")
-DEFAULT_PROCESS_STD = {"dynamic": (0.001, 0.001, 0.002, 0.02, 0.02, 0.1),
+DEFAULT_PROCESS_STD = {"dynamic": (0.0005, 0.0005, 0.001, 0.01, 0.01, 0.05),
                        "kinematic": (0.002, 0.002, 0.004, 0.15, 0.15, 0.6)}
 """Process noise per model when ``process_std`` is not set: chosen on a recorded noisy race (the
 filter's error against the plant; see benchmarks/README.md). The dynamic model predicts the
