@@ -11,8 +11,9 @@ For every track (ETHZ, ETHZMobil) and scenario (paper-exp1/2/3) it races
 
 and prints per cell and variant the race time (all laps) and its excess over the clean Oracle, the
 excess of LLA over the Oracle under the same noise and estimator, and the off-track time (mean and
-max over the seeds). ``--defaults new`` races with ``model_top_k = 100`` and the min-time reference
-(``[planner] reference = "min-time"``), ``today`` with the package defaults.
+max over the seeds). ``--defaults``: ``package`` races with the package defaults; ``new`` sets
+``model_top_k = 100`` and ``[planner] reference = "min-time"``; ``today`` sets the defaults before
+they changed to those (``model_top_k = 1``, ``gamma = 0.3``, the min-curvature reference).
 
 Noise levels (``--level``; std of [x, y, psi, vx, vy, omega]):
 
@@ -46,11 +47,14 @@ VARIANTS = ("oracle clean", "lla clean", "oracle raw", "lla raw", "oracle ekf", 
 
 
 def tables_for(defaults: str, variant: str) -> tuple[dict, dict]:
-    """(RaceSettings overrides, tables) of a variant under ``defaults`` ('today' or 'new')."""
+    """(RaceSettings overrides, tables) of a variant under ``defaults`` (see ``--defaults``)."""
     top, tables = {}, {}
     if defaults == "new":
         top["model_top_k"] = 100
         tables["planner"] = {"reference": "min-time"}
+    elif defaults == "today":
+        top.update(model_top_k=1, gamma=0.3)
+        tables["planner"] = {"reference": "min-curvature"}
     if not variant.endswith("clean"):
         tables["estimator"] = {"mode": "on" if variant.endswith("ekf") else "off"}
     return top, tables
@@ -111,7 +115,7 @@ def main():
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--level", choices=sorted(LEVELS), default="legacy")
-    ap.add_argument("--defaults", choices=("today", "new"), default="new")
+    ap.add_argument("--defaults", choices=("package", "today", "new"), default="package")
     ap.add_argument("--laps", type=int, default=3)
     ap.add_argument("--bank-size", type=int, default=20000)
     ap.add_argument("--jobs", type=int, default=1)
