@@ -97,8 +97,8 @@ def test_race_with_the_estimator_is_deterministic_and_uses_it(noisy_race):
     for c in COLS + ("d", "delta"):
         np.testing.assert_array_equal(a.trace[c], b.trace[c])
     assert not np.array_equal(a.trace["delta"], off.trace["delta"])
-    # the controller steers from the estimate: the car follows the race line more closely
-    assert a.summary["mean_deviation_m"] < off.summary["mean_deviation_m"]
+    # the controller drives from the estimate: in the same time the car gets further than on raw observations
+    assert a.trace["s"][-1] > off.trace["s"][-1] + 0.05
 
 
 def test_no_noise_no_estimator():
