@@ -33,6 +33,7 @@ _OPTIONS = {
     "--model-top-k": ("model_top_k", dict(metavar="K")),
     "--bank-backend": ("bank_backend", dict(choices=("auto", "c", "numpy32", "numpy64"))),
     "--mpc-solver": ("mpc_solver", dict(choices=("rti", "sqp", "ipopt"))),
+    "--plant": ("plant", dict(choices=("orca", "commonroad-mb"))),
 }
 
 OUT_HELP = ("run folder; it holds one run's outputs only: they are written into a new sibling folder "

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..settings import from_mapping
-from ..vehicle import ORCA, ORCA_LIMITS
+from ..vehicle import ORCA
 from .controllers import LLAController, NominalController, OracleController
 from .models import PredictionModel
 from .mpc import NMPC, MPCSettings
@@ -69,38 +69,50 @@ def build_planner(settings, tables, track, raceline, library):
     return Planner(raceline, library, track, settings.horizon, settings.dt, planner_settings(settings, tables))
 
 
-def build_controller(settings, tables, track, raceline, library):
+def build_controller(settings, tables, track, raceline, library, vehicle=None):
     """The controller ``settings.controller`` with its NMPC and planner.
 
-    ``tables`` may hold ``mpc``, ``planner``, ``bank``, ``lookback`` settings tables.
+    ``tables`` may hold ``mpc``, ``planner``, ``bank``, ``lookback`` settings tables; ``vehicle``
+    is the :class:`~llampc.vehicle.presets.VehiclePreset` (default ``orca``): its nominal bicycle,
+    limits and default bank prior.
     """
+    from ..vehicle.presets import get_preset
+
     tables = tables or {}
+    vehicle = vehicle if vehicle is not None else get_preset("orca")
+    params, limits = vehicle.params, vehicle.limits
     ms = mpc_settings(settings, tables)
     planner = build_planner(settings, tables, track, raceline, library)
     name = settings.controller
     if name == "apacrace":
+        if params is not ORCA:
+            raise ConfigError(f"the apacrace controller supports the orca car only, not {vehicle.name!r}")
         from .apacrace import build_apacrace
 
         return build_apacrace(settings, tables, planner, ms)
     # the bank and the NMPC must predict with the same integrator: one substeps setting for both
     lb = lookback_settings(settings, tables)
-    nmpc = NMPC(ms, PredictionModel.from_structure("dynamic", ORCA.fixed, substeps=lb.substeps), ORCA_LIMITS)
+    model = PredictionModel.from_structure("dynamic", params.fixed, substeps=lb.substeps)
+    if params is not ORCA:
+        model = dataclasses.replace(model, p_nominal=params.theta.copy())
+    nmpc = NMPC(ms, model, limits)
     if name == "nominal":
-        return NominalController(nmpc, planner, ORCA)
+        return NominalController(nmpc, planner, params)
     if name == "oracle":
         return OracleController(nmpc, planner)
     if name == "lla":
         from ..adaptation import BankBounds, FrictionEstimator, LookBack, sample_bank
 
         bank_table = dict(tables.get("bank", {}))
-        bounds = from_mapping(BankBounds, bank_table, where="[bank]") if bank_table else BankBounds()
+        bounds = (from_mapping(BankBounds, bank_table, where="[bank]") if bank_table
+                  else BankBounds() if params is ORCA else vehicle.bank_bounds())
         rng = np.random.default_rng(settings.seed)
-        bank = sample_bank(settings.bank_size, bounds, rng)
+        bank = sample_bank(settings.bank_size, bounds, rng, nominal=params)
         if "threads" not in tables.get("lookback", {}) and bank_threads_from_env() is not None:
             lb = dataclasses.replace(lb, threads=bank_threads_from_env())
         lookback = LookBack.from_settings(bank, lb)
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
-        ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA,
+        ctrl = LLAController(nmpc, planner, lookback, estimator, params,
                              model_top_k=min(settings.model_top_k, settings.bank_size))
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl

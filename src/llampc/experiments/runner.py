@@ -77,6 +77,10 @@ class RaceSettings:
                                     "at the limit the mean keeps the car on track, see benchmarks/README.md)",
                                check=in_range(1, 10_000_000))
 
+    plant: str = setting("orca", "the plant: orca (the 1:43 car) | commonroad-mb (the CommonRoad multibody model of a "
+                                 "full-size car, optional extra highfidelity; the controller uses the fullsize "
+                                 "vehicle preset)", check=one_of("orca", "commonroad-mb"))
+
     max_off_track_time: float = setting(5.0, "end the race ('off_track') when the car has been off the track for "
                                              "longer than this without a break [s] (0 = never)", check=non_negative)
     max_spin_time: float = setting(1.0, "end the race ('spun') when the car has been facing more than 90 deg away "
@@ -466,18 +470,21 @@ class _Race:
 def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = False) -> _Race:
     """Check the settings, then load the track and plan it, and build the controller and the plant."""
     from ..control.factory import build_controller, planner_settings
-    from ..planning.mintime import plan_reference
     from ..simulation import (
-        Simulator,
         scenario_from_config,
         scenario_from_name,
         start_state,
     )
+    from ..simulation.interface import make_plant, plant_vehicle
     from ..tracks import DEFAULT_TRACK, load_track
-    from ..vehicle import ORCA, ORCA_LIMITS
 
     validate_tables(tables)
     check_memory(settings)
+    vehicle = plant_vehicle(settings.plant)
+    if vehicle.name != "orca":
+        from .highfidelity import vehicle_tables
+
+        tables = vehicle_tables(tables, vehicle)
     track = track if track is not None else load_track(settings.track or DEFAULT_TRACK)
     check_setup(settings, tables, track)
     if "scenario" in tables:
@@ -487,15 +494,33 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
         schedule = scenario_from_name(settings.scenario, track.name)
         scenario = settings.scenario
     psettings = planner_settings(settings, tables)
-    raceline, library = plan_reference(track, psettings, progress=progress)
-    controller = build_controller(settings, tables, track, raceline, library)
-    sim = Simulator(ORCA, ORCA_LIMITS, schedule=schedule, track=track, dt=settings.dt,
-                    substeps=settings.plant_substeps)
-    # a min-time lap's path may start near a border: the car starts on it (the paper's mode: on the centre)
-    x0 = start_state(track, path=raceline if psettings.reference == "min-time" else None)
+    raceline, library = _plan(settings, tables, track, vehicle, progress)
+    controller = build_controller(settings, tables, track, raceline, library, vehicle=vehicle)
+    sim = make_plant(settings.plant, schedule=schedule, track=track, dt=settings.dt, substeps=settings.plant_substeps)
+    if settings.plant == "orca":
+        # a min-time lap's path may start near a border: the car starts on it (the paper's mode: on the centre)
+        x0 = start_state(track, path=raceline if psettings.reference == "min-time" else None)
+    else:
+        x0 = start_state(track, v0=START_SPEED_FULLSIZE)
     sim.reset(x0)
     controller.reset(x0)
     return _Race(track, raceline, controller, sim, scenario, x0)
+
+
+START_SPEED_FULLSIZE = 5.0
+"""Start speed of the full-size car [m/s] (a rolling start: the multibody tyres are singular at rest)."""
+
+
+def _plan(settings: RaceSettings, tables: dict, track, vehicle, progress: bool):
+    """The reference of the race: the planner's, for the vehicle preset's car."""
+    from ..control.factory import planner_settings
+    from ..planning.mintime import plan_reference
+
+    if vehicle.name == "orca":
+        return plan_reference(track, planner_settings(settings, tables), progress=progress)
+    from .highfidelity import plan_fullsize
+
+    return plan_fullsize(track, vehicle, planner_settings(settings, tables), progress=progress)
 
 
 class _RaceProgress:

@@ -27,6 +27,10 @@ Global change (``kind``)
               (``0.658``) on ETHZ exp. 2 and ETHZMobil exp. 2 and 3, and 10 (``0.628``) on ETHZ
               exp. 3, where ``165 * 0.02 = 3.3000000000000003 > 3.3``.
 
+``linear``    falls linearly from 1 to ``factor`` (the *final* value, default 0.6) over ``duration``
+              seconds after the onset, or over ``distance`` metres (or ``distance_laps`` track lengths)
+              of progress after it; then stays at ``factor`` (bounded below by ``floor``).
+
 ``gradual`` is written in continuous time so that sampled every ``step_dt`` from the onset it is
 the research code's "multiply by ``factor`` every step": ``factor**k`` after ``k`` steps.
 
@@ -73,7 +77,7 @@ from ..vehicle import VehicleParams
 FACTOR_NAMES: tuple[str, ...] = ("Bf", "Br", "Cf", "Cr", "Df", "Dr")
 """Parameters a schedule can scale, in the order of the factor vectors (= ``THETA_NAMES[:6]``)."""
 
-KINDS = ("constant", "gradual", "sudden")
+KINDS = ("constant", "gradual", "sudden", "linear")
 """Kinds of global friction change."""
 
 GRADUAL_FACTOR = 1.0 - 1.0 / 2600.0
@@ -84,6 +88,8 @@ SUDDEN_DURATION = 0.21
 """Default duration of ``sudden`` [s]: 10 samples of 0.02 s strictly inside it wherever the onset
 lies (factor 0.628); half a step more than 0.2 s so that rounding of ``j * step_dt`` never moves
 a sample across its end."""
+LINEAR_FACTOR = 0.6
+"""Default final factor of ``linear``."""
 PAPER_SUDDEN_DURATION = 0.2
 """Duration of the paper presets' sudden drop [s]: the research code's window ``lo < t < hi``."""
 
@@ -191,20 +197,26 @@ class FrictionPatch:
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ScheduleState:
-    """Incremental state of a schedule: the latched onset time (``None`` before the onset)."""
+    """Incremental state of a schedule: the latched onset time (``None`` before the onset) and the
+    progress at the onset (``linear`` over a distance)."""
 
     t_on: float | None = None
+    s_on: float | None = None
 
 
 @dataclass(frozen=True)
 class FrictionSchedule:
     """A friction scenario (TOML table ``[scenario]``); see the module docstring for the laws."""
 
-    kind: str = setting("constant", "global change: constant, gradual or sudden", check=one_of(*KINDS))
+    kind: str = setting("constant", "global change: constant, gradual, sudden or linear", check=one_of(*KINDS))
     onset: str = setting("lap>=1", "when the change starts: 't>=SECONDS', 'lap>=N' or 's>=METRES'", check=_check_onset)
-    factor: float | None = setting(None, "factor per step_dt (default: 1-1/2600 gradual, 1-1/22 sudden)", check=in_range(0.0, 1.0e6, lo_open=True))
+    factor: float | None = setting(None, "factor per step_dt (default: 1-1/2600 gradual, 1-1/22 sudden); linear: the final factor (default 0.6)", check=in_range(0.0, 1.0e6, lo_open=True))
     step_dt: float = setting(0.02, "the step the per-step factor refers to [s]", check=positive)
     duration: float | None = setting(None, "how long the change lasts [s] (default: unlimited gradual, 0.21 sudden: 10 steps)", check=lambda v: None if v >= 0 else "must be >= 0")
+    distance: float | None = setting(None, "linear: the fall lasts this much progress after the onset [m] "
+                                     "(instead of a duration)", check=positive)
+    distance_laps: float | None = setting(None, "linear: the fall lasts this many track lengths of progress "
+                                          "after the onset (needs the track length)", check=positive)
     floor: float = setting(0.0, "lowest value of the global factor [-]", check=lambda v: None if v >= 0 else "must be >= 0")
     applies_to: list[str] | tuple[str, ...] = setting(("Df", "Dr"), "parameters scaled (of Bf, Br, Cf, Cr, Df, Dr)", check=_check_names)
     patches: list | tuple = setting((), "friction patches (tables with s_start, s_end, factor, ramp, applies_to)")
@@ -223,6 +235,20 @@ class FrictionSchedule:
         validate(self)
         object.__setattr__(self, "_onset", Onset.parse(self.onset))
         object.__setattr__(self, "_mask", _mask(self.applies_to))
+        self._check_linear()
+
+    def _check_linear(self):
+        spans = [n for n in ("duration", "distance", "distance_laps") if getattr(self, n) is not None]
+        if self.kind != "linear":
+            for n in ("distance", "distance_laps"):
+                if getattr(self, n) is not None:
+                    raise ConfigError(f"FrictionSchedule.{n}: only the kind 'linear' falls over a distance")
+            return
+        if len(spans) != 1:
+            raise ConfigError("FrictionSchedule: kind 'linear' needs exactly one of duration, distance, "
+                              f"distance_laps (got {', '.join(spans) or 'none'})")
+        if self.factor is not None and self.factor > 1.0:
+            raise ConfigError(f"FrictionSchedule.factor = {self.factor}: the final factor of 'linear' must be <= 1")
 
     # -- resolved defaults ----------------------------------------------------------------
     @property
@@ -230,7 +256,8 @@ class FrictionSchedule:
         """The per-``step_dt`` factor in use (kind default when ``factor`` is unset)."""
         if self.factor is not None:
             return float(self.factor)
-        return {"constant": 1.0, "gradual": GRADUAL_FACTOR, "sudden": SUDDEN_FACTOR}[self.kind]
+        return {"constant": 1.0, "gradual": GRADUAL_FACTOR, "sudden": SUDDEN_FACTOR,
+                "linear": LINEAR_FACTOR}[self.kind]
 
     @property
     def active_duration(self) -> float:
@@ -252,7 +279,31 @@ class FrictionSchedule:
         if self.kind == "sudden":
             return np.maximum(self._sudden_factor(t, float(t_on)), self.floor)
         elapsed = np.clip(t - float(t_on), 0.0, self.active_duration)
+        if self.kind == "linear":
+            return self._linear_factor(elapsed / self.active_duration)
         return np.maximum(self.rate ** (elapsed / self.step_dt), self.floor)
+
+    def _linear_factor(self, fraction) -> np.ndarray:
+        """``linear``: 1 at fraction 0 of the fall, ``factor`` from fraction 1 on (bounded by ``floor``)."""
+        fraction = np.clip(np.asarray(fraction, float), 0.0, 1.0)
+        return np.maximum(1.0 - (1.0 - self.rate) * fraction, self.floor)
+
+    def _by_distance(self) -> bool:
+        return self.kind == "linear" and self.duration is None
+
+    def _span_m(self, length) -> float:
+        """The distance of a ``linear`` fall [m] (``distance``, or ``distance_laps`` track lengths)."""
+        if self.distance is not None:
+            return float(self.distance)
+        if length is None or not (length > 0):
+            raise ConfigError("FrictionSchedule.distance_laps needs the track length (simulate with a track)")
+        return float(self.distance_laps) * float(length)
+
+    def _distance_factor(self, s, s_on, length) -> np.ndarray:
+        s = np.asarray(s, float)
+        if s_on is None or np.isnan(s_on):
+            return np.ones_like(s)
+        return self._linear_factor((s - float(s_on)) / self._span_m(length))
 
     def _sudden_factor(self, t: np.ndarray, t_on: float) -> np.ndarray:
         """``factor`` multiplied in once per sample ``j * step_dt`` strictly inside
@@ -282,7 +333,13 @@ class FrictionSchedule:
         """
         t, s, lap = (np.atleast_1d(np.asarray(a, float)) for a in (t, s, lap))
         t_on = self.onset_time(t, s, lap)
-        out = np.where(self._mask, self.global_factor(t, t_on)[:, None], 1.0)  # type: ignore[attr-defined]
+        if self._by_distance():
+            after = np.flatnonzero(t >= t_on) if t_on is not None else np.zeros(0, int)
+            s_on = float(s[after[0]]) if after.size else None
+            g = self._distance_factor(s, s_on, length)
+        else:
+            g = self.global_factor(t, t_on)
+        out = np.where(self._mask, g[:, None], 1.0)  # type: ignore[attr-defined]
         return out * self._patch_factors(s, length)
 
     def start(self) -> ScheduleState:
@@ -293,8 +350,13 @@ class FrictionSchedule:
                 length: float | None = None) -> tuple[ScheduleState, np.ndarray]:
         """One sample of the history: returns the new state and the factors ``(6,)`` at it."""
         if state.t_on is None and bool(self.onset_condition.holds(t, s, lap)):
-            state = ScheduleState(float(t))
-        g = float(self.global_factor(t, state.t_on))
+            state = ScheduleState(float(t), float(s))
+        elif state.t_on is not None and state.s_on is None and t >= state.t_on:  # a time onset
+            state = ScheduleState(state.t_on, float(s))
+        if self._by_distance():
+            g = float(self._distance_factor(s, state.s_on, length))
+        else:
+            g = float(self.global_factor(t, state.t_on))
         out = np.where(self._mask, g, 1.0)  # type: ignore[attr-defined]
         return state, out * self._patch_factors(np.float64(s), length)
 
@@ -315,8 +377,9 @@ class FrictionSchedule:
                              "floor": self.floor, "applies_to": list(self.applies_to)}
         if self.factor is not None:
             d["factor"] = self.factor
-        if self.duration is not None:
-            d["duration"] = self.duration
+        for key in ("duration", "distance", "distance_laps"):
+            if getattr(self, key) is not None:
+                d[key] = getattr(self, key)
         if self.name:
             d["name"] = self.name
         if self.patches:
@@ -368,6 +431,8 @@ _DESCRIPTIONS = {
     "constant": "nominal friction throughout",
     "gradual": "Df, Dr x (1-1/2600) per 0.02 s (~-1.9 %/s) from the completion of lap 1",
     "sudden": "Df, Dr x (1-1/22) at each of the 10 steps after the completion of lap 1 (x0.628)",
+    "linear-decay": "from the completion of lap 1, Df, Dr (the tyres' peak friction) fall linearly to 0.6 x "
+                    "nominal over the next lap's distance, then stay",
     "paper-exp1": "paper Exp. 1: gradual from t = 14.3 s (ETHZ) / 5 s (ETHZMobil)",
     "paper-exp2": "paper Exp. 2: x(1-1/22) at each step in 14.3 < t < 14.5 s (ETHZ) / 10 < t < 10.2 s "
                   "(ETHZMobil): 9 steps, x0.658",
@@ -400,8 +465,10 @@ def scenario_from_name(name: str, track_name: str | None = None) -> FrictionSche
     if name not in _DESCRIPTIONS:
         raise LlampcInputError(f"unknown scenario {name!r}{suggest(name, _DESCRIPTIONS)}; "
                                f"known: {', '.join(_DESCRIPTIONS)}")
-    if name in KINDS:
+    if name in ("constant", "gradual", "sudden"):
         return FrictionSchedule(kind=name, name=name)
+    if name == "linear-decay":
+        return FrictionSchedule(kind="linear", onset="lap>=1", factor=LINEAR_FACTOR, distance_laps=1.0, name=name)
     kind, onsets = _PAPER_ONSETS[name]
     t0 = onsets.get(_track_key(track_name))
     onset = f"t>={t0}" if t0 is not None else "lap>=1"

@@ -1,0 +1,52 @@
+"""The high-fidelity experiment's car: planning and race tables for a full-size vehicle preset.
+
+Until the planner is scale-free (issue 14) a full-size circuit is planned with explicit race-line
+settings: node spacing 2 m, trust region 2 m, length weight 0 (no homotopy), the line kept the car's
+half-width plus :data:`LINE_ALLOWANCE` from each border; speed profiles on a friction grid up to
+1.3 with a cornering analysis up to :data:`V_MAX` m/s.
+"""
+
+from __future__ import annotations
+
+LINE_ALLOWANCE = 0.6
+"""Clearance [m] of the race line beyond the car's half-width (TUM's lines keep about 0.6 m)."""
+CORRIDOR_MARGIN = 0.2
+"""Margin [m] of the MPC corridor beyond the full-size car's half-width."""
+V_MAX = 60.0
+"""Top of the cornering analysis' speed grid [m/s] (the car's top speed is 50.8 m/s)."""
+
+
+def planning_settings(vehicle):
+    """The :class:`~llampc.planning.cache.PlanningSettings` of a full-size circuit for ``vehicle``."""
+    from ..planning.cache import PlanningSettings
+    from ..planning.raceline import RaceLineSettings
+    from ..planning.speed_profile import SpeedProfileSettings
+
+    rl = RaceLineSettings(margin=vehicle.half_width + LINE_ALLOWANCE, step=2.0, trust=2.0, length_weight=0.0,
+                          homotopy=())
+    return PlanningSettings(raceline=rl, speed=SpeedProfileSettings(mu_max=1.3, v_max=V_MAX))
+
+
+def plan_fullsize(track, vehicle, planner_settings=None, progress: bool = False):
+    """``(raceline, library)`` of ``track`` for ``vehicle`` (the min-curvature reference; cached)."""
+    from ..errors import ConfigError
+    from ..planning.cache import plan_track
+
+    if planner_settings is not None and planner_settings.reference != "min-curvature":
+        raise ConfigError(f"[planner].reference = {planner_settings.reference!r}: the {vehicle.name} car plans "
+                          "the min-curvature reference only")
+    return plan_track(track, planning_settings(vehicle), params=vehicle.params, limits=vehicle.limits,
+                      progress=progress)
+
+
+def vehicle_tables(tables: dict, vehicle) -> dict:
+    """``tables`` with the ``[planner]`` defaults of ``vehicle`` (its half-width, corridor margin,
+    the min-curvature reference) where the table does not set them; unchanged for ``orca``."""
+    if vehicle.name == "orca":
+        return tables
+    planner = dict(tables.get("planner", {}))
+    planner.setdefault("half_width", vehicle.half_width)
+    planner.setdefault("boundary_margin", CORRIDOR_MARGIN)
+    planner.setdefault("reference", "min-curvature")
+    planner.setdefault("min_speed", 3.0)
+    return dict(tables, planner=planner)
