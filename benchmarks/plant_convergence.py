@@ -24,7 +24,6 @@ def run(model, method, n, T=4.0):
         if method == "rk4":
             x = model.step(x, u, DT, n)
         else:
-            u = [u[0], u[1] * model.slip_gain(x, u[1])]
             for _ in range(n):
                 x = x + (DT / n) * model.f(x, u)
     return x[[0, 1, 4, 3, 10, 5]]

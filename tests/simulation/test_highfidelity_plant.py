@@ -137,3 +137,26 @@ def test_multibody_plant_refuses_factors_it_cannot_apply():
     pytest.importorskip("vehiclemodels")
     with pytest.raises(LlampcInputError, match="only Df and Dr"):
         make_plant("commonroad-mb", schedule=FrictionSchedule(kind="gradual", applies_to=["Bf"]))
+
+
+def test_fullsize_race_tables_fill_the_cars_defaults_only():
+    from llampc.experiments.highfidelity import MPC_WEIGHTS, SPEED_SCALE, vehicle_tables
+
+    full = get_preset("fullsize")
+    t = vehicle_tables({"planner": {"boundary_margin": 0.5}, "mpc": {"q": 3.0}}, full)
+    assert t["planner"]["half_width"] == full.half_width
+    assert t["planner"]["boundary_margin"] == 0.5  # the user's value is kept
+    assert t["planner"]["speed_scale"] == SPEED_SCALE and t["planner"]["reference"] == "min-curvature"
+    assert t["mpc"]["q"] == 3.0 and t["mpc"]["r_delta"] == MPC_WEIGHTS["r_delta"]
+    assert "speed_scale" not in vehicle_tables({}, full, speed_scale=0.9)["planner"]
+    orca = {"mpc": {"q": 1.0}}
+    assert vehicle_tables(orca, get_preset("orca")) is orca
+
+
+def test_fullsize_planning_settings_are_full_scale():
+    from llampc.experiments.highfidelity import LINE_ALLOWANCE, planning_settings
+
+    ps = planning_settings(get_preset("fullsize"))
+    assert ps.raceline.step == 2.0 and ps.raceline.trust == 2.0 and ps.raceline.length_weight == 0.0
+    assert ps.raceline.margin == pytest.approx(0.805 + LINE_ALLOWANCE)
+    assert ps.speed.v_max >= 50.8  # the car's top speed is inside the cornering analysis

@@ -12,6 +12,17 @@ LINE_ALLOWANCE = 0.6
 """Clearance [m] of the race line beyond the car's half-width (TUM's lines keep about 0.6 m)."""
 CORRIDOR_MARGIN = 0.2
 """Margin [m] of the MPC corridor beyond the full-size car's half-width."""
+MPC_WEIGHTS = {"q": 1.0, "q_terminal": 5.0, "r_delta": 500.0}
+"""The full-size car's MPC weights: position errors [1/m^2] about the ORCA weights (2000) scaled by the
+square of the ratio of the cars' sizes (about 1/40 in length); a steering-increment weight [1/rad^2]
+500 x ORCA's, since a front-wheel angle turns a car at 50 m/s far harder than the 1:43 car at 3 m/s
+(with ORCA's weights, or 50, the closed loop weaves and spins on the straights; see
+benchmarks/README.md)."""
+SPEED_SCALE = 0.85
+"""The full-size car's factor on the planned speed profile when the race keeps the default (the
+bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
+HORIZON = 30
+"""The MPC horizon [steps] of a full-size race configuration (0.6 s; set the race's ``horizon``)."""
 V_MAX = 60.0
 """Top of the cornering analysis' speed grid [m/s] (the car's top speed is 50.8 m/s)."""
 
@@ -39,9 +50,11 @@ def plan_fullsize(track, vehicle, planner_settings=None, progress: bool = False)
                       progress=progress)
 
 
-def vehicle_tables(tables: dict, vehicle) -> dict:
-    """``tables`` with the ``[planner]`` defaults of ``vehicle`` (its half-width, corridor margin,
-    the min-curvature reference) where the table does not set them; unchanged for ``orca``."""
+def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> dict:
+    """``tables`` with the ``[planner]`` and ``[mpc]`` defaults of ``vehicle`` (its half-width,
+    corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, and :data:`SPEED_SCALE`
+    when the race's ``speed_scale`` is the default 1) where the tables do not set them; unchanged
+    for ``orca``."""
     if vehicle.name == "orca":
         return tables
     planner = dict(tables.get("planner", {}))
@@ -49,4 +62,9 @@ def vehicle_tables(tables: dict, vehicle) -> dict:
     planner.setdefault("boundary_margin", CORRIDOR_MARGIN)
     planner.setdefault("reference", "min-curvature")
     planner.setdefault("min_speed", 3.0)
-    return dict(tables, planner=planner)
+    if speed_scale is None or speed_scale == 1.0:  # the race's default speed scale: the car's own
+        planner.setdefault("speed_scale", SPEED_SCALE)
+    mpc = dict(tables.get("mpc", {}))
+    for key, value in MPC_WEIGHTS.items():
+        mpc.setdefault(key, value)
+    return dict(tables, planner=planner, mpc=mpc)

@@ -484,7 +484,7 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     if vehicle.name != "orca":
         from .highfidelity import vehicle_tables
 
-        tables = vehicle_tables(tables, vehicle)
+        tables = vehicle_tables(tables, vehicle, settings.speed_scale)
     track = track if track is not None else load_track(settings.track or DEFAULT_TRACK)
     check_setup(settings, tables, track)
     if "scenario" in tables:

@@ -10,9 +10,9 @@ Input mapping (the controller commands ``u = [d, delta]`` of the dynamic bicycle
 * ``d`` in ``[-1, 1]`` is the demanded longitudinal acceleration as a fraction of the car's
   ``a_max``: ``a = d a_max``; the model's own acceleration constraints (its power limit above
   ``v_switch``, its top speed) then act inside it;
-* the car's ABS and traction control (the plant's, :meth:`MBModel.slip_gain`) reduce the demanded
-  acceleration while a wheel's longitudinal slip exceeds 5 % (the model has none: full braking
-  locks its wheels, full throttle at low speed spins the rear ones);
+* the car's ABS and traction control (the plant's, :meth:`MBModel.wheel_gains`) reduce each
+  wheel's brake or drive torque while its longitudinal slip exceeds 5 % (the model has none: full
+  braking locks its wheels, full throttle at low speed spins the rear ones);
 * ``delta`` is the demanded front-wheel angle; after the box and rate limits of the preset (the
   car's steering range and its steering-velocity limit ``v_max``) the plant's steering velocity is
   ``(delta - delta_plant) / dt``, so the wheels reach the command at the end of the period.
@@ -106,24 +106,33 @@ class MBModel:
         return np.array(self._init([x, y, delta, v, psi, omega, beta], self.p), float)
 
     def f(self, x, u) -> np.ndarray:
-        return np.array(self._rhs(x, u, self.p), float)
+        """The right-hand side with the car's per-wheel ABS and traction control (:meth:`wheel_gains`)."""
+        xdot = np.array(self._rhs(x, u, self.p), float)
+        acc = float(u[1])
+        if acc != 0.0:
+            from vehiclemodels.utils.acceleration_constraints import (
+                acceleration_constraints,
+            )
 
-    def slip_gain(self, x, acc: float) -> float:
-        """ABS / traction control: the fraction of the demanded acceleration ``acc`` applied at state
-        ``x``, 1 while every wheel's longitudinal slip is below :data:`SLIP_START`, falling linearly
-        to 0 at :data:`SLIP_END` (the wheel locking under braking, spinning under drive)."""
+            acc = acceleration_constraints(float(x[3]), acc, self.p.longitudinal)
+            split = self.p.T_sb if acc < 0 else self.p.T_se
+            shares = 0.5 * np.array([split, split, 1.0 - split, 1.0 - split])
+            torque = shares * self.p.m * self.p.R_w * acc  # the model's torque on each wheel
+            xdot[23:27] += (self.wheel_gains(x, acc) - 1.0) * torque / self.p.I_y_w
+        return xdot
+
+    def wheel_gains(self, x, acc: float) -> np.ndarray:
+        """ABS / traction control per wheel: the fraction of its brake or drive torque each wheel gets,
+        1 while its longitudinal slip is below :data:`SLIP_START`, falling linearly to 0 at
+        :data:`SLIP_END` (locking under braking, spinning under drive)."""
         v = max(float(x[3]), 1.0)
-        slips = 1.0 - self.p.R_w * x[23:27] / v  # > 0 braking, < 0 driving
-        worst = float(np.max(slips)) if acc < 0 else -float(np.min(slips))
-        return min(max((SLIP_END - worst) / (SLIP_END - SLIP_START), 0.0), 1.0)
+        slips = 1.0 - self.p.R_w * np.asarray(x[23:27]) / v  # > 0 braking, < 0 driving
+        worst = slips if acc < 0 else -slips
+        return np.clip((SLIP_END - worst) / (SLIP_END - SLIP_START), 0.0, 1.0)
 
     def step(self, x, u, dt: float, substeps: int) -> np.ndarray:
-        """RK4 over ``dt`` in ``substeps`` steps with the input ``u = [steering velocity, acceleration]``,
-        the acceleration limited by :meth:`slip_gain` at the start of the period (an ABS sampled with
-        the control period)."""
+        """RK4 over ``dt`` in ``substeps`` steps with the input ``u = [steering velocity, acceleration]``."""
         h = dt / substeps
-        if u[1] != 0.0:
-            u = [u[0], u[1] * self.slip_gain(x, u[1])]
         for _ in range(substeps):
             k1 = self.f(x, u)
             k2 = self.f(x + 0.5 * h * k1, u)

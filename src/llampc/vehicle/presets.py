@@ -50,7 +50,7 @@ class VehiclePreset:
 
 FULLSIZE = VehicleParams(
     lf=1.156, lr=1.423, m=1093.3, Iz=1791.6,  # CommonRoad vehicle 2 (a, b, m, I_z)
-    Cm1=8866.0, Cm2=0.0, Cr0=0.0, Cr2=0.0,  # fitted drive law: ABS braking, no resistance (coasting)
+    Cm1=10748.0, Cm2=0.0, Cr0=0.0, Cr2=0.0,  # fitted drive law: ABS braking, no resistance (coasting)
     Bf=19.19, Br=18.74, Cf=1.3507, Cr=1.3507, Df=6206.0, Dr=5041.0,  # cornering fit + tyre peaks
 )
 """Nominal bicycle of the full-size car (``benchmarks/fit_fullsize.py``): the drive law and the axles'
