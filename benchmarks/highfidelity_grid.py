@@ -1,8 +1,8 @@
 """The high-fidelity experiment (issue 16): LLA-MPC, nominal MPC and the Oracle on the full-size TUM
 circuits, on the CommonRoad multibody plant (``plant = "commonroad-mb"``), scenario ``linear-decay``.
 
-Each race is written as a run folder (``summary.json``, ``trace.csv``, ``trajectory.png`` coloured by
-speed, ``mu.png`` estimate against truth, ``speed.png``) under ``OUT/runs/``; ``OUT/table.md`` and
+Each race is written as a run folder (``summary.json``, ``metrics.json``, ``trajectory.png`` coloured
+by speed on the circuit map, ``mu.png`` estimate against truth) under ``OUT/runs/``; ``OUT/table.md`` and
 ``OUT/results.csv`` collect the metrics of every run folder present (runs already there are kept, so
 the grid can be grown). Races run one at a time.
 
@@ -30,7 +30,8 @@ SHARED = Path(os.environ.get("LLAMPC_SHARED", "/work/shared"))
 def settings(track: str, controller: str, seed: int, laps: int, bank_size: int) -> RaceSettings:
     return RaceSettings(track=str(SHARED / "tracks" / "tum" / f"{track}.csv"), controller=controller,
                         scenario="linear-decay", laps=laps, seed=seed, plant="commonroad-mb", plant_substeps=4,
-                        horizon=HORIZON, bank_size=bank_size, max_time=150.0 * laps)
+                        horizon=HORIZON, bank_size=bank_size, max_time=200.0 * laps, model_top_k=100,
+                        window=25)
 
 
 def mu_error_after_change(trace, settle_s: float = 2.0) -> float | None:
@@ -43,14 +44,17 @@ def mu_error_after_change(trace, settle_s: float = 2.0) -> float | None:
     return float(np.mean(np.abs(me[keep] - mt[keep]))) if keep.any() else None
 
 
+def slim(run_dir: Path, trace) -> None:
+    """Keep a committed run folder small: the mu error after the change in ``metrics.json``, the
+    summary, ``mu.png`` and ``trajectory.png``; not the trace (megabytes) nor ``speed.png``."""
+    (run_dir / "metrics.json").write_text(json.dumps({"mu_err_after_2s": mu_error_after_change(trace)}) + "\n")
+    for name in ("trace.csv", "speed.png"):
+        (run_dir / name).unlink(missing_ok=True)
+
+
 def row(run_dir: Path) -> dict:
     s = json.loads((run_dir / "summary.json").read_text())
-    with open(run_dir / "trace.csv") as f:
-        trace = {k: [] for k in ("t", "mu_true", "mu_est")}
-        for r in csv.DictReader(f):
-            for k in trace:
-                trace[k].append(float(r[k]) if r[k] not in ("", "nan") else np.nan)
-    err = mu_error_after_change(trace)
+    err = json.loads((run_dir / "metrics.json").read_text())["mu_err_after_2s"]
     return dict(track=s["track"], controller=s["controller"], seed=s["seed"], end=s["end_reason"],
                 laps=" ".join(f"{x:.2f}" for x in s["lap_times_s"]), race_s=s["race_time_s"],
                 off_track_s=s["violation_time_s"], mean_dev_m=s["mean_deviation_m"],
@@ -92,6 +96,7 @@ def main():
                 t0 = time.perf_counter()
                 result = run_race(settings(track, controller, seed, args.laps, args.bank_size))
                 write_outputs(result, run_dir)
+                slim(run_dir, result.trace)
                 s = result.summary
                 print(f"{track} {controller} s{seed}: {s['end_reason']}, laps {s['lap_times_s']}, off "
                       f"{s['violation_time_s']:.2f} s, wall {time.perf_counter() - t0:.0f} s", flush=True)

@@ -59,7 +59,7 @@ def test_every_race_option_has_help_and_the_settings_default(capsys, monkeypatch
             assert default_matches(m.group(1), f.default), (option, m.group(1), f.default)
         elif option in ("--config", "--out"):
             assert "[default: " in text, option
-    assert settings_options == 15      # track ... mpc_solver: every option that sets a RaceSettings field
+    assert settings_options == 16      # track ... mpc_solver, plant: every option that sets a RaceSettings field
 
 
 def test_one_lap_with_a_lap_onset_warns_and_the_friction_indeed_stays(capsys, tmp_path):

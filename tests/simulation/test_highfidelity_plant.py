@@ -159,4 +159,4 @@ def test_fullsize_planning_settings_are_full_scale():
     ps = planning_settings(get_preset("fullsize"))
     assert ps.raceline.step == 2.0 and ps.raceline.trust == 2.0 and ps.raceline.length_weight == 0.0
     assert ps.raceline.margin == pytest.approx(0.805 + LINE_ALLOWANCE)
-    assert ps.speed.v_max >= 50.8  # the car's top speed is inside the cornering analysis
+    assert 40.0 <= ps.speed.v_max <= 50.8  # the planned speeds stay below the car's top speed

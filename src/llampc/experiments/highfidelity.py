@@ -12,19 +12,21 @@ LINE_ALLOWANCE = 0.6
 """Clearance [m] of the race line beyond the car's half-width (TUM's lines keep about 0.6 m)."""
 CORRIDOR_MARGIN = 0.2
 """Margin [m] of the MPC corridor beyond the full-size car's half-width."""
-MPC_WEIGHTS = {"q": 1.0, "q_terminal": 5.0, "r_delta": 500.0}
+MPC_WEIGHTS = {"q": 1.0, "q_terminal": 5.0, "r_delta": 3000.0}
 """The full-size car's MPC weights: position errors [1/m^2] about the ORCA weights (2000) scaled by the
 square of the ratio of the cars' sizes (about 1/40 in length); a steering-increment weight [1/rad^2]
-500 x ORCA's, since a front-wheel angle turns a car at 50 m/s far harder than the 1:43 car at 3 m/s
-(with ORCA's weights, or 50, the closed loop weaves and spins on the straights; see
+3000 x ORCA's, since a front-wheel angle turns a car at 40 m/s far harder than the 1:43 car at 3 m/s
+(with ORCA's weights, 50 or 500, the closed loop weaves and spins on the straights; see
 benchmarks/README.md)."""
 SPEED_SCALE = 0.85
 """The full-size car's factor on the planned speed profile when the race keeps the default (the
 bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
 HORIZON = 30
 """The MPC horizon [steps] of a full-size race configuration (0.6 s; set the race's ``horizon``)."""
-V_MAX = 60.0
-"""Top of the cornering analysis' speed grid [m/s] (the car's top speed is 50.8 m/s)."""
+V_MAX = 50.0
+"""Top of the cornering analysis' speed grid [m/s], which caps the planned speed (times the speed
+scale: 42.5 m/s). The car's top speed is 50.8 m/s; near it the closed loop on the multibody plant
+was seen to lose the car on a straight (benchmarks/README.md)."""
 
 
 def planning_settings(vehicle):

@@ -482,8 +482,10 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     check_memory(settings)
     vehicle = plant_vehicle(settings.plant)
     if vehicle.name != "orca":
+        from ..simulation.commonroad import vehicle_parameters
         from .highfidelity import vehicle_tables
 
+        vehicle_parameters(vehicle.commonroad_vehicle)  # the optional extra is there, before planning
         tables = vehicle_tables(tables, vehicle, settings.speed_scale)
     track = track if track is not None else load_track(settings.track or DEFAULT_TRACK)
     check_setup(settings, tables, track)

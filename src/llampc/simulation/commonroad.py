@@ -265,7 +265,9 @@ class CommonRoadPlant:
         with np.errstate(all="ignore"):
             mb = self.model.step(self._mb, self.mb_input(u), self.dt, self.substeps)
         if not np.all(np.isfinite(mb)):
-            raise SimulationError(f"non-finite multibody state at t = {self.t + self.dt:.3f} s (step {self._k})")
+            raise SimulationError(f"non-finite multibody state at t = {self.t + self.dt:.3f} s (step {self._k}): "
+                                  f"the car was sliding at vx {self._mb[3]:.1f}, vy {self._mb[10]:.1f} m/s "
+                                  "(the model's wheel slip is undefined once a wheel moves sideways)")
         x_prev, x_next = self._mb[list(_BODY)], mb[list(_BODY)]
         s_prev = self._s
         if self._progress is not None:

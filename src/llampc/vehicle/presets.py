@@ -58,9 +58,10 @@ cornering stiffness ``B C D`` are fitted to the plant; the shape ``C`` is the ty
 peaks ``D`` are its ``p_dy1`` times the static axle loads (the cornering ramps spin the car before
 the fit can identify the peaks); ``B`` follows from the fitted stiffness. ``mu`` = 1.049."""
 
-FULLSIZE_LIMITS = InputLimits(d_min=-1.0, d_max=1.0, delta_max=0.5, delta_rate_max=0.4)
-"""Limits of the full-size car: ``d`` in ``[-1, 1]`` (of 11.5 m/s^2), the front wheels within
-0.5 rad (the car allows 1.066; racing never needs more) at most 0.4 rad/s (the car's limit)."""
+FULLSIZE_LIMITS = InputLimits(d_min=-0.6, d_max=1.0, delta_max=0.5, delta_rate_max=0.4)
+"""Limits of the full-size car: ``d`` in ``[-0.6, 1]`` (of 11.5 m/s^2: braking up to 6.9 m/s^2, which
+leaves the tyres lateral grip while braking into a turn: the bicycle knows no combined slip), the
+front wheels within 0.5 rad (the car allows 1.066) at most 0.4 rad/s (the car's limit)."""
 
 PRESETS = {
     "orca": VehiclePreset("orca", ORCA, ORCA_LIMITS, ORCA_HALF_WIDTH, 0.0475),
