@@ -1,0 +1,72 @@
+"""The high-fidelity experiment's car: planning and race tables for a full-size vehicle preset.
+
+Until the planner is scale-free (issue 14) a full-size circuit is planned with explicit race-line
+settings: node spacing 2 m, trust region 2 m, length weight 0 (no homotopy), the line kept the car's
+half-width plus :data:`LINE_ALLOWANCE` from each border; speed profiles on a friction grid up to
+1.3 with a cornering analysis up to :data:`V_MAX` m/s.
+"""
+
+from __future__ import annotations
+
+LINE_ALLOWANCE = 0.6
+"""Clearance [m] of the race line beyond the car's half-width (TUM's lines keep about 0.6 m)."""
+CORRIDOR_MARGIN = 0.2
+"""Margin [m] of the MPC corridor beyond the full-size car's half-width."""
+MPC_WEIGHTS = {"q": 1.0, "q_terminal": 5.0, "r_delta": 3000.0}
+"""The full-size car's MPC weights: position errors [1/m^2] about the ORCA weights (2000) scaled by the
+square of the ratio of the cars' sizes (about 1/40 in length); a steering-increment weight [1/rad^2]
+3000 x ORCA's, since a front-wheel angle turns a car at 40 m/s far harder than the 1:43 car at 3 m/s
+(with ORCA's weights, 50 or 500, the closed loop weaves and spins on the straights; see
+benchmarks/README.md)."""
+SPEED_SCALE = 0.85
+"""The full-size car's factor on the planned speed profile when the race keeps the default (the
+bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
+HORIZON = 30
+"""The MPC horizon [steps] of a full-size race configuration (0.6 s; set the race's ``horizon``)."""
+V_MAX = 50.0
+"""Top of the cornering analysis' speed grid [m/s], which caps the planned speed (times the speed
+scale: 42.5 m/s). The car's top speed is 50.8 m/s; near it the closed loop on the multibody plant
+was seen to lose the car on a straight (benchmarks/README.md)."""
+
+
+def planning_settings(vehicle):
+    """The :class:`~llampc.planning.cache.PlanningSettings` of a full-size circuit for ``vehicle``."""
+    from ..planning.cache import PlanningSettings
+    from ..planning.raceline import RaceLineSettings
+    from ..planning.speed_profile import SpeedProfileSettings
+
+    rl = RaceLineSettings(margin=vehicle.half_width + LINE_ALLOWANCE, step=2.0, trust=2.0, length_weight=0.0,
+                          homotopy=())
+    return PlanningSettings(raceline=rl, speed=SpeedProfileSettings(mu_max=1.3, v_max=V_MAX))
+
+
+def plan_fullsize(track, vehicle, planner_settings=None, progress: bool = False):
+    """``(raceline, library)`` of ``track`` for ``vehicle`` (the min-curvature reference; cached)."""
+    from ..errors import ConfigError
+    from ..planning.cache import plan_track
+
+    if planner_settings is not None and planner_settings.reference != "min-curvature":
+        raise ConfigError(f"[planner].reference = {planner_settings.reference!r}: the {vehicle.name} car plans "
+                          "the min-curvature reference only")
+    return plan_track(track, planning_settings(vehicle), params=vehicle.params, limits=vehicle.limits,
+                      progress=progress)
+
+
+def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> dict:
+    """``tables`` with the ``[planner]`` and ``[mpc]`` defaults of ``vehicle`` (its half-width,
+    corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, and :data:`SPEED_SCALE`
+    when the race's ``speed_scale`` is the default 1) where the tables do not set them; unchanged
+    for ``orca``."""
+    if vehicle.name == "orca":
+        return tables
+    planner = dict(tables.get("planner", {}))
+    planner.setdefault("half_width", vehicle.half_width)
+    planner.setdefault("boundary_margin", CORRIDOR_MARGIN)
+    planner.setdefault("reference", "min-curvature")
+    planner.setdefault("min_speed", 3.0)
+    if speed_scale is None or speed_scale == 1.0:  # the race's default speed scale: the car's own
+        planner.setdefault("speed_scale", SPEED_SCALE)
+    mpc = dict(tables.get("mpc", {}))
+    for key, value in MPC_WEIGHTS.items():
+        mpc.setdefault(key, value)
+    return dict(tables, planner=planner, mpc=mpc)
