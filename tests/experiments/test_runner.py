@@ -242,3 +242,10 @@ def test_race_progress_reaches_a_log_as_lines(capsys):
     assert lines[-1].startswith("race oval nominal: 100%") and "lap 1/1, t 0.40 s" in lines[-1]
     run_race(dataclasses.replace(FAST, controller="nominal", max_time=0.1))
     assert capsys.readouterr().err == ""                     # progress is off by default
+
+
+def test_default_time_limit_is_20_s_per_lap_or_a_lap_at_1_m_per_s_on_long_tracks():
+    s = RaceSettings(laps=3)
+    assert s.time_limit_on(17.0) == 60.0 and s.time_limit_on(2300.0) == 3 * 2300.0
+    assert s.run_steps_on(2300.0) == 3 * 2300 * 50
+    assert RaceSettings(laps=3, max_time=7.0).time_limit_on(2300.0) == 7.0   # an explicit limit is kept

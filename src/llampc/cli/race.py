@@ -110,16 +110,17 @@ def _schedule(settings, tables, track):
 def friction_never_changes(settings, schedule, track_length: float) -> str | None:
     """Why the global friction change of ``schedule`` cannot start before the race ends, or ``None``.
 
-    The race ends when ``settings.laps`` laps are completed or at ``settings.time_limit``; an onset
+    The race ends when ``settings.laps`` laps are completed or at ``settings.time_limit_on(track_length)``; an onset
     ``lap>=N`` with ``N >= laps`` (the default ``sudden``/``gradual`` with ``--laps 1``), ``t>=T``
-    with ``T >= time_limit`` or ``s>=S`` with ``S >= laps x length`` is never reached.
+    with ``T >= time_limit_on(track_length)`` or ``s>=S`` with ``S >= laps x length`` is never reached.
     """
     if schedule.kind == "constant":
         return None
     on = schedule.onset_condition
     end = {"lap": (settings.laps, f"the race ends when lap {settings.laps} is completed",
                    f"--laps {int(on.value) + 1} or more"),
-           "t": (settings.time_limit, f"the time limit is {settings.time_limit:g} s", "a larger --max-time"),
+           "t": (settings.time_limit_on(track_length), f"the time limit is {settings.time_limit_on(track_length):g} s",
+                 "a larger --max-time"),
            "s": (settings.laps * track_length, f"{settings.laps} lap(s) are {settings.laps * track_length:.1f} m",
                  "more --laps")}[on.variable]
     if on.value < end[0]:

@@ -45,6 +45,10 @@ def _check_noise(v):
     return None
 
 
+LAP_LIMIT_SPEED = 1.0
+"""Speed [m/s] of the time limit per lap on long tracks (see :meth:`RaceSettings.time_limit_on`)."""
+
+
 @dataclass(frozen=True)
 class RaceSettings:
     """One race."""
@@ -65,7 +69,8 @@ class RaceSettings:
                                 "the mean of mu_top_k models (the estimator's own default, 0.3, is for the "
                                 "paper's single model: see benchmarks/README.md)",
                            check=in_range(0.0, 1.0, lo_open=True))
-    max_time: float = setting(0.0, "time limit [s] (0 = 20 s per lap)", check=non_negative)
+    max_time: float = setting(0.0, "time limit [s] (0 = 20 s per lap, or on a long track the time to drive its "
+                                   "laps at 1 m/s)", check=non_negative)
     state_noise: list[float] | None = setting(None, "std. dev. of Gaussian noise on the observed "
                                               "[x, y, psi, vx, vy, omega] (not on the plant)", check=_check_noise)
     bank_backend: str = setting("auto", "bank kernel backend: auto | c | numpy32 | numpy64", check=one_of("auto", "c", "numpy32", "numpy64"))
@@ -99,13 +104,24 @@ class RaceSettings:
 
     @property
     def time_limit(self) -> float:
-        """The time limit of the race [s]: ``max_time``, or 20 s per lap when it is 0."""
+        """The time limit of the race [s] on a track of at most ``20 m x LAP_LIMIT_SPEED``: ``max_time``, or
+        20 s per lap when it is 0 (:meth:`time_limit_on` for a given track)."""
         return self.max_time or 20.0 * self.laps
+
+    def time_limit_on(self, track_length: float) -> float:
+        """The time limit [s] on a track of ``track_length`` [m]: ``max_time``, or per lap 20 s or the time
+        to drive the lap at :data:`LAP_LIMIT_SPEED`, whichever is longer (a full-size circuit's laps
+        take minutes)."""
+        return self.max_time or self.laps * max(20.0, float(track_length) / LAP_LIMIT_SPEED)
 
     @property
     def run_steps(self) -> int:
         """The most control steps the race can take: ``ceil(time_limit / dt)``."""
         return int(math.ceil(self.time_limit / self.dt - 1e-9))
+
+    def run_steps_on(self, track_length: float) -> int:
+        """The most control steps on a track of ``track_length`` [m]: ``ceil(time_limit_on / dt)``."""
+        return int(math.ceil(self.time_limit_on(track_length) / self.dt - 1e-9))
 
 
 # -- resources and tables, checked before anything is built --------------------------------------
@@ -546,7 +562,7 @@ class _RaceProgress:
     def __init__(self, reporter, settings: RaceSettings, length: float):
         self._update, self._shown, self._next = reporter.update, 0, 1.0
         self._per_m = self.SCALE / (settings.laps * length)
-        self._per_s = self.SCALE / settings.time_limit
+        self._per_s = self.SCALE / settings.time_limit_on(length)
 
     def __call__(self, res) -> None:
         by_s, by_t = res.s * self._per_m, res.t * self._per_s
@@ -585,7 +601,7 @@ def _drive(settings: RaceSettings, race: _Race, recorder: TraceRecorder, tick, o
     end = RaceEnd(settings, race.track)
     x, u_prev = race.x0.copy(), np.zeros(2)
     truth = Truth(sim.true_theta(), sim.true_mu(), sim.params) if controller.needs_truth else None
-    for k in range(settings.run_steps):
+    for k in range(settings.run_steps_on(race.track.length)):
         x_obs = x if noise is None else x + noise * rng.standard_normal(6)
         if observe is not None:
             x_obs = np.asarray(observe(k, np.array(x_obs, float)), float)
