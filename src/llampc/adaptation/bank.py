@@ -40,6 +40,16 @@ from ..vehicle import (
 MAX_BANK = 10**7
 """Largest bank :func:`sample_bank` accepts (memory is ``O(N)``: 64 bytes of ``theta`` per model)."""
 
+PAPER_PRIOR = (0.1, 2.5)
+"""The paper's honest prior: every parameter of ``theta`` uniform in this range x nominal (LLA-MPC "only
+assumes some knowledge of [the parameters'] ranges", +-150 % around the actual values, kept positive)."""
+
+PRIORS = {
+    "default": {n: ((0.3, 1.3) if n in ("Df", "Dr") else (0.9, 1.1)) for n in THETA_NAMES},
+    "paper": {n: PAPER_PRIOR for n in THETA_NAMES},
+}
+"""Named presets of :class:`BankBounds` (``prior``): relative bounds per parameter."""
+
 _POSITIVE = ("Bf", "Br", "Cf", "Cr", "Df", "Dr")
 """Parameters that must stay > 0 for the physics to make sense (tyre stiffness, shape, peak force)."""
 
@@ -70,20 +80,34 @@ class BankBounds:
     ``mode="relative"``: factors of the nominal value (``nominal`` below, default ORCA);
     ``mode="absolute"``: values in the units of :class:`~llampc.vehicle.VehicleParams`.
     Validated: ``lo <= hi``, both finite and >= 0, and ``lo > 0`` for ``Bf, Br, Cf, Cr, Df, Dr``.
+    A bound not given comes from the preset ``prior`` (:data:`PRIORS`; relative mode only):
+    ``BankBounds(prior="paper")`` is the paper's honest prior, ``BankBounds(prior="paper", Df=(0.2, 2))``
+    the same with ``Df`` set explicitly.
     """
 
-    Bf: tuple[float, float] = _bound((0.9, 1.1), "Bf [1/rad]")
-    Br: tuple[float, float] = _bound((0.9, 1.1), "Br [1/rad]")
-    Cf: tuple[float, float] = _bound((0.9, 1.1), "Cf [-]")
-    Cr: tuple[float, float] = _bound((0.9, 1.1), "Cr [-]")
-    Df: tuple[float, float] = _bound((0.3, 1.3), "Df [N]")
-    Dr: tuple[float, float] = _bound((0.3, 1.3), "Dr [N]")
-    Cr0: tuple[float, float] = _bound((0.9, 1.1), "Cr0 [N]")
-    Cr2: tuple[float, float] = _bound((0.9, 1.1), "Cr2 [N s^2/m^2]")
+    Bf: tuple[float, float] | None = _bound(None, "Bf [1/rad]")
+    Br: tuple[float, float] | None = _bound(None, "Br [1/rad]")
+    Cf: tuple[float, float] | None = _bound(None, "Cf [-]")
+    Cr: tuple[float, float] | None = _bound(None, "Cr [-]")
+    Df: tuple[float, float] | None = _bound(None, "Df [N]")
+    Dr: tuple[float, float] | None = _bound(None, "Dr [N]")
+    Cr0: tuple[float, float] | None = _bound(None, "Cr0 [N]")
+    Cr2: tuple[float, float] | None = _bound(None, "Cr2 [N s^2/m^2]")
     mode: str = setting("relative", "'relative' (factors of nominal) or 'absolute'",
                         check=one_of("relative", "absolute"))
+    prior: str = setting("default", "preset of the bounds not given explicitly: 'default' (Df, Dr [0.3, 1.3], the "
+                         "other six [0.9, 1.1] x nominal) or 'paper' (all eight [0.1, 2.5] x nominal, the paper's "
+                         "'ranges only' premise); a relative preset, so 'paper' needs mode 'relative' unless "
+                         "all eight bounds are given", check=one_of(*PRIORS))
 
     def __post_init__(self):
+        validate(self)
+        missing = [n for n in THETA_NAMES if getattr(self, n) is None]
+        if missing and self.mode != "relative":
+            raise LlampcInputError(f"BankBounds: the presets are relative (factors of nominal): with mode "
+                                   f"'absolute' give all eight bounds (missing: {', '.join(missing)})")
+        for name in missing:  # the preset's bound (a relative one)
+            object.__setattr__(self, name, PRIORS[self.prior][name])
         for name in THETA_NAMES:  # TOML gives lists; store tuples of floats
             v = getattr(self, name)
             try:
@@ -182,6 +206,25 @@ class ModelBank:
         mu = friction_coefficient(self.theta[:, 4], self.theta[:, 5], self.consts[2])
         mu.flags.writeable = False
         return mu
+
+    def replace_rows(self, rows: np.ndarray, theta: np.ndarray) -> None:
+        """Overwrite the parameter sets of models ``rows (m,)`` with ``theta (m, 8)`` in place (bank
+        refinement, :mod:`llampc.adaptation.refine`); ``mu`` follows. The kernels keep their own copy:
+        use :meth:`llampc.adaptation.LookBack.replace_models`, which updates both."""
+        theta = np.asarray(theta, np.float64)
+        rows = np.asarray(rows, np.int64)
+        if theta.shape != (rows.size, NTHETA) or not np.all(np.isfinite(theta)):
+            raise LlampcInputError(f"ModelBank.replace_rows needs finite theta of shape ({rows.size}, {NTHETA})")
+        self.theta.flags.writeable = True
+        try:
+            self.theta[rows] = theta
+        finally:
+            self.theta.flags.writeable = False
+        if "mu" in self.__dict__:
+            mu = self.__dict__["mu"]
+            mu.flags.writeable = True
+            mu[rows] = friction_coefficient(theta[:, 4], theta[:, 5], self.consts[2])
+            mu.flags.writeable = False
 
     def groups(self) -> list[tuple[str, np.ndarray]]:
         """``(structure name, indices (n_s,))`` for every structure present in the bank."""
