@@ -49,6 +49,9 @@ class FrictionEstimator:
         """The current estimate ``mu_k``."""
         self.mu_bar: float | None = None
         """The last raw estimate ``mu_bar_k`` (None before the first selection)."""
+        self.mu_std = float("nan")
+        """Standard deviation of ``mu`` over the ``K`` best models at the last :meth:`update_from` (0 for
+        ``K = 1``; NaN before the first selection)."""
 
     def update(self, mu_bar: float | None) -> float:
         """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``)."""
@@ -60,13 +63,17 @@ class FrictionEstimator:
 
     def update_from(self, lookback) -> float:
         """One step from a :class:`~llampc.adaptation.LookBack`: mean ``mu`` of its ``K`` best models."""
+        self.mu_std = float("nan")
         if not lookback.ready:
             return self.update(None)
         if self.K == 1:  # the mean of one value is that value
             best = lookback.best
+            self.mu_std = float("nan") if best is None else 0.0
             return self.update(None if best is None else float(lookback.bank.mu[best]))
         idx = lookback.best_k(self.K)
         if idx.size == 0:
             return self.update(None)
         mu = lookback.bank.mu.take(idx)
-        return self.update(float(np.add.reduce(mu) / mu.size))  # np.mean's arithmetic: pairwise sum, one division
+        mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
+        self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
+        return self.update(mean)

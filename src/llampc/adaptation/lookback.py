@@ -201,6 +201,37 @@ class LookBack:
         e[self._bad > 0] = np.inf
         return e
 
+    @property
+    def newest_errors(self) -> np.ndarray:
+        """The errors of the last accepted sample, ``(N,)`` in the kernel's dtype (``+inf`` for
+        non-finite ones; a view of the ring: copy it to keep it)."""
+        return self._ring[(self._pos - 1) % self.window]
+
+    def replace_models(self, rows, theta, parents) -> None:
+        """Bank refinement: models ``rows (m,)`` get the parameters ``theta (m, 8)`` (bank and kernel)
+        and *inherit the window of* ``parents (m,)``: their ring entries, sums and exclusion counts
+        (the bookkeeping stays exact; the inherited errors stand for the new models' own until they
+        have left the window). Drops a prepared prediction and the fused top-K; :attr:`best` is
+        recomputed."""
+        rows = np.asarray(rows, np.int64)
+        parents = np.asarray(parents, np.int64)
+        if rows.shape != parents.shape:
+            raise LlampcInputError("LookBack.replace_models: rows and parents must have the same shape")
+        self.bank.replace_rows(rows, theta)
+        self.kernel.set_rows(rows, self.bank.theta[rows])
+        if self._fused is not None and not self._fused.fused_window:
+            raise LlampcInputError("LookBack.replace_models: a parameter overflows the kernel's float32")
+        cols = self._ring[:, parents]
+        self._ring[:, rows] = cols
+        self._sum[rows] = self._sum[parents]
+        self._bad[rows] = self._bad[parents]
+        if self._bad[rows].any():
+            self._row_bad |= ~np.isfinite(cols).all(axis=1)
+        self._prep_key = None
+        self._topk_cache = None
+        if self.count >= self.window:
+            self.best = self._select()
+
     # -- preparation phase ---------------------------------------------------------------------
     @property
     def can_prepare(self) -> bool:

@@ -14,6 +14,7 @@ parameters and the friction estimate come from:
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -55,6 +56,9 @@ class StepDiagnostics:
     """Per-step diagnostics of a controller (the race runner records them)."""
 
     mu_est: float = float("nan")
+    mu_std: float = float("nan")
+    """Spread (standard deviation) of the friction estimate: of the posterior with bank refinement,
+    else of ``mu`` over the K best models of the window; NaN where none is computed."""
     model_index: int = -1
     mpc_cost: float = float("nan")
     mpc_success: bool = True
@@ -154,7 +158,9 @@ class MPCController(Controller):
             pred = self._x_pred if self._x_pred is not None else np.zeros(6)
             x = np.where(np.isfinite(x), x, pred)
             diag.obs_substituted = True
-        ref = self.planner.reference(x, mu)
+        # the spread only where there is one (PlannerSettings.mu_quantile; other planners take x, mu)
+        ref = (self.planner.reference(x, mu, diag.mu_std) if math.isfinite(diag.mu_std)
+               else self.planner.reference(x, mu))
         t1 = time.perf_counter()
         res = self.nmpc.solve(x, obs.u_prev, ref.xy, ref.corridor, p)
         t2 = time.perf_counter()
@@ -211,6 +217,9 @@ class LLAController(MPCController):
     the window (1: the selected model, as in the paper). The best models all predicted the window
     about as well; their mean is a smoother, less noisy choice than the single argmin, whose
     identity can change from step to step.
+    refiner: an optional :class:`~llampc.adaptation.refine.BankRefiner`: once the window is full, each
+    step refines the bank and the friction estimate (smoothed by ``estimator``) and the MPC's
+    parameters are its posterior means (``model_top_k`` is then not used).
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -221,8 +230,10 @@ class LLAController(MPCController):
 
     name = "lla"
 
-    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA, model_top_k: int = 1):
+    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA, model_top_k: int = 1,
+                 refiner=None):
         super().__init__(nmpc, planner)
+        self.refiner = refiner
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -231,6 +242,13 @@ class LLAController(MPCController):
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
+
+    @property
+    def reports_spread(self) -> bool:
+        """Whether the race records the estimate's spread (trace column ``mu_std``): with the bank
+        refiner or a planner ``mu_quantile`` other than 0.5."""
+        q = getattr(getattr(self.planner, "settings", None), "mu_quantile", 0.5)
+        return self.refiner is not None or q != 0.5
 
     def step(self, obs):
         u = super().step(obs)
@@ -252,6 +270,8 @@ class LLAController(MPCController):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
+        if self.refiner is not None:
+            self.refiner.reset()
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -259,7 +279,8 @@ class LLAController(MPCController):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
         self._u_prev_obs = np.asarray(obs.u_prev, float)
-        if self._x_prev is not None:
+        sampled = self._x_prev is not None
+        if sampled:
             best = self.lookback.update(self._x_prev, obs.u_prev, x)
             diag.sample_rejected = bool(self.lookback.last_rejected)
         else:  # the previous observation was rejected: no one-step sample, hold the selection
@@ -269,7 +290,10 @@ class LLAController(MPCController):
         # a rejected observation breaks the chain: the next sample starts from the next good one
         # (pairing the older state with one step's input would be a wrong two-step sample)
         self._x_prev = None if diag.sample_rejected else x
+        if self.refiner is not None:
+            return self._adapt_refined(sampled and not diag.sample_rejected, best, diag, t0, t1)
         mu = self.estimator.update_from(self.lookback)
+        diag.mu_std = self.estimator.mu_std
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.model_top_k > 1:
@@ -279,3 +303,15 @@ class LLAController(MPCController):
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
+
+    def _adapt_refined(self, new_sample: bool, best, diag, t0: float, t1: float):
+        """:meth:`adapt` with the bank refiner: its posterior (held while no new sample comes)."""
+        if new_sample:
+            self.refiner.step(self.lookback)
+        post = self.refiner.posterior
+        ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
+        mu = self.estimator.update(post.mu if ok else None)
+        diag.mu_std = post.mu_std if ok else float("nan")
+        diag.timings["bank"] = t1 - t0
+        diag.timings["window"] = time.perf_counter() - t1
+        return (post.theta if ok else self.nominal_theta), mu, (-1 if best is None else int(best))

@@ -147,7 +147,7 @@ def check_memory(settings: "RaceSettings", available: int | None = None) -> None
                           f"{avail / 2**30:.3g} GiB of memory available; use a smaller bank or window")
 
 
-TABLES = ("mpc", "planner", "bank", "lookback", "scenario", "apacrace")
+TABLES = ("mpc", "planner", "bank", "lookback", "refine", "scenario", "apacrace")
 """Tables a race configuration may have."""
 
 _TOP_LEVEL_IN_TABLE = {"lookback": {"window": "window", "dt": "dt", "backend": "bank_backend"}}
@@ -157,12 +157,13 @@ _TOP_LEVEL_IN_TABLE = {"lookback": {"window": "window", "dt": "dt", "backend": "
 def _table_settings() -> dict[str, type]:
     """The settings class of every table but ``[scenario]`` (a schedule: ``scenario_from_config``)."""
     from ..adaptation import BankBounds, LookBackSettings
+    from ..adaptation.refine import RefineSettings
     from ..control.apacrace import APACRaceSettings
     from ..control.mpc import MPCSettings
     from ..planning.reference import PlannerSettings
 
     return {"mpc": MPCSettings, "planner": PlannerSettings, "bank": BankBounds, "lookback": LookBackSettings,
-            "apacrace": APACRaceSettings}
+            "refine": RefineSettings, "apacrace": APACRaceSettings}
 
 
 def validate_tables(tables: dict, where: str = "") -> None:
@@ -315,6 +316,9 @@ class RaceSummary:
     """The :class:`RaceSettings` of the race, ``track`` resolved (so they rerun the same race)."""
     llampc_version: str
     """Version of llampc that raced."""
+    mu_std_mean: float | None = None
+    """Mean spread of the friction estimate (trace column ``mu_std``) where it is finite; ``None``
+    without that column."""
 
     def to_dict(self) -> dict:
         """The fields in order, as ``summary.json`` holds them (nested values copied)."""
@@ -323,10 +327,11 @@ class RaceSummary:
     @classmethod
     def from_dict(cls, summary: dict) -> "RaceSummary":
         """The fields of a ``summary.json`` mapping (keys it adds, e.g. ``plots``, are left out)."""
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in summary]
+        missing = [f.name for f in dataclasses.fields(cls)
+                   if f.name not in summary and f.default is dataclasses.MISSING]
         if missing:
             raise ConfigError(f"race summary: missing {', '.join(missing)}")
-        return cls(**{f.name: summary[f.name] for f in dataclasses.fields(cls)})
+        return cls(**{f.name: summary[f.name] for f in dataclasses.fields(cls) if f.name in summary})
 
 
 @dataclass
@@ -361,12 +366,22 @@ _TRACE_SOURCES = {  # trace column -> its value from (plant step result r, diagn
 TRACE_COLUMNS = tuple(_TRACE_SOURCES)
 """Columns of a race trace (``trace.csv``): one row per control step, after the plant's step."""
 
+SPREAD_COLUMN = "mu_std"
+"""The extra trace column of a controller that reports the spread of its friction estimate
+(``reports_spread``: LLA-MPC with bank refinement or a ``[planner] mu_quantile``)."""
+
 
 class TraceRecorder:
-    """The trace of a race: a row per step, a value per name of :data:`TRACE_COLUMNS`."""
+    """The trace of a race: a row per step, a value per name of :data:`TRACE_COLUMNS` (and
+    :data:`SPREAD_COLUMN` with ``spread``)."""
 
-    def __init__(self):
-        self._columns = [(list(), source) for source in _TRACE_SOURCES.values()]
+    def __init__(self, spread: bool = False):
+        sources = dict(_TRACE_SOURCES)
+        if spread:
+            sources[SPREAD_COLUMN] = lambda r, d, st: d.mu_std
+        self.columns = tuple(sources)
+        """The names of the columns."""
+        self._columns = [(list(), source) for source in sources.values()]
 
     def record(self, res, diag, step_time_s: float) -> None:
         """Append the row of a step: the plant's result ``res``, the controller's diagnostics
@@ -377,12 +392,12 @@ class TraceRecorder:
     def last(self) -> dict:
         """The last complete row (``{}`` before the first)."""
         n = min(len(values) for values, _ in self._columns)
-        return {k: c[0][n - 1] for k, c in zip(TRACE_COLUMNS, self._columns, strict=True)} if n else {}
+        return {k: c[0][n - 1] for k, c in zip(self.columns, self._columns, strict=True)} if n else {}
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The trace as column arrays (complete rows only: an interrupt may stop a row half-way)."""
         n = min(len(values) for values, _ in self._columns)
-        return {k: np.asarray(c[0][:n]) for k, c in zip(TRACE_COLUMNS, self._columns, strict=True)}
+        return {k: np.asarray(c[0][:n]) for k, c in zip(self.columns, self._columns, strict=True)}
 
 
 STUCK_TIME_S = 3.0
@@ -446,7 +461,16 @@ def build_summary(settings: RaceSettings, track, scenario: str, trace: dict, *, 
         substituted_observations=int(np.sum(np.asarray(trace["obs_substituted"], bool))),
         sim_time_s=float(trace["t"][-1]) if len(trace["t"]) else 0.0, wall_time_s=wall_time_s,
         controller_info=controller_info, settings=dict(to_dict(settings), track=settings.track or track.name),
-        llampc_version=__version__)
+        llampc_version=__version__, mu_std_mean=_finite_mean(trace.get(SPREAD_COLUMN)))
+
+
+def _finite_mean(values) -> float | None:
+    """Mean of the finite values (``None`` for none or no column)."""
+    if values is None:
+        return None
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
 
 
 @dataclass
@@ -587,7 +611,7 @@ def run_race(settings: RaceSettings = RaceSettings(), tables: dict | None = None
     """
     tables = dict(tables or {})
     race = _build_race(settings, tables, track, progress)
-    recorder = TraceRecorder()
+    recorder = TraceRecorder(spread=bool(getattr(race.controller, "reports_spread", False)))
     end_reason, abort = "time_limit", None
     t_wall = time.perf_counter()
     with progress_reporter(_RaceProgress.SCALE, f"race {race.track.name} {settings.controller}",

@@ -16,6 +16,7 @@ comes from the track point the race-line point projects to (precomputed once).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -41,6 +42,10 @@ class PlannerSettings:
                              "laps of the MPC's model for a friction grid along one path, "
                              "llampc.planning.mintime; experimental: see benchmarks/README.md)",
                              check=one_of("min-time", "min-curvature"))
+    mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
+                                 "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
+                                 "lower, conservative); a controller without a spread plans on its mu",
+                                 check=in_range(0.0, 1.0, lo_open=True, hi_open=True))
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
 
@@ -210,12 +215,16 @@ class Planner:
         self._idx = None
 
     # -- the reference ----------------------------------------------------------------------
-    def reference(self, x, mu: float) -> Reference:
-        """Reference for the car in state ``x`` (6,) at friction estimate ``mu``.
+    def reference(self, x, mu: float, mu_std: float = float("nan")) -> Reference:
+        """Reference for the car in state ``x`` (6,) at friction estimate ``mu`` (with spread ``mu_std``
+        and ``mu_quantile`` != 0.5: at that quantile of it, see :class:`PlannerSettings`).
 
         With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
         segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
         horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
+        q = self.settings.mu_quantile
+        if q != 0.5 and np.isfinite(mu_std):
+            mu = max(mu + NormalDist().inv_cdf(q) * mu_std, 1e-3)
         if self._moving:
             self._follow(mu)
         s0, e0, i = self._project(np.asarray(x[:2], float))

@@ -134,6 +134,11 @@ class BankKernel(ABC):
         """Write the ``(n,)`` errors into ``out`` (inputs already validated, float64;
         ``dobs = x_obs - x_prev``)."""
 
+    def set_rows(self, rows: np.ndarray, theta: np.ndarray) -> None:
+        """Give models ``rows (m,)`` the parameters ``theta (m, 8)`` (bank refinement): the kernel's
+        own copy of ``theta`` follows the bank. Backends with such a copy override it."""
+        raise LlampcInputError(f"the {self.name} kernel cannot replace models")
+
     def step(self, x_prev, u_prev, x_obs, dt: float, out: np.ndarray | None = None) -> np.ndarray:
         """Weighted squared one-step errors ``(n,)`` of the models (``out``: optional destination)."""
         x_prev, u_prev, x_obs = _check_inputs(x_prev, u_prev, x_obs, dt)
@@ -163,6 +168,11 @@ class NumpyKernel(BankKernel):
         self._c = self.consts.astype(self.dtype)
         rhs = MODELS[structure].rhs
         self._f = lambda x, u, th, c: rhs(x, u, th, c, NUMPY_OPS)
+
+    def set_rows(self, rows, theta):
+        with np.errstate(over="ignore"):
+            self._soa[:, rows] = np.asarray(theta, np.float64).T.astype(self.dtype)
+        self._bad[rows] = ~np.all(np.isfinite(self._soa[:, rows]), axis=0)
 
     def errors(self, x_prev, u_prev, dobs, dt, out):
         dt_ = self.dtype.type
@@ -210,6 +220,12 @@ class CKernel(BankKernel):
         """Threads of :meth:`window_from_prediction` (a memory pass: one thread below
         :data:`COMPARE_PARALLEL_MIN_MODELS` models, where waking a second one costs more than it saves)."""
         self._mod = _bank_c  # the compiled module (benchmarks swap in another build side by side)
+
+    def set_rows(self, rows, theta):
+        with np.errstate(over="ignore"):
+            self._soa[:, rows] = np.asarray(theta, np.float64).T.astype(np.float32)
+        self._bad[rows] = ~np.all(np.isfinite(self._soa[:, rows]), axis=0)
+        self._any_bad = bool(self._bad.any())
 
     def _args(self, x_prev, u_prev, dobs, dt):
         return (self._soa, self.n, self._consts, tuple(x_prev[2:].tolist()), tuple(u_prev.tolist()),
@@ -297,6 +313,11 @@ class GroupedKernel(BankKernel):
         dts = {k.dtype for _, k in self.parts}
         self.dtype = np.dtype(np.float64) if np.dtype(np.float64) in dts else np.dtype(np.float32)
         self.name = "+".join(dict.fromkeys(k.name for _, k in self.parts))
+
+    def set_rows(self, rows, theta):
+        if len(self.parts) != 1:
+            raise LlampcInputError("bank refinement needs a bank of one model structure")
+        self.parts[0][1].set_rows(rows, theta)
 
     def errors(self, x_prev, u_prev, dobs, dt, out):
         if len(self.parts) == 1 and out.dtype == self.parts[0][1].dtype and out.flags.c_contiguous:

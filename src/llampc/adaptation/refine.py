@@ -1,0 +1,196 @@
+"""Bank refinement: a particle filter over the bank's parameter sets, for an honest (wide) prior.
+
+With a wide prior (``[bank] prior = "paper"``) a fixed bank's window argmin finds models whose wrong
+peak force ``D`` is compensated by wrong shape factors ``B, C`` (while the tyres are not saturated only
+``B C D`` is identifiable), and more models make it worse. The remedy here keeps the information of
+every window instead of only the last one: the bank becomes a population of particles that is
+resampled around the models that predicted well, so the shape factors learned in saturated corners
+are kept while ``Df, Dr`` are tracked.
+
+Every step after the first ``W`` samples, one block of ``1 / W`` of the *refined* rows is replaced
+(so every refined model is replaced once per ``W`` steps, after a whole window of its own errors):
+
+* weights ``w_j = exp(-(E_j - E_min) / (2 s^2))`` from the window sums ``E_j`` with
+  ``s^2 = temperature * E_min / W`` (the one-step error level of the best model);
+* parents drawn from ``w`` over the whole bank (systematic resampling, the seeded generator);
+* children: the parent's ``theta`` times ``exp(jitter * N(0, 1))`` per parameter, ``jitter_shape`` for
+  ``Bf, Br, Cf, Cr, Cr0, Cr2`` (slow: learned and kept), ``jitter_peak`` for ``Df, Dr`` (fast); a
+  fraction ``respread`` of the children instead get ``Df, Dr`` scaled by one common factor drawn so
+  that ``Df`` is uniform over the prior (a sudden friction drop is caught with the learned shape);
+  clipped into the prior box;
+* a replaced model *inherits its parent's window* (ring column, sum, exclusion count: exact
+  bookkeeping, an approximation of the child's own errors until they have filled the window).
+
+The first ``reserve`` fraction of the rows is never replaced: a fixed sample of the whole prior that
+can always become a parent. The estimate (:class:`Posterior`) is the ``w``-weighted mean and standard
+deviation of ``mu`` (and the mean ``theta`` for the MPC) over the refined rows. Everything is drawn
+from the generator passed in (seeded by the race), so a race is reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import LlampcInputError
+from ..settings import in_range, non_negative, positive, setting, validate
+
+SHAPE = np.array([True, True, True, True, False, False, True, True])
+"""Which entries of ``theta`` (order ``Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2``) are the slow shape ones."""
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """The ``[refine]`` table of a race: bank refinement and the posterior friction estimate."""
+
+    enabled: bool = setting(False, "refine the bank each step around the models that predicted well, and "
+                                   "estimate mu as the likelihood-weighted posterior mean (false: a fixed bank "
+                                   "and the top-K estimate, as in the paper)")
+    reserve: float = setting(0.1, "fraction of the bank never replaced: a fixed sample of the whole prior",
+                             check=in_range(0.0, 1.0, hi_open=True))
+    respread: float = setting(0.2, "fraction of the new models whose Df, Dr are redrawn over the prior (one "
+                                   "common factor), so a sudden friction drop is caught", check=in_range(0.0, 1.0))
+    jitter_shape: float = setting(0.01, "log-normal jitter of Bf, Br, Cf, Cr, Cr0, Cr2 per replacement",
+                                  check=non_negative)
+    jitter_peak: float = setting(0.02, "log-normal jitter of Df, Dr per replacement", check=non_negative)
+    temperature: float = setting(4.0, "likelihood temperature: s^2 = temperature x (best score) / (samples "
+                                      "in the score)", check=positive)
+    bandwidth: float = setting(0.2, "jitter of at least this times the population's weighted spread of log theta "
+                                    "(kernel smoothing: wide while the population is, narrow once it has "
+                                    "converged)", check=non_negative)
+    memory: float = setting(50.0, "time constant of each model's score, an exponentially forgotten sum of its "
+                                  "one-step errors [steps]", check=positive)
+    error_cap: float = setting(1e3, "one-step errors above this (diverged models) count as this in the score",
+                               check=positive)
+
+    def __post_init__(self):
+        validate(self)
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """The weighted estimate over the refined models: ``mu``, its standard deviation ``mu_std`` and
+    the mean ``theta (8,)``."""
+
+    mu: float
+    mu_std: float
+    theta: np.ndarray
+
+
+def log_weights(e: np.ndarray, window: int, temperature: float) -> np.ndarray:
+    """``-(e - e_min) / (2 s^2)`` with ``s^2 = temperature e_min / window`` (``-inf`` for non-finite ``e``)."""
+    e_min = float(np.min(e))
+    if not np.isfinite(e_min):
+        return np.full(e.shape, -np.inf)
+    s2 = temperature * max(e_min, 1e-300) / window
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = (e - e_min) * (-0.5 / s2)
+    out[~np.isfinite(e)] = -np.inf
+    return out
+
+
+def systematic(w: np.ndarray, m: int, u0: float) -> np.ndarray:
+    """``m`` indices drawn from the weights ``w`` (>= 0, not all 0) by systematic resampling with offset
+    ``u0`` in ``[0, 1)``."""
+    c = np.cumsum(w)
+    pos = (u0 + np.arange(m)) * (c[-1] / m)
+    return np.minimum(np.searchsorted(c, pos, side="right"), w.size - 1)
+
+
+class BankRefiner:
+    """Refines a :class:`~llampc.adaptation.LookBack`'s bank (see the module docstring).
+
+    Parameters
+    ----------
+    settings : :class:`RefineSettings`.
+    box : ``(lo (8,), hi (8,))``: the prior in absolute units (``BankBounds.box``).
+    rng : the seeded generator of every draw.
+    """
+
+    def __init__(self, settings: RefineSettings, box, rng: np.random.Generator):
+        if not isinstance(rng, np.random.Generator):
+            raise LlampcInputError("BankRefiner: rng must be a numpy.random.Generator")
+        self.settings = settings
+        self.lo, self.hi = (np.asarray(b, np.float64) for b in box)
+        self.rng = rng
+        s = settings
+        self._jitter = np.where(SHAPE, s.jitter_shape, s.jitter_peak)
+        self._lambda = float(np.exp(-1.0 / s.memory))
+        self.posterior: Posterior | None = None
+        """The last estimate (``None`` before the window is full)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the scores (the bank itself is the look-back's)."""
+        self._score = None
+        self._samples = 0
+        self.posterior = None
+
+    def children(self, theta_parents: np.ndarray, spread: np.ndarray) -> np.ndarray:
+        """Jittered copies of the parents' ``theta (m, 8)`` (log-normal, ``max(jitter, bandwidth x
+        spread)`` per parameter, ``spread`` the population's weighted std of ``log theta``), ``Df, Dr``
+        of a ``respread`` fraction redrawn."""
+        m = theta_parents.shape[0]
+        sd = np.maximum(self._jitter, self.settings.bandwidth * spread)
+        out = theta_parents * np.exp(sd * self.rng.standard_normal((m, 8)))
+        k = int(round(self.settings.respread * m))
+        if k:
+            pick = self.rng.choice(m, k, replace=False)
+            f = self.rng.uniform(self.lo[4], self.hi[4], k) / out[pick, 4]
+            out[pick, 4] *= f
+            out[pick, 5] *= f
+        return np.clip(out, self.lo, self.hi)
+
+    def _update_scores(self, look) -> None:
+        row = look.newest_errors
+        if self._score is None:
+            self._score = np.zeros(row.size)
+        lam = self._lambda
+        np.multiply(self._score, lam, out=self._score)
+        self._score += np.minimum(np.where(np.isfinite(row), row, np.inf), self.settings.error_cap)
+        self._samples += 1
+
+    def step(self, look) -> Posterior:
+        """Score the newest sample of ``look``, replace the worst ``1 / W`` of the refined models by
+        children of good ones and return the posterior estimate (call once per accepted sample, from
+        the first one on; the estimate is ``None`` until the window is full)."""
+        self._update_scores(look)
+        if not look.ready:
+            self.posterior = None
+            return None
+        n, window = look.bank.n, look.window
+        first = int(np.ceil(self.settings.reserve * n))
+        n_eff = min(self._samples, 1.0 / (1.0 - self._lambda))
+        w = np.exp(log_weights(self._score, n_eff, self.settings.temperature))
+        m = min(-(-(n - first) // window), n - first)
+        if m and w.sum() > 0:
+            rows = first + np.argpartition(-self._score[first:], m - 1)[:m] if m < n - first else np.arange(first, n)
+            rows.sort()
+            parents = systematic(w, m, float(self.rng.random()))
+            spread = self._log_spread(look.bank.theta, w)
+            look.replace_models(rows, self.children(look.bank.theta[parents], spread), parents)
+            self._score[rows] = self._score[parents]
+            w[rows] = w[parents]
+        self.posterior = self._estimate(look.bank, w, first)
+        return self.posterior
+
+    @staticmethod
+    def _log_spread(theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Weighted standard deviation of ``log theta`` per parameter ``(8,)``."""
+        p = w / w.sum()
+        lt = np.log(theta)
+        mean = p @ lt
+        return np.sqrt(np.maximum(p @ (lt - mean) ** 2, 0.0))
+
+    @staticmethod
+    def _estimate(bank, w: np.ndarray, first: int) -> Posterior:
+        wr = w[first:]
+        tot = wr.sum()
+        if not tot > 0:
+            return Posterior(float("nan"), float("nan"), np.full(8, np.nan))
+        p = wr / tot
+        mu = bank.mu[first:]
+        m = float(p @ mu)
+        sd = float(np.sqrt(max(p @ (mu - m) ** 2, 0.0)))
+        return Posterior(m, sd, p @ bank.theta[first:])

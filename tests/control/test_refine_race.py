@@ -1,0 +1,71 @@
+"""LLA-MPC with bank refinement in a race, the spread column and the planner's mu_quantile (issue 15)."""
+
+import numpy as np
+import pytest
+
+from llampc.errors import ConfigError
+from llampc.experiments.runner import SPREAD_COLUMN, RaceSettings, load_config, run_race
+from llampc.planning.raceline import centre_line
+from llampc.planning.reference import Planner, PlannerSettings
+from llampc.tracks import DEFAULT_TRACK, load_track
+
+SHORT = dict(controller="lla", scenario="constant", laps=1, max_time=1.5, bank_size=2000)
+
+
+@pytest.fixture(scope="module")
+def refined():
+    return run_race(RaceSettings(seed=3, **SHORT), {"bank": {"prior": "paper"}, "refine": {"enabled": True}})
+
+
+def test_refined_race_records_the_spread(refined):
+    tr, s = refined.trace, refined.summary
+    assert SPREAD_COLUMN in tr and len(tr[SPREAD_COLUMN]) == len(tr["t"])
+    std = tr[SPREAD_COLUMN]
+    assert np.all(np.isnan(std[:9])) and np.all(np.isfinite(std[10:])) and np.all(std[10:] >= 0)
+    assert s["mu_std_mean"] == pytest.approx(np.mean(std[np.isfinite(std)]))
+    assert np.all(np.isfinite(tr["mu_est"]))
+
+
+def test_refined_race_is_reproducible(refined):
+    again = run_race(RaceSettings(seed=3, **SHORT), {"bank": {"prior": "paper"}, "refine": {"enabled": True}})
+    np.testing.assert_array_equal(again.trace["mu_est"], refined.trace["mu_est"])
+    np.testing.assert_array_equal(again.trace["x"], refined.trace["x"])
+
+
+def test_default_race_has_no_spread_column():
+    r = run_race(RaceSettings(seed=3, **dict(SHORT, max_time=0.5)))
+    assert SPREAD_COLUMN not in r.trace and r.summary["mu_std_mean"] is None
+
+
+def test_refine_table_is_checked(tmp_path):
+    f = tmp_path / "r.toml"
+    f.write_text("[refine]\nenabled = true\nreserve = 2.0\n")
+    with pytest.raises(ConfigError, match="reserve"):
+        load_config(f)
+    f.write_text('[bank]\nprior = "paper"\n[refine]\nenabled = true\n')
+    _, tables = load_config(f)
+    assert tables["refine"] == {"enabled": True}
+
+
+class ConstantLibrary:
+    def __init__(self, K, v):
+        self.K, self.v = K, v
+
+    def speed(self, mu):
+        return np.full(self.K, self.v * mu)
+
+
+def test_planner_plans_on_the_quantile():
+    track = load_track(DEFAULT_TRACK)
+    rl = centre_line(track.centre, step=0.04)
+    x = np.r_[rl.xy[10], 0, 1, 0, 0]
+
+    def ref(q, mu, std=float("nan")):
+        pl = Planner(rl, ConstantLibrary(len(rl.s), 2.0), track, 20, 0.02, PlannerSettings(mu_quantile=q))
+        return pl.reference(x, mu, std) if np.isfinite(std) else pl.reference(x, mu)
+
+    np.testing.assert_array_equal(ref(0.5, 0.8, 0.1).v, ref(0.5, 0.8).v)
+    np.testing.assert_allclose(ref(0.1, 0.8, 0.1).v, ref(0.5, 0.8 - 1.2815515655446004 * 0.1).v, rtol=1e-12)
+    np.testing.assert_array_equal(ref(0.1, 0.8).v, ref(0.5, 0.8).v)  # no spread: plans on mu
+    with pytest.raises(ConfigError, match="mu_quantile"):
+        PlannerSettings(mu_quantile=1.0)
