@@ -129,8 +129,8 @@ class BankRefiner:
 
     def children(self, theta_parents: np.ndarray, spread: np.ndarray) -> np.ndarray:
         """Jittered copies of the parents' ``theta (m, 8)`` (log-normal, ``max(jitter, bandwidth x
-        spread)`` per parameter, ``spread`` the population's weighted std of ``log theta``), ``Df, Dr``
-        of a ``respread`` fraction redrawn."""
+        spread)`` per parameter, ``spread`` the std of ``log theta`` over the parents: a weighted
+        sample of the population), ``Df, Dr`` of a ``respread`` fraction redrawn."""
         m = theta_parents.shape[0]
         sd = np.maximum(self._jitter, self.settings.bandwidth * spread)
         out = theta_parents * np.exp(sd * self.rng.standard_normal((m, 8)))
@@ -168,20 +168,12 @@ class BankRefiner:
             rows = first + np.argpartition(-self._score[first:], m - 1)[:m] if m < n - first else np.arange(first, n)
             rows.sort()
             parents = systematic(w, m, float(self.rng.random()))
-            spread = self._log_spread(look.bank.theta, w)
-            look.replace_models(rows, self.children(look.bank.theta[parents], spread), parents)
+            tp = look.bank.theta[parents]
+            look.replace_models(rows, self.children(tp, np.log(tp).std(axis=0)), parents)
             self._score[rows] = self._score[parents]
             w[rows] = w[parents]
         self.posterior = self._estimate(look.bank, w, first)
         return self.posterior
-
-    @staticmethod
-    def _log_spread(theta: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Weighted standard deviation of ``log theta`` per parameter ``(8,)``."""
-        p = w / w.sum()
-        lt = np.log(theta)
-        mean = p @ lt
-        return np.sqrt(np.maximum(p @ (lt - mean) ** 2, 0.0))
 
     @staticmethod
     def _estimate(bank, w: np.ndarray, first: int) -> Posterior:
@@ -191,6 +183,6 @@ class BankRefiner:
             return Posterior(float("nan"), float("nan"), np.full(8, np.nan))
         p = wr / tot
         mu = bank.mu[first:]
-        m = float(p @ mu)
-        sd = float(np.sqrt(max(p @ (mu - m) ** 2, 0.0)))
-        return Posterior(m, sd, p @ bank.theta[first:])
+        m = float(np.einsum("i,i->", p, mu))  # einsum, not BLAS: no thread pool on the hot path
+        sd = float(np.sqrt(max(np.einsum("i,i->", p, (mu - m) ** 2), 0.0)))
+        return Posterior(m, sd, np.einsum("i,ij->j", p, bank.theta[first:]))

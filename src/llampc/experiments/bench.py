@@ -62,6 +62,8 @@ class BenchConfig:
     """``[mpc]`` settings of this configuration only, ``((key, value), ...)``."""
     lookback: tuple = ()
     """``[lookback]`` settings of this configuration only, ``((key, value), ...)``."""
+    other: tuple = ()
+    """``[refine]`` and ``[bank]`` settings of this configuration only, ``((table, key, value), ...)``."""
 
 
 def parse_value(text: str):
@@ -82,10 +84,11 @@ def parse_config(name: str) -> BenchConfig:
     a suffix ``/key=value,key=value`` sets ``[mpc]`` settings for this configuration only
     (``"lla-2e4/hpipm_warm_start=false"``: HPIPM started cold); a key
     ``lookback.KEY`` sets the ``[lookback]`` setting ``KEY`` instead
-    (``"lla-2e4/lookback.prepare_ahead=false"``: no look-back preparation phase)."""
+    (``"lla-2e4/lookback.prepare_ahead=false"``: no look-back preparation phase); ``refine.KEY`` and
+    ``bank.KEY`` set ``[refine]`` and ``[bank]`` settings (``"lla-2e4/refine.enabled=true,bank.prior=paper"``)."""
     full = str(name).strip()
     name, _, extra = full.partition("/")
-    mpc, lookback = [], []
+    mpc, lookback, other = [], [], []
     for item in filter(None, (t.strip() for t in extra.split(","))):
         if "=" not in item:
             raise LlampcInputError(f"bench configuration {full!r}: expected key=value after '/', got {item!r}")
@@ -98,10 +101,15 @@ def parse_config(name: str) -> BenchConfig:
                 raise LlampcInputError(f"bench configuration {full!r}: unknown [lookback] key {k!r}; known: "
                                        f"{', '.join(known)}")
             lookback.append((k, parse_value(v)))
+        elif k.startswith(("refine.", "bank.")):
+            table, _, key = k.partition(".")
+            other.append((table, key, parse_value(v)))
         else:
             mpc.append((k, parse_value(v)))
     c = _parse_base(name)
-    return dataclasses.replace(c, name=full, mpc=tuple(mpc), lookback=tuple(lookback)) if extra.strip() else c
+    if not extra.strip():
+        return c
+    return dataclasses.replace(c, name=full, mpc=tuple(mpc), lookback=tuple(lookback), other=tuple(other))
 
 
 def _lookback_keys() -> tuple:
@@ -147,6 +155,8 @@ class _Loop:
             tables = dict(tables, mpc=dict(tables.get("mpc", {}), **dict(cfg.mpc)))
         if cfg.lookback:
             tables = dict(tables, lookback=dict(tables.get("lookback", {}), **dict(cfg.lookback)))
+        for table, key, value in cfg.other:
+            tables = dict(tables, **{table: dict(tables.get(table, {}), **{key: value})})
         self.tables = tables
         settings = dataclasses.replace(base, controller=cfg.controller,
                                        **({"bank_size": cfg.bank_size} if cfg.controller == "lla" else {}))
