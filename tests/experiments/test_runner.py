@@ -101,7 +101,8 @@ SUMMARY_KEYS = ["track", "controller", "scenario", "seed", "bank_size", "window"
                 "laps_completed", "lap_times_s", "race_time_s", "violation_time_s", "mean_deviation_m",
                 "max_deviation_m", "step_time_ms", "mpc_cost_mean", "mu_abs_error_mean", "solver_failures",
                 "rejected_samples", "end_reason", "partial", "fallbacks", "substituted_observations",
-                "sim_time_s", "wall_time_s", "controller_info", "settings", "llampc_version"]
+                "sim_time_s", "wall_time_s", "controller_info", "settings", "llampc_version",
+                "mu_std_mean"]
 """The keys of summary.json, in order, as every earlier version wrote them."""
 
 
@@ -122,7 +123,7 @@ def _summary_as_built_before(settings, result):
             "sim_time_s": float(tr["t"][-1]), "wall_time_s": result.summary["wall_time_s"],
             "controller_info": result.summary["controller_info"],
             "settings": dict(to_dict(settings), track=settings.track or DEFAULT_TRACK),
-            "llampc_version": __version__}
+            "llampc_version": __version__, "mu_std_mean": None}
 
 
 @pytest.fixture(scope="module")
