@@ -119,7 +119,7 @@ def test_log_weights_and_systematic_resampling():
     assert sorted(set(idx)) == [1, 3] and np.sum(idx == 3) == 6
 
 
-REFINE = RefineSettings(enabled=True)
+REFINE = RefineSettings(enabled=True, method="particles", memory=50.0)
 
 
 def run_refined(seed, steps=60, n=4000, settings=REFINE):

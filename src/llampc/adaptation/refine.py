@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import in_range, non_negative, positive, setting, validate
+from ..settings import in_range, integer, non_negative, one_of, positive, setting, validate
 
 SHAPE = np.array([True, True, True, True, False, False, True, True])
 """Which entries of ``theta`` (order ``Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2``) are the slow shape ones."""
@@ -44,6 +44,20 @@ SHAPE = np.array([True, True, True, True, False, False, True, True])
 class RefineSettings:
     """The ``[refine]`` table of a race: bank refinement and the posterior friction estimate."""
 
+    method: str = setting("fit", "'particles': resample the bank around good models (below); 'fit': a "
+                                       "fixed bank as the global search and one Levenberg-Marquardt step per "
+                                       "sample from its selection over the last 'buffer' samples "
+                                       "(llampc.adaptation.fit)", check=one_of("particles", "fit"))
+    buffer: int = setting(150, "fit: samples kept for the least-squares fit", check=integer(10, 100_000))
+    damping: float = setting(1e-2, "fit: initial Levenberg-Marquardt damping", check=positive)
+    recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
+                          check=integer(1, 10_000))
+    change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
+                                  "times the older ones'", check=positive)
+    jump: float = setting(0.25, "fit: restart from the bank's selection when its error over the buffer is below "
+                                "this fraction of the fit's", check=in_range(0.0, 1.0, lo_open=True))
+    damping_max: float = setting(1.0, "fit: largest damping (after failed steps; small enough that a friction "
+                                      "change is followed at once)", check=positive)
     enabled: bool = setting(False, "refine the bank each step around the models that predicted well, and "
                                    "estimate mu as the likelihood-weighted posterior mean (false: a fixed bank "
                                    "and the top-K estimate, as in the paper)")
@@ -59,8 +73,9 @@ class RefineSettings:
     bandwidth: float = setting(0.2, "jitter of at least this times the population's weighted spread of log theta "
                                     "(kernel smoothing: wide while the population is, narrow once it has "
                                     "converged)", check=non_negative)
-    memory: float = setting(50.0, "time constant of each model's score, an exponentially forgotten sum of its "
-                                  "one-step errors [steps]", check=positive)
+    memory: float = setting(25.0, "time constant [steps]: fit: of the sample weights exp(-age / memory); "
+                                  "particles: of each model's score, an exponentially forgotten sum of its "
+                                  "one-step errors", check=positive)
     error_cap: float = setting(1e3, "one-step errors above this (diverged models) count as this in the score",
                                check=positive)
 
@@ -141,6 +156,10 @@ class BankRefiner:
             out[pick, 4] *= f
             out[pick, 5] *= f
         return np.clip(out, self.lo, self.hi)
+
+    def observe(self, look, x_prev=None, u_prev=None, x_obs=None) -> Posterior | None:
+        """:meth:`step` after the look-back ``look`` has taken a sample (the sample itself is in its ring)."""
+        return self.step(look)
 
     def _update_scores(self, look) -> None:
         row = look.newest_errors

@@ -280,6 +280,7 @@ class LLAController(MPCController):
         x = np.asarray(obs.x, float)
         self._u_prev_obs = np.asarray(obs.u_prev, float)
         sampled = self._x_prev is not None
+        sample = (self._x_prev, self._u_prev_obs, x)
         if sampled:
             best = self.lookback.update(self._x_prev, obs.u_prev, x)
             diag.sample_rejected = bool(self.lookback.last_rejected)
@@ -291,7 +292,7 @@ class LLAController(MPCController):
         # (pairing the older state with one step's input would be a wrong two-step sample)
         self._x_prev = None if diag.sample_rejected else x
         if self.refiner is not None:
-            return self._adapt_refined(sampled and not diag.sample_rejected, best, diag, t0, t1)
+            return self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
         mu = self.estimator.update_from(self.lookback)
         diag.mu_std = self.estimator.mu_std
         if best is None:
@@ -304,10 +305,10 @@ class LLAController(MPCController):
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
 
-    def _adapt_refined(self, new_sample: bool, best, diag, t0: float, t1: float):
-        """:meth:`adapt` with the bank refiner: its posterior (held while no new sample comes)."""
-        if new_sample:
-            self.refiner.step(self.lookback)
+    def _adapt_refined(self, sample, best, diag, t0: float, t1: float):
+        """:meth:`adapt` with the bank refiner: its posterior (held while no new ``sample`` comes)."""
+        if sample is not None:
+            self.refiner.observe(self.lookback, *sample)
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok else None)

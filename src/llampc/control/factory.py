@@ -69,14 +69,18 @@ def build_planner(settings, tables, track, raceline, library):
     return Planner(raceline, library, track, settings.horizon, settings.dt, planner_settings(settings, tables))
 
 
-def build_refiner(tables, bounds, seed: int):
-    """The bank refiner of the ``[refine]`` table (``None`` unless ``enabled``); its own generator,
-    seeded from the race's seed, so the bank's sampling does not change."""
+def build_refiner(tables, bounds, seed: int, lookback):
+    """The refiner of the ``[refine]`` table (``None`` unless ``enabled``): a bank refiner with its own
+    generator, seeded from the race's seed (the bank's sampling does not change), or the local fit."""
+    from ..adaptation.fit import WindowFit
     from ..adaptation.refine import BankRefiner, RefineSettings
 
     rs = from_mapping(RefineSettings, tables.get("refine", {}), where="[refine]")
     if not rs.enabled:
         return None
+    if rs.method == "fit":
+        lb = lookback.settings
+        return WindowFit(rs, bounds.box(ORCA), lookback.bank.consts, lookback.weights, lb.dt, lb.substeps)
     return BankRefiner(rs, bounds.box(ORCA), np.random.default_rng([seed, 15]))
 
 
@@ -113,7 +117,7 @@ def build_controller(settings, tables, track, raceline, library):
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, ORCA,
                              model_top_k=min(settings.model_top_k, settings.bank_size),
-                             refiner=build_refiner(tables, bounds, settings.seed))
+                             refiner=build_refiner(tables, bounds, settings.seed, lookback))
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl
     raise ConfigError(f"unknown controller {name!r}")

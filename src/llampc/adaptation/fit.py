@@ -1,0 +1,172 @@
+"""Local least-squares refinement of the selected model: a Levenberg-Marquardt step per sample.
+
+The model bank searches the whole prior, but with a wide prior its window argmin sits on a valley
+of models whose wrong peak force ``D`` is compensated by wrong ``B, C`` (one window holds too little
+of the tyre curve's bend). The samples of a few seconds of racing do pin all eight parameters down
+(figures: benchmarks/README.md). :class:`WindowFit` keeps the last ``buffer`` samples and, every step,
+takes one damped Gauss-Newton (Levenberg-Marquardt) step on ``log theta`` for the weighted squared
+one-step errors over them, each sample weighted by ``exp(-age / memory)`` (so a friction change is
+followed). The search starts from, and jumps to, the bank's selected model whenever that one predicts
+the buffer ``1 / jump`` times better (the bank is the global search, the fit the local one). When the
+newest ``recent`` samples fit ``change`` times worse than the older ones (a sudden friction change),
+the buffer restarts with them and only ``Df, Dr`` are fitted for ``memory`` steps: the shape learned
+before is kept (two time scales) instead of bending to data of two frictions. The estimate's spread is
+the Gauss-Newton standard deviation of ``mu``, ``sqrt(g' (J'J)^-1 g s^2)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..vehicle import MODELS, friction_coefficient
+from ..vehicle.dynamics import NUMPY_OPS
+from .refine import Posterior
+
+_FD = 1e-4
+"""Finite-difference step in ``log theta`` of the Jacobian."""
+_PEAK = np.array([0, 0, 0, 0, 1, 1, 0, 0], float)
+"""The columns of ``Df, Dr`` in ``theta``."""
+
+
+class WindowFit:
+    """One Levenberg-Marquardt step per sample over a buffer of samples (see the module docstring).
+
+    Parameters
+    ----------
+    settings : :class:`~llampc.adaptation.refine.RefineSettings` (``buffer``, ``memory``, ``damping``).
+    box : ``(lo (8,), hi (8,))``: the prior in absolute units (the fit stays inside).
+    consts : the bank's ``[lf, lr, m, Iz, Cm1, Cm2]``; weights : the 6 error weights; dt : period [s].
+    """
+
+    def __init__(self, settings, box, consts, weights, dt: float, substeps: int = 1):
+        self.settings = settings
+        self.lo, self.hi = (np.log(np.asarray(b, np.float64)) for b in box)
+        self.consts = np.asarray(consts, np.float64)
+        self.sw = np.sqrt(np.asarray(weights, np.float64))
+        self.dt, self.substeps = float(dt), int(substeps)
+        m = int(settings.buffer)
+        self._x = np.zeros((m, 6))
+        self._u = np.zeros((m, 2))
+        self._d = np.zeros((m, 6))
+        self._rhs = MODELS["dynamic"].rhs
+        self._g = np.zeros(8)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the samples and the estimate."""
+        self._n = 0
+        self._pos = 0
+        self.log_theta: np.ndarray | None = None
+        self._lam = float(self.settings.damping)
+        self._hold = 0
+        self.changes = 0
+        """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
+        self.posterior: Posterior | None = None
+
+    def add(self, x_prev, u_prev, x_obs) -> None:
+        """Store a sample (finite, float64 (6,), (2,), (6,))."""
+        i = self._pos
+        self._x[i], self._u[i] = x_prev, u_prev
+        d = np.asarray(x_obs, np.float64) - x_prev
+        d[2] = math.remainder(d[2], 2 * math.pi)
+        self._d[i] = d
+        self._pos = (i + 1) % self._x.shape[0]
+        self._n = min(self._n + 1, self._x.shape[0])
+
+    def _residuals(self, log_thetas: np.ndarray) -> np.ndarray:
+        """Weighted residuals ``(k, n, 6)`` of the parameter sets ``exp(log_thetas) (k, 8)`` on the buffer."""
+        n = self._n
+        x0 = self._x[:n][None]
+        u = self._u[:n][None]
+        th = np.exp(log_thetas)[:, None, :]
+        h = self.dt / self.substeps
+        x = np.broadcast_to(x0, (th.shape[0],) + x0.shape[1:])
+        for _ in range(self.substeps):
+            k1 = self._rhs(x, u, th, self.consts, NUMPY_OPS)
+            k2 = self._rhs(x + 0.5 * h * k1, u, th, self.consts, NUMPY_OPS)
+            k3 = self._rhs(x + 0.5 * h * k2, u, th, self.consts, NUMPY_OPS)
+            k4 = self._rhs(x + h * k3, u, th, self.consts, NUMPY_OPS)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        r = (x - x0) - self._d[:n][None]
+        age = (self._pos - 1 - np.arange(n)) % self._x.shape[0]
+        return r * (self.sw * np.exp(-0.5 * age / self.settings.memory)[:, None])
+
+    def observe(self, look, x_prev, u_prev, x_obs) -> Posterior | None:
+        """Add the sample the look-back ``look`` has just taken and step from its selection."""
+        self.add(x_prev, u_prev, x_obs)
+        best = look.best if look.ready else None
+        return self.step(None if best is None else look.bank.theta[best])
+
+    def step(self, bank_theta: np.ndarray | None) -> Posterior | None:
+        """One LM step from the current estimate (or from ``bank_theta`` (8,), the bank's selection, when
+        that predicts the buffer better); returns the estimate (None before the first ``bank_theta``)."""
+        if bank_theta is not None:
+            cand = np.clip(np.log(np.asarray(bank_theta, np.float64)), self.lo, self.hi)
+            if self.log_theta is None:
+                self.log_theta = cand
+            else:
+                c = self._residuals(np.stack([self.log_theta, cand]))
+                if np.sum(c[1] ** 2) < self.settings.jump * np.sum(c[0] ** 2):
+                    self.log_theta = cand
+        if self.log_theta is None or self._n < 8:
+            return self.posterior
+        th = self.log_theta
+        pts = np.vstack([th, th + _FD * np.eye(8)])
+        r3 = self._residuals(pts)
+        if self._changed(r3[0]):
+            return self.step(None)
+        r = r3.reshape(9, -1)
+        J = (r[1:] - r[0]).T / _FD
+        if self._hold > 0:  # after a detected change: the shape is kept, Df and Dr move
+            self._hold -= 1
+            J = J * _PEAK
+        JtJ, g = J.T @ J, J.T @ r[0]
+        cost = float(r[0] @ r[0])
+        A = JtJ + self._lam * np.diag(np.diag(JtJ) + 1e-12)
+        try:
+            step = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError:
+            step = np.zeros(8)
+        new = np.clip(th + step, self.lo, self.hi)
+        rn = self._residuals(new[None]).ravel()
+        if float(rn @ rn) < cost:
+            self.log_theta, self._lam = new, max(self._lam / 3.0, 1e-9)
+        else:
+            self._lam = min(self._lam * 3.0, self.settings.damping_max)
+        self.posterior = self._estimate(JtJ, cost, r.shape[1])
+        return self.posterior
+
+    def _changed(self, r0: np.ndarray) -> bool:
+        """Whether the newest ``recent`` samples fit the estimate ``change`` times worse than the older
+        ones (a sudden friction change): then only those are kept and the shape is held."""
+        s = self.settings
+        n, k = self._n, int(s.recent)
+        if n < 3 * k or self._hold > 0:
+            return False
+        m = self._x.shape[0]
+        age = (self._pos - 1 - np.arange(n)) % m
+        e = np.sum(r0 ** 2, axis=1) * np.exp(age / s.memory)  # the errors without the forgetting weights
+        new, old = e[age < k].mean(), e[age >= k].mean()
+        if not new > s.change * old:
+            return False
+        keep = (self._pos - k + np.arange(k)) % m
+        for a in (self._x, self._u, self._d):
+            a[:k] = a[keep].copy()
+        self._n, self._pos = k, k % m
+        self._hold = int(s.memory)
+        self.changes += 1
+        return True
+
+    def _estimate(self, JtJ: np.ndarray, cost: float, nres: int) -> Posterior:
+        theta = np.exp(self.log_theta)
+        mu = float(friction_coefficient(theta[4], theta[5], self.consts[2]))
+        per_n = mu / (theta[4] + theta[5])  # d mu / d D
+        self._g[4], self._g[5] = theta[4] * per_n, theta[5] * per_n
+        s2 = cost / max(nres - 8, 1)
+        try:
+            var = float(self._g @ np.linalg.solve(JtJ + 1e-12 * np.eye(8), self._g)) * s2
+        except np.linalg.LinAlgError:
+            var = float("nan")
+        return Posterior(float(mu), math.sqrt(max(var, 0.0)), theta)
