@@ -102,21 +102,22 @@ class WindowFit:
     def step(self, bank_theta: np.ndarray | None) -> Posterior | None:
         """One LM step from the current estimate (or from ``bank_theta`` (8,), the bank's selection, when
         that predicts the buffer better); returns the estimate (None before the first ``bank_theta``)."""
+        cand = None
         if bank_theta is not None:
             cand = np.clip(np.log(np.asarray(bank_theta, np.float64)), self.lo, self.hi)
             if self.log_theta is None:
-                self.log_theta = cand
-            else:
-                c = self._residuals(np.stack([self.log_theta, cand]))
-                if np.sum(c[1] ** 2) < self.settings.jump * np.sum(c[0] ** 2):
-                    self.log_theta = cand
+                self.log_theta, cand = cand, None
         if self.log_theta is None or self._n < 8:
             return self.posterior
         th = self.log_theta
-        pts = np.vstack([th, th + _FD * np.eye(8)])
+        pts = np.vstack([th, th + _FD * np.eye(8)] + ([cand] if cand is not None else []))
         r3 = self._residuals(pts)
+        if cand is not None and np.sum(r3[9] ** 2) < self.settings.jump * np.sum(r3[0] ** 2):
+            self.log_theta = cand  # the bank's selection predicts the buffer much better: restart there
+            return self.step(None)
         if self._changed(r3[0]):
             return self.step(None)
+        r3 = r3[:9]
         r = r3.reshape(9, -1)
         J = (r[1:] - r[0]).T / _FD
         if self._hold > 0:  # after a detected change: the shape is kept, Df and Dr move

@@ -34,7 +34,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import in_range, integer, non_negative, one_of, positive, setting, validate
+from ..settings import (
+    in_range,
+    integer,
+    non_negative,
+    one_of,
+    positive,
+    setting,
+    validate,
+)
 
 SHAPE = np.array([True, True, True, True, False, False, True, True])
 """Which entries of ``theta`` (order ``Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2``) are the slow shape ones."""

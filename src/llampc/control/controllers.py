@@ -217,9 +217,11 @@ class LLAController(MPCController):
     the window (1: the selected model, as in the paper). The best models all predicted the window
     about as well; their mean is a smoother, less noisy choice than the single argmin, whose
     identity can change from step to step.
-    refiner: an optional :class:`~llampc.adaptation.refine.BankRefiner`: once the window is full, each
-    step refines the bank and the friction estimate (smoothed by ``estimator``) and the MPC's
-    parameters are its posterior means (``model_top_k`` is then not used).
+    refiner: an optional refiner (:class:`~llampc.adaptation.fit.WindowFit` or
+    :class:`~llampc.adaptation.refine.BankRefiner`): the friction estimate (smoothed by ``estimator``)
+    and the MPC's parameters are its estimate (``model_top_k`` is then not used). Its work on a step's
+    sample runs in :meth:`prepare_next` (or, without it, at the start of the next step), so a step
+    uses the estimate of the samples before its own.
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -234,6 +236,7 @@ class LLAController(MPCController):
                  refiner=None):
         super().__init__(nmpc, planner)
         self.refiner = refiner
+        self._pending = None  # the sample the refiner has not seen yet
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -256,6 +259,8 @@ class LLAController(MPCController):
         return u
 
     def prepare_next(self):
+        if self.refiner is not None:
+            self._refine_pending()
         u, self._u_last = self._u_last, None
         if u is None or self._x_prev is None or not getattr(self.lookback, "prepare_ahead", False):
             return
@@ -272,6 +277,7 @@ class LLAController(MPCController):
         self.estimator.reset()
         if self.refiner is not None:
             self.refiner.reset()
+        self._pending = None
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -279,6 +285,8 @@ class LLAController(MPCController):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
         self._u_prev_obs = np.asarray(obs.u_prev, float)
+        if self.refiner is not None:
+            self._refine_pending()  # not done in a preparation phase: now, before the look-back moves on
         sampled = self._x_prev is not None
         sample = (self._x_prev, self._u_prev_obs, x)
         if sampled:
@@ -305,10 +313,17 @@ class LLAController(MPCController):
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
 
-    def _adapt_refined(self, sample, best, diag, t0: float, t1: float):
-        """:meth:`adapt` with the bank refiner: its posterior (held while no new ``sample`` comes)."""
+    def _refine_pending(self) -> None:
+        """The refiner's work on the last step's sample (in :meth:`prepare_next`, else before the next
+        look-back update: the same operations in the same order either way)."""
+        sample, self._pending = self._pending, None
         if sample is not None:
             self.refiner.observe(self.lookback, *sample)
+
+    def _adapt_refined(self, sample, best, diag, t0: float, t1: float):
+        """:meth:`adapt` with the refiner: the estimate it made from the samples before this step's
+        (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
+        self._pending = sample
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok else None)
