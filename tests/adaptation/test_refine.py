@@ -27,13 +27,16 @@ F = get_model("dynamic").numpy
 BACKENDS = ["numpy32", "numpy64"] + (["c"] if "c" in available_backends() else [])
 
 
-def samples(steps, seed=0, true=None):
-    """Closed-loop-like samples (x_prev, u, x_obs) of a plant with the parameters ``true``."""
+def samples(steps, seed=0, true=None, switch=None):
+    """Closed-loop-like samples (x_prev, u, x_obs) of a plant with the parameters ``true`` (from sample
+    ``switch[0]`` on: ``switch[1]``)."""
     rng = np.random.default_rng(seed)
     true = ORCA.scaled(Df=0.8, Dr=0.8).theta if true is None else true
     x = np.array([0.0, 0.0, 0.3, 1.5, 0.0, 0.0])
     out = []
     for k in range(steps):
+        if switch is not None and k == switch[0]:
+            true = switch[1]
         u = np.array([0.5 + 0.3 * np.sin(0.15 * k), 0.3 * np.sin(0.25 * k + rng.uniform(0, 0.2))])
         xn = rk4(F, x, u, true, ORCA.fixed, 0.02, 10)
         out.append((x, u, xn))
@@ -174,3 +177,40 @@ def test_estimator_reports_the_top_k_spread():
     est1 = FrictionEstimator(K=1)
     est1.update_from(look)
     assert est1.mu_std == 0.0
+
+
+# -- the local fit ---------------------------------------------------------------------------------
+def run_fit(data, n=3000, seed=5):
+    from llampc.adaptation.fit import WindowFit
+
+    bounds = BankBounds(prior="paper")
+    look = LookBack(sample_bank(n, bounds, np.random.default_rng(seed)), window=10, backend="numpy32")
+    fit = WindowFit(RefineSettings(enabled=True), bounds.box(), look.bank.consts, look.weights, 0.02)
+    mus = []
+    for x, u, xo in data:
+        look.update(x, u, xo)
+        post = fit.observe(look, x, u, xo)
+        mus.append(np.nan if post is None else post.mu)
+    return fit, np.array(mus)
+
+
+def test_fit_finds_the_friction_the_window_argmin_misses():
+    true = ORCA.scaled(Df=0.8, Dr=0.8)
+    fit, mus = run_fit(samples(200, true=true.theta))
+    assert np.all(np.isnan(mus[:9])) and np.all(np.isfinite(mus[10:]))
+    assert abs(mus[-1] - true.mu) < 0.01 and fit.posterior.mu_std < 0.05
+    np.testing.assert_allclose(fit.posterior.theta, true.theta, rtol=0.05)
+
+
+def test_fit_follows_a_sudden_drop_and_is_deterministic():
+    a, b = ORCA.scaled(Df=0.8, Dr=0.8), ORCA.scaled(Df=0.5, Dr=0.5)
+    data = samples(260, true=a.theta, switch=(200, b.theta))
+    fit, mus = run_fit(data)
+    assert fit.changes == 1 and abs(mus[199] - a.mu) < 0.01
+    # detected at once; Df, Dr alone follow within the hold (the full fit then drifts a little on this
+    # open-loop excitation: 0.4 against 0.455 at the end)
+    assert abs(mus[225] - b.mu) < 0.03 and abs(mus[-1] - b.mu) < 0.08
+    fit2, mus2 = run_fit(data)
+    np.testing.assert_array_equal(mus, mus2)
+    fit.reset()
+    assert fit.posterior is None and fit.log_theta is None

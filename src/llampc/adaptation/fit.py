@@ -9,8 +9,9 @@ one-step errors over them, each sample weighted by ``exp(-age / memory)`` (so a 
 followed). The search starts from, and jumps to, the bank's selected model whenever that one predicts
 the buffer ``1 / jump`` times better (the bank is the global search, the fit the local one). When the
 newest ``recent`` samples fit ``change`` times worse than the older ones (a sudden friction change),
-the buffer restarts with them and only ``Df, Dr`` are fitted for ``memory`` steps: the shape learned
-before is kept (two time scales) instead of bending to data of two frictions. The estimate's spread is
+the buffer restarts with them and only ``Df, Dr`` are fitted for ``memory`` steps, with the shorter
+time constant ``hold_memory x memory``: the shape learned before is kept (two time scales) instead of
+bending to data of two frictions, and the peak forces follow at once. The estimate's spread is
 the Gauss-Newton standard deviation of ``mu``, ``sqrt(g' (J'J)^-1 g s^2)``.
 """
 
@@ -91,7 +92,8 @@ class WindowFit:
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         r = (x - x0) - self._d[:n][None]
         age = (self._pos - 1 - np.arange(n)) % self._x.shape[0]
-        return r * (self.sw * np.exp(-0.5 * age / self.settings.memory)[:, None])
+        tau = self.settings.memory * (self.settings.hold_memory if self._hold > 0 else 1.0)
+        return r * (self.sw * np.exp(-0.5 * age / tau)[:, None])
 
     def observe(self, look, x_prev, u_prev, x_obs) -> Posterior | None:
         """Add the sample the look-back ``look`` has just taken and step from its selection."""
@@ -144,11 +146,12 @@ class WindowFit:
         ones (a sudden friction change): then only those are kept and the shape is held."""
         s = self.settings
         n, k = self._n, int(s.recent)
-        if n < 3 * k or self._hold > 0:
+        if n < 2 * k:  # also while a hold runs: a drop that goes on after its detection restarts again
             return False
         m = self._x.shape[0]
         age = (self._pos - 1 - np.arange(n)) % m
-        e = np.sum(r0 ** 2, axis=1) * np.exp(age / s.memory)  # the errors without the forgetting weights
+        tau = s.memory * (s.hold_memory if self._hold > 0 else 1.0)
+        e = np.sum(r0 ** 2, axis=1) * np.exp(age / tau)  # the errors without the forgetting weights
         new, old = e[age < k].mean(), e[age >= k].mean()
         if not new > s.change * old:
             return False

@@ -1,25 +1,26 @@
-"""Bank refinement: a particle filter over the bank's parameter sets, for an honest (wide) prior.
+"""Refinement of the look-back's estimate for an honest (wide) prior: the ``[refine]`` settings, and
+method ``"particles"``, a particle filter over the bank's parameter sets (method ``"fit"``, the
+default, a local least-squares fit from the bank's selection, is :mod:`llampc.adaptation.fit`).
 
 With a wide prior (``[bank] prior = "paper"``) a fixed bank's window argmin finds models whose wrong
 peak force ``D`` is compensated by wrong shape factors ``B, C`` (while the tyres are not saturated only
 ``B C D`` is identifiable), and more models make it worse. The remedy here keeps the information of
-every window instead of only the last one: the bank becomes a population of particles that is
-resampled around the models that predicted well, so the shape factors learned in saturated corners
-are kept while ``Df, Dr`` are tracked.
+several windows instead of only the last one. Method ``"particles"``: the bank becomes a population
+of particles resampled around the models that predicted well, so that the shape factors learned are
+kept while ``Df, Dr`` are tracked. Each model keeps a score ``S_j``, the sum of its one-step errors
+forgotten with time constant ``memory``. Every step after the first ``W`` samples the ``1 / W`` of the
+*refined* rows with the worst score are replaced:
 
-Every step after the first ``W`` samples, one block of ``1 / W`` of the *refined* rows is replaced
-(so every refined model is replaced once per ``W`` steps, after a whole window of its own errors):
-
-* weights ``w_j = exp(-(E_j - E_min) / (2 s^2))`` from the window sums ``E_j`` with
-  ``s^2 = temperature * E_min / W`` (the one-step error level of the best model);
+* weights ``w_j = exp(-(S_j - S_min) / (2 s^2))`` with ``s^2 = temperature * S_min / n`` (``n`` the
+  samples the score holds: the one-step error level of the best model);
 * parents drawn from ``w`` over the whole bank (systematic resampling, the seeded generator);
-* children: the parent's ``theta`` times ``exp(jitter * N(0, 1))`` per parameter, ``jitter_shape`` for
-  ``Bf, Br, Cf, Cr, Cr0, Cr2`` (slow: learned and kept), ``jitter_peak`` for ``Df, Dr`` (fast); a
-  fraction ``respread`` of the children instead get ``Df, Dr`` scaled by one common factor drawn so
-  that ``Df`` is uniform over the prior (a sudden friction drop is caught with the learned shape);
-  clipped into the prior box;
-* a replaced model *inherits its parent's window* (ring column, sum, exclusion count: exact
-  bookkeeping, an approximation of the child's own errors until they have filled the window).
+* children: the parent's ``theta`` with log-normal jitter (``jitter_shape`` for ``Bf, Br, Cf, Cr, Cr0,
+  Cr2``, slow; ``jitter_peak`` for ``Df, Dr``, fast; at least ``bandwidth`` times the parents' spread);
+  a fraction ``respread`` instead get ``Df, Dr`` scaled by one common factor drawn so that ``Df`` is
+  uniform over the prior (a sudden friction drop is caught with the learned shape); clipped into the
+  prior box;
+* a replaced model *inherits its parent's window and score* (ring column, sum, exclusion count:
+  exact bookkeeping; an approximation of the child's own errors until they have left the window).
 
 The first ``reserve`` fraction of the rows is never replaced: a fixed sample of the whole prior that
 can always become a parent. The estimate (:class:`Posterior`) is the ``w``-weighted mean and standard
@@ -62,6 +63,8 @@ class RefineSettings:
                           check=integer(1, 10_000))
     change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
                                   "times the older ones'", check=positive)
+    hold_memory: float = setting(0.2, "fit: after a detected change, the samples' time constant is this times "
+                                      "memory while Df, Dr alone are fitted", check=in_range(0.0, 1.0, lo_open=True))
     jump: float = setting(0.25, "fit: restart from the bank's selection when its error over the buffer is below "
                                 "this fraction of the fit's", check=in_range(0.0, 1.0, lo_open=True))
     damping_max: float = setting(1.0, "fit: largest damping (after failed steps; small enough that a friction "
