@@ -187,7 +187,8 @@ def run_fit(data, n=3000, seed=5):
     look = LookBack(sample_bank(n, bounds, np.random.default_rng(seed)), window=10, backend="numpy32")
     fit = WindowFit(RefineSettings(enabled=True), bounds.box(), look.bank.consts, look.weights, 0.02)
     mus = []
-    for x, u, xo in data:
+    for k, (x, u, xo) in enumerate(data):
+        assert fit.ready == (k >= fit.settings.warmup)
         look.update(x, u, xo)
         post = fit.observe(look, x, u, xo)
         mus.append(np.nan if post is None else post.mu)

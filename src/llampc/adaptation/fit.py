@@ -55,8 +55,15 @@ class WindowFit:
         self._g = np.zeros(8)
         self.reset()
 
+    @property
+    def ready(self) -> bool:
+        """Whether ``warmup`` samples have been seen since the start (the controller uses the estimate
+        from then on; before, the bank's)."""
+        return self._seen >= self.settings.warmup
+
     def reset(self) -> None:
         """Forget the samples and the estimate."""
+        self._seen = 0
         self._n = 0
         self._pos = 0
         self.log_theta: np.ndarray | None = None
@@ -69,6 +76,7 @@ class WindowFit:
     def add(self, x_prev, u_prev, x_obs) -> None:
         """Store a sample (finite, float64 (6,), (2,), (6,))."""
         i = self._pos
+        self._seen += 1
         self._x[i], self._u[i] = x_prev, u_prev
         d = np.asarray(x_obs, np.float64) - x_prev
         d[2] = math.remainder(d[2], 2 * math.pi)

@@ -59,6 +59,8 @@ class RefineSettings:
                                        "(llampc.adaptation.fit)", check=one_of("particles", "fit"))
     buffer: int = setting(150, "fit: samples kept for the least-squares fit", check=integer(10, 100_000))
     damping: float = setting(1e-2, "fit: initial Levenberg-Marquardt damping", check=positive)
+    warmup: int = setting(50, "fit: samples before the controller uses the fit (before: the bank's top-K "
+                              "estimate and model, as without refinement)", check=integer(0, 100_000))
     recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
                           check=integer(1, 10_000))
     change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
@@ -167,6 +169,11 @@ class BankRefiner:
             out[pick, 4] *= f
             out[pick, 5] *= f
         return np.clip(out, self.lo, self.hi)
+
+    @property
+    def ready(self) -> bool:
+        """Whether the estimate is used (once the window is full)."""
+        return self.posterior is not None
 
     def observe(self, look, x_prev=None, u_prev=None, x_obs=None) -> Posterior | None:
         """:meth:`step` after the look-back ``look`` has taken a sample (the sample itself is in its ring)."""

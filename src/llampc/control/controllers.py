@@ -300,7 +300,9 @@ class LLAController(MPCController):
         # (pairing the older state with one step's input would be a wrong two-step sample)
         self._x_prev = None if diag.sample_rejected else x
         if self.refiner is not None:
-            return self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
+            out = self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
+            if out is not None:
+                return out
         mu = self.estimator.update_from(self.lookback)
         diag.mu_std = self.estimator.mu_std
         if best is None:
@@ -324,6 +326,8 @@ class LLAController(MPCController):
         """:meth:`adapt` with the refiner: the estimate it made from the samples before this step's
         (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
         self._pending = sample
+        if not self.refiner.ready:  # warming up: the bank's estimate and model
+            return None
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok else None)
