@@ -59,7 +59,7 @@ class RefineSettings:
                                        "(llampc.adaptation.fit)", check=one_of("particles", "fit"))
     buffer: int = setting(150, "fit: samples kept for the least-squares fit", check=integer(10, 100_000))
     damping: float = setting(1e-2, "fit: initial Levenberg-Marquardt damping", check=positive)
-    warmup: int = setting(50, "fit: samples before the controller uses the fit (before: the bank's top-K "
+    warmup: int = setting(25, "fit: samples before the controller uses the fit (before: the bank's top-K "
                               "estimate and model, as without refinement)", check=integer(0, 100_000))
     recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
                           check=integer(1, 10_000))
