@@ -188,7 +188,8 @@ def run_fit(data, n=3000, seed=5):
     fit = WindowFit(RefineSettings(enabled=True), bounds.box(), look.bank.consts, look.weights, 0.02)
     mus = []
     for k, (x, u, xo) in enumerate(data):
-        assert fit.ready == (k >= fit.settings.warmup)
+        if k < fit.settings.warmup:
+            assert not fit.ready
         look.update(x, u, xo)
         post = fit.observe(look, x, u, xo)
         mus.append(np.nan if post is None else post.mu)
@@ -199,7 +200,7 @@ def test_fit_finds_the_friction_the_window_argmin_misses():
     true = ORCA.scaled(Df=0.8, Dr=0.8)
     fit, mus = run_fit(samples(200, true=true.theta))
     assert np.all(np.isnan(mus[:9])) and np.all(np.isfinite(mus[10:]))
-    assert abs(mus[-1] - true.mu) < 0.01 and fit.posterior.mu_std < 0.05
+    assert abs(mus[-1] - true.mu) < 0.01 and fit.posterior.mu_std < 0.05 and fit.ready
     np.testing.assert_allclose(fit.posterior.theta, true.theta, rtol=0.05)
 
 

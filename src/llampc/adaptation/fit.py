@@ -57,9 +57,11 @@ class WindowFit:
 
     @property
     def ready(self) -> bool:
-        """Whether ``warmup`` samples have been seen since the start (the controller uses the estimate
-        from then on; before, the bank's)."""
-        return self._seen >= self.settings.warmup
+        """Whether the controller uses the estimate: ``warmup`` samples seen since the start and its
+        ``mu_std`` below ``trust`` (else the bank's estimate and model)."""
+        p = self.posterior
+        return (self._seen >= self.settings.warmup and p is not None
+                and bool(p.mu_std < self.settings.trust))
 
     def reset(self) -> None:
         """Forget the samples and the estimate."""

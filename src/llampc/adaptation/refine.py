@@ -61,6 +61,8 @@ class RefineSettings:
     damping: float = setting(1e-2, "fit: initial Levenberg-Marquardt damping", check=positive)
     warmup: int = setting(25, "fit: samples before the controller uses the fit (before: the bank's top-K "
                               "estimate and model, as without refinement)", check=integer(0, 100_000))
+    trust: float = setting(0.05, "fit: the controller uses the fit only while its mu_std is below this (else "
+                                 "the bank's top-K estimate and model)", check=positive)
     recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
                           check=integer(1, 10_000))
     change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
