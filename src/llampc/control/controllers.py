@@ -14,6 +14,7 @@ parameters and the friction estimate come from:
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -55,6 +56,9 @@ class StepDiagnostics:
     """Per-step diagnostics of a controller (the race runner records them)."""
 
     mu_est: float = float("nan")
+    mu_std: float = float("nan")
+    """Spread (standard deviation) of the friction estimate: of the posterior with bank refinement,
+    else of ``mu`` over the K best models of the window; NaN where none is computed."""
     model_index: int = -1
     mpc_cost: float = float("nan")
     mpc_success: bool = True
@@ -157,7 +161,9 @@ class MPCController(Controller):
             pred = self._x_pred if self._x_pred is not None else np.zeros(6)
             x = np.where(np.isfinite(x), x, pred)
             diag.obs_substituted = True
-        ref = self.planner.reference(x, mu)
+        # the spread only where there is one (PlannerSettings.mu_quantile; other planners take x, mu)
+        ref = (self.planner.reference(x, mu, diag.mu_std) if math.isfinite(diag.mu_std)
+               else self.planner.reference(x, mu))
         t1 = time.perf_counter()
         res = self.nmpc.solve(x, obs.u_prev, ref.xy, ref.corridor, p)
         t2 = time.perf_counter()
@@ -214,6 +220,11 @@ class LLAController(MPCController):
     the window (1: the selected model, as in the paper). The best models all predicted the window
     about as well; their mean is a smoother, less noisy choice than the single argmin, whose
     identity can change from step to step.
+    refiner: an optional refiner (:class:`~llampc.adaptation.fit.WindowFit` or
+    :class:`~llampc.adaptation.refine.BankRefiner`): the friction estimate (smoothed by ``estimator``)
+    and the MPC's parameters are its estimate (``model_top_k`` is then not used). Its work on a step's
+    sample runs in :meth:`prepare_next` (or, without it, at the start of the next step), so a step
+    uses the estimate of the samples before its own.
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -224,8 +235,11 @@ class LLAController(MPCController):
 
     name = "lla"
 
-    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA, model_top_k: int = 1):
+    def __init__(self, nmpc, planner, lookback, estimator, nominal: VehicleParams = ORCA, model_top_k: int = 1,
+                 refiner=None):
         super().__init__(nmpc, planner)
+        self.refiner = refiner
+        self._pending = None  # the sample the refiner has not seen yet
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -235,12 +249,21 @@ class LLAController(MPCController):
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
 
+    @property
+    def reports_spread(self) -> bool:
+        """Whether the race records the estimate's spread (trace column ``mu_std``): with the bank
+        refiner or a planner ``mu_quantile`` other than 0.5."""
+        q = getattr(getattr(self.planner, "settings", None), "mu_quantile", 0.5)
+        return self.refiner is not None or q != 0.5
+
     def step(self, obs):
         u = super().step(obs)
         self._u_last = u.copy()  # the caller may change its array before prepare_next
         return u
 
     def prepare_next(self):
+        if self.refiner is not None:
+            self._refine_pending()
         u, self._u_last = self._u_last, None
         if u is None or self._x_prev is None or not getattr(self.lookback, "prepare_ahead", False):
             return
@@ -255,6 +278,9 @@ class LLAController(MPCController):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
+        if self.refiner is not None:
+            self.refiner.reset()
+        self._pending = None
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -262,7 +288,11 @@ class LLAController(MPCController):
         t0 = time.perf_counter()
         x = np.asarray(obs.x, float)
         self._u_prev_obs = np.asarray(obs.u_prev, float)
-        if self._x_prev is not None:
+        if self.refiner is not None:
+            self._refine_pending()  # not done in a preparation phase: now, before the look-back moves on
+        sampled = self._x_prev is not None
+        sample = (self._x_prev, self._u_prev_obs, x)
+        if sampled:
             best = self.lookback.update(self._x_prev, obs.u_prev, x)
             diag.sample_rejected = bool(self.lookback.last_rejected)
         else:  # the previous observation was rejected: no one-step sample, hold the selection
@@ -272,7 +302,12 @@ class LLAController(MPCController):
         # a rejected observation breaks the chain: the next sample starts from the next good one
         # (pairing the older state with one step's input would be a wrong two-step sample)
         self._x_prev = None if diag.sample_rejected else x
+        if self.refiner is not None:
+            out = self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
+            if out is not None:
+                return out
         mu = self.estimator.update_from(self.lookback)
+        diag.mu_std = self.estimator.mu_std
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.model_top_k > 1:
@@ -282,3 +317,24 @@ class LLAController(MPCController):
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
+
+    def _refine_pending(self) -> None:
+        """The refiner's work on the last step's sample (in :meth:`prepare_next`, else before the next
+        look-back update: the same operations in the same order either way)."""
+        sample, self._pending = self._pending, None
+        if sample is not None:
+            self.refiner.observe(self.lookback, *sample)
+
+    def _adapt_refined(self, sample, best, diag, t0: float, t1: float):
+        """:meth:`adapt` with the refiner: the estimate it made from the samples before this step's
+        (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
+        self._pending = sample
+        if not self.refiner.ready:  # warming up: the bank's estimate and model
+            return None
+        post = self.refiner.posterior
+        ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
+        mu = self.estimator.update(post.mu if ok else None)
+        diag.mu_std = post.mu_std if ok else float("nan")
+        diag.timings["bank"] = t1 - t0
+        diag.timings["window"] = time.perf_counter() - t1
+        return (post.theta if ok else self.nominal_theta), mu, (-1 if best is None else int(best))

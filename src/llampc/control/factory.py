@@ -69,6 +69,21 @@ def build_planner(settings, tables, track, raceline, library):
     return Planner(raceline, library, track, settings.horizon, settings.dt, planner_settings(settings, tables))
 
 
+def build_refiner(tables, bounds, seed: int, lookback, nominal=ORCA):
+    """The refiner of the ``[refine]`` table (``None`` unless ``enabled``): a bank refiner with its own
+    generator, seeded from the race's seed (the bank's sampling does not change), or the local fit."""
+    from ..adaptation.fit import WindowFit
+    from ..adaptation.refine import BankRefiner, RefineSettings
+
+    rs = from_mapping(RefineSettings, tables.get("refine", {}), where="[refine]")
+    if not rs.enabled:
+        return None
+    if rs.method == "fit":
+        lb = lookback.settings
+        return WindowFit(rs, bounds.box(nominal), lookback.bank.consts, lookback.weights, lb.dt, lb.substeps)
+    return BankRefiner(rs, bounds.box(nominal), np.random.default_rng([seed, 15]))
+
+
 def build_controller(settings, tables, track, raceline, library, vehicle=None):
     """The controller ``settings.controller`` with its NMPC and planner.
 
@@ -113,7 +128,8 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
         lookback = LookBack.from_settings(bank, lb)
         estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, params,
-                             model_top_k=min(settings.model_top_k, settings.bank_size))
+                             model_top_k=min(settings.model_top_k, settings.bank_size),
+                             refiner=build_refiner(tables, bounds, settings.seed, lookback, params))
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
         return ctrl
     raise ConfigError(f"unknown controller {name!r}")
