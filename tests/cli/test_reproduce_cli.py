@@ -57,10 +57,12 @@ def _args(*argv):
 def test_default_grid_is_the_papers(ethz_csv):
     tracks_dir = str(ethz_csv.parent)
     grid = build_grid(_args("--tracks-dir", tracks_dir))
-    assert len(grid) == 2 * 3 * 7 * 10
+    assert len(grid) == 2 * 3 * 8 * 10
     assert {s.track for s in grid} == {"ethz", "ethzmobil"}
-    assert {s.controller_key for s in grid} == {"oracle", "lla20k", "lla10k", "apacrace", "nominal",
+    assert {s.controller_key for s in grid} == {"oracle", "lla20k", "lla10k", "apacrace", "nominal", "lla20k-prior",
                                                 "oracle-mc", "lla20k-mc"}  # the paper's method beside ours
+    prior = [s for s in grid if s.controller_key == "lla20k-prior"]
+    assert all(s.tables["bank"]["prior"] == "paper" and s.tables["refine"]["enabled"] for s in prior)
     mc = [s for s in grid if s.controller_key.endswith("-mc")]
     assert all(s.tables["planner"]["reference"] == "min-curvature" for s in mc)
     assert {s.seed for s in grid} == set(range(10)) and {s.settings["laps"] for s in grid} == {3}

@@ -3,8 +3,9 @@ tables beside ours, figures and a self-contained HTML report.
 
 Default grid (paper Tables II and III): tracks ETHZ and ETHZMobil (``ethz.csv``, ``ethzmobil.csv``
 from ``--tracks-dir``), experiments ``paper-exp1/2/3``, controllers oracle, LLA-MPC N=20000 and
-N=10000, APACRace and nominal, and the Oracle and LLA-MPC N=20000 in the paper's method (the
-minimum-curvature reference, the argmin model: columns ``oracle-mc``, ``lla20k-mc``), seeds 0..9, 3 laps. ``--sweep-n`` and ``--sweep-w`` add the MPC-cost
+N=10000, APACRace and nominal, LLA-MPC N=20000 under the paper's honest prior with the fit
+(``lla20k-prior``), and the Oracle and LLA-MPC N=20000 in the paper's method (the minimum-curvature
+reference, the argmin model: columns ``oracle-mc``, ``lla20k-mc``), seeds 0..9, 3 laps. ``--sweep-n`` and ``--sweep-w`` add the MPC-cost
 sweeps over the bank size N and the look-back window W (paper-exp1 on ETHZ). Rerunning the same
 command skips finished runs and retries failed ones.
 """
@@ -149,7 +150,7 @@ def build_grid(args) -> list:
         if args.max_time < 0:
             raise ConfigError(f"--max-time {args.max_time}: must be >= 0")
         base["max_time"] = float(args.max_time)
-    ctrls = sw.paper_controllers(bank_sizes, min_curvature=not args.quick)
+    ctrls = sw.paper_controllers(bank_sizes, min_curvature=not args.quick, honest_prior=not args.quick)
     if args.quick:
         ctrls = tuple(c for c in ctrls if c.key in ("oracle", sw.lla_key(bank_sizes[0]), "apacrace"))
     grid = sw.paper_grid(tracks, seeds, controllers=ctrls, laps=laps, window=args.window, base=base, tables=tables)

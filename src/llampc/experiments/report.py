@@ -215,6 +215,8 @@ def _stats(values: list[float]) -> tuple[float | None, float | None]:
 def _label(key: str, spec: RunSpec) -> str:
     if key.endswith("-mc"):  # the paper's method (experiments.sweep.PAPER_METHOD_TABLES)
         return _label(key[:-3], spec) + " (min-curv.)"
+    if key.endswith("-prior"):  # experiments.sweep.HONEST_PRIOR_TABLES
+        return _label(key[:-6], spec) + " (prior paper)"
     if key == "oracle":
         return "Oracle"
     if key == "apacrace":

@@ -84,16 +84,26 @@ PAPER_METHOD_SETTINGS = {"model_top_k": 1, "gamma": 0.3}
 speed profile, the MPC on the window's argmin model, the friction estimate smoothed with gamma 0.3."""
 
 
-def paper_controllers(bank_sizes: Sequence[int] = (20000, 10000),
-                      min_curvature: bool = False) -> tuple[ControllerSpec, ...]:
+HONEST_PRIOR_TABLES = {"bank": {"prior": "paper"}, "refine": {"enabled": True}}
+"""LLA-MPC under the paper's honest prior (all eight parameters in [0.1, 2.5] x nominal) with the
+bank's selection refined by a fit (llampc.adaptation.fit)."""
+
+
+def paper_controllers(bank_sizes: Sequence[int] = (20000, 10000), min_curvature: bool = False,
+                      honest_prior: bool = False) -> tuple[ControllerSpec, ...]:
     """The table columns: oracle, LLA-MPC at each bank size, APACRace, nominal (ours, not in the paper);
-    with ``min_curvature`` also the Oracle and LLA-MPC (first bank size) in the paper's method
-    (:data:`PAPER_METHOD_TABLES`, :data:`PAPER_METHOD_SETTINGS`), keys ``oracle-mc``, ``lla20k-mc``."""
+    with ``honest_prior`` also LLA-MPC (first bank size) under :data:`HONEST_PRIOR_TABLES` (key
+    ``lla20k-prior``); with ``min_curvature`` the Oracle and LLA-MPC (first bank size) in the paper's
+    method (:data:`PAPER_METHOD_TABLES`, :data:`PAPER_METHOD_SETTINGS`), keys ``oracle-mc``, ``lla20k-mc``."""
     out = [ControllerSpec("oracle", "oracle", None, "Oracle")]
     for n in bank_sizes:
         out.append(ControllerSpec(lla_key(n), "lla", int(n), f"LLA-MPC N={n}"))
     out += [ControllerSpec("apacrace", "apacrace", None, "APACRace"),
             ControllerSpec("nominal", "nominal", None, "Nominal MPC")]
+    if honest_prior:
+        n = int(bank_sizes[0])
+        out.append(ControllerSpec(lla_key(n) + "-prior", "lla", n, f"LLA-MPC N={n} (prior paper, fit)",
+                                  tables=HONEST_PRIOR_TABLES))
     if min_curvature:
         out += [ControllerSpec("oracle-mc", "oracle", None, "Oracle (min-curvature)", tables=PAPER_METHOD_TABLES),
                 ControllerSpec(lla_key(bank_sizes[0]) + "-mc", "lla", int(bank_sizes[0]),
