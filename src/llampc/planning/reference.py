@@ -150,6 +150,9 @@ class Planner:
         self._moving = nodes and bool(getattr(library, "path_moves", True))
         """A library whose path moves with mu: the path is recomputed when mu changes."""
         self._path_mu = None
+        q = settings.mu_quantile
+        self._z = 0.0 if q == 0.5 else NormalDist().inv_cdf(q)
+        """Standard deviations of the spread added to mu (``mu_quantile``; 0: plan on the estimate)."""
         self._blend = self._moving and settings.path_lock > 0
         """Hold the path near the car and blend it into the new mu's path further ahead (:meth:`_blend_to`)."""
         self._n_cur = self._v_cur = None
@@ -187,14 +190,17 @@ class Planner:
         self._xy3 = np.concatenate([xyc, xyc, xyc, xyc[:1]])
         self._ds3 = np.diff(self._s3)
 
+    def _set_path_xy(self, xy: np.ndarray) -> None:
+        """:meth:`_set_path` of the closed polygon ``xy (K, 2)``, its arc lengths along the chords."""
+        seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+        self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
+
     def _follow(self, mu: float) -> None:
         """Move a moving library's path to ``mu`` (its points keep their indices, so the
         projection hint stays valid)."""
         if mu == self._path_mu:
             return
-        xy, _ = self.library.trajectory(mu)
-        seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
-        self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
+        self._set_path_xy(self.library.trajectory(mu)[0])
         self._path_mu = mu
 
     def _blend_to(self, mu: float, i: int, vx: float) -> None:
@@ -216,9 +222,7 @@ class Planner:
             n = self._n_cur + w * (n_t - self._n_cur)
             v = np.minimum(self._v_cur + w * (v_t - self._v_cur), v_t)
         self._n_cur, self._v_cur, self._path_mu = n, v, mu
-        xy = lib.centre + n[:, None] * lib.normal
-        seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
-        self._set_path(xy, np.concatenate([[0.0], np.cumsum(seg[:-1])]), float(np.sum(seg)))
+        self._set_path_xy(lib.centre + n[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
 
@@ -280,9 +284,8 @@ class Planner:
         With the travel time ``T(s) = int ds / v`` (trapezoidal in ``1/v``) counted from the car's
         segment ``i`` onwards, the points are ``s_k = T^-1(T(s0) + k Ts)``; only the segments the
         horizon reaches are touched (a slice of the three-lap arrays, doubled while too short)."""
-        q = self.settings.mu_quantile
-        if q != 0.5 and np.isfinite(mu_std):
-            mu = max(mu + NormalDist().inv_cdf(q) * mu_std, 1e-3)
+        if self._z != 0.0 and np.isfinite(mu_std):
+            mu = max(mu + self._z * mu_std, 1e-3)
         if self._blend:
             if self._n_cur is None:
                 self._blend_to(mu, 0, 0.0)
