@@ -19,29 +19,11 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
-from llampc.experiments.highfidelity import HORIZON
-from llampc.experiments.runner import RaceSettings, run_race, write_outputs
+from llampc.experiments.highfidelity import race_settings
+from llampc.experiments.metrics import mu_error_after_change
+from llampc.experiments.runner import run_race, write_outputs
 
 SHARED = Path(os.environ.get("LLAMPC_SHARED", "/work/shared"))
-
-
-def settings(track: str, controller: str, seed: int, laps: int, bank_size: int) -> RaceSettings:
-    return RaceSettings(track=str(SHARED / "tracks" / "tum" / f"{track}.csv"), controller=controller,
-                        scenario="linear-decay", laps=laps, seed=seed, plant="commonroad-mb", plant_substeps=4,
-                        horizon=HORIZON, bank_size=bank_size, max_time=200.0 * laps, model_top_k=100,
-                        window=25)
-
-
-def mu_error_after_change(trace, settle_s: float = 2.0) -> float | None:
-    """Mean |mu_est - mu_true| from ``settle_s`` after the friction starts to change (None: no change)."""
-    t, mt, me = (np.asarray(trace[k], float) for k in ("t", "mu_true", "mu_est"))
-    moved = np.flatnonzero(np.abs(mt - mt[0]) > 1e-12)
-    if not moved.size:
-        return None
-    keep = (t >= t[moved[0]] + settle_s) & np.isfinite(me)
-    return float(np.mean(np.abs(me[keep] - mt[keep]))) if keep.any() else None
 
 
 def slim(run_dir: Path, trace) -> None:
@@ -94,7 +76,8 @@ def main():
                 if (run_dir / "summary.json").exists():
                     continue
                 t0 = time.perf_counter()
-                result = run_race(settings(track, controller, seed, args.laps, args.bank_size))
+                result = run_race(race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", controller, seed, args.laps,
+                                                  args.bank_size))
                 write_outputs(result, run_dir)
                 slim(run_dir, result.trace)
                 s = result.summary

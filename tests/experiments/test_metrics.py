@@ -78,3 +78,13 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
         atomic_write_text(p, "new")
     assert p.read_text() == "old"
     assert not [q for q in tmp_path.iterdir() if q.name.endswith(".tmp")]
+
+
+def test_mu_error_after_change_counts_from_settle_time_after_first_move():
+    from llampc.experiments.metrics import mu_error_after_change
+
+    t = np.arange(10.0)
+    mu_true = np.array([1.0] * 3 + [0.8] * 7)  # moves at t = 3
+    mu_est = np.array([0.5] * 5 + [0.9] * 5)  # 0.1 off from t = 5 on
+    assert mu_error_after_change({"t": t, "mu_true": mu_true, "mu_est": mu_est}, settle_s=2.0) == pytest.approx(0.1)
+    assert mu_error_after_change({"t": t, "mu_true": np.ones(10), "mu_est": mu_est}) is None

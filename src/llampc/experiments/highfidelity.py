@@ -70,3 +70,17 @@ def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> d
     for key, value in MPC_WEIGHTS.items():
         mpc.setdefault(key, value)
     return dict(tables, planner=planner, mpc=mpc)
+
+
+def race_settings(track, controller: str, seed: int = 0, laps: int = 3, bank_size: int = 10000, **overrides):
+    """The :class:`~llampc.experiments.runner.RaceSettings` of one race of the high-fidelity experiment:
+    ``track`` (a TUM circuit CSV) on the multibody plant under ``linear-decay``, with the full-size
+    car's horizon, a time limit of 200 s per lap, the 100 best models and a window of 25;
+    ``overrides`` replace any of these fields."""
+    from .runner import RaceSettings
+
+    fields = dict(track=str(track), controller=controller, scenario="linear-decay", laps=laps, seed=seed,
+                  plant="commonroad-mb", plant_substeps=4, horizon=HORIZON, bank_size=bank_size,
+                  max_time=200.0 * laps, model_top_k=100, window=25)
+    fields.update(overrides)
+    return RaceSettings(**fields)

@@ -68,3 +68,14 @@ def summarize(trace: dict, length: float, dt: float, laps_target: int) -> dict:
         "solver_failures": int(np.sum(~np.asarray(trace["mpc_success"], bool))),
         "rejected_samples": int(np.sum(np.asarray(trace.get("sample_rejected", [0]), bool))),
     }
+
+
+def mu_error_after_change(trace: dict, settle_s: float = 2.0) -> float | None:
+    """Mean ``|mu_est - mu_true|`` from ``settle_s`` seconds after the true friction first moves
+    (None when it never moves or no finite estimate is left)."""
+    t, mt, me = (np.asarray(trace[k], float) for k in ("t", "mu_true", "mu_est"))
+    moved = np.flatnonzero(np.abs(mt - mt[0]) > 1e-12)
+    if not moved.size:
+        return None
+    keep = (t >= t[moved[0]] + settle_s) & np.isfinite(me)
+    return float(np.mean(np.abs(me[keep] - mt[keep]))) if keep.any() else None
