@@ -63,7 +63,10 @@ def test_time_domain_model_driven_by_the_optimal_inputs_follows_the_path(ethzmob
     stiff tyre dynamics), and 40 intervals in a row stay within millimetres."""
     _, lap = ethzmobil_lap
     K = lap.s.size
-    state = lambda k: np.array([*lap.xy[k % K], lap.psi[k % K], lap.vx[k % K], lap.vy[k % K], lap.omega[k % K]])
+
+    def state(k):
+        return np.array([*lap.xy[k % K], lap.psi[k % K], lap.vx[k % K], lap.vy[k % K], lap.omega[k % K]])
+
     err = [np.linalg.norm(_drive(lap, k, state(k), lap.delta[k], 1)[:2] - lap.xy[(k + 1) % K]) for k in range(K)]
     assert max(err) < 1e-3
     x = _drive(lap, 0, state(0), lap.delta[0], 40)
@@ -211,3 +214,49 @@ def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(m
     assert seen["settings"].allowance == 0.03
     with pytest.raises(Exception, match="mu_factors"):
         PlannerSettings(mu_factors=[1.0, -0.5])
+
+
+def test_held_line_is_driven_at_most_at_its_speeds_time_scaled_to_the_new_friction():
+    """After a drop, the part of the old lap kept under the car is driven at most sqrt(mu_new / mu_old)
+    times its old speeds (the same trajectory slowed in time is feasible at the lower friction), even
+    where the new lap (on another line) is faster; further on, the new lap's path and speeds."""
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    base = synthetic_library(track)
+    K = len(base.s)
+    lib = MinTimeLibrary(s=base.s, centre=base.centre, normal=base.normal, length=base.length, mus=[0.5, 1.0],
+                         n=base.n, v=np.stack([np.full(K, 1.6), np.full(K, 2.0)]), lap_times=[6.0, 5.0])
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    node = 20
+    x = np.array([*(lib.centre[node] + 0.01 * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])
+    pl.reference(x, 1.0)
+    ref = pl.reference(x, 0.5)
+    np.testing.assert_allclose(ref.v, 2.0 * np.sqrt(0.5), rtol=1e-12)   # the horizon lies on the held line
+    n_ref = track.project(ref.xy)[1]
+    np.testing.assert_allclose(n_ref, 0.01, atol=2e-4)
+    for k in range(0, K, 5):  # drive on: the held part is handed over to the new lap, path and speeds
+        ref = pl.reference(np.array([*lib.centre[(node + k) % K], 0.0, 1.0, 0.0, 0.0]), 0.5)
+    np.testing.assert_allclose(track.project(pl.xy)[1], 0.0, atol=2e-4)
+    np.testing.assert_allclose(ref.v, 1.6, rtol=1e-12)
+
+
+def test_estimate_jitter_below_the_hysteresis_moves_the_speeds_not_the_path():
+    from llampc.planning.mintime import raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    lib = synthetic_library(track)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02,
+                 settings=PlannerSettings(path_lock=0.4, path_hysteresis=0.05))
+    x = np.array([*lib.centre[20], 0.0, 1.0, 0.0, 0.0])
+    pl.reference(x, 1.0)
+    xy = pl.xy.copy()
+    ref = pl.reference(x, 0.97)                       # 3 % of the top friction: within the hysteresis
+    np.testing.assert_array_equal(pl.xy, xy)
+    np.testing.assert_allclose(ref.v, 2.0 - 0.03 / 0.5, rtol=1e-12)  # the speeds of the lap at 0.97
+    pl.reference(x, 0.9)                               # 10 %: the path moves (away from the car)
+    assert not np.array_equal(pl.xy, xy)
+    with pytest.raises(Exception, match="path_hysteresis"):
+        PlannerSettings(path_hysteresis=-0.1)

@@ -61,11 +61,16 @@ class PlannerSettings:
                         check=one_of("fixed", "per-mu"))
     mu_factors: tuple[float, ...] = setting(MU_FACTORS, "min-time: the friction grid, factors "
                                             "on the nominal Df, Dr", check=_factors)
-    path_lock: float = setting(0.4, "per-mu min-time path: when the friction estimate moves, the path is held "
-                               "for this travel time [s] ahead of (and behind) the car and blended into the new "
-                               "mu's path over as much again, the speeds taken at once where lower (so the "
-                               "path never jumps under the car); 0: the whole path moves at once",
+    path_lock: float = setting(0.4, "per-mu min-time path: when the path moves, it is held for this travel "
+                               "time [s] ahead of (and behind) the car and blended into the new path over as "
+                               "much again; the held part is driven at most at its own speeds time-scaled to "
+                               "the new friction, sqrt(mu_new / mu_old) (feasible by construction), so the "
+                               "path never jumps under the car; 0: the whole path and speeds move at once",
                                check=non_negative)
+    path_hysteresis: float = setting(0.02, "per-mu min-time path: the path moves only when the friction "
+                                     "estimate has moved by more than this fraction of the nominal friction "
+                                     "from the path's (the speeds follow every change); with path_lock > 0",
+                                     check=in_range(0.0, 1.0))
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
@@ -155,7 +160,10 @@ class Planner:
         """Standard deviations of the spread added to mu (``mu_quantile``; 0: plan on the estimate)."""
         self._blend = self._moving and settings.path_lock > 0
         """Hold the path near the car and blend it into the new mu's path further ahead (:meth:`_blend_to`)."""
-        self._n_cur = self._v_cur = None
+        self._n_cur = self._held = None
+        self._mu_p = self._mu_v = self._target_mu = None
+        self._hyst = settings.path_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
+        """Friction change [-] that moves a per-mu path (``path_hysteresis`` of the library's top friction)."""
         self._window = 48
         """Race-line segments of the first look-ahead slice (doubled while too short)."""
         # corridor of each race-line point, from the track point it projects to (a moving path's
@@ -204,27 +212,94 @@ class Planner:
         self._path_mu = mu
 
     def _blend_to(self, mu: float, i: int, vx: float) -> None:
-        """Move the held path (offsets and speeds of the nodes) towards the lap at ``mu``: nodes within
-        ``L = path_lock * vx`` of the car's node ``i`` (either side) keep their offsets, nodes beyond ``2 L``
-        take the new lap's, linearly in between; every node's speed is at most the new lap's."""
+        """Move the held trajectory (offsets and speeds of the nodes) towards the lap at ``mu`` by a
+        transition that is feasible by construction (see :class:`PlannerSettings` ``path_lock``).
+
+        The target is the lap at the path friction ``mu_p``, which follows ``mu`` only when it moves by
+        more than ``path_hysteresis`` (the estimate's jitter does not move the path); its speeds are the
+        laps' at ``mu``. When the path moves, the current line is held from ``L = path_lock * vx`` behind
+        the car's node ``i`` to where it meets the target's line first at least ``L`` ahead (the first
+        crossing of the two, else their closest node), and joined to it there; the held nodes behind
+        the car are handed over once they are ``L`` behind it. A held node drives at most the lower of
+        the target's speed and its own held speed time-scaled to ``mu``: a trajectory of the model
+        feasible at ``mu_h`` stays feasible at ``mu < mu_h`` driven ``sqrt(mu / mu_h)`` times as fast
+        (slip angles unchanged, every force and acceleration scaled by ``mu / mu_h``)."""
         lib = self.library
+        first = self._n_cur is None
+        moved = first
+        if first or abs(mu - self._mu_p) > self._hyst:
+            self._mu_p = mu
+            n_t = self._target_path(mu)
+            if first:
+                self._n_cur, self._held = n_t, None
+            else:
+                moved = self._hold_until_lines_meet(n_t, i, vx)
+        n_t = self._target_path(self._mu_p)
         a, b, f = lib.interpolation(mu)
-        n_t = (1 - f) * lib.n[a] + f * lib.n[b]
         v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
-        if self._n_cur is None:
-            n, v = n_t, v_t
-        else:
-            if self._path_mu == mu and np.array_equal(self._n_cur, n_t) and np.array_equal(self._v_cur, v_t):
+        if self._held is None:
+            if not first and mu == self._mu_v:
                 return
-            ahead = (lib.s - lib.s[i]) % lib.length
-            lock = max(float(vx), self.settings.min_speed) * self.settings.path_lock
-            w = np.clip((np.minimum(ahead, lib.length - ahead) - lock) / lock, 0.0, 1.0)
-            n = self._n_cur + w * (n_t - self._n_cur)
-            v = np.minimum(self._v_cur + w * (v_t - self._v_cur), v_t)
-        self._n_cur, self._v_cur, self._path_mu = n, v, mu
-        self._set_path_xy(lib.centre + n[:, None] * lib.normal)
+            v = self._v_hold = v_t
+        else:
+            K = len(lib.s)
+            tail, end, nb = self._held
+            iu = tail + (i - tail) % K  # the car's node on the held stretch's unwrapped indices
+            tail = max(tail, iu - nb) if iu <= end else end + 1
+            idx = np.arange(tail, end + 1) % K
+            held = np.zeros(K, bool)
+            held[idx] = True
+            keep = np.maximum(self._v_hold * np.sqrt(np.minimum(1.0, mu / self._mu_hold)), self.settings.min_speed)
+            v = np.where(held, np.minimum(keep, v_t), v_t)
+            self._v_hold = v
+            n = np.where(held, self._n_cur, n_t)
+            moved = moved or not np.array_equal(n, self._n_cur)
+            self._n_cur = n
+            self._held = (tail, end, nb) if tail <= end else None
+        self._mu_hold, self._mu_v = mu, mu
+        if moved:
+            self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
+
+    def _hold_until_lines_meet(self, n_t: np.ndarray, i: int, vx: float) -> bool:
+        """Start a transition to the line ``n_t``: hold the current line from ``L`` behind node ``i``
+        to the first node at least ``L`` ahead where the two lines cross (else the closest one), joined
+        linearly over the few nodes before it (they differ there by at most one node's divergence).
+        Sets ``_held = (tail, end, nb)``; returns whether the path changed."""
+        lib = self.library
+        K = len(lib.s)
+        step = lib.length / K
+        lock = max(float(vx), self.settings.min_speed) * self.settings.path_lock
+        nb = int(np.ceil(lock / step))
+        start = i + nb  # unwrapped node indices ahead of the car, one lap at most
+        j = np.arange(start, i + K - nb) % K
+        diff = n_t[j] - self._n_cur[j]
+        if diff.size < 2:
+            self._n_cur, self._held = n_t, None
+            return True
+        cross = np.nonzero(np.sign(diff[1:]) != np.sign(diff[:-1]))[0]
+        k = int(cross[0]) + 1 if cross.size else int(np.argmin(np.abs(diff)))
+        end = start + k
+        m = min(k, max(2, nb // 4))  # the join: the last m held nodes move linearly onto the target
+        tail = i - nb
+        n = n_t.copy()
+        hold = np.arange(tail, end + 1) % K
+        n[hold] = self._n_cur[hold]
+        ramp = np.arange(end - m + 1, end + 1) % K
+        u = np.arange(1, m + 1) / (m + 1)
+        n[ramp] = self._n_cur[ramp] + u * (n_t[ramp] - self._n_cur[ramp])
+        moved = not np.array_equal(n, self._n_cur)
+        self._n_cur, self._held = n, (tail, end, nb)
+        return moved
+
+    def _target_path(self, mu: float) -> np.ndarray:
+        """Offsets ``(K,)`` of the library's lap at ``mu`` (cached while ``mu`` does not change)."""
+        if mu != self._target_mu:
+            a, b, f = self.library.interpolation(mu)
+            self._target_n = (1 - f) * self.library.n[a] + f * self.library.n[b]
+            self._target_mu = mu
+        return self._target_n
 
     def _scaled(self, v: np.ndarray) -> np.ndarray:
         """A library speed profile (or a slice of one) as the planner uses it: ``speed_scale`` times,
@@ -273,8 +348,8 @@ class Planner:
     def reset(self) -> None:
         """Forget the projection hint and the held path (call at the start of a race)."""
         self._idx = None
-        self._n_cur = self._v_cur = None
-        self._path_mu = None
+        self._n_cur = self._held = None
+        self._path_mu = self._mu_p = self._mu_v = None
 
     # -- the reference ----------------------------------------------------------------------
     def reference(self, x, mu: float, mu_std: float = float("nan")) -> Reference:
