@@ -67,7 +67,7 @@ class PlannerSettings:
                                "the new friction, sqrt(mu_new / mu_old) (feasible by construction), so the "
                                "path never jumps under the car; 0: the whole path and speeds move at once",
                                check=non_negative)
-    path_hysteresis: float = setting(0.02, "per-mu min-time path: the path moves only when the friction "
+    path_hysteresis: float = setting(0.04, "per-mu min-time path: the path moves only when the friction "
                                      "estimate has moved by more than this fraction of the nominal friction "
                                      "from the path's (the speeds follow every change); with path_lock > 0",
                                      check=in_range(0.0, 1.0))
@@ -240,7 +240,7 @@ class Planner:
         if self._held is None:
             if not first and mu == self._mu_v:
                 return
-            v = self._v_hold = v_t
+            v = v_t
         else:
             K = len(lib.s)
             tail, end, nb = self._held
@@ -249,14 +249,13 @@ class Planner:
             idx = np.arange(tail, end + 1) % K
             held = np.zeros(K, bool)
             held[idx] = True
-            keep = np.maximum(self._v_hold * np.sqrt(np.minimum(1.0, mu / self._mu_hold)), self.settings.min_speed)
+            keep = np.maximum(self._v_hold * np.sqrt(min(1.0, mu / self._mu_hold)), self.settings.min_speed)
             v = np.where(held, np.minimum(keep, v_t), v_t)
-            self._v_hold = v
             n = np.where(held, self._n_cur, n_t)
             moved = moved or not np.array_equal(n, self._n_cur)
             self._n_cur = n
             self._held = (tail, end, nb) if tail <= end else None
-        self._mu_hold, self._mu_v = mu, mu
+        self._v_cur, self._mu_v = v, mu
         if moved:
             self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
@@ -266,7 +265,8 @@ class Planner:
         """Start a transition to the line ``n_t``: hold the current line from ``L`` behind node ``i``
         to the first node at least ``L`` ahead where the two lines cross (else the closest one), joined
         linearly over the few nodes before it (they differ there by at most one node's divergence).
-        Sets ``_held = (tail, end, nb)``; returns whether the path changed."""
+        Sets ``_held = (tail, end, nb)`` and the held speeds (the last ones, at the last friction);
+        returns whether the path changed."""
         lib = self.library
         K = len(lib.s)
         step = lib.length / K
@@ -291,6 +291,7 @@ class Planner:
         n[ramp] = self._n_cur[ramp] + u * (n_t[ramp] - self._n_cur[ramp])
         moved = not np.array_equal(n, self._n_cur)
         self._n_cur, self._held = n, (tail, end, nb)
+        self._v_hold, self._mu_hold = self._v_cur, self._mu_v  # the speeds driven so far, at their friction
         return moved
 
     def _target_path(self, mu: float) -> np.ndarray:
