@@ -260,3 +260,27 @@ def test_estimate_jitter_below_the_hysteresis_moves_the_speeds_not_the_path():
     assert not np.array_equal(pl.xy, xy)
     with pytest.raises(Exception, match="path_hysteresis"):
         PlannerSettings(path_hysteresis=-0.1)
+
+
+def test_held_line_meets_the_new_one_where_they_cross():
+    """The old line is held from the car to the first crossing of the two lines beyond the lock
+    distance, the new lap's line from there on (no sideways jump, wherever the car is)."""
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    base = synthetic_library(track)
+    K = len(base.s)
+    wave = 0.01 * np.sin(2 * np.pi * base.s / base.length)   # crosses the centre at nodes 0 and K / 2
+    lib = MinTimeLibrary(s=base.s, centre=base.centre, normal=base.normal, length=base.length, mus=[0.5, 1.0],
+                         n=np.stack([np.zeros(K), wave]), v=base.v, lap_times=base.lap_times)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    node = 20
+    x = np.array([*(lib.centre[node] + wave[node] * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])
+    pl.reference(x, 1.0)
+    pl.reference(x, 0.5)
+    n = track.project(pl.xy)[1]
+    np.testing.assert_allclose(n[node:K // 2 - 3], wave[node:K // 2 - 3], atol=2e-4)   # held to the crossing
+    np.testing.assert_allclose(n[K // 2 + 1:K - 20], 0.0, atol=2e-4)                   # the new line after it
+    step = np.linalg.norm(np.diff(np.vstack([pl.xy, pl.xy[:1]]), axis=0), axis=1)
+    assert step.max() < 1.1 * step.min() + 1e-3
