@@ -315,7 +315,7 @@ def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLim
                           lap_times=np.array([laps[i].lap_time for i in order]))
 
 
-MIN_TIME_CACHE_FORMAT = 2
+MIN_TIME_CACHE_FORMAT = 1
 """Version of the min-time cache-entry layout (bump to invalidate old entries)."""
 
 
