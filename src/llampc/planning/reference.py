@@ -68,8 +68,9 @@ class PlannerSettings:
                                "path never jumps under the car; 0: the whole path and speeds move at once",
                                check=non_negative)
     path_hysteresis: float = setting(0.04, "per-mu min-time path: the path moves only when the friction "
-                                     "estimate has moved by more than this fraction of the nominal friction "
-                                     "from the path's (the speeds follow every change); with path_lock > 0",
+                                     "estimate has moved by more than this fraction of the library's top "
+                                     "friction (the nominal one) from the path's; the speeds follow every "
+                                     "change; with path_lock > 0",
                                      check=in_range(0.0, 1.0))
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
