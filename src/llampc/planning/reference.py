@@ -61,10 +61,10 @@ class PlannerSettings:
                         check=one_of("fixed", "per-mu"))
     mu_factors: tuple[float, ...] = setting(MU_FACTORS, "min-time: the friction grid, factors "
                                             "on the nominal Df, Dr", check=_factors)
-    path_lock: float = setting(0.4, "per-mu min-time path: when the path moves, it is held for this travel "
-                               "time [s] ahead of (and behind) the car and blended into the new path over as "
-                               "much again; the held part is driven at most at its own speeds time-scaled to "
-                               "the new friction, sqrt(mu_new / mu_old) (feasible by construction), so the "
+    path_lock: float = setting(0.4, "per-mu min-time path: when the path moves, the current line is held from "
+                               "this travel time [s] behind the car to its first crossing with the new line at "
+                               "least as far ahead, and driven there at most at its own speeds time-scaled to "
+                               "the new friction, x sqrt(mu_new / mu_old) (feasible by construction), so the "
                                "path never jumps under the car; 0: the whole path and speeds move at once",
                                check=non_negative)
     path_hysteresis: float = setting(0.04, "per-mu min-time path: the path moves only when the friction "
@@ -160,7 +160,7 @@ class Planner:
         self._z = 0.0 if q == 0.5 else NormalDist().inv_cdf(q)
         """Standard deviations of the spread added to mu (``mu_quantile``; 0: plan on the estimate)."""
         self._blend = self._moving and settings.path_lock > 0
-        """Hold the path near the car and blend it into the new mu's path further ahead (:meth:`_blend_to`)."""
+        """Hold the line under the car until it meets the new mu's line (:meth:`_blend_to`)."""
         self._n_cur = self._held = None
         self._mu_p = self._mu_v = self._target_mu = None
         self._hyst = settings.path_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
@@ -265,7 +265,7 @@ class Planner:
     def _hold_until_lines_meet(self, n_t: np.ndarray, i: int, vx: float) -> bool:
         """Start a transition to the line ``n_t``: hold the current line from ``L`` behind node ``i``
         to the first node at least ``L`` ahead where the two lines cross (else the closest one), joined
-        linearly over the few nodes before it (they differ there by at most one node's divergence).
+        linearly over the few nodes before it (near a crossing the lines differ little).
         Sets ``_held = (tail, end, nb)`` and the held speeds (the last ones, at the last friction);
         returns whether the path changed."""
         lib = self.library
