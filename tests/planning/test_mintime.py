@@ -253,7 +253,8 @@ def test_estimate_jitter_below_the_hysteresis_moves_the_speeds_not_the_path():
     x = np.array([*lib.centre[20], 0.0, 1.0, 0.0, 0.0])
     pl.reference(x, 1.0)
     xy = pl.xy.copy()
-    ref = pl.reference(x, 0.97)                       # 3 % of the top friction: within the hysteresis
+    pl.reference(x, 1.06)                              # above the grid: the top lap, clamped
+    ref = pl.reference(x, 0.97)                       # 3 % below the top friction: within the hysteresis
     np.testing.assert_array_equal(pl.xy, xy)
     np.testing.assert_allclose(ref.v, 2.0 - 0.03 / 0.5, rtol=1e-12)  # the speeds of the lap at 0.97
     pl.reference(x, 0.9)                               # 10 %: the path moves (away from the car)

@@ -216,21 +216,23 @@ class Planner:
         """Move the held trajectory (offsets and speeds of the nodes) towards the lap at ``mu`` by a
         transition that is feasible by construction (see :class:`PlannerSettings` ``path_lock``).
 
-        The target is the lap at the path friction ``mu_p``, which follows ``mu`` only when it moves by
-        more than ``path_hysteresis`` (the estimate's jitter does not move the path); its speeds are the
-        laps' at ``mu``. When the path moves, the current line is held from ``L = path_lock * vx`` behind
-        the car's node ``i`` to where it meets the target's line first at least ``L`` ahead (the first
-        crossing of the two, else their closest node), and joined to it there; the held nodes behind
-        the car are handed over once they are ``L`` behind it. A held node drives at most the lower of
-        the target's speed and its own held speed time-scaled to ``mu``: a trajectory of the model
-        feasible at ``mu_h`` stays feasible at ``mu < mu_h`` driven ``sqrt(mu / mu_h)`` times as fast
+        The target is the lap at the path friction ``mu_p``, which follows ``mu`` (clamped to the grid)
+        only when it moves by more than ``path_hysteresis`` (the estimate's jitter does not move the
+        path); its speeds are the laps' at ``mu``. When the path moves, the current line is held from
+        ``L = path_lock * vx`` behind the car's node ``i`` to where it meets the target's line first at
+        least ``L`` ahead (the first crossing of the two, else their closest node), and joined to it
+        there; the held nodes behind the car are handed over once they are ``L`` behind it. A held
+        node drives at most the lower of the target's speed and its own held speed time-scaled to
+        ``mu``: a trajectory of the model feasible at ``mu_h`` stays feasible at ``mu < mu_h`` driven
+        ``sqrt(mu / mu_h)`` times as fast
         (slip angles unchanged, every force and acceleration scaled by ``mu / mu_h``)."""
         lib = self.library
         first = self._n_cur is None
         moved = first
-        if first or abs(mu - self._mu_p) > self._hyst:
-            self._mu_p = mu
-            n_t = self._target_path(mu)
+        mu_c = min(max(mu, float(lib.mus[0])), float(lib.mus[-1]))  # the laps are clamped at the grid's ends
+        if first or abs(mu_c - self._mu_p) > self._hyst:
+            self._mu_p = mu_c
+            n_t = self._target_path(mu_c)
             if first:
                 self._n_cur, self._held = n_t, None
             else:
