@@ -6,7 +6,8 @@ from ``--tracks-dir``), experiments ``paper-exp1/2/3``, controllers oracle, LLA-
 N=10000, APACRace and nominal, LLA-MPC N=20000 under the paper's honest prior with the fit
 (``lla20k-prior``), and the Oracle and LLA-MPC N=20000 in the paper's method (the minimum-curvature
 reference, the argmin model: columns ``oracle-mc``, ``lla20k-mc``), seeds 0..9, 3 laps. ``--sweep-n`` and ``--sweep-w`` add the MPC-cost
-sweeps over the bank size N and the look-back window W (paper-exp1 on ETHZ). Rerunning the same
+sweeps over the bank size N and the look-back window W (paper-exp1 on ETHZ); ``--sweep-prior`` the sweeps of
+mu error and laps over N and W under the paper's honest prior (paper-exp2 on ETHZ). Rerunning the same
 command skips finished runs and retries failed ones.
 """
 
@@ -44,6 +45,10 @@ def register(sub) -> None:
     p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start Ray locally)")
     p.add_argument("--sweep-n", action="store_true", help="add the sweep of MPC cost vs bank size N (10..20000)")
     p.add_argument("--sweep-w", action="store_true", help="add the sweep of MPC cost vs look-back window W (1..100)")
+    p.add_argument("--sweep-prior", action="store_true",
+                   help="add the sweeps of mu error and laps vs N (100..1e6) and W (1..100) under the paper's "
+                        "honest prior ([bank] prior = \"paper\"), fixed bank (argmin) and fit side by side "
+                        "(ETHZ paper-exp2; at most 3 seeds, N = 1e6: 1 seed)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures (tables and report only)")
     p.add_argument("--gif-frames", type=int, default=100, metavar="F",
                    help="frames of the animated race GIF (default 100; 0 = no GIF)")
@@ -162,6 +167,10 @@ def build_grid(args) -> list:
         ws = sw.SWEEP_W_QUICK if args.quick else sw.SWEEP_W_VALUES
         grid += sw.sweep_w_grid(sweep_track, seeds, ws, bank_size=max(bank_sizes), laps=laps, base=base,
                                 tables=tables)
+    if args.sweep_prior:
+        quick = dict(ns=sw.PRIOR_SWEEP_N_QUICK, ws=sw.PRIOR_SWEEP_W_QUICK) if args.quick else {}
+        grid += sw.prior_sweep_grid(sweep_track, range(min(runs, sw.PRIOR_SWEEP_SEEDS)), bank_size=bank_sizes[0],
+                                    laps=laps, window=args.window, base=base, tables=tables, **quick)
     return sw.dedupe(grid)
 
 

@@ -573,6 +573,180 @@ def fig_sweep(records, fig_dir, group: str, param: str) -> Path | None:
     return p
 
 
+# -- the paper's honest prior: mu error and laps against N and W (issue 15) ---------------------------
+PRIOR_GROUPS = {"sweep-prior-n": "N", "sweep-prior-w": "W"}
+"""The groups of :func:`~llampc.experiments.sweep.prior_sweep_grid` and their swept parameter."""
+PRIOR_KINDS = (("fixed", "fixed bank (argmin)"), ("fit", "fit"))
+_PRIOR_FIELDS = ("err2", "errD", "lap_pct", "off")
+
+
+def _prior_kind(key: str) -> str | None:
+    """``fixed`` / ``fit`` for the honest-prior sweep columns (``lla20k-prior-fixed`` / ``lla20k-prior``)."""
+    return "fixed" if key.endswith("-prior-fixed") else "fit" if key.endswith("-prior") else None
+
+
+def change_end(t: np.ndarray, mu_true: np.ndarray) -> float | None:
+    """End of the friction change: the last step of a sudden drop (consecutive changes for less than
+    1 s), or the onset of a gradual one; ``None`` if mu never changes."""
+    ch = np.flatnonzero(np.abs(np.diff(mu_true)) > 0)
+    if ch.size == 0:
+        return None
+    run = ch[: np.argmax(np.diff(np.append(ch, ch[-1] + 2)) > 1) + 1]
+    if t[run[-1] + 1] - t[run[0]] < 1.0:
+        return float(t[run[-1] + 1])
+    return float(t[ch[0]])
+
+
+def prior_run_metrics(record: RunRecord, oracle_laps: Sequence[float] | None) -> dict | None:
+    """``err2`` (mean |mu error| from 2 s), ``errD`` (from 0.5 s after the friction change), ``lap_pct``
+    (the worst lap against the Oracle's [%]; ``inf`` when the race did not finish; NaN without an
+    Oracle), ``off`` (time off track [s]) of one run; None without a trace."""
+    tr = record.trace()
+    if tr is None or not len(tr.get("t", [])):
+        return None
+    t, err = tr["t"], np.abs(tr["mu_est"] - tr["mu_true"])
+    end = change_end(t, tr["mu_true"])
+    late = t >= (end + 0.5 if end is not None else np.inf)
+    laps = record.summary.get("lap_times_s") or []
+    lap = float("nan")
+    if oracle_laps:
+        lap = (float("inf") if not _finished(record.summary)
+               else max((a / b - 1.0) * 100.0 for a, b in zip(laps, oracle_laps, strict=False)))
+    return {"err2": float(np.mean(err[t >= 2.0])) if np.any(t >= 2.0) else float("nan"),
+            "errD": float(np.mean(err[late])) if np.any(late) else float("nan"),
+            "lap_pct": lap, "off": float(record.summary.get("violation_time_s") or 0.0)}
+
+
+def prior_sweep_rows(records, group: str) -> list[dict]:
+    """One row per swept value of ``group``: per kind (``fixed``, ``fit``) the seeds' mean and worst of
+    :func:`prior_run_metrics` (``KIND_FIELD`` and ``KIND_FIELD_max``), ``KIND_n`` (runs done) and
+    ``KIND_dnf`` (runs that did not finish)."""
+    param = PRIOR_GROUPS[group]
+    sel = [r for r in records if r.spec.group == group and r.status == "done"]
+    orc = {(r.spec.track, r.spec.scenario): r.summary.get("lap_times_s") for r in records
+           if r.spec.controller_key == "oracle" and r.status == "done" and _finished(r.summary)}
+    cells: dict[int, dict[str, list[dict]]] = {}
+    for r in sel:
+        kind = _prior_kind(r.spec.controller_key)
+        m = None if kind is None else prior_run_metrics(r, orc.get((r.spec.track, r.spec.scenario)))
+        if m is not None:
+            x = r.spec.bank_size if param == "N" else r.spec.window
+            cells.setdefault(int(x), {}).setdefault(kind, []).append(m)
+    rows = []
+    for x in sorted(cells):
+        row: dict = {param: x}
+        for kind, _ in PRIOR_KINDS:
+            ms = cells[x].get(kind, [])
+            row[f"{kind}_n"] = len(ms)
+            row[f"{kind}_dnf"] = sum(not math.isfinite(m["lap_pct"]) and m["lap_pct"] > 0 for m in ms)
+            for f in _PRIOR_FIELDS:
+                v = np.array([m[f] for m in ms], float)
+                fin = v[np.isfinite(v)]
+                row[f"{kind}_{f}"] = float(fin.mean()) if fin.size else float("nan")
+                row[f"{kind}_{f}_max"] = float(fin.max()) if fin.size else float("nan")
+        rows.append(row)
+    return rows
+
+
+def _prior_cell(row: dict, kind: str, f: str) -> str:
+    mean, worst, n = row[f"{kind}_{f}"], row[f"{kind}_{f}_max"], row[f"{kind}_n"]
+    if not n:
+        return "–"
+    fmt = "+.2f" if f == "lap_pct" else ".2f" if f == "off" else ".3f"
+    txt = "–" if not math.isfinite(mean) else f"{mean:{fmt}}" + (f" [{worst:{fmt}}]" if n > 1 else "")
+    if f == "lap_pct" and row[f"{kind}_dnf"]:
+        txt += f" ({row[f'{kind}_dnf']}/{n} did not finish)"
+    return txt
+
+
+def prior_sweep_table(records) -> list[tuple[str, list[str], list[list[str]]]]:
+    """``(title, header, rows)`` of each honest-prior sweep that has runs."""
+    out = []
+    for group, param in PRIOR_GROUPS.items():
+        rows = prior_sweep_rows(records, group)
+        if not rows:
+            continue
+        scen = next(r.spec for r in records if r.spec.group == group)
+        head = [param] + [f"{label}: {f}" for _, label in PRIOR_KINDS
+                          for f in ("err2", "errD", "worst lap vs Oracle [%]", "off [s]")] + ["seeds"]
+        body = [[str(row[param])] + [_prior_cell(row, k, f) for k, _ in PRIOR_KINDS for f in _PRIOR_FIELDS]
+                + [f"{row['fixed_n']} / {row['fit_n']}"] for row in rows]
+        out.append((f"mu error and laps against {param}: prior paper, {scen.track} {scen.scenario}", head, body))
+    return out
+
+
+_PRIOR_NOTE = ("`[bank] prior = \"paper\"` (all eight parameters uniform in [0.1, 2.5] x nominal). Fixed bank: the "
+               "paper's estimator (mu and the MPC's model from the window's argmin, K = 1); fit: `[refine] enabled "
+               "= true`. err2: mean |mu error| from 2 s; errD: from 0.5 s after the friction change; worst lap: "
+               "the largest lap-time difference to the Oracle's lap; mean over the seeds [worst seed].")
+
+
+def prior_sweep_markdown(records) -> str:
+    """The honest-prior sweep tables as Markdown ('' without runs)."""
+    tables = prior_sweep_table(records)
+    if not tables:
+        return ""
+    parts = ["# The paper's honest prior: mu error and laps against N and W", "", _PRIOR_NOTE, ""]
+    for title, head, body in tables:
+        parts += [f"## {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        parts += ["| " + " | ".join(r) + " |" for r in body] + [""]
+    return "\n".join(parts)
+
+
+def prior_sweep_html(records) -> list[str]:
+    """The honest-prior sweep section of the report (empty without runs)."""
+    tables = prior_sweep_table(records)
+    if not tables:
+        return []
+    parts = ["<h2>The paper's honest prior: mu error and laps against N and W</h2>",
+             f"<p>{html.escape(_PRIOR_NOTE).replace('`', '')}</p>"]
+    for title, head, body in tables:
+        parts.append(f"<h3>{html.escape(title)}</h3><table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+                     + "</tr>" + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
+                     + "</table>")
+    return parts
+
+
+def fig_prior_sweep(records, fig_dir, group: str) -> Path | None:
+    """err2 and the worst lap against the Oracle vs N or W, fixed bank and fit (mean, bars: the seeds'
+    range to the worst); a race that did not finish is drawn at the top of the lap panel."""
+    rows = prior_sweep_rows(records, group)
+    if not rows:
+        return None
+    param = PRIOR_GROUPS[group]
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    x = np.array([r[param] for r in rows], float)
+    for (kind, label), c in zip(PRIOR_KINDS, ("tab:red", "tab:blue"), strict=True):
+        for ax, f in ((a1, "err2"), (a2, "lap_pct")):
+            y = np.array([r[f"{kind}_{f}"] for r in rows], float)
+            hi = np.array([r[f"{kind}_{f}_max"] for r in rows], float) - y
+            ok = np.isfinite(y)
+            ax.errorbar(x[ok], y[ok], yerr=[np.zeros(ok.sum()), np.nan_to_num(hi[ok])], marker="o", capsize=3,
+                        color=c, label=label)
+        dnf = np.array([r[f"{kind}_dnf"] > 0 for r in rows])
+        if dnf.any():
+            a2.plot(x[dnf], np.full(dnf.sum(), 0.98), "x", color=c, ms=9, transform=a2.get_xaxis_transform(),
+                    label=f"{label}: did not finish")
+    for ax in (a1, a2):
+        ax.set_xscale("log")
+        ax.set_xlabel("bank size N" if param == "N" else "look-back window W [steps]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    a1.set_yscale("log")
+    a1.set_ylabel("mean |mu error| from 2 s")
+    a2.set_ylabel("worst lap vs Oracle [%]")
+    a2.axhline(1.0, color="k", lw=0.8, ls=":")
+    spec = next(r.spec for r in records if r.spec.group == group)
+    fig.suptitle(f"prior paper: mu error and laps vs {param} ({spec.track}, {spec.scenario}; mean, bar to the "
+                 f"worst seed)", fontsize=9)
+    p = Path(fig_dir) / f"prior_vs_{param}.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
 def animate_race(record: RunRecord, path, frames: int = 100, fps: int = 12) -> Path | None:
     """An animated GIF of one race: the car on the track, its trail coloured by speed, mu est / true."""
     tr = record.trace()
@@ -640,6 +814,7 @@ def make_figures(records, fig_dir, gif: bool = True, gif_frames: int = 100) -> l
             out.append(fig_trajectories(records, fig_dir, track, e))
     out.append(fig_sweep(records, fig_dir, "sweep-n", "N"))
     out.append(fig_sweep(records, fig_dir, "sweep-w", "W"))
+    out += [fig_prior_sweep(records, fig_dir, g) for g in PRIOR_GROUPS]
     if gif:
         rec = _gif_record(records)
         if rec is not None:
@@ -729,6 +904,7 @@ def report_html(tables, records, figures: Sequence[Path], man: dict) -> str:
              tables_html(tables) if tables else "<p>No runs of the paper grid.</p>",
              "<h2>Figures</h2>"]
     parts += [_img(p) for p in figures if p.is_file()]
+    parts += prior_sweep_html(records)
     if fails:
         parts.append("<h2>Failed runs</h2><table><tr><th>run</th><th>error</th></tr>")
         parts += [f"<tr><td>{html.escape(r.spec.run_id)}</td><td>{html.escape(r.error or '')}</td></tr>" for r in fails]
@@ -758,6 +934,9 @@ def write_report(grid: Sequence[RunSpec], out, *, figures: bool = True, gif: boo
     md = atomic_write_text(out / "tables.md", tables_markdown(tables))
     tc = write_csv(out / "tables.csv", tables_columns(tables)) if tables else atomic_write_text(out / "tables.csv", "track,experiment,metric\n")
     figs = make_figures(records, out / "figures", gif=gif, gif_frames=gif_frames) if figures else []
+    prior_md = prior_sweep_markdown(records)
+    if prior_md:
+        atomic_write_text(out / "prior_sweep.md", prior_md)
     man = manifest(grid, records, command, extra)
     man["figures"] = [str(p.relative_to(out)) for p in figs]
     mj = write_json(out / "manifest.json", man)

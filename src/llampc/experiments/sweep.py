@@ -13,7 +13,8 @@ the runs in flight. ``run_id`` is readable (track, scenario, controller, N, W, s
 with a short hash of the complete race settings, so runs of different settings never collide.
 
 Grids: :func:`paper_grid` (the paper's Tables II/III), :func:`sweep_n_grid` (MPC cost vs bank size
-N, paper Fig. 2) and :func:`sweep_w_grid` (MPC cost vs look-back window W, paper Fig. 3).
+N, paper Fig. 2), :func:`sweep_w_grid` (MPC cost vs look-back window W, paper Fig. 3) and
+:func:`prior_sweep_grid` (mu error and laps vs N and W under the paper's honest prior, fixed bank and fit).
 """
 
 from __future__ import annotations
@@ -233,6 +234,56 @@ def sweep_w_grid(track: tuple[str, str], seeds: Iterable[int], ws: Sequence[int]
     c = ControllerSpec(lla_key(bank_size), "lla", int(bank_size))
     return [_spec(track[0], track[1], scenario, c, seed, laps, int(w), "sweep-w", base, tables)
             for w in ws for seed in seeds]
+
+
+PRIOR_SWEEP_N_VALUES = (100, 1000, 10000, 20000, 100000, 1000000)
+"""Bank sizes of the honest-prior N sweep (:func:`prior_sweep_grid`)."""
+PRIOR_SWEEP_W_VALUES = (1, 3, 10, 30, 100)
+"""Look-back windows of the honest-prior W sweep [steps]."""
+PRIOR_SWEEP_N_QUICK = (100, 20000)
+PRIOR_SWEEP_W_QUICK = (3, 10)
+PRIOR_SWEEP_SEEDS = 3
+"""Seeds per point of the honest-prior sweeps (at most; fewer when ``--runs`` asks for fewer)."""
+PRIOR_SWEEP_BIG_N = 100_000
+"""Bank sizes above this race one seed only in the honest-prior sweeps (a race at N = 1e6 takes about
+15 times as long as one at 2e4)."""
+PRIOR_SWEEP_SCENARIO = "paper-exp2"
+"""The honest-prior sweeps race the sudden drop: the fit must find mu from the start and again after it."""
+PRIOR_FIXED_SETTINGS = {"mu_top_k": 1, "model_top_k": 1}
+"""The paper's estimator on the fixed bank: mu and the MPC's model from the window's argmin (K = 1)."""
+
+
+def prior_controllers(bank_size: int) -> tuple[ControllerSpec, ControllerSpec]:
+    """The two LLA-MPC columns of the honest-prior sweeps at bank size ``bank_size``: the fixed bank with
+    the paper's estimator (key ``lla20k-prior-fixed``) and the fit (:data:`HONEST_PRIOR_TABLES`, key
+    ``lla20k-prior``, the same runs as the paper grid's column of that name)."""
+    key = lla_key(bank_size) + "-prior"
+    return (ControllerSpec(key + "-fixed", "lla", int(bank_size), f"LLA-MPC N={bank_size} (prior paper, fixed bank)",
+                           settings=PRIOR_FIXED_SETTINGS, tables={"bank": {"prior": "paper"}}),
+            ControllerSpec(key, "lla", int(bank_size), f"LLA-MPC N={bank_size} (prior paper, fit)",
+                           tables=HONEST_PRIOR_TABLES))
+
+
+def prior_sweep_grid(track: tuple[str, str], seeds: Iterable[int], ns: Sequence[int] = PRIOR_SWEEP_N_VALUES,
+                     ws: Sequence[int] = PRIOR_SWEEP_W_VALUES, *, bank_size: int = 20000,
+                     scenario: str = PRIOR_SWEEP_SCENARIO, laps: int = PAPER_LAPS, window: int = PAPER_WINDOW,
+                     big_n: int = PRIOR_SWEEP_BIG_N, base: dict | None = None,
+                     tables: dict | None = None) -> list[RunSpec]:
+    """mu error and laps against N (group ``sweep-prior-n``, window ``window``) and W (``sweep-prior-w``,
+    N = ``bank_size``) under the paper's honest prior, fixed bank and fit side by side
+    (:func:`prior_controllers`), with the Oracle of the cell (seed 0) in each group; bank sizes above
+    ``big_n`` race the first seed only. The largest banks come first (the slowest races start first)."""
+    seeds = list(seeds)
+    oracle = ControllerSpec("oracle", "oracle", None, "Oracle")
+    out = []
+    for group, values in (("sweep-prior-n", sorted(ns, reverse=True)), ("sweep-prior-w", list(ws))):
+        out.append(_spec(track[0], track[1], scenario, oracle, seeds[0], laps, window, group, base, tables))
+        for v in values:
+            n, w = (int(v), window) if group == "sweep-prior-n" else (bank_size, int(v))
+            for c in prior_controllers(n):
+                for seed in (seeds[:1] if n > big_n else seeds):
+                    out.append(_spec(track[0], track[1], scenario, c, seed, laps, w, group, base, tables))
+    return out
 
 
 def dedupe(grid: Iterable[RunSpec], across_groups: bool = False) -> list[RunSpec]:
