@@ -9,6 +9,7 @@ import pytest
 
 from llampc.cli.main import build_parser, main
 from llampc.cli.reproduce import build_grid, resolve_tracks
+from llampc.experiments import sweep as sw
 
 TINY = ["reproduce", "--quick", "--tracks", "oval", "--laps", "1", "--bank-sizes", "50", "--max-time", "1.5",
         "--workers", "1", "--gif-frames", "3"]
@@ -74,6 +75,12 @@ def test_default_grid_is_the_papers(ethz_csv):
     w = [s for s in sweeps if s.group == "sweep-w"]
     assert len(n) == 12 * 2 and len(w) == 12 * 2
     assert {s.track for s in n + w} == {"ethz"} and {s.scenario for s in n + w} == {"paper-exp1"}
+    prior = [s for s in build_grid(_args("--tracks-dir", tracks_dir, "--runs", "2", "--sweep-prior"))
+             if s.group.startswith("sweep-prior")]
+    lla = [s for s in prior if s.controller == "lla"]
+    assert {s.seed for s in lla} == {0, 1} and {s.scenario for s in prior} == {"paper-exp2"}
+    assert {s.bank_size for s in lla} == set(sw.PRIOR_SWEEP_N_VALUES)
+    assert len(lla) == 2 * (2 * (len(sw.PRIOR_SWEEP_N_VALUES) - 1) + 1 + 2 * len(sw.PRIOR_SWEEP_W_VALUES))
 
 
 def test_tracks_dir_default_is_shared_beside_the_checkout(ethz_csv, monkeypatch, tmp_path):

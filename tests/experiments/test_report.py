@@ -220,3 +220,44 @@ def test_manifest_command_is_rerunnable_and_fingerprint_recorded(argv, records):
     import numpy
     assert fp["packages"]["numpy"] == numpy.__version__
     assert fp["isa"] and "compiled" in fp["bank_kernel"]
+
+
+def prior_race(spec):
+    """A race of the honest-prior sweeps with known errors: fixed bank 0.3 before and 0.2 after the drop
+    (at 3 s), fit 0.01 / 0.02; laps 1 % (fixed) and 2 % x seed (fit) slower than the Oracle's in lap 1; the
+    fixed bank at N = 100 does not finish."""
+    t = np.arange(1, 301) * 0.02
+    true = np.where(t < 3.0, 1.0, 0.5)
+    key = spec.controller_key
+    fixed, orc = key.endswith("-prior-fixed"), key == "oracle"
+    err = 0.0 if orc else np.where(t < 3.0, 0.3, 0.2) if fixed else np.where(t < 3.0, 0.01, 0.02)
+    laps = [8.0, 7.0, 7.0] if orc else [8.0 * (1.01 if fixed else 1 + 0.02 * spec.seed), 7.0, 6.9]
+    if fixed and spec.bank_size == 100:
+        laps = laps[:1]
+    return SimpleNamespace(trace={"t": t, "mu_true": true, "mu_est": true + err}, summary={
+        "lap_times_s": laps, "laps_target": 3, "violation_time_s": 0.1 * spec.seed})
+
+
+def test_prior_sweep_rows_tables_and_figures(tmp_path):
+    g = sw.prior_sweep_grid(("ethz", "oval"), range(2), ns=(100, 20000), ws=(3, 10))
+    sw.run_sweep(g, tmp_path, run_fn=prior_race)
+    recs = rp.load_runs(g, tmp_path)
+    rows = rp.prior_sweep_rows(recs, "sweep-prior-n")
+    assert [r["N"] for r in rows] == [100, 20000]
+    r = rows[1]
+    assert r["fixed_n"] == r["fit_n"] == 2 and r["fixed_dnf"] == 0
+    # err2: from 2 s (0.3 until 3 s, then 0.2); errD: from 0.5 s after the drop
+    n2, n3 = np.sum((np.arange(1, 301) * 0.02 >= 2.0) & (np.arange(1, 301) * 0.02 < 3.0)), np.sum(np.arange(1, 301) * 0.02 >= 3.0)
+    assert r["fixed_err2"] == pytest.approx((0.3 * n2 + 0.2 * n3) / (n2 + n3))
+    assert r["fixed_errD"] == pytest.approx(0.2) and r["fit_errD"] == pytest.approx(0.02)
+    assert r["fixed_lap_pct"] == pytest.approx(1.0) and r["fit_lap_pct"] == pytest.approx(1.0)  # seeds 0, 1: 0 and 2 %
+    assert r["fit_lap_pct_max"] == pytest.approx(2.0) and r["fit_off_max"] == pytest.approx(0.1)
+    assert rows[0]["fixed_dnf"] == 2 and np.isnan(rows[0]["fixed_lap_pct"])
+    md = rp.prior_sweep_markdown(recs)
+    assert "against N" in md and "against W" in md and "(2/2 did not finish)" in md
+    e2 = r["fixed_err2"]
+    assert f"| 20000 | {e2:.3f} [{e2:.3f}] | 0.200 [0.200] | +1.00 [+1.00] | 0.05 [0.10] |" in md
+    paths = rp.write_report(g, tmp_path, gif=False, command=["llampc", "reproduce", "--sweep-prior"])
+    assert {"prior_vs_N.png", "prior_vs_W.png"} <= {p.name for p in paths.figures}
+    assert (tmp_path / "prior_sweep.md").read_text() == md
+    assert "honest prior" in paths.report_html.read_text()

@@ -362,3 +362,30 @@ def test_a_run_shared_by_two_groups_runs_once_and_counts_in_both(tmp_path):
     assert sorted(calls) == sorted(set(calls)) and len(calls) == 2 and len(res.grid) == 2
     pts = sweep_points(load_runs(grid, tmp_path), "sweep-n", "N")
     assert [(p[0], p[1]) for p in pts] == [(100, 100.0), (20000, 20000.0)]
+
+
+def test_prior_sweep_grid_pairs_fixed_bank_and_fit_with_few_seeds_at_large_n():
+    g = sw.prior_sweep_grid(("ethz", "ethz.csv"), range(3))
+    n = [s for s in g if s.group == "sweep-prior-n" and s.controller == "lla"]
+    w = [s for s in g if s.group == "sweep-prior-w" and s.controller == "lla"]
+    assert sorted({s.bank_size for s in n}) == sorted(sw.PRIOR_SWEEP_N_VALUES)
+    assert sorted({s.window for s in w}) == sorted(sw.PRIOR_SWEEP_W_VALUES) and {s.bank_size for s in w} == {20000}
+    assert {s.scenario for s in g} == {"paper-exp2"}
+    for s in n + w:
+        assert s.tables["bank"]["prior"] == "paper"
+        fixed = s.controller_key.endswith("-prior-fixed")
+        assert fixed != bool(s.tables.get("refine", {}).get("enabled"))
+        assert (s.settings.get("mu_top_k"), s.settings.get("model_top_k")) == ((1, 1) if fixed else (None, None))
+    seeds = {}
+    for s in n:
+        seeds.setdefault((s.bank_size, s.controller_key.endswith("-fixed")), set()).add(s.seed)
+    assert seeds[(1000000, True)] == seeds[(1000000, False)] == {0}
+    assert seeds[(100000, True)] == seeds[(100, False)] == {0, 1, 2}
+    assert n[0].bank_size == 1000000  # the slowest races start first
+    oracles = [s for s in g if s.controller == "oracle"]
+    assert {s.group for s in oracles} == {"sweep-prior-n", "sweep-prior-w"} and {s.seed for s in oracles} == {0}
+    # the fit at N = 20000, W = 10 is the paper grid's lla20k-prior run: one race for both
+    paper = sw.paper_grid({"ethz": "ethz.csv"}, range(3), experiments=(2,),
+                          controllers=sw.paper_controllers(honest_prior=True))
+    shared = {s.run_id for s in paper} & {s.run_id for s in g}
+    assert {i.split("-s")[0] for i in shared} >= {"ethz-paper-exp2-lla20k-prior-N20000-W10", "ethz-paper-exp2-oracle"}
