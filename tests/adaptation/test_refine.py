@@ -216,3 +216,46 @@ def test_fit_follows_a_sudden_drop_and_is_deterministic():
     np.testing.assert_array_equal(mus, mus2)
     fit.reset()
     assert fit.posterior is None and fit.log_theta is None
+
+
+def test_fit_keeps_the_shape_during_the_hold_whatever_the_bank_selects():
+    from llampc.adaptation.fit import WindowFit
+
+    a, b = ORCA.scaled(Df=0.8, Dr=0.8), ORCA.scaled(Df=0.5, Dr=0.5)
+    data = samples(222, true=a.theta, switch=(200, b.theta))  # the hold: 25 samples
+    bounds = BankBounds(prior="paper")
+    fit = WindowFit(RefineSettings(enabled=True), bounds.box(), ORCA.fixed, np.ones(6), 0.02)
+    wrong = ORCA.scaled(Bf=2.0, Br=2.0, Cf=0.5, Cr=0.5, Df=0.5, Dr=0.5).theta  # a valley model
+    shapes, before = [], None
+    for k, (x, u, xo) in enumerate(data):
+        fit.add(x, u, xo)
+        post = fit.step(a.theta if k < 200 else wrong)  # after the drop the bank proposes a valley model
+        before = fit.changes if k == 199 else before
+        if k >= 200 and fit.changes > before:
+            shapes.append(post.theta[[0, 1, 2, 3, 6, 7]])
+    assert len(shapes) > 15
+    for sh in shapes[1:]:  # the hold fits Df, Dr alone: no restart at the valley model
+        np.testing.assert_array_equal(sh, shapes[0])
+    assert abs(post.mu - b.mu) < 0.05
+
+
+def test_fit_steps_every_lm_every_samples_once_trusted():
+    from llampc.adaptation.fit import WindowFit
+
+    true = ORCA.scaled(Df=0.8, Dr=0.8)
+    data = samples(200, true=true.theta)
+    bounds = BankBounds(prior="paper")
+    look = LookBack(sample_bank(3000, bounds, np.random.default_rng(5)), window=10, backend="numpy32")
+    fits = {k: WindowFit(RefineSettings(enabled=True, lm_every=k), bounds.box(), look.bank.consts, look.weights, 0.02)
+            for k in (1, 3)}
+    moves = {1: 0, 3: 0}
+    for x, u, xo in data:
+        look.update(x, u, xo)
+        for k, fit in fits.items():
+            before, was_ready = fit.posterior, fit.ready
+            post = fit.observe(look, x, u, xo)
+            moves[k] += bool(was_ready and post is not before)
+    trusted = sum(1 for _ in data) - 60  # trusted from about sample 40-60 on
+    assert moves[1] > trusted and moves[3] < 0.5 * moves[1]
+    for fit in fits.values():
+        assert abs(fit.posterior.mu - true.mu) < 0.01 and fit.ready

@@ -71,6 +71,7 @@ class WindowFit:
         self.log_theta: np.ndarray | None = None
         self._lam = float(self.settings.damping)
         self._hold = 0
+        self._since = 0  # samples since the last LM step
         self.changes = 0
         """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
         self.posterior: Posterior | None = None
@@ -113,7 +114,9 @@ class WindowFit:
 
     def step(self, bank_theta: np.ndarray | None) -> Posterior | None:
         """One LM step from the current estimate (or from ``bank_theta`` (8,), the bank's selection, when
-        that predicts the buffer better); returns the estimate (None before the first ``bank_theta``)."""
+        that predicts the buffer better); returns the estimate (None before the first ``bank_theta``).
+        While the estimate is trusted, only every ``lm_every``-th sample takes the step; the others
+        only check for a friction change and for the bank's selection (no Jacobian)."""
         cand = None
         if bank_theta is not None:
             cand = np.clip(np.log(np.asarray(bank_theta, np.float64)), self.lo, self.hi)
@@ -121,16 +124,26 @@ class WindowFit:
                 self.log_theta, cand = cand, None
         if self.log_theta is None or self._n < 8:
             return self.posterior
+        if self._hold > 0:
+            cand = None  # its buffer holds the few samples the window argmin was chosen on: no restart
         th = self.log_theta
-        pts = np.vstack([th, th + _FD * np.eye(8)] + ([cand] if cand is not None else []))
+        light = self.settings.lm_every > 1 and self._hold == 0 and self.ready and self._since + 1 < self.settings.lm_every
+        pts = np.vstack(([th] if light else [th, th + _FD * np.eye(8)]) + ([cand] if cand is not None else []))
         r3 = self._residuals(pts)
-        if cand is not None and np.sum(r3[9] ** 2) < self.settings.jump * np.sum(r3[0] ** 2):
+        if cand is not None and np.sum(r3[-1] ** 2) < self.settings.jump * np.sum(r3[0] ** 2):
             self.log_theta = cand  # the bank's selection predicts the buffer much better: restart there
             return self.step(None)
         if self._changed(r3[0]):
             return self.step(None)
-        r3 = r3[:9]
-        r = r3.reshape(9, -1)
+        if light:
+            self._since += 1
+            return self.posterior
+        self._since = 0
+        return self._lm(th, r3[:9].reshape(9, -1))
+
+    def _lm(self, th: np.ndarray, r: np.ndarray) -> Posterior:
+        """The damped Gauss-Newton step from ``th`` with the residuals ``r (9, n 6)`` at ``th`` and its 8
+        finite-difference neighbours."""
         J = (r[1:] - r[0]).T / _FD
         if self._hold > 0:  # after a detected change: the shape is kept, Df and Dr move
             self._hold -= 1
