@@ -39,6 +39,7 @@ TRACKS = {"ethz": f"{SHARED}/tracks/ethz.csv", "ethzmobil": f"{SHARED}/tracks/et
 CONFIGS = {
     "before": {"bank": {"prior": "paper"}},
     "after": {"bank": {"prior": "paper"}, "refine": {"enabled": True}},
+    "after-lm1": {"bank": {"prior": "paper"}, "refine": {"enabled": True, "lm_every": 1}},
     "particles": {"bank": {"prior": "paper"}, "refine": {"enabled": True, "method": "particles", "memory": 50.0}},
     "default": {},
     "default-refine": {"refine": {"enabled": True}},

@@ -64,8 +64,8 @@ class RefineSettings:
     trust: float = setting(0.05, "fit: the controller uses the fit only while its mu_std is below this (else "
                                  "the bank's top-K estimate and model)", check=positive)
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
-                               "this many samples only (the others check for a friction change and the bank's "
-                               "selection: a third of the work); 1: every sample", check=integer(1, 1000))
+                               "this many samples only (the others only check for a friction change and for the "
+                               "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))
     recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
                           check=integer(1, 10_000))
     change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
