@@ -8,6 +8,12 @@ N=10000, APACRace and nominal, LLA-MPC N=20000 under the paper's honest prior wi
 reference, the argmin model: columns ``oracle-mc``, ``lla20k-mc``), seeds 0..9, 3 laps. ``--sweep-n`` and ``--sweep-w`` add the MPC-cost
 sweeps over the bank size N and the look-back window W (paper-exp1 on ETHZ). Rerunning the same
 command skips finished runs and retries failed ones.
+
+``--suite high-fidelity``: the full-size car on the CommonRoad multibody plant (optional extra
+``highfidelity``) on TUM circuits (default Norisring and Spielberg from ``shared/tracks/tum`` or
+``--tracks-dir``), controllers oracle, LLA-MPC N=10000 and nominal, scenario linear-decay, seeds
+0..K-1 (``--runs``, default 2), 3 laps; into ``OUT/high-fidelity/`` and a section of ``OUT/report.html``
+(:mod:`llampc.experiments.hifi_suite`). Same resume, workers, ``--only``, ``--list``, ``--rerun``.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ from pathlib import Path
 from ..errors import ConfigError, TrackError
 
 DEFAULT_TRACKS = ("ethz", "ethzmobil")
+DEFAULT_BANK_SIZES = "20000,10000"
+SUITES = ("paper", "high-fidelity")
 
 
 def register(sub) -> None:
@@ -27,6 +35,9 @@ def register(sub) -> None:
         "reproduce", help="reproduce the paper's tables and figures (resumable parallel sweep)",
         description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", choices=SUITES, default="paper",
+                   help="paper (default: the paper's tables and sweeps) or high-fidelity (the full-size car on "
+                        "the multibody plant on TUM circuits, into OUT/high-fidelity/)")
     p.add_argument("--out", type=Path, default=Path("docs/results"), metavar="DIR",
                    help="output folder (default: docs/results); runs go to DIR/runs/<run_id>/")
     p.add_argument("--runs", type=int, metavar="K", help="seeds per cell: 0..K-1 (default 10; --quick: 1)")
@@ -47,17 +58,18 @@ def register(sub) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the figures (tables and report only)")
     p.add_argument("--gif-frames", type=int, default=100, metavar="F",
                    help="frames of the animated race GIF (default 100; 0 = no GIF)")
-    p.add_argument("--tracks", default=",".join(DEFAULT_TRACKS), metavar="T1,T2",
+    p.add_argument("--tracks", metavar="T1,T2",
                    help="tracks: names of CSV files in --tracks-dir, CSV paths or built-in names "
-                        "(default: ethz,ethzmobil)")
+                        "(default: ethz,ethzmobil; high-fidelity suite: Norisring,Spielberg of shared/tracks/tum)")
     p.add_argument("--tracks-dir", type=Path, metavar="DIR",
                    help="folder of ethz.csv and ethzmobil.csv (default: ../shared/tracks from the current "
                         "folder, then from the repository root)")
     p.add_argument("--laps", type=int, metavar="L", help="laps per race (default 3)")
     p.add_argument("--max-time", dest="max_time", type=float, metavar="S",
                    help="time limit of each race [s] (default: 20 s per lap)")
-    p.add_argument("--bank-sizes", default="20000,10000", metavar="N1,N2",
-                   help="bank sizes of the LLA-MPC columns (default: 20000,10000)")
+    p.add_argument("--bank-sizes", metavar="N1,N2",
+                   help="bank sizes of the LLA-MPC columns (default: 20000,10000; high-fidelity suite: one, "
+                        "default 10000)")
     p.add_argument("--window", type=int, default=10, metavar="W",
                    help="look-back window W [steps] of the table runs (default 10 = 0.2 s)")
     p.add_argument("--config", type=Path, metavar="TOML",
@@ -120,10 +132,19 @@ def _ints(text: str, what: str) -> list[int]:
     return vals
 
 
+def _paper_defaults(args) -> None:
+    """Fill the options whose default depends on the suite with the paper suite's."""
+    if args.tracks is None:
+        args.tracks = ",".join(DEFAULT_TRACKS)
+    if args.bank_sizes is None:
+        args.bank_sizes = DEFAULT_BANK_SIZES
+
+
 def build_grid(args) -> list:
     """The grid of the command line (before ``--only``)."""
     from ..experiments import sweep as sw
 
+    _paper_defaults(args)
     tracks = resolve_tracks([t.strip() for t in args.tracks.split(",") if t.strip()], args.tracks_dir)
     if not tracks:
         raise ConfigError("--tracks: no track given")
@@ -169,6 +190,8 @@ def run(args) -> int:
     from ..experiments import sweep as sw
     from ..experiments.report import write_report
 
+    if getattr(args, "suite", "paper") == "high-fidelity":
+        return run_highfidelity(args)
     grid = build_grid(args)
     grid = sw.filter_grid(grid, sw.parse_filters(args.only))
     out = args.out
@@ -215,3 +238,71 @@ def run(args) -> int:
     if counts["failed"] or counts["missing"]:
         print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(recs)}", file=sys.stderr)
     return 1 if failed_now or counts["failed"] else 0
+
+
+# -- --suite high-fidelity ---------------------------------------------------------------------------
+def highfidelity_grid(args) -> list:
+    """The high-fidelity suite's grid of the command line (before ``--only``)."""
+    from ..experiments import hifi_suite as hs
+
+    for flag, given in (("--quick", args.quick), ("--sweep-n", args.sweep_n), ("--sweep-w", args.sweep_w),
+                        ("--config", args.config is not None)):
+        if given:
+            raise ConfigError(f"{flag} is an option of the paper suite, not of --suite high-fidelity")
+    circuits = hs.resolve_circuits([t.strip() for t in (args.tracks or ",".join(hs.DEFAULT_TRACKS)).split(",")
+                                    if t.strip()], args.tracks_dir)
+    runs = args.runs if args.runs is not None else hs.DEFAULT_RUNS
+    laps = args.laps if args.laps is not None else hs.DEFAULT_LAPS
+    if runs < 1 or laps < 1:
+        raise ConfigError(f"--runs {runs}, --laps {laps}: must be >= 1")
+    sizes = _ints(args.bank_sizes, "--bank-sizes") if args.bank_sizes else [hs.DEFAULT_BANK_SIZE]
+    if len(sizes) != 1:
+        raise ConfigError(f"--bank-sizes {args.bank_sizes}: the high-fidelity suite takes one bank size")
+    overrides = {}
+    if args.max_time is not None:
+        if args.max_time < 0:
+            raise ConfigError(f"--max-time {args.max_time}: must be >= 0")
+        overrides["max_time"] = float(args.max_time)
+    return hs.suite_grid(circuits, range(runs), laps=laps, bank_size=sizes[0], overrides=overrides)
+
+
+def run_highfidelity(args) -> int:
+    """``llampc reproduce --suite high-fidelity``: the paper suite's sweep on the suite's grid."""
+    from ..experiments import hifi_suite as hs
+    from ..experiments import sweep as sw
+
+    grid = sw.filter_grid(highfidelity_grid(args), sw.parse_filters(args.only))
+    folder = hs.suite_folder(args.out)
+    if args.list:
+        for spec in grid:
+            print(f"{sw.run_status(folder, spec):8s} {spec.run_id}")
+        print(f"{len(grid)} runs")
+        return 0
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be >= 1")
+    extra = {"backend": args.backend, "workers": workers,
+             "arguments": {k: (v if isinstance(v, (int, float, bool, type(None))) else str(v))
+                           for k, v in vars(args).items() if k != "func"}}
+    failed_now = []
+    if not args.report_only:
+        hs.require_extra()
+        print(f"llampc reproduce --suite high-fidelity: {len(grid)} runs into {folder}/runs ({args.backend}, "
+              f"{workers} worker{'s' if workers != 1 else ''})", file=sys.stderr)
+        try:
+            outcome = sw.run_sweep(grid, folder, run_fn=hs.run_fn(folder), workers=workers, backend=args.backend,
+                                   ray_address=args.ray_address, rerun=args.rerun)
+        except KeyboardInterrupt:
+            print(f"llampc reproduce: interrupted; finished runs are kept in {folder}/runs, "
+                  f"rerun the same command to resume", file=sys.stderr)
+            return 130
+        failed_now = outcome.failed
+        print(f"{len(outcome.ran)} runs now ({len(outcome.ran) - len(outcome.failed)} done, "
+              f"{len(outcome.failed)} failed), {len(outcome.skipped)} already done, "
+              f"{outcome.wall_s:.0f} s", file=sys.stderr)
+        for rid in outcome.failed[:10]:
+            print(f"  failed {rid}: {outcome.errors.get(rid)} (see {folder}/runs/{rid}/error.json)", file=sys.stderr)
+        extra["sweep_wall_s"] = outcome.wall_s
+    paths = hs.write_suite_report(grid, args.out, figures=not args.no_figures, command=sys.argv, extra=extra)
+    print(f"report: {paths.report_html}\ntable: {paths.table_md}\nresults: {paths.results_csv}")
+    return 1 if failed_now else 0

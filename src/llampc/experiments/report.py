@@ -761,5 +761,67 @@ def write_report(grid: Sequence[RunSpec], out, *, figures: bool = True, gif: boo
     man = manifest(grid, records, command, extra)
     man["figures"] = [str(p.relative_to(out)) for p in figs]
     mj = write_json(out / "manifest.json", man)
-    rh = atomic_write_bytes(out / "report.html", report_html(tables, records, figs, man).encode("utf-8"))
+    page = with_highfidelity_section(report_html(tables, records, figs, man), out)
+    rh = atomic_write_bytes(out / "report.html", page.encode("utf-8"))
     return ReportPaths(res, md, tc, rh, mj, figs)
+
+
+# -- the high-fidelity suite's section (llampc.experiments.hifi_suite) ------------------------------
+HIGHFIDELITY_BEGIN, HIGHFIDELITY_END = "<!-- high-fidelity section -->", "<!-- /high-fidelity section -->"
+"""The markers around the high-fidelity section of ``report.html`` (replaced as a whole)."""
+
+
+def _rows_html(rows: Sequence[dict]) -> str:
+    if not rows:
+        return "<p>No runs.</p>"
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    fmt = lambda v: "–" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    return ("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{html.escape(fmt(r.get(c)))}</td>" for c in cols) + "</tr>"
+                      for r in rows) + "</table>")
+
+
+def highfidelity_html(out) -> str:
+    """The high-fidelity section (between :data:`HIGHFIDELITY_BEGIN` / ``END``) from
+    ``OUT/high-fidelity/manifest.json`` and its figures; ``""`` when the suite has not run."""
+    folder = Path(out) / "high-fidelity"
+    try:
+        man = json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return ""
+    c = man.get("counts", {})
+    runs = [{k: v for k, v in r.items() if k != "run_id"} for r in man.get("run_rows", [])]
+    parts = [HIGHFIDELITY_BEGIN, "<section id='high-fidelity'><h2>High-fidelity suite (full-size car, "
+             "CommonRoad multibody plant)</h2>",
+             f"<p><code>{html.escape(str(man.get('command', '')))}</code><br>llampc "
+             f"{html.escape(str(man.get('llampc_version')))} (commit {html.escape(str(man.get('git_commit')))}), "
+             f"{html.escape(str(man.get('date')))}; runs: {c.get('done', 0)} done, {c.get('failed', 0)} failed, "
+             f"{c.get('missing', 0)} missing. Tables and run folders: <code>high-fidelity/</code>.</p>",
+             "<h3>Per circuit and controller</h3>", _rows_html(man.get("circuit_rows", [])),
+             "<h3>Runs</h3>", _rows_html(runs), "<h3>Figures</h3>"]
+    parts += [_img(folder / f) for f in man.get("figures", []) if (folder / f).is_file()]
+    parts += ["</section>", HIGHFIDELITY_END]
+    return "\n".join(parts)
+
+
+def with_highfidelity_section(page: str, out) -> str:
+    """``page`` (an HTML report) with its high-fidelity section replaced by :func:`highfidelity_html`
+    (inserted before ``</body>`` when it has none; removed when the suite has not run)."""
+    section = highfidelity_html(out)
+    start, end = page.find(HIGHFIDELITY_BEGIN), page.find(HIGHFIDELITY_END)
+    if 0 <= start < end:
+        return page[:start] + section + page[end + len(HIGHFIDELITY_END):]
+    at = page.rfind("</body>")
+    at = len(page) if at < 0 else at
+    return page[:at] + section + ("\n" if section else "") + page[at:]
+
+
+def update_highfidelity_section(out) -> Path:
+    """Write the high-fidelity section into ``OUT/report.html`` (a page of its own when there is none)."""
+    path = Path(out) / "report.html"
+    try:
+        page = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>llampc reproduce</title>"
+                f"<style>{_CSS}</style></head><body>\n<h1>LLA-MPC reproduction</h1>\n</body></html>")
+    return atomic_write_bytes(path, with_highfidelity_section(page, out).encode("utf-8"))
