@@ -30,13 +30,17 @@ def register(sub) -> None:
                         "a suffix /key=value,... sets [mpc] settings of that configuration only, e.g. "
                         "oracle/hpipm_warm_start=false (HPIPM started cold); a key "
                         "lookback.KEY sets the [lookback] setting KEY instead, e.g. "
-                        "lla-2e4/lookback.prepare_ahead=false (no look-back preparation phase)")
+                        "lla-2e4/lookback.prepare_ahead=false (no look-back preparation phase); "
+                        "hifi-lla-<N>, hifi-oracle, hifi-nominal: the high-fidelity race (the full-size car on "
+                        "the multibody plant, optional extra highfidelity), with its work per step against "
+                        "the 20 ms period")
     p.add_argument("--steps", type=int, help="timed steps (default 300; --quick: 20)")
     p.add_argument("--warmup", type=int, help="untimed steps first (default 50; --quick: 5)")
     p.add_argument("--quick", action="store_true", help="small run: lla-100 and oracle, 20 steps, no memory probe")
     p.add_argument("--track", help="track name or CSV (default: shared/tracks/ethz.csv if present, "
-                                   "else the default built-in track)")
-    p.add_argument("--scenario", default="paper-exp2", help="friction scenario (default paper-exp2)")
+                                   "else the default built-in track; hifi- configurations: "
+                                   "shared/tracks/tum/Norisring.csv)")
+    p.add_argument("--scenario", help="friction scenario (default paper-exp2; hifi- configurations: linear-decay)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bank sampling (default 0)")
     p.add_argument("--bank-backend", dest="bank_backend", default="auto", choices=["auto", "c", "numpy32", "numpy64"],
                    help="bank kernel backend (default auto: the C kernel if compiled, else numpy32)")

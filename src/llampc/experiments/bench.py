@@ -21,13 +21,17 @@ own, so with ``memory=True`` every configuration is also built and stepped a few
 subprocess that reports its max RSS and its setup time.
 
 Configuration names: ``lla-<N>`` (LLA-MPC with a bank of ``N`` models; ``1e6``-style or plain
-integers), ``oracle``, ``nominal``, ``apacrace``.
+integers), ``oracle``, ``nominal``, ``apacrace``. A prefix ``hifi-`` (``hifi-lla-1e4``, ``hifi-oracle``,
+``hifi-nominal``) benchmarks the high-fidelity race instead: the full-size car on the CommonRoad
+multibody plant on a TUM circuit (default Norisring), as :func:`llampc.experiments.highfidelity.race_settings`
+builds it; the loops of one run are all ORCA or all high-fidelity.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 import time
@@ -49,6 +53,12 @@ The preparation phase after the step (``Controller.prepare_next``, outside the s
 reported apart: ``prep_ms`` in the report, column ``prep`` in the table; ``total_ms`` is step + prep."""
 SHARED_TRACK = shared_file("tracks", "ethz.csv")
 """The paper's ETHZ track in the shared data folder (:func:`llampc.tracks.shared_dir`), or None."""
+HIFI_PREFIX = "hifi-"
+"""Prefix of a high-fidelity configuration (``hifi-lla-1e4``): the multibody plant, the full-size car."""
+HIFI_TRACK = shared_file("tracks", "tum", "Norisring.csv")
+"""The default circuit of the high-fidelity configurations (TUM's Norisring), or None."""
+HIFI_SCENARIO = "linear-decay"
+HIFI_PLANT = "commonroad-mb"
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,8 @@ class BenchConfig:
     """``[lookback]`` settings of this configuration only, ``((key, value), ...)``."""
     other: tuple = ()
     """``[refine]`` and ``[bank]`` settings of this configuration only, ``((table, key, value), ...)``."""
+    plant: str = "orca"
+    """``orca``, or ``commonroad-mb`` for a ``hifi-`` configuration (the high-fidelity race's car)."""
 
 
 def parse_value(text: str):
@@ -106,7 +118,13 @@ def parse_config(name: str) -> BenchConfig:
             other.append((table, key, parse_value(v)))
         else:
             mpc.append((k, parse_value(v)))
-    c = _parse_base(name)
+    if name.startswith(HIFI_PREFIX):
+        c = dataclasses.replace(_parse_base(name[len(HIFI_PREFIX):]), name=name, plant=HIFI_PLANT)
+        if c.controller == "apacrace":
+            raise LlampcInputError(f"bench configuration {name!r}: the high-fidelity race has the configurations "
+                                   "hifi-lla-<N>, hifi-oracle and hifi-nominal")
+    else:
+        c = _parse_base(name)
     if not extra.strip():
         return c
     return dataclasses.replace(c, name=full, mpc=tuple(mpc), lookback=tuple(lookback), other=tuple(other))
@@ -132,7 +150,8 @@ def _parse_base(name: str) -> BenchConfig:
         if not (np.isfinite(n) and n >= 1 and n == int(n) and n <= 1e7):
             raise LlampcInputError(f"bench configuration {name!r}: bank size must be an integer 1..1e7")
         return BenchConfig(name, "lla", int(n))
-    raise LlampcInputError(f"unknown bench configuration {name!r}; use lla-<N>, oracle, nominal or apacrace")
+    raise LlampcInputError(f"unknown bench configuration {name!r}; use lla-<N>, oracle, nominal or apacrace "
+                           f"(or, on the high-fidelity race, hifi-lla-<N>, hifi-oracle, hifi-nominal)")
 
 
 def default_track() -> str:
@@ -151,13 +170,7 @@ class _Loop:
         from ..vehicle import ORCA, ORCA_LIMITS
 
         self.cfg = cfg
-        if cfg.mpc:
-            tables = dict(tables, mpc=dict(tables.get("mpc", {}), **dict(cfg.mpc)))
-        if cfg.lookback:
-            tables = dict(tables, lookback=dict(tables.get("lookback", {}), **dict(cfg.lookback)))
-        for table, key, value in cfg.other:
-            tables = dict(tables, **{table: dict(tables.get(table, {}), **{key: value})})
-        self.tables = tables
+        self.tables = tables = _config_tables(cfg, tables)
         settings = dataclasses.replace(base, controller=cfg.controller,
                                        **({"bank_size": cfg.bank_size} if cfg.controller == "lla" else {}))
         self.settings = settings
@@ -175,6 +188,9 @@ class _Loop:
         x0 = start_state(track)
         self.x = self.sim.reset(x0)
         self.controller.reset(x0)
+        self._start_records()
+
+    def _start_records(self) -> None:
         self.u_prev = np.zeros(2)
         self.wall, self.cpu = [], []
         self.phases = {k: [] for k in PHASES}
@@ -212,6 +228,64 @@ class _Loop:
         self.x, self.u_prev = res.x, res.u_applied
 
 
+def _config_tables(cfg: BenchConfig, tables: dict) -> dict:
+    """``tables`` with the ``[mpc]``, ``[lookback]``, ``[refine]`` and ``[bank]`` settings of ``cfg``."""
+    if cfg.mpc:
+        tables = dict(tables, mpc=dict(tables.get("mpc", {}), **dict(cfg.mpc)))
+    if cfg.lookback:
+        tables = dict(tables, lookback=dict(tables.get("lookback", {}), **dict(cfg.lookback)))
+    for table, key, value in cfg.other:
+        tables = dict(tables, **{table: dict(tables.get(table, {}), **{key: value})})
+    return tables
+
+
+class _HifiLoop(_Loop):
+    """A closed loop of the high-fidelity race: the race runner builds the full-size car's controller
+    (planning from the plan cache) and the multibody plant (setup time: all of it)."""
+
+    def __init__(self, cfg: BenchConfig, base, tables, track):
+        from .highfidelity import race_settings
+        from .runner import _build_race
+
+        self.cfg = cfg
+        self.tables = _config_tables(cfg, tables)
+        self.settings = race_settings(base.track, cfg.controller, base.seed, 100, cfg.bank_size or 10000,
+                                      max_time=base.max_time, bank_backend=base.bank_backend,
+                                      scenario=base.scenario)
+        t0 = time.perf_counter()
+        race = _build_race(self.settings, self.tables, track)
+        self.setup_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        race.controller.wait_ready()
+        self.jit_wait_s = time.perf_counter() - t0
+        self.solver_setup_s = None
+        self.controller, self.sim, self.x = race.controller, race.sim, race.x0.copy()
+        self._start_records()
+
+
+def _make_loop(cfg: BenchConfig, base, tables, track, raceline, library) -> _Loop:
+    return _HifiLoop(cfg, base, tables, track) if cfg.plant == HIFI_PLANT else \
+        _Loop(cfg, base, tables, track, raceline, library)
+
+
+def _bench_setup(cfgs: list[BenchConfig], track: str | None, scenario: str | None):
+    """``(track, scenario, hifi)`` of a run: the defaults of its kind of configurations (all ORCA or
+    all high-fidelity: mixing them is refused)."""
+    hifi = {c.plant == HIFI_PLANT for c in cfgs}
+    if len(hifi) > 1:
+        raise LlampcInputError("bench: hifi- configurations (the multibody plant) and ORCA configurations "
+                               "cannot be measured in one run")
+    if True in hifi:
+        from .hifi_suite import require_extra
+
+        require_extra()
+        if track is None and HIFI_TRACK is None:
+            raise LlampcInputError("bench: the hifi- configurations need a full-size circuit: shared/tracks/tum/"
+                                   "Norisring.csv not found (pass --track CSV)")
+        return (str(HIFI_TRACK) if track is None else track), scenario or HIFI_SCENARIO, True
+    return (default_track() if track is None else track), scenario or "paper-exp2", False
+
+
 def _stats_ms(a) -> dict:
     a = np.asarray(a, float) * 1e3
     if a.size == 0:
@@ -221,12 +295,13 @@ def _stats_ms(a) -> dict:
 
 
 def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, track: str | None = None,
-              scenario: str = "paper-exp2", seed: int = 0, mpc: dict | None = None,
+              scenario: str | None = None, seed: int = 0, mpc: dict | None = None,
               bank_backend: str = "auto", memory: bool = True, progress=None) -> dict:
     """Measure ``configs`` side by side; returns a JSON-able dict (see :func:`format_table`).
 
     ``steps`` timed steps after ``warmup`` untimed ones; ``track`` a track name or CSV path
-    (None: :func:`default_track`); ``mpc`` a ``[mpc]`` settings table (e.g. ``{"solver": "sqp"}``);
+    (None: :func:`default_track`, or :data:`HIFI_TRACK` for ``hifi-`` configurations); ``scenario``
+    (None: ``paper-exp2``, or :data:`HIFI_SCENARIO`); ``mpc`` a ``[mpc]`` settings table (e.g. ``{"solver": "sqp"}``);
     ``memory`` also measures each configuration's peak RSS and setup time in a subprocess;
     ``progress(message)`` (optional) is told what is being done.
     """
@@ -242,16 +317,16 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
     if not cfgs:
         raise LlampcInputError("bench: no configuration given")
     say = progress or (lambda message: None)
-    track = default_track() if track is None else track
+    track, scenario, hifi = _bench_setup(cfgs, track, scenario)
     tables = {"mpc": dict(mpc)} if mpc else {}
     base = RaceSettings(track=track, scenario=scenario, seed=seed, bank_backend=bank_backend,
                         max_time=1e3, laps=100)
     trk = load_track(track or DEFAULT_TRACK)
-    raceline, library = plan_track(trk)
+    raceline, library = (None, None) if hifi else plan_track(trk)
     loops = []
     for c in cfgs:
         say(f"setting up {c.name}")
-        loops.append(_Loop(c, base, tables, trk, raceline, library))
+        loops.append(_make_loop(c, base, tables, trk, raceline, library))
     t_run = time.perf_counter()
     _step_interleaved(loops, warmup, steps, seed, say)
     results = [_loop_report(lp) for lp in loops]
@@ -261,8 +336,11 @@ def run_bench(configs=DEFAULT_CONFIGS, *, steps: int = 300, warmup: int = 50, tr
             r.update(_memory_subprocess(c, track, scenario, seed, tables, bank_backend))
     _add_ratio_to_oracle(results)
     ms = from_mapping(MPCSettings, dict(tables.get("mpc", {})), where="[mpc]")
-    return {"track": trk.name, "scenario": scenario, "steps": steps, "warmup": warmup, "seed": seed,
-            "mpc": to_dict(ms), "run_wall_s": time.perf_counter() - t_run, "results": results}
+    out = {"track": trk.name, "scenario": scenario, "steps": steps, "warmup": warmup, "seed": seed,
+           "mpc": to_dict(ms), "run_wall_s": time.perf_counter() - t_run, "results": results}
+    if hifi:
+        out.update(plant=HIFI_PLANT, period_ms=base.dt * 1e3)
+    return out
 
 
 def _step_interleaved(loops: list[_Loop], warmup: int, steps: int, seed: int, say) -> None:
@@ -290,7 +368,7 @@ def _loop_report(lp: _Loop) -> dict:
 
 def _add_ratio_to_oracle(results: list[dict]) -> None:
     """``ratio_to_oracle``: each median step time over the oracle's (when the oracle was measured)."""
-    oracle = next((r for r in results if r["name"] == "oracle"), None)
+    oracle = next((r for r in results if r["name"] in ("oracle", HIFI_PREFIX + "oracle")), None)
     if oracle:
         for r in results:
             r["ratio_to_oracle"] = r["step_ms"]["median"] / oracle["step_ms"]["median"]
@@ -330,15 +408,16 @@ def _memory_probe(arg: str) -> None:
     from .runner import RaceSettings
 
     a = json.loads(arg)
+    cfg = parse_config(a["name"])
     trk = load_track(a["track"] or DEFAULT_TRACK)
-    raceline, library = plan_track(trk)
+    raceline, library = (None, None) if cfg.plant == HIFI_PLANT else plan_track(trk)
     base = RaceSettings(track=a["track"], scenario=a["scenario"], seed=a["seed"],
                         bank_backend=a["bank_backend"], max_time=1e3, laps=100)
     import casadi  # noqa: F401 - count the library itself in the baseline
 
     from ..control import factory  # noqa: F401
     rss0 = _peak_rss_mb()
-    lp = _Loop(parse_config(a["name"]), base, a["tables"], trk, raceline, library)
+    lp = _make_loop(cfg, base, a["tables"], trk, raceline, library)
     for _ in range(20):
         lp.step(record=True)
     rss = _peak_rss_mb()
@@ -369,7 +448,22 @@ def format_table(report: dict) -> str:
                      + (f"{rss:7.0f} " if rss is not None else f"{'-':>7s} ") + (f"{drss:6.0f}" if drss is not None else f"{'-':>6s}")
                      + f" {r['mpc_failures']:4d}"
                      + ("" if r["ended"] == "ok" else f"  ({r['ended']})"))
+    if report.get("period_ms"):
+        lines += _period_lines(report)
     return "\n".join(lines)
+
+
+def _period_lines(report: dict) -> list[str]:
+    """The controller's work per step (step + prep: median, p99, max) against the control period."""
+    period = float(report["period_ms"])
+    lines = [f"work per step against the {period:.0f} ms control period ({report.get('plant')} plant, "
+             "full-size car; step + prep):"]
+    for r in report["results"]:
+        t = r.get("total_ms", {})
+        over = "within" if t.get("p99", math.inf) <= period else "OVER"
+        lines.append(f"  {r['name']}: median {t.get('median', math.nan):.3f} ms ({100 * t.get('median', math.nan) / period:.1f} %), "
+                     f"p99 {t.get('p99', math.nan):.3f} ms, max {t.get('max', math.nan):.2f} ms: p99 {over} the period")
+    return lines
 
 
 __all__ = ["BenchConfig", "DEFAULT_CONFIGS", "PHASES", "QUICK_CONFIGS", "default_track", "format_table",

@@ -107,10 +107,14 @@ def suite_controllers(bank_size: int = DEFAULT_BANK_SIZE) -> tuple[ControllerSpe
             ControllerSpec("nominal", "nominal", None, "Nominal MPC"))
 
 
+ALWAYS_KEPT = ("track", "controller", "scenario", "laps", "seed")
+"""The fields a run's settings name even at their defaults (as the paper grid's runs do)."""
+
+
 def _non_default(settings) -> dict:
-    """The fields of a ``RaceSettings`` that differ from the defaults (what defines the run)."""
+    """The fields of a ``RaceSettings`` that differ from the defaults, and :data:`ALWAYS_KEPT`."""
     defaults = {f.name: f.default for f in dataclasses.fields(settings)}
-    return {k: v for k, v in dataclasses.asdict(settings).items() if k in ("track", "controller") or v != defaults[k]}
+    return {k: v for k, v in dataclasses.asdict(settings).items() if k in ALWAYS_KEPT or v != defaults[k]}
 
 
 def suite_grid(circuits: dict[str, str], seeds: Iterable[int] = range(DEFAULT_RUNS), *,

@@ -6,6 +6,10 @@ its CSV file, ``RacingEnv(track="path/to/ethz.csv", scenario="paper-exp1")``, or
 shared data folder holds it (:func:`llampc.tracks.shared_dir`). Also
 ``gymnasium.make("llampc/Racing-v0", ...)`` once :mod:`llampc.simulation` is imported.
 
+``RacingEnv(plant="commonroad-mb", track="path/to/Norisring.csv", scenario="linear-decay")`` drives the
+full-size car of the CommonRoad multibody plant (optional extra ``highfidelity``) instead of the
+1:43 ORCA car (``plant="orca"``, the default), with the same observation, reward and episode end.
+
 The observation, action, reward, episode end and ``render`` are documented in :class:`RacingEnv`.
 Reset is deterministic (the track's start state at ``v0``) unless ``init_noise`` (standard
 deviations of the 6 state components) is given: the noise is then drawn from the env's seeded
@@ -28,6 +32,10 @@ from .friction import FrictionSchedule, scenario_from_config, scenario_from_name
 from .plant import SimulationError, Simulator, start_state
 
 ENV_ID = "llampc/Racing-v0"
+PLANT_DEFAULTS = {"orca": {"v0": 0.1, "substeps": 10}, "commonroad-mb": {"v0": 5.0, "substeps": 4}}
+"""Start speed [m/s] and integration sub-steps per period of each plant when not given: the
+multibody tyres are singular at rest (a rolling start, as the race runner's), and the race's
+sub-steps of each plant."""
 
 # The race runner's end-of-race rules (llampc.experiments.runner.run_race, RaceSettings defaults; a
 # test checks they agree). They live here because simulation/ must not import experiments/.
@@ -148,6 +156,11 @@ class RacingEnv(gym.Env):
     **Action**: ``[d, delta]`` within the input box (``Box`` with :class:`~llampc.vehicle.InputLimits`
     bounds); the plant further limits the steering rate and reports the applied input in ``info``.
 
+    **Plant** (``plant=``): ``"orca"`` (default: the 1:43 car of ``params``, ``limits``, integrated by
+    ``backend``) or ``"commonroad-mb"`` (the full-size car of the CommonRoad multibody model with the
+    ``fullsize`` vehicle preset's input limits; ``params``, ``limits`` and ``backend`` do not apply).
+    ``v0`` and ``substeps`` default to :data:`PLANT_DEFAULTS` of the plant.
+
     **Reward** (both observations): the progress along the centre line over the step [m] (negative
     when driving backwards) minus ``off_track_penalty`` when the car ends the step off the track.
 
@@ -168,10 +181,10 @@ class RacingEnv(gym.Env):
 
     def __init__(self, track=None, scenario=None, laps: int = 3, max_time: float = 60.0,
                  params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS, dt: float = 0.02,
-                 substeps: int = 10, v0: float = 0.1, off_track_penalty: float = 0.05,
+                 substeps: int | None = None, v0: float | None = None, off_track_penalty: float = 0.05,
                  init_noise=None, backend: str = "casadi", observation: str = "state",
                  lookahead=DEFAULT_LOOKAHEAD_M, max_off_track_time: float = MAX_OFF_TRACK_TIME_S,
-                 max_spin_time: float = MAX_SPIN_TIME_S, render_mode: str | None = None):
+                 max_spin_time: float = MAX_SPIN_TIME_S, render_mode: str | None = None, plant: str = "orca"):
         if not (isinstance(laps, int) and laps >= 1):
             raise LlampcInputError(f"laps must be an integer >= 1, got {laps!r}")
         if not (max_time > 0):
@@ -179,6 +192,10 @@ class RacingEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise LlampcInputError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                                    f"got {render_mode!r}")
+        if plant not in PLANT_DEFAULTS:
+            raise LlampcInputError(f"plant must be one of {', '.join(PLANT_DEFAULTS)}, got {plant!r}")
+        v0 = PLANT_DEFAULTS[plant]["v0"] if v0 is None else v0
+        substeps = PLANT_DEFAULTS[plant]["substeps"] if substeps is None else substeps
         self.track = _resolve_track(track)
         self.schedule = _resolve_scenario(scenario, getattr(self.track, "name", ""))
         self.laps, self.max_time, self.v0 = laps, float(max_time), float(v0)
@@ -186,8 +203,15 @@ class RacingEnv(gym.Env):
         self.init_noise = None if init_noise is None else np.broadcast_to(np.asarray(init_noise, float), (NX,)).copy()
         if self.init_noise is not None and np.any(self.init_noise < 0):
             raise LlampcInputError("init_noise must be >= 0 (standard deviations of the 6 states)")
-        self.sim = Simulator(params=params, limits=limits, schedule=self.schedule, track=self.track, dt=dt,
-                             substeps=substeps, backend=backend)
+        self.plant = plant
+        if plant == "orca":
+            self.sim = Simulator(params=params, limits=limits, schedule=self.schedule, track=self.track, dt=dt,
+                                 substeps=substeps, backend=backend)
+        else:
+            from .interface import make_plant
+
+            self.sim = make_plant(plant, schedule=self.schedule, track=self.track, dt=dt, substeps=substeps)
+            limits = self.sim.limits
         self.race_end = RaceEnd(self.track, dt, max_off_track_time, max_spin_time)
         self.observation = observation
         self.lookahead = _check_lookahead(lookahead)
