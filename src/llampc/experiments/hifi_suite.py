@@ -314,6 +314,18 @@ def fig_mu(records, fig_dir: Path, track: str) -> Path | None:
     return p
 
 
+def _race_line(track):
+    """The full-size car's race line of ``track`` (from the plan cache), or None when it cannot be had
+    (it is decoration, and the start arrow's reference)."""
+    try:
+        from ..vehicle.presets import get_preset
+        from .highfidelity import plan_fullsize
+
+        return plan_fullsize(track, get_preset("fullsize"))[0]
+    except Exception:  # noqa: BLE001 - the figure is drawn without it
+        return None
+
+
 def fig_trajectories(records, fig_dir: Path, track: str) -> Path | None:
     """One panel per controller (first finished seed): the path coloured by speed on the circuit map."""
     from ..tracks import load_track
@@ -324,6 +336,7 @@ def fig_trajectories(records, fig_dir: Path, track: str) -> Path | None:
     if not runs:
         return None
     trk = load_track(runs[0][0].spec.settings["track"])
+    line = _race_line(trk)
     c = trk.centre
     aspect = float(np.ptp(c[:, 1]) + 30.0) / float(np.ptp(c[:, 0]) + 30.0)
     fig, axes = pyplot().subplots(1, len(runs), figsize=(4.8 * len(runs) + 1.0, 4.8 * aspect + 0.9),
@@ -332,7 +345,7 @@ def fig_trajectories(records, fig_dir: Path, track: str) -> Path | None:
     lc = None
     for ax, (r, tr) in zip(axes[0], runs, strict=True):
         laps = ", ".join(f"{v:.2f}" for v in (r.summary.get("lap_times_s") or []))
-        lc = trajectory_plot(ax, trk, None, tr, f"{r.spec.controller_key} (seed {r.spec.seed}) laps [{laps}] s")
+        lc = trajectory_plot(ax, trk, line, tr, f"{r.spec.controller_key} (seed {r.spec.seed}) laps [{laps}] s")
         lc.set_clim(0.0, vmax)
         ax.title.set_fontsize(8)
     fig.suptitle(f"{track}: {SCENARIO}, path coloured by speed", fontsize=10)
