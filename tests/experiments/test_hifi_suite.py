@@ -152,6 +152,13 @@ def test_suite_outputs_resume_and_report_section(circuits, tmp_path):
     hs.write_suite_report(grid, out, figures=False)  # the section is replaced, not added again
     page = (out / "report.html").read_text()
     assert page.count("id='high-fidelity'") == 1 and "mu_Alpha.png" not in page
+    # the paper suite's report keeps the section when it rebuilds report.html
+    from llampc.experiments.report import write_report
+
+    write_report([], out, figures=False, gif=False)
+    page = (out / "report.html").read_text()
+    assert "No runs of the paper grid" in page and page.count("id='high-fidelity'") == 1
+    assert page.index("id='high-fidelity'") < page.index("</body>")
 
 
 def test_one_tiny_real_race_on_the_multibody_plant(circuits, tmp_path, capsys):
