@@ -187,11 +187,14 @@ def build_grid(args) -> list:
 
 
 def run(args) -> int:
+    """``llampc reproduce``: the suite of ``--suite`` (the paper's by default)."""
+    return run_highfidelity(args) if getattr(args, "suite", "paper") == "high-fidelity" else run_paper(args)
+
+
+def run_paper(args) -> int:
     from ..experiments import sweep as sw
     from ..experiments.report import write_report
 
-    if getattr(args, "suite", "paper") == "high-fidelity":
-        return run_highfidelity(args)
     grid = build_grid(args)
     grid = sw.filter_grid(grid, sw.parse_filters(args.only))
     out = args.out
