@@ -107,3 +107,9 @@ def test_bad_options_exit_2(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     assert main(TINY + ["--backend", "ray", "--only", "controller=oracle,experiment=1", "--out", str(tmp_path)]) == 2
     assert "pip install" in capsys.readouterr().err
+
+
+def test_sweep_prior_is_an_option_of_the_paper_suite_only(tmp_path, capsys):
+    assert main(["reproduce", "--suite", "high-fidelity", "--list", "--tracks-dir", str(tmp_path), "--sweep-prior"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--sweep-prior is an option of the paper suite" in err and len(err.splitlines()) == 1
