@@ -9,6 +9,7 @@ import pytest
 
 from llampc.cli.main import build_parser, main
 from llampc.cli.reproduce import build_grid, resolve_tracks
+from llampc.experiments import sweep as sw
 
 TINY = ["reproduce", "--quick", "--tracks", "oval", "--laps", "1", "--bank-sizes", "50", "--max-time", "1.5",
         "--workers", "1", "--gif-frames", "3"]
@@ -74,6 +75,12 @@ def test_default_grid_is_the_papers(ethz_csv):
     w = [s for s in sweeps if s.group == "sweep-w"]
     assert len(n) == 12 * 2 and len(w) == 12 * 2
     assert {s.track for s in n + w} == {"ethz"} and {s.scenario for s in n + w} == {"paper-exp1"}
+    prior = [s for s in build_grid(_args("--tracks-dir", tracks_dir, "--runs", "2", "--sweep-prior"))
+             if s.group.startswith("sweep-prior")]
+    lla = [s for s in prior if s.controller == "lla"]
+    assert {s.seed for s in lla} == {0, 1} and {s.scenario for s in prior} == {"paper-exp2"}
+    assert {s.bank_size for s in lla} == set(sw.PRIOR_SWEEP_N_VALUES)
+    assert len(lla) == 2 * (2 * (len(sw.PRIOR_SWEEP_N_VALUES) - 1) + 1 + 2 * len(sw.PRIOR_SWEEP_W_VALUES))
 
 
 def test_tracks_dir_default_is_shared_beside_the_checkout(ethz_csv, monkeypatch, tmp_path):
@@ -100,3 +107,9 @@ def test_bad_options_exit_2(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     assert main(TINY + ["--backend", "ray", "--only", "controller=oracle,experiment=1", "--out", str(tmp_path)]) == 2
     assert "pip install" in capsys.readouterr().err
+
+
+def test_sweep_prior_is_an_option_of_the_paper_suite_only(tmp_path, capsys):
+    assert main(["reproduce", "--suite", "high-fidelity", "--list", "--tracks-dir", str(tmp_path), "--sweep-prior"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--sweep-prior is an option of the paper suite" in err and len(err.splitlines()) == 1
