@@ -16,7 +16,10 @@ plant's observed states and commands on a validation run (a sinusoidal slalom at
 braking phase) against the plant's next state.
 
 The same fit at friction factors 0.8 and 0.6 checks the Oracle's refit rule (``Df, Dr x f``,
-``Bf, Br / f``; ``llampc.simulation.commonroad``).
+``Bf, Br / f``; ``llampc.simulation.commonroad``) against fits; :func:`tyre_rule_check` checks it
+directly on the plant's tyre formula (CommonRoad ``formula_lateral``: ``K_y = p_ky1 F_z`` does not
+depend on the friction, ``D_y = p_dy1 F_z`` does), where it is exact: the fits' 16-17 % on ``D`` at
+f = 0.6 is the fit's extrapolation of a peak the ramps never reach, not the rule (benchmarks/README.md).
 
 Usage: ``python benchmarks/fit_fullsize.py [--factor F ...]`` (about a minute per factor).
 """
@@ -127,6 +130,31 @@ def fit_tyre(alpha, force, D0, C=SHAPE):
     return (float(sol.x[0]), C, float(sol.x[1])), rms
 
 
+def tyre_rule_check(factor: float = 0.6) -> float:
+    """Largest |error| [N], over slip angles to 0.3 rad and the static axle loads, of the rule applied to
+    the plant's pure lateral tyre curve at friction 1 against the curve at ``factor`` (``p_dy1 x factor``)."""
+    from vehiclemodels.utils.tire_model import formula_lateral
+
+    from llampc.simulation.commonroad import vehicle_parameters
+
+    tyre = vehicle_parameters(2).tire
+    p = FULLSIZE
+    worst = 0.0
+    for fz in (p.m * 9.81 * p.lr / (p.lf + p.lr) / 2, p.m * 9.81 * p.lf / (p.lf + p.lr) / 2):  # one wheel
+        C, E, D = tyre.p_cy1, tyre.p_ey1, tyre.p_dy1 * fz
+        B = tyre.p_ky1 * fz / (C * D)
+        for alpha in np.linspace(-0.3, 0.3, 121):
+            x = B / factor * alpha  # the rule: D x f, B / f, the shape C, E kept
+            rule = factor * D * math.sin(C * math.atan(x - E * (x - math.atan(x))))
+            tyre.p_dy1 = D / fz * factor
+            try:
+                plant = formula_lateral(alpha, 0.0, fz, tyre)[0]
+            finally:
+                tyre.p_dy1 = D / fz
+            worst = max(worst, abs(rule - plant))
+    return worst
+
+
 def fit(factor=1.0):
     p = FULLSIZE
     drive, drive_rms = fit_drive(straight_runs(factor), p.m)
@@ -155,6 +183,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--factor", type=float, nargs="*", default=[1.0, 0.8, 0.6])
     args = ap.parse_args()
+    for f in args.factor:
+        if f != 1:
+            print(f"refit rule on the plant's tyre formula at f = {f}: max |error| {tyre_rule_check(f):.2e} N")
     fits = [fit(f) for f in args.factor]
     base = fits[0]
     for r in fits:

@@ -102,3 +102,17 @@ def test_model_bank_rejects_bad_arrays():
         ModelBank(np.ones((3, 8)), 0, ("dynamc",))
     with pytest.raises(LlampcInputError, match="index"):
         ModelBank(np.ones((3, 8)), [0, 1, 0])
+
+
+def test_bounds_structures_choose_the_bank_structures():
+    b = from_mapping(BankBounds, {"structures": {"dynamic": 0.5, "ellipse": 0.5}}, where="[bank]")
+    bank = sample_bank(10, b, np.random.default_rng(0))
+    assert bank.structures == ("dynamic", "ellipse") and list(bank.structure) == [0] * 5 + [1] * 5
+    # the default is the dynamic bank, drawn exactly as before the option
+    a, c = (sample_bank(50, bb, np.random.default_rng(3)) for bb in (BankBounds(), None))
+    d = sample_bank(50, None, np.random.default_rng(3), structures=("dynamic",))
+    assert a.structures == c.structures == d.structures == ("dynamic",)
+    np.testing.assert_array_equal(a.theta, d.theta)
+    for bad in ({"bicycle": 1.0}, {"dynamic": -1.0}, {}):
+        with pytest.raises(LlampcInputError, match="structures"):
+            from_mapping(BankBounds, {"structures": bad}, where="[bank]")

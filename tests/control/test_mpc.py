@@ -1,3 +1,5 @@
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -489,3 +491,24 @@ def test_rti_fast_qp_failure_is_retried_in_robust_mode_on_the_buffer_path():
         assert ra.success and rb.success
         np.testing.assert_allclose(ra.u, rb.u, rtol=0, atol=1e-12)
         np.testing.assert_allclose(ra.x, rb.x, rtol=0, atol=1e-12)
+
+
+def test_friction_scaled_predicts_with_the_nominal_shape_at_the_given_friction():
+    from llampc.control.mpc import friction_scaled
+    from llampc.simulation.commonroad import oracle_theta
+
+    np.testing.assert_allclose(friction_scaled(ORCA.theta, oracle_theta(ORCA, 0.6)), oracle_theta(ORCA, 0.6),
+                               rtol=1e-12)
+    x0 = np.array([0.8, 0.0, np.pi / 2, 1.5, 0.0, 1.8])
+    u_prev, ref = np.array([0.2, 0.08]), circle_ref(0.8, 1.5)(0)
+    model = dataclasses.replace(PredictionModel.from_structure("dynamic"), p_nominal=ORCA.theta.copy())
+    scaled = NMPC(MPCSettings(solver="sqp", friction_scaled=True), model, ORCA_LIMITS)
+    plain = NMPC(MPCSettings(solver="sqp"), model, ORCA_LIMITS)
+    odd_shape = ORCA.scaled(Df=0.6, Dr=0.6, Bf=0.7, Cr=1.2).theta  # the friction of 0.6, another shape
+    a = scaled.solve(x0, u_prev, ref, None, odd_shape)
+    b = plain.solve(x0, u_prev, ref, None, oracle_theta(ORCA, 0.6))
+    c = plain.solve(x0, u_prev, ref, None, odd_shape)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    assert np.max(np.abs(a.x - c.x)) > 1e-3
+    with pytest.raises(LlampcInputError, match="friction_scaled"):
+        friction_scaled(None, ORCA.theta)

@@ -68,6 +68,19 @@ def _interval(v):
     return None
 
 
+def _structures(v):
+    """Settings check of ``structures`` (name -> fraction)."""
+    if not isinstance(v, Mapping) or not v:
+        return "must be a table of model structure -> fraction"
+    bad = [k for k in v if k not in MODELS]
+    if bad:
+        return f"names unknown model structure(s) {', '.join(map(repr, bad))}; known: {', '.join(MODELS)}"
+    w = list(v.values())
+    if not all(isinstance(a, (int, float)) and np.isfinite(a) and a >= 0 for a in w) or sum(w) <= 0:
+        return "must have fractions >= 0, not all 0"
+    return None
+
+
 def _bound(default, what):
     return setting(default, f"(lo, hi) of {what}: factors of nominal (mode 'relative') or absolute values",
                    check=_interval)
@@ -99,6 +112,10 @@ class BankBounds:
                          "other six [0.9, 1.1] x nominal) or 'paper' (all eight [0.1, 2.5] x nominal, the paper's "
                          "'ranges only' premise); a relative preset, so 'paper' needs mode 'relative' unless "
                          "all eight bounds are given", check=one_of(*PRIORS))
+    structures: dict[str, float] = setting({"dynamic": 1.0}, "model structures of the bank and the fraction of "
+                                           "the models of each (names of llampc.vehicle.MODELS: dynamic, "
+                                           "kinematic, ellipse); every structure reads the same bounds",
+                                           check=_structures)
 
     def __post_init__(self):
         validate(self)
@@ -264,7 +281,7 @@ def _split_counts(n: int, structures) -> tuple[tuple[str, ...], np.ndarray]:
 
 
 def sample_bank(n: int, bounds: BankBounds | None = None, rng: np.random.Generator | None = None,
-                structures: Sequence[str] | Mapping[str, float] = ("dynamic",), include=None,
+                structures: Sequence[str] | Mapping[str, float] | None = None, include=None,
                 nominal: VehicleParams = ORCA) -> ModelBank:
     """A bank of ``n`` models with ``theta`` uniform in ``bounds`` (independently per parameter).
 
@@ -274,7 +291,8 @@ def sample_bank(n: int, bounds: BankBounds | None = None, rng: np.random.Generat
     bounds : sampling box (default :class:`BankBounds` ()).
     rng : the random generator (required: every random choice is explicit and seeded).
     structures : names of model structures, split as evenly as possible in contiguous blocks
-        (``("dynamic", "kinematic")``), or a mapping name -> fraction (``{"dynamic": 0.9, "kinematic": 0.1}``).
+        (``("dynamic", "kinematic")``), or a mapping name -> fraction (``{"dynamic": 0.9, "kinematic": 0.1}``);
+        None: ``bounds.structures`` (default all ``"dynamic"``).
     include : optional ``(M, 8)`` parameter sets (absolute units) placed in the first ``M`` rows
         (the remaining ``n - M`` are sampled), e.g. the nominal model; ``M <= n``.
     nominal : the parameters that relative bounds and the constants refer to.
@@ -285,7 +303,7 @@ def sample_bank(n: int, bounds: BankBounds | None = None, rng: np.random.Generat
     n = int(n)
     bounds = BankBounds() if bounds is None else bounds
     lo, hi = bounds.box(nominal)
-    names, counts = _split_counts(n, structures)
+    names, counts = _split_counts(n, bounds.structures if structures is None else structures)
     theta = rng.uniform(lo, hi, size=(n, NTHETA))
     if include is not None:
         inc = np.atleast_2d(np.asarray(include, float))

@@ -60,6 +60,18 @@ def ca_norm_inf(v) -> float:
     return float(ca.norm_inf(v))
 
 
+def friction_scaled(nominal, theta) -> np.ndarray:
+    """``nominal`` (8,) scaled to the friction of ``theta`` (8,): ``Df, Dr x f`` and ``Bf, Br / f`` with
+    ``f = (Df + Dr) / (Df + Dr)_nominal`` (:attr:`MPCSettings.friction_scaled`)."""
+    if nominal is None or np.shape(nominal) != (8,) or np.shape(theta) != (8,):
+        raise LlampcInputError("[mpc] friction_scaled needs a model with 8 parameters theta and a p_nominal")
+    f = (theta[4] + theta[5]) / (nominal[4] + nominal[5])
+    out = np.array(nominal, float)
+    out[[0, 1]] /= f
+    out[[4, 5]] *= f
+    return out
+
+
 NZ = NX + NU
 """Stage state ``z = [x (6), u_prev (2)]``."""
 NV = NU + 1
@@ -115,6 +127,11 @@ class MPCSettings:
                                    "cached (the interpreted builder, same results bit for bit, runs "
                                    "until it is ready, so a first run's setup stays short); false: "
                                    "compile before the constructor returns")
+    friction_scaled: bool = setting(False, "predict with the model's nominal parameters scaled to the friction "
+                                    "of the given ones (f = (Df + Dr) / nominal: Df, Dr x f, Bf, Br / f, the "
+                                    "tyre's cornering stiffness kept; the Oracle's rule of the commonroad-mb "
+                                    "plant) instead of the given parameters themselves: a bank whose selected "
+                                    "tyre shape the plant does not follow then sets the friction only")
 
     removed_keys = {
         "qp_layout": "the QP has one stage layout, 'increments' (the 'stacked' layout is in git history "
@@ -469,6 +486,8 @@ class NMPC:
         p = np.asarray(p, float).reshape(-1)
         if p.shape != (self.n_p,):
             raise LlampcInputError(f"p must have shape ({self.n_p},), got {p.shape}")
+        if self.settings.friction_scaled:
+            p = friction_scaled(self.model.p_nominal, p)
         return x0, u_prev, ref_xy, boundary, p
 
     def solve(self, x0, u_prev, ref_xy, boundary: Boundary | None = None, p=None) -> MPCResult:

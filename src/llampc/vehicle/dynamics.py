@@ -148,6 +148,63 @@ def kinematic_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
     ])
 
 
+G = 9.81
+"""Gravity [m/s^2] of the static axle loads of :func:`ellipse_bicycle_forces`."""
+ELLIPSE_FLOOR = 0.05
+"""Share of an axle's lateral force left when its longitudinal force reaches the peak (keeps the
+friction ellipse's square root smooth and the steering effective)."""
+
+
+def ellipse_bicycle_forces(x, u, theta, consts, ops=NUMPY_OPS):
+    """Forces ``(Ffx, Frx, Ffy, Fry)`` of the friction-ellipse bicycle (:func:`ellipse_bicycle`)."""
+    _, _, _, vx, vy, omega = _split(x, NX)
+    d, delta = _split(u, NU)
+    Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2 = _split(theta, NTHETA)
+    lf, lr, m, Iz, Cm1, Cm2 = _split(consts, 6)
+    L = lf + lr
+    vx_s = ops.fmax(vx, V_SLIP_MIN)
+    steer = delta * ops.fmin(ops.fmax(vx / V_SLIP_MIN, 0.0), 1.0)
+    alpha_f = steer - ops.atan2(omega * lf + vy, vx_s)
+    alpha_r = ops.atan2(omega * lr - vy, vx_s)
+    Fx = (Cm1 - Cm2 * vx) * d - Cr0 * ops.tanh(vx / V_ROLL) - Cr2 * vx * ops.fabs(vx)
+    Ffx = ops.fmin(Fx, 0.0) * (lr / L)  # braking on both axles by their static loads, drive at the rear
+    Frx = Fx - Ffx
+    Ffx = ops.fmin(ops.fmax(Ffx, -Df), Df)
+    Frx = ops.fmin(ops.fmax(Frx, -Dr), Dr)
+    kf = Bf * (m * G * lr / L) / Df  # stiffness per axle load: B C Fz, whatever the peak D
+    kr = Br * (m * G * lf / L) / Dr
+    ef = ops.fmax(1.0 - (Ffx / Df) ** 2, ELLIPSE_FLOOR**2) ** 0.5
+    er = ops.fmax(1.0 - (Frx / Dr) ** 2, ELLIPSE_FLOOR**2) ** 0.5
+    Ffy = ef * Df * ops.sin(Cf * ops.atan(kf * alpha_f))
+    Fry = er * Dr * ops.sin(Cr * ops.atan(kr * alpha_r))
+    return Ffx, Frx, Ffy, Fry
+
+
+def ellipse_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
+    """Dynamic bicycle with a friction ellipse per axle (a third structure, paper remark 2).
+
+    Differs from :func:`dynamic_bicycle` in three ways, each a property of real tyres the plain model
+    lacks: (1) the lateral force of an axle shrinks by ``sqrt(1 - (Fx / D)^2)`` under its longitudinal
+    force ``Fx`` (combined slip; at least :data:`ELLIPSE_FLOOR` of it is left); (2) braking acts on
+    both axles by their static loads (the drive on the rear), each axle's ``Fx`` within ``+-D``; (3)
+    ``B`` is the cornering stiffness per axle load: the slip stiffness is ``B C m g l / L``, so a lower
+    peak ``D`` (friction) leaves the linear range as it is, as on the road.
+    """
+    Ffx, Frx, Ffy, Fry = ellipse_bicycle_forces(x, u, theta, consts, ops)
+    _, _, psi, vx, vy, omega = _split(x, NX)
+    _, delta = _split(u, NU)
+    lf, lr, m, Iz, _, _ = _split(consts, 6)
+    cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
+    return ops.stack([
+        vx * cpsi - vy * spsi,
+        vx * spsi + vy * cpsi,
+        omega,
+        (Frx + Ffx * cdel - Ffy * sdel) / m + vy * omega,
+        (Fry + Ffx * sdel + Ffy * cdel) / m - vx * omega,
+        ((Ffy * cdel + Ffx * sdel) * lf - Fry * lr) / Iz,
+    ])
+
+
 @dataclass(frozen=True)
 class ModelStructure:
     """A model structure: a pure right-hand side written once for both back ends."""
@@ -179,6 +236,7 @@ class ModelStructure:
 MODELS: dict[str, ModelStructure] = {
     "dynamic": ModelStructure("dynamic", dynamic_bicycle, "dynamic bicycle, Pacejka tires"),
     "kinematic": ModelStructure("kinematic", kinematic_bicycle, "kinematic bicycle, relaxed vy/omega"),
+    "ellipse": ModelStructure("ellipse", ellipse_bicycle, "dynamic bicycle, friction ellipse, stiffness per load"),
 }
 """Registered model structures by name."""
 
