@@ -76,6 +76,17 @@ def family_errors(rec: dict, structure: str, grid=GRID):
     return float(grid[np.argmin(errs)]), float(errs.min()), float(errs[k_true])
 
 
+def nominal_rms(rec: dict, structure: str) -> dict:
+    """Per-state RMS one-step (20 ms) prediction error of the nominal full-size car in ``structure``
+    (the preset's parameters at the lap's friction, by the family rule of :func:`family_errors`)."""
+    x0, u, x1, mu = samples(rec)
+    th = oracle_theta(FULLSIZE, float(np.median(mu)) / FULLSIZE.mu)
+    if structure == "ellipse":
+        th[[0, 1]] = FULLSIZE.theta[[0, 1]]
+    err = rk4(get_model(structure).numpy, x0, u, th[None, :], FULLSIZE.fixed, 0.02, 1) - x1
+    return {n: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, n in enumerate(STATES)}
+
+
 def replay(rec: dict, structures, n: int, seed: int = 0, window: int = 25, top_k: int = 100):
     """Replay a lap through a look-back over a bank of ``structures``: per sample, the selected
     structure, the selected model's error on the next sample, the top-K mean mu."""
@@ -118,6 +129,10 @@ def main():
         for s in STRUCTURES:
             g, e, et = family_errors(rec, s)
             print(f"| {s} | {g:.2f} | {e:.2f} | {et:.2f} |")
+        print("\n| nominal model | " + " | ".join(f"RMS {n}" for n in STATES) + " |\n|---|" + "---|" * 6)
+        for s in ("dynamic", "ellipse"):
+            r = nominal_rms(rec, s)
+            print(f"| {s} | " + " | ".join(f"{r[n]:.2e}" for n in STATES) + " |")
         print("\n| bank | next-sample error (mean) | mean abs mu err (top-100) |\n|---|---|---|")
         mixed = None
         for structs in [(s,) for s in STRUCTURES] + [STRUCTURES]:

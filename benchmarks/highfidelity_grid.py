@@ -19,7 +19,7 @@ import os
 import time
 from pathlib import Path
 
-from llampc.experiments.highfidelity import race_settings
+from llampc.experiments.highfidelity import LLA_BANK_SIZE, race_settings
 from llampc.experiments.metrics import mu_error_after_change
 from llampc.experiments.runner import run_race, write_outputs
 
@@ -64,7 +64,7 @@ def main():
     ap.add_argument("--controllers", nargs="*", default=["oracle", "lla", "nominal"])
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1])
     ap.add_argument("--laps", type=int, default=3)
-    ap.add_argument("--bank-size", type=int, default=10000)
+    ap.add_argument("--bank-size", type=int, default=LLA_BANK_SIZE)
     ap.add_argument("--out", default="docs/results/high-fidelity")
     args = ap.parse_args()
     out = Path(args.out)

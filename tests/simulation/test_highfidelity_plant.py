@@ -78,7 +78,7 @@ def test_presets_and_plant_registry():
     assert 1.0 < FULLSIZE.mu < 1.1  # the tyre's peak friction p_dy1 = 1.0489
     lo, hi = full.bank_bounds().box(FULLSIZE)
     assert np.all(lo[4:6] == pytest.approx(0.3 * FULLSIZE.theta[4:6]))
-    assert np.all(hi[4:6] == pytest.approx(1.5 * FULLSIZE.theta[4:6]))
+    assert np.all(hi[4:6] == pytest.approx(1.2 * FULLSIZE.theta[4:6]))
     with pytest.raises(LlampcInputError, match="unknown vehicle preset"):
         get_preset("truck")
     with pytest.raises(LlampcInputError, match="unknown plant"):
@@ -160,3 +160,26 @@ def test_fullsize_planning_settings_are_full_scale():
     assert ps.raceline.step == 2.0 and ps.raceline.trust == 2.0 and ps.raceline.length_weight == 0.0
     assert ps.raceline.margin == pytest.approx(0.805 + LINE_ALLOWANCE)
     assert 40.0 <= ps.speed.v_max <= 50.8  # the planned speeds stay below the car's top speed
+
+
+def test_fullsize_lla_configuration():
+    from llampc.experiments.highfidelity import (
+        LLA_BANK_SIZE,
+        LLA_SPEED_SCALE,
+        SPEED_SCALE,
+        race_settings,
+        vehicle_tables,
+    )
+
+    full = get_preset("fullsize")
+    assert vehicle_tables({}, full)["mpc"]["friction_scaled"] is True
+    assert vehicle_tables({"mpc": {"friction_scaled": False}}, full)["mpc"]["friction_scaled"] is False
+    b = full.bank_bounds()
+    assert b.structures == {"ellipse": 1.0} and b.Df == (0.3, 1.2) and b.Bf == (0.9, 1.1)
+    assert get_preset("orca").bank_bounds().structures == {"dynamic": 1.0}
+    lla, oracle = (race_settings("x.csv", c) for c in ("lla", "oracle"))
+    assert lla.speed_scale == LLA_SPEED_SCALE and lla.bank_size == LLA_BANK_SIZE
+    assert oracle.speed_scale == 1.0  # the car's SPEED_SCALE applies (vehicle_tables)
+    assert vehicle_tables({}, full, oracle.speed_scale)["planner"]["speed_scale"] == SPEED_SCALE
+    assert "speed_scale" not in vehicle_tables({}, full, lla.speed_scale)["planner"]
+    assert race_settings("x.csv", "lla", speed_scale=0.9).speed_scale == 0.9

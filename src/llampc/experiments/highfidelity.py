@@ -21,6 +21,14 @@ benchmarks/README.md)."""
 SPEED_SCALE = 0.85
 """The full-size car's factor on the planned speed profile when the race keeps the default (the
 bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
+LLA_SPEED_SCALE = 0.75
+"""The LLA-MPC's factor on the planned speed profile in a high-fidelity race (the Oracle's and the
+nominal MPC's: :data:`SPEED_SCALE`): a margin for the friction estimate, which the multibody car's
+data pin down only near the tyres' limit and which may lie above the truth in between (see
+benchmarks/README.md)."""
+LLA_BANK_SIZE = 5000
+"""Models in the LLA bank of a high-fidelity race: the friction-ellipse structure runs on the numpy
+kernel (not the compiled one), so a bank of this size keeps the step within the period."""
 HORIZON = 30
 """The MPC horizon [steps] of a full-size race configuration (0.6 s; set the race's ``horizon``)."""
 V_MAX = 50.0
@@ -54,9 +62,10 @@ def plan_fullsize(track, vehicle, planner_settings=None, progress: bool = False)
 
 def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> dict:
     """``tables`` with the ``[planner]`` and ``[mpc]`` defaults of ``vehicle`` (its half-width,
-    corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, and :data:`SPEED_SCALE`
-    when the race's ``speed_scale`` is the default 1) where the tables do not set them; unchanged
-    for ``orca``."""
+    corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, the friction-scaled MPC model
+    (``[mpc] friction_scaled``: the Oracle's rule at the given parameters' friction; the bank sets the
+    friction, the plant's tyre the shape) and :data:`SPEED_SCALE` when the race's ``speed_scale`` is
+    the default 1) where the tables do not set them; unchanged for ``orca``."""
     if vehicle.name == "orca":
         return tables
     planner = dict(tables.get("planner", {}))
@@ -69,18 +78,22 @@ def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> d
     mpc = dict(tables.get("mpc", {}))
     for key, value in MPC_WEIGHTS.items():
         mpc.setdefault(key, value)
+    mpc.setdefault("friction_scaled", True)
     return dict(tables, planner=planner, mpc=mpc)
 
 
-def race_settings(track, controller: str, seed: int = 0, laps: int = 3, bank_size: int = 10000, **overrides):
+def race_settings(track, controller: str, seed: int = 0, laps: int = 3, bank_size: int = LLA_BANK_SIZE,
+                  **overrides):
     """The :class:`~llampc.experiments.runner.RaceSettings` of one race of the high-fidelity experiment:
     ``track`` (a TUM circuit CSV) on the multibody plant under ``linear-decay``, with the full-size
-    car's horizon, a time limit of 200 s per lap, the 100 best models and a window of 25;
-    ``overrides`` replace any of these fields."""
+    car's horizon, a time limit of 200 s per lap, the 100 best models, a window of 25 and, for
+    LLA-MPC, the speed scale :data:`LLA_SPEED_SCALE`; ``overrides`` replace any of these fields."""
     from .runner import RaceSettings
 
     fields = dict(track=str(track), controller=controller, scenario="linear-decay", laps=laps, seed=seed,
                   plant="commonroad-mb", plant_substeps=4, horizon=HORIZON, bank_size=bank_size,
                   max_time=200.0 * laps, model_top_k=100, window=25)
+    if controller == "lla":
+        fields["speed_scale"] = LLA_SPEED_SCALE
     fields.update(overrides)
     return RaceSettings(**fields)

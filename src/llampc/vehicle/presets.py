@@ -9,12 +9,16 @@ the same dynamic-bicycle structure with the input mapping of :mod:`llampc.simula
 the resistance to coasting (the multibody model has none), ``Cm1`` to its ABS-limited braking
 (the plant's power limit above 7.3 m/s then makes the drive an overestimate at speed); the tyre parameters come from its
 quasi-steady cornering; geometry and mass are the car's (the fit and its quality:
-``benchmarks/fit_fullsize.py``, benchmarks/README.md). Its bank prior is wide: ``Df, Dr`` in
-``[0.3, 1.5]`` x nominal, the other six within ``+-30 %``.
+``benchmarks/fit_fullsize.py``, benchmarks/README.md). Its LLA bank holds the friction-ellipse
+bicycle (structure ``ellipse``: it predicts the multibody car's one-step motion far better than
+the plain bicycle, see benchmarks/README.md), ``Df, Dr`` in ``[0.3, 1.2]`` x nominal, the
+other six within ``+-10 %``: in that structure the cornering stiffness does not move with the
+friction, so the shape's prior can be narrow (with the plain bicycle, ``B`` must move as ``1 / f``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from ..errors import LlampcInputError
@@ -40,12 +44,17 @@ class VehiclePreset:
     """Relative bounds of ``Df, Dr`` in the LLA bank."""
     bank_others: float = 0.1
     """Relative half-range of the other six parameters in the LLA bank."""
+    bank_structure: str = "dynamic"
+    """Model structure of the LLA bank (:data:`~llampc.vehicle.MODELS`)."""
 
     def bank_bounds(self):
         """The :class:`~llampc.adaptation.BankBounds` of this car's default bank prior."""
         from ..adaptation import BankBounds
 
-        return BankBounds.uniform(self.bank_tires, self.bank_others)
+        bounds = BankBounds.uniform(self.bank_tires, self.bank_others)
+        if self.bank_structure == "dynamic":
+            return bounds
+        return dataclasses.replace(bounds, structures={self.bank_structure: 1.0})
 
 
 FULLSIZE = VehicleParams(
@@ -66,7 +75,7 @@ front wheels within 0.5 rad (the car allows 1.066) at most 0.4 rad/s (the car's 
 PRESETS = {
     "orca": VehiclePreset("orca", ORCA, ORCA_LIMITS, ORCA_HALF_WIDTH, 0.0475),
     "fullsize": VehiclePreset("fullsize", FULLSIZE, FULLSIZE_LIMITS, 1.61 / 2, 4.508 / 2, commonroad_vehicle=2,
-                              bank_tires=(0.3, 1.5), bank_others=0.3),
+                              bank_tires=(0.3, 1.2), bank_others=0.1, bank_structure="ellipse"),
 }
 """Vehicle presets by name."""
 
