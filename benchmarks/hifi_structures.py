@@ -2,15 +2,16 @@
 
 Records the Oracle's lap of a TUM circuit on the ``commonroad-mb`` plant at constant friction factors
 (1.0 and 0.6 of nominal: the ends of ``linear-decay``), then replays the samples through a look-back
-(window 25, the race's) over banks of each single structure and of their mix (the same wide prior of
-the full-size car, ``Df, Dr`` 0.3-1.5 x, the others +-30 %; N models per bank, equal thirds in the mix).
-Prints, per bank: the one-step error of the selected model on the next sample (out of the window), the
-mean |mu - truth| of the top-100 mean (unsmoothed) and, for the mix, the share of each structure among
-the selections by speed and lateral acceleration. Also the error of the best member of each
-structure's one-parameter friction family (nominal shape at friction g) over the whole lap.
+(window 25, the race's) over banks of each single structure and of their mix (the prior of the
+full-size preset, ``--wide``: ``Df, Dr`` 0.3-1.5 x, the others +-30 %; N models per bank, equal thirds
+in the mix). Prints, per bank: the one-step error of the selected model on the next sample (out of
+the window), the mean |mu - truth| of the top-100 mean (unsmoothed) and, for the mix, the share of
+each structure among the selections by speed and lateral acceleration. Also the per-state RMS
+one-step error of the nominal car in the dynamic and ellipse structures, and the error of the best
+member of each structure's one-parameter friction family (nominal shape at friction g) over the lap.
 
 Usage: ``python benchmarks/hifi_structures.py [--track Norisring] [--n 3000] [--factors 1 0.6]
-[--cache /tmp/hifi-rec]`` (a few minutes; the laps are cached).
+[--cache /tmp/hifi-rec] [--wide]`` (a few minutes; the laps are cached).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from llampc.adaptation import LookBack, sample_bank
+from llampc.adaptation import BankBounds, LookBack, sample_bank
 from llampc.experiments.highfidelity import race_settings
 from llampc.experiments.runner import run_race
 from llampc.simulation.commonroad import oracle_theta
@@ -87,10 +88,10 @@ def nominal_rms(rec: dict, structure: str) -> dict:
     return {n: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, n in enumerate(STATES)}
 
 
-def replay(rec: dict, structures, n: int, seed: int = 0, window: int = 25, top_k: int = 100):
+def replay(rec: dict, structures, n: int, seed: int = 0, window: int = 25, top_k: int = 100, wide=False):
     """Replay a lap through a look-back over a bank of ``structures``: per sample, the selected
     structure, the selected model's error on the next sample, the top-K mean mu."""
-    bounds = get_preset("fullsize").bank_bounds()
+    bounds = BankBounds.uniform((0.3, 1.5), 0.3) if wide else get_preset("fullsize").bank_bounds()
     bank = sample_bank(n, bounds, np.random.default_rng(seed), structures=structures, nominal=FULLSIZE)
     lb = LookBack(bank, window=window)
     x0, u, x1, _ = samples(rec)
@@ -121,6 +122,7 @@ def main():
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--factors", type=float, nargs="*", default=[1.0, 0.6])
     ap.add_argument("--cache", default="/tmp/hifi-rec")
+    ap.add_argument("--wide", action="store_true", help="the wide prior (before issue 16's bank)")
     args = ap.parse_args()
     for factor in args.factors:
         rec = record(args.track, factor, Path(args.cache))
@@ -136,7 +138,7 @@ def main():
         print("\n| bank | next-sample error (mean) | mean abs mu err (top-100) |\n|---|---|---|")
         mixed = None
         for structs in [(s,) for s in STRUCTURES] + [STRUCTURES]:
-            names, sel, nxt, mu = replay(rec, structs, args.n)
+            names, sel, nxt, mu = replay(rec, structs, args.n, wide=args.wide)
             err = float(np.nanmean(np.abs(mu - rec["mu_true"][1:])))
             print(f"| {'+'.join(structs)} | {np.nanmean(nxt):.4f} | {err:.3f} |")
             if len(structs) > 1:
