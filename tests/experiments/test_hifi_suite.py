@@ -48,7 +48,7 @@ def test_grid_listing_filters_and_settings(circuits, tmp_path, capsys):
     assert len(rows) == 2 * 3 * hs.DEFAULT_RUNS and {r[0] for r in rows} == {"pending"}
     ids = [r[1] for r in rows]
     assert ids[0].startswith("Alpha-linear-decay-oracle-s0-L3-")
-    assert any(i.startswith(f"Beta-linear-decay-lla10k-N10000-W25-s{hs.DEFAULT_RUNS - 1}-L3-") for i in ids)
+    assert any(i.startswith(f"Beta-linear-decay-lla5k-N5000-W25-s{hs.DEFAULT_RUNS - 1}-L3-") for i in ids)
     assert len(set(ids)) == len(ids)
     rows = _listing(capsys, "--tracks-dir", str(circuits), "--tracks", "Alpha", "--runs", "3", "--laps", "1",
                     "--bank-sizes", "500", "--only", "controller=lla", "--out", str(tmp_path / "o"))

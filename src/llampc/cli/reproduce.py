@@ -12,7 +12,7 @@ command skips finished runs and retries failed ones.
 
 ``--suite high-fidelity``: the full-size car on the CommonRoad multibody plant (optional extra
 ``highfidelity``) on TUM circuits (default Norisring and Spielberg from ``shared/tracks/tum`` or
-``--tracks-dir``), controllers oracle, LLA-MPC N=10000 and nominal, scenario linear-decay, seeds
+``--tracks-dir``), controllers oracle, LLA-MPC N=5000 and nominal, scenario linear-decay, seeds
 0..K-1 (``--runs``, default 2), 3 laps; into ``OUT/high-fidelity/`` and a section of ``OUT/report.html``
 (:mod:`llampc.experiments.hifi_suite`). Same resume, workers, ``--only``, ``--list``, ``--rerun``.
 """
@@ -74,7 +74,7 @@ def register(sub) -> None:
                    help="time limit of each race [s] (default: 20 s per lap)")
     p.add_argument("--bank-sizes", metavar="N1,N2",
                    help="bank sizes of the LLA-MPC columns (default: 20000,10000; high-fidelity suite: one, "
-                        "default 10000)")
+                        "default 5000)")
     p.add_argument("--window", type=int, default=10, metavar="W",
                    help="look-back window W [steps] of the table runs (default 10 = 0.2 s)")
     p.add_argument("--config", type=Path, metavar="TOML",

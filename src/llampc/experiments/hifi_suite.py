@@ -28,6 +28,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..errors import LlampcInputError
+from .highfidelity import LLA_BANK_SIZE
 from .sweep import ControllerSpec, RunSpec, lla_key, run_dir
 
 SUITE = "high-fidelity"
@@ -37,7 +38,7 @@ DEFAULT_TRACKS = ("Norisring", "Spielberg")
 DEFAULT_RUNS = 2
 """Seeds per circuit and controller by default (0..K-1)."""
 DEFAULT_LAPS = 3
-DEFAULT_BANK_SIZE = 10000
+DEFAULT_BANK_SIZE = LLA_BANK_SIZE
 SCENARIO = "linear-decay"
 TRACE_EVERY = 10
 """A run folder's ``trace.csv`` keeps every 10th step (0.2 s): enough for the suite's figures."""
