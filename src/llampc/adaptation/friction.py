@@ -77,3 +77,98 @@ class FrictionEstimator:
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
         return self.update(mean)
+
+
+class DropDetector:
+    """Detector of a sudden friction drop in the look-back, and the conservative estimate after one.
+
+    The full window (``W`` samples) reacts to a drop only once about half of it holds samples after
+    the drop; a short window of the last ``m`` samples reacts within a step or two but is noisier.
+    A drop is *detected* when the mean mu of the ``K`` best models of the short window is below the
+    full window's (``estimator.mu_bar``) by more than ``max(threshold, z * rms)``, where ``rms`` is
+    the running root mean square of that gap over the steps without a detection (about
+    ``1 / RMS_RATE`` steps): with observation noise the short window's estimate scatters and the
+    threshold grows with it. For ``hold`` steps after the last detection the estimate cannot rise: it
+    is the smoothed estimate, lowered at once (not smoothed) to the short window's at each detection
+    (the planner's speeds follow; the MPC's model stays the full window's). Without a detection
+    nothing changes. Why this and its settings: benchmarks/README.md, "Sudden drop".
+
+    Parameters
+    ----------
+    window : ``m``, samples of the short window (0 or >= the look-back's ``W``: off).
+    threshold : the smallest mu gap that counts as a drop.
+    z : the gap must also exceed ``z`` times its running RMS.
+    hold : steps of the conservative estimate after the last detection.
+    K : best models averaged for the short window's mu (the estimator's ``K``).
+    """
+
+    RMS_RATE = 0.02
+    """Weight of a new squared gap in the running mean square (a time constant of 50 steps)."""
+
+    def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0):
+        check_value("DropDetector window", window, integer(0))
+        check_value("DropDetector hold", hold, integer(1))
+        check_value("DropDetector K", K, integer(1))
+        for name, v in (("threshold", threshold), ("z", z)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "threshold" and v == 0):
+                raise LlampcInputError(f"DropDetector {name} must be finite and {'> 0' if name == 'threshold' else '>= 0'}, "
+                                       f"got {v!r}")
+        self.window, self.threshold, self.hold, self.K, self.z = int(window), float(threshold), int(hold), int(K), float(z)
+        self.reset()
+
+    @classmethod
+    def from_lookback(cls, lookback, K: int = 1) -> "DropDetector | None":
+        """The detector of ``lookback.settings`` (``drop_window``, ``drop_threshold``, ``drop_z``,
+        ``drop_hold``), or None when it is off there (``drop_window`` 0 or not below the window)."""
+        s = lookback.settings
+        m = int(getattr(s, "drop_window", 0))
+        if m <= 0 or m >= lookback.window:
+            return None
+        return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z)
+
+    def reset(self) -> None:
+        """No detection seen."""
+        self.active = False
+        """Whether a detection is being held (the estimate is conservative)."""
+        self.detections = 0
+        """Steps with a detection since the last reset."""
+        self.mu_recent = float("nan")
+        """The short window's mean mu of the last :meth:`update` (NaN when not computed)."""
+        self.recent_idx = np.zeros(0, np.int64)
+        """The short window's ``K`` best models at the last :meth:`update` (best first)."""
+        self._left = 0
+        self._mu_hold = math.inf
+        self._ms: float | None = None  # running mean square of the gap
+
+    @property
+    def gap_threshold(self) -> float:
+        """The gap that counts as a drop now: ``max(threshold, z * rms)``."""
+        return max(self.threshold, self.z * math.sqrt(self._ms)) if self._ms is not None else self.threshold
+
+    def update(self, lookback, estimator: FrictionEstimator) -> float:
+        """One step after ``estimator.update_from(lookback)``: detect, and while a detection is held
+        keep ``estimator.mu`` at the conservative estimate. Returns ``estimator.mu``."""
+        self.mu_recent = float("nan")
+        self.recent_idx = np.zeros(0, np.int64)
+        if self.window <= 0 or self.window >= lookback.window or not lookback.ready or estimator.mu_bar is None:
+            self.active = False
+            return estimator.mu
+        idx = self.recent_idx = lookback.recent_best_k(self.K, self.window)
+        if idx.size:
+            mu = lookback.bank.mu.take(idx)
+            self.mu_recent = float(np.add.reduce(mu) / mu.size)
+            gap = estimator.mu_bar - self.mu_recent
+            if gap > self.gap_threshold:
+                if self._left == 0:
+                    self._mu_hold = math.inf
+                self._left = self.hold
+                self.detections += 1
+                self._mu_hold = min(self._mu_hold, self.mu_recent)
+            elif self._left == 0:
+                self._ms = gap * gap if self._ms is None else self._ms + self.RMS_RATE * (gap * gap - self._ms)
+        self.active = self._left > 0
+        if self.active:
+            self._left -= 1
+            self._mu_hold = min(self._mu_hold, estimator.mu)
+            estimator.mu = self._mu_hold
+        return estimator.mu

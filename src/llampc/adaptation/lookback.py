@@ -53,7 +53,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import check_value, integer, one_of, positive, setting, validate
+from ..settings import (
+    check_value,
+    in_range,
+    integer,
+    one_of,
+    positive,
+    setting,
+    validate,
+)
 from .bank import ModelBank
 from .kernels import BACKENDS, make_kernel, topk, topk_numpy
 from .kernels.interface import PredictionKernel, WindowKernel, check_weights
@@ -69,6 +77,21 @@ Chosen by ``benchmarks/study_lookback.py``: neither weighting the velocities and
 only nor the inverse variance of the one-step errors selected better beyond the seed-to-seed spread,
 so the simplest one stays (figures: benchmarks/README.md). In SI units the yaw-rate error dominates, which makes
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
+
+
+DEFAULT_DROP_WINDOW = 2
+"""Short window of the friction-drop detector [samples] (see
+:class:`~llampc.adaptation.friction.DropDetector` and benchmarks/README.md, "Sudden drop")."""
+
+DEFAULT_DROP_THRESHOLD = 0.04
+"""mu gap between the full and the short window's estimate that counts as a drop."""
+
+DEFAULT_DROP_Z = 3.0
+"""Gap in units of its running RMS that counts as a drop."""
+
+DEFAULT_DROP_HOLD = 10
+"""Steps a detection holds the conservative estimate (the full window ``W``: by then it holds only
+samples after the drop)."""
 
 
 def _bool_or_auto(v):
@@ -94,6 +117,18 @@ class LookBackSettings:
                                         "controller's preparation phase, after the input is sent, so the next "
                                         "step only compares (same results; lower input latency): true, false, "
                                         "or 'auto' (with the C kernel)", check=_bool_or_auto)
+    drop_window: int = setting(DEFAULT_DROP_WINDOW, "friction-drop detector (LLA-MPC): samples of the short "
+                               "window compared with the full one (0: off; off too when not below window)",
+                               check=integer(0))
+    drop_threshold: float = setting(DEFAULT_DROP_THRESHOLD, "friction-drop detector: a drop is detected when "
+                                    "the mean mu of the best models of the short window is this far below "
+                                    "the full window's", check=in_range(0.0, 10.0, lo_open=True))
+    drop_z: float = setting(DEFAULT_DROP_Z, "friction-drop detector: the gap must also exceed this many times "
+                            "its running RMS (with observation noise the short window scatters)",
+                            check=in_range(0.0, 100.0))
+    drop_hold: int = setting(DEFAULT_DROP_HOLD, "friction-drop detector: steps after the last detection "
+                             "during which the estimate cannot rise and the MPC uses the short window's "
+                             "models", check=integer(1))
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
@@ -110,23 +145,30 @@ class LookBack:
     Parameters
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
-    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead : the fields of
+    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_window, drop_threshold,
+    drop_z, drop_hold : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
         preparation phase (read by :class:`~llampc.control.LLAController`): True, False (the fused path
         only) or ``"auto"``: True when :attr:`can_prepare`; the resolved value is :attr:`prepare_ahead`.
-        :meth:`prepare` itself works either way.
+        :meth:`prepare` itself works either way. The ``drop_*`` settings are read by the controller's
+        :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
+        :meth:`recent_best_k`, whatever they are).
     """
 
     def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
                  backend: str = _DEFAULTS.backend, dt: float = _DEFAULTS.dt, substeps: int = _DEFAULTS.substeps,
                  threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
-                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead):
+                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_window: int = _DEFAULTS.drop_window,
+                 drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
+                 drop_hold: int = _DEFAULTS.drop_hold):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
-                             threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead)
+                             threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
+                             drop_window=drop_window, drop_threshold=drop_threshold, drop_z=drop_z,
+                             drop_hold=drop_hold)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank
@@ -375,4 +417,26 @@ class LookBack:
         if self._c_topk:
             return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self.settings.threads)
         e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded
+        return topk_numpy(e, int(k))
+
+    def recent_errors(self, m: int) -> np.ndarray:
+        """Sum of the errors of the last ``min(m, W, count)`` accepted samples per model, ``(N,)`` float64
+        (``+inf`` for a model with a non-finite error among them); zeros before the first sample.
+        Costs ``O(m N)``: the short window of :class:`~llampc.adaptation.friction.DropDetector`."""
+        check_value("LookBack.recent_errors: m", m, integer(1))
+        m = min(int(m), self.window, self.count)
+        out = np.zeros(self.bank.n, np.float64)
+        for i in range(m):
+            out += self._ring[(self._pos - 1 - i) % self.window]
+        return out
+
+    def recent_best_k(self, k: int, m: int) -> np.ndarray:
+        """Like :meth:`best_k`, over the last ``m`` accepted samples only (:meth:`recent_errors`):
+        indices of the ``k`` best models, best first, int64; empty before the first sample."""
+        check_value("LookBack.recent_best_k: k", k, integer(1))
+        e = self.recent_errors(m)
+        if self.count == 0:
+            return np.zeros(0, np.int64)
+        if self._c_topk:
+            return topk(e, int(k), None, self.settings.threads)
         return topk_numpy(e, int(k))

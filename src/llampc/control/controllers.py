@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..adaptation.friction import DropDetector
 from ..settings import check_value, integer
 from ..vehicle import ORCA, VehicleParams
 
@@ -244,6 +245,9 @@ class LLAController(MPCController):
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
         self.estimator = estimator
+        self.drop = (DropDetector.from_lookback(lookback, estimator.K) if hasattr(lookback, "settings")
+                     and hasattr(estimator, "K") else None)
+        """The friction-drop detector of the look-back's ``drop_*`` settings (None when off)."""
         self.nominal_theta = nominal.theta
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
@@ -278,6 +282,8 @@ class LLAController(MPCController):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
+        if self.drop is not None:
+            self.drop.reset()
         if self.refiner is not None:
             self.refiner.reset()
         self._pending = None
@@ -308,6 +314,8 @@ class LLAController(MPCController):
                 return out
         mu = self.estimator.update_from(self.lookback)
         diag.mu_std = self.estimator.mu_std
+        if self.drop is not None:
+            mu = self.drop.update(self.lookback, self.estimator)
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.model_top_k > 1:
