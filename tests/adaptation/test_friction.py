@@ -1,7 +1,13 @@
 import numpy as np
 import pytest
 
-from llampc.adaptation import DEFAULT_GAMMA, FrictionEstimator, LookBack, ModelBank
+from llampc.adaptation import (
+    DEFAULT_GAMMA,
+    FrictionEstimator,
+    LookBack,
+    ModelBank,
+    sample_bank,
+)
 from llampc.errors import LlampcInputError
 from llampc.vehicle import ORCA
 
@@ -65,3 +71,111 @@ def test_update_from_gives_np_mean_bit_for_bit(K):
         if look.ready:
             idx = look.best_k(K)
             assert est.update_from(look) == float(np.mean(bank.mu[idx]))
+
+
+# -- the friction-drop detector -------------------------------------------------------------------
+
+def _drop_race(grip, steps, seed=0, noise=0.0, detector=True):
+    """Open-loop racing inputs on the true plant with friction ``grip(t)``: mu error per step of the
+    default look-back and estimator, with or without the drop detector of the look-back's settings."""
+    from llampc.adaptation.friction import DropDetector
+    from llampc.vehicle import get_model, rk4
+
+    F = get_model("dynamic").numpy
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)))
+    est = FrictionEstimator(gamma=0.6, K=100)  # the race's defaults
+    drop = DropDetector.from_lookback(look, est.K) if detector else None
+    rng = np.random.default_rng(seed + 100)
+    x = prev = np.array([0, 0, 0, 1.0, 0, 0])  # the true state and the last observation
+    err, mus = [], []
+    for k in range(steps):
+        t = 0.02 * k
+        u = np.array([0.55 + 0.25 * np.sin(2 * np.pi * 0.3 * t + 1.0),
+                      (0.2 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.7 * t)])
+        xn = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
+        obs = xn + noise * rng.standard_normal(6) * np.array([0.002, 0.002, 0.017, 0.05, 0.05, 0.02])
+        look.update(prev, u, obs)
+        mu = est.update_from(look)
+        if drop is not None:
+            mu = drop.update(look, est)
+        mus.append(mu)
+        err.append(mu - ORCA.mu * grip(t + 0.02))
+        x, prev = xn, obs
+    return np.array(err), np.array(mus), drop
+
+
+def _sudden(t):  # grip 1.0 for 2 s, then x (1 - 1/22) per step for 10 steps (the 'sudden' law), then held
+    return 1.0 if t < 2.0 else (1.0 - 1.0 / 22.0) ** min(10, int(round((t - 2.0) / 0.02)) + 1)
+
+
+def test_drop_detector_takes_a_sudden_drop_faster_than_the_window():
+    plain, _, _ = _drop_race(_sudden, 140, detector=False)
+    fast, _, drop = _drop_race(_sudden, 140)
+    assert drop is not None and drop.detections > 0
+    during = slice(102, 118)  # the drop (steps 100-110) and the few steps after: where the window lags
+    assert np.max(fast[during]) < 0.7 * np.max(plain[during])  # the overestimate is smaller
+    assert np.mean(np.abs(fast[during])) < 0.7 * np.mean(np.abs(plain[during]))
+    assert np.mean(np.abs(fast[125:])) < 0.05  # and it settles on the new grip
+
+
+def test_drop_detector_changes_nothing_at_constant_grip():
+    plain, mu_plain, _ = _drop_race(lambda t: 1.0, 120, detector=False)
+    _, mu, drop = _drop_race(lambda t: 1.0, 120)
+    assert drop.detections == 0 and not drop.active
+    np.testing.assert_array_equal(mu, mu_plain)  # bit for bit: nothing changes without a detection
+
+
+def test_drop_detector_threshold_grows_with_observation_noise():
+    _, _, quiet = _drop_race(lambda t: 1.0, 150)
+    _, _, noisy = _drop_race(lambda t: 1.0, 150, noise=1.0)
+    assert quiet.gap_threshold == quiet.threshold  # noise-free: the floor
+    assert noisy.gap_threshold > 2 * noisy.threshold  # the short window scatters: a higher bar
+    assert noisy.detections <= 15  # of 140 steps: the bar keeps false alarms rare
+
+
+class _Look:
+    """A look-back stand-in whose short window says ``mu_recent``; the detector reads only this."""
+
+    window, ready = 10, True
+
+    def __init__(self):
+        self.mu_recent = 1.0
+        self.bank = type("B", (), {})()
+        self.bank.mu = np.array([1.0])
+
+    def recent_best_k(self, k, m):
+        self.bank.mu = np.array([self.mu_recent])
+        return np.zeros(1, np.int64)
+
+
+def test_drop_detector_holds_the_lowest_estimate_then_releases():
+    from llampc.adaptation.friction import DropDetector
+
+    look, est = _Look(), FrictionEstimator(gamma=0.5, mu0=1.0)
+    drop = DropDetector(window=2, threshold=0.05, hold=3, z=0.0)
+    est.update(1.0)
+    assert drop.update(look, est) == 1.0 and drop.detections == 0 and not drop.active
+    look.mu_recent = 0.6  # the short window sees the drop: taken at once, not smoothed
+    est.update(1.0)
+    assert drop.update(look, est) == 0.6 and drop.active and drop.detections == 1
+    look.mu_recent = 0.99  # the short window jumps back, no detection: the estimate may not rise
+    for _ in range(2):
+        est.update(1.0)
+        assert drop.update(look, est) == 0.6 and drop.active
+    est.update(1.0)  # the hold is over: smoothing resumes from the held value
+    assert drop.update(look, est) == pytest.approx(0.8) and not drop.active
+    drop.reset()
+    assert drop.detections == 0 and not drop.active
+
+
+def test_drop_detector_settings():
+    from llampc.adaptation.friction import DropDetector
+
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    assert DropDetector.from_lookback(LookBack(bank, drop_window=0)) is None  # off
+    assert DropDetector.from_lookback(LookBack(bank, window=2, drop_window=2)) is None  # not below W: off
+    d = DropDetector.from_lookback(LookBack(bank, drop_window=3, drop_threshold=0.1, drop_z=2.0, drop_hold=4), K=7)
+    assert (d.window, d.threshold, d.z, d.hold, d.K) == (3, 0.1, 2.0, 4, 7)
+    for kw in (dict(threshold=0.0), dict(threshold=float("nan")), dict(z=-1.0), dict(hold=0), dict(window=-1)):
+        with pytest.raises(LlampcInputError):
+            DropDetector(**{**dict(window=2, threshold=0.05, hold=10), **kw})

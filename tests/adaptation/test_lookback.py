@@ -96,6 +96,28 @@ def test_window_bookkeeping_equals_brute_force(window, steps):
             np.testing.assert_array_equal(look.best_k(4), expect)
 
 
+@pytest.mark.parametrize("backend", ["numpy32", pytest.param("c", marks=needs_c)])
+def test_recent_errors_are_the_sum_of_the_last_m_samples(backend):
+    rng = np.random.default_rng(5)
+    n, W, steps = 40, 6, 15
+    rows = rng.exponential(1.0, (steps, n)).astype(np.float32)
+    rows[9, 3] = np.inf  # model 3 diverged once: out of every short window that holds step 9
+    look = LookBack(sample_bank(n, None, rng), window=W, backend="numpy32")
+    look.kernel = ScriptedKernel(rows)
+    look._c_topk = backend == "c"  # the compiled top-K, as with the C kernel
+    z = np.zeros(6)
+    assert look.recent_best_k(3, 2).size == 0  # no sample yet
+    for k in range(steps):
+        look.update(z, np.zeros(2), z)
+        for m in (1, 2, 5, W + 3):
+            ref = rows[max(0, k + 1 - min(m, W)): k + 1].astype(np.float64).sum(0)
+            np.testing.assert_allclose(look.recent_errors(m), ref, rtol=1e-12)
+            order = [j for j in np.lexsort((np.arange(n), ref)) if np.isfinite(ref[j])][:4]
+            np.testing.assert_array_equal(look.recent_best_k(4, m), order)
+    with pytest.raises(LlampcInputError):
+        look.recent_errors(0)
+
+
 def test_nan_model_is_excluded_while_in_window_then_returns():
     n, W = 4, 3
     rows = np.ones((8, n), np.float32)
@@ -188,6 +210,10 @@ def test_lookback_input_errors():
     ("threads", 1.0, "threads = 1.0: must be an integer in [1, 1024]"),
     ("resync_every", -1, "resync_every = -1: must be an integer >= 1"),
     ("prepare_ahead", 1, "prepare_ahead = 1: must be true, false or 'auto'"),
+    ("drop_window", -1, "drop_window = -1: must be an integer >= 0"),
+    ("drop_threshold", 0.0, "drop_threshold = 0.0: must be in (0.0, 10.0]"),
+    ("drop_z", -1.0, "drop_z = -1.0: must be in [0.0, 100.0]"),
+    ("drop_hold", 0, "drop_hold = 0: must be an integer >= 1"),
 ])
 def test_lookback_options_are_checked_by_its_settings(option, value, phrase):
     bank = sample_bank(5, None, np.random.default_rng(0))
@@ -215,8 +241,9 @@ def test_lookback_table_keys_and_errors():
     # a race's [lookback] table: every option but the top-level window, dt and backend
     validate_tables({"lookback": {"weights": [1, 1, 1, 1, 1, 2], "substeps": 2, "threads": 1,
                                   "resync_every": 10, "prepare_ahead": "auto"}})
-    with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
-                                          r"resync_every, prepare_ahead$"):
+    with pytest.raises(ConfigError, match=r"unknown key 'windw' \(did you mean 'drop_window'\?\); known keys: weights, substeps, threads, "
+                                          r"resync_every, prepare_ahead, drop_window, drop_threshold, drop_z, "
+                                          r"drop_hold$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
         with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):

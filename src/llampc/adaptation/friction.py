@@ -86,9 +86,9 @@ class DropDetector:
     the drop; a short window of the last ``m`` samples reacts within a step or two but is noisier.
     A drop is *detected* when the mean mu of the ``K`` best models of the short window is below the
     full window's (``estimator.mu_bar``) by more than ``max(threshold, z * rms)``, where ``rms`` is
-    the running root mean square of that gap over the steps without a detection (about
-    ``1 / RMS_RATE`` steps): with observation noise the short window's estimate scatters and the
-    threshold grows with it. For ``hold`` steps after the last detection the estimate cannot rise: it
+    the running root mean square of that gap (about ``1 / RMS_RATE`` steps, each gap clipped to the
+    bar of its step so that a drop barely raises it): with observation noise the short window's
+    estimate scatters, the gaps reach the bar often and the bar grows with them. For ``hold`` steps after the last detection the estimate cannot rise: it
     is the smoothed estimate, lowered at once (not smoothed) to the short window's at each detection
     (the planner's speeds follow; the MPC's model stays the full window's). Without a detection
     nothing changes. Why this and its settings: benchmarks/README.md, "Sudden drop".
@@ -158,14 +158,19 @@ class DropDetector:
             mu = lookback.bank.mu.take(idx)
             self.mu_recent = float(np.add.reduce(mu) / mu.size)
             gap = estimator.mu_bar - self.mu_recent
-            if gap > self.gap_threshold:
+            bar = self.gap_threshold
+            if gap > bar:
                 if self._left == 0:
                     self._mu_hold = math.inf
                 self._left = self.hold
                 self.detections += 1
-                self._mu_hold = min(self._mu_hold, self.mu_recent)
-            elif self._left == 0:
-                self._ms = gap * gap if self._ms is None else self._ms + self.RMS_RATE * (gap * gap - self._ms)
+                # the drop as seen by the short window, noise-free; with noise (a higher bar) less by as much
+                # as noise raised the bar, and scaled down once it is more than twice the floor: a false
+                # alarm then costs little
+                taken = (gap - bar + self.threshold) * min(1.0, 2.0 * self.threshold / bar)
+                self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
+            g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
+            self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
         self.active = self._left > 0
         if self.active:
             self._left -= 1
