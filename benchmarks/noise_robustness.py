@@ -26,6 +26,7 @@ Usage::
     python benchmarks/noise_robustness.py --seeds 0 1                     # the full table
     python benchmarks/noise_robustness.py --tracks ethz --scenarios paper-exp2 --seeds 0 --defaults today
     python benchmarks/noise_robustness.py --json rows.json --jobs 2
+    python benchmarks/noise_robustness.py --level orca --drop off --variants "lla ekf"   # without the detector
 """
 
 from __future__ import annotations
@@ -46,9 +47,12 @@ TRACKS = {"ethz": "/work/shared/tracks/ethz.csv", "ethzmobil": "/work/shared/tra
 VARIANTS = ("oracle clean", "lla clean", "oracle raw", "lla raw", "oracle ekf", "lla ekf")
 
 
-def tables_for(defaults: str, variant: str) -> tuple[dict, dict]:
-    """(RaceSettings overrides, tables) of a variant under ``defaults`` (see ``--defaults``)."""
+def tables_for(defaults: str, variant: str, drop: str = "on") -> tuple[dict, dict]:
+    """(RaceSettings overrides, tables) of a variant under ``defaults`` (see ``--defaults``); ``drop =
+    "off"`` turns LLA-MPC's friction-drop detector off (``[lookback] drop_window = 0``)."""
     top, tables = {}, {}
+    if drop == "off" and variant.startswith("lla"):
+        tables["lookback"] = {"drop_window": 0}
     if defaults == "new":
         top["model_top_k"] = 100
         tables["planner"] = {"reference": "min-time"}
@@ -64,7 +68,7 @@ def one_race(job):
     from llampc.experiments.runner import RaceSettings, run_race
 
     track, scenario, variant, seed, a = job
-    top, tables = tables_for(a["defaults"], variant)
+    top, tables = tables_for(a["defaults"], variant, a.get("drop", "on"))
     noise = None if variant.endswith("clean") else list(LEVELS[a["level"]])
     settings = RaceSettings(track=TRACKS.get(track, track), controller=variant.split()[0], scenario=scenario,
                             laps=a["laps"], bank_size=a["bank_size"], seed=seed, state_noise=noise, **top)
@@ -84,6 +88,7 @@ def _mean(vals):
 
 def print_table(rows, a) -> None:
     print(f"# noise level {a.level} = [{', '.join(f'{v:.4g}' for v in LEVELS[a.level])}], defaults {a.defaults}, "
+          f"drop detector {getattr(a, 'drop', 'on')}, "
           f"N = {a.bank_size}, {a.laps} laps, seeds {a.seeds}")
     print("# race = all laps [s] (mean over seeds); vs clean = excess over the noise-free Oracle; "
           "vs oracle = LLA over the Oracle with the same noise and estimator; off = off-track time mean/max [s]")
@@ -116,6 +121,8 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--level", choices=sorted(LEVELS), default="legacy")
     ap.add_argument("--defaults", choices=("package", "today", "new"), default="package")
+    ap.add_argument("--drop", choices=("on", "off"), default="on",
+                    help="LLA-MPC's friction-drop detector (off: [lookback] drop_window = 0, as before it existed)")
     ap.add_argument("--laps", type=int, default=3)
     ap.add_argument("--bank-size", type=int, default=20000)
     ap.add_argument("--jobs", type=int, default=1)
@@ -128,7 +135,7 @@ def main():
         a.seeds = sorted({r["seed"] for r in rows if r["variant"] != "oracle clean"})
         print_table(rows, a)
         return
-    args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size}
+    args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size, "drop": a.drop}
     jobs = [(t, sc, v, sd, args) for t in a.tracks for sc in a.scenarios for v in a.variants
             for sd in (a.seeds[:1] if v == "oracle clean" else a.seeds)]
     t0 = time.perf_counter()

@@ -176,6 +176,7 @@ def test_drop_detector_settings():
     assert DropDetector.from_lookback(LookBack(bank, window=2, drop_window=2)) is None  # not below W: off
     d = DropDetector.from_lookback(LookBack(bank, drop_window=3, drop_threshold=0.1, drop_z=2.0, drop_hold=4), K=7)
     assert (d.window, d.threshold, d.z, d.hold, d.K) == (3, 0.1, 2.0, 4, 7)
-    for kw in (dict(threshold=0.0), dict(threshold=float("nan")), dict(z=-1.0), dict(hold=0), dict(window=-1)):
+    for kw in (dict(threshold=0.0), dict(threshold=float("nan")), dict(threshold=True), dict(z=-1.0), dict(hold=0),
+               dict(window=-1)):
         with pytest.raises(LlampcInputError):
             DropDetector(**{**dict(window=2, threshold=0.05, hold=10), **kw})

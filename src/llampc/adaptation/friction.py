@@ -82,21 +82,25 @@ class FrictionEstimator:
 class DropDetector:
     """Detector of a sudden friction drop in the look-back, and the conservative estimate after one.
 
-    The full window (``W`` samples) reacts to a drop only once about half of it holds samples after
-    the drop; a short window of the last ``m`` samples reacts within a step or two but is noisier.
+    The full window (``W`` samples) follows a drop only once about half of it holds samples after the
+    drop; a short window of the last ``m`` samples follows within a step or two, but scatters more.
     A drop is *detected* when the mean mu of the ``K`` best models of the short window is below the
-    full window's (``estimator.mu_bar``) by more than ``max(threshold, z * rms)``, where ``rms`` is
-    the running root mean square of that gap (about ``1 / RMS_RATE`` steps, each gap clipped to the
-    bar of its step so that a drop barely raises it): with observation noise the short window's
-    estimate scatters, the gaps reach the bar often and the bar grows with them. For ``hold`` steps after the last detection the estimate cannot rise: it
-    is the smoothed estimate, lowered at once (not smoothed) to the short window's at each detection
-    (the planner's speeds follow; the MPC's model stays the full window's). Without a detection
-    nothing changes. Why this and its settings: benchmarks/README.md, "Sudden drop".
+    full window's (``estimator.mu_bar``) by more than the bar ``max(threshold, z * rms)``; ``rms`` is
+    the running root mean square of that gap (time constant ``1 / RMS_RATE`` steps; each gap clipped
+    to its step's bar, so that a drop barely raises it). With observation noise the short window
+    scatters, the gaps reach the bar often and the bar rises with them.
+
+    At a detection the estimate drops at once (not smoothed) by the gap, noise-free; with noise less
+    by as much as the noise raised the bar, and scaled down once the bar is over twice the floor (a
+    false alarm then costs little). For ``hold`` steps after the last detection it cannot rise again.
+    Only the friction estimate (hence the planner's speeds) changes; the MPC keeps the full window's
+    model. Without a detection nothing changes. Figures: benchmarks/README.md, "Sudden drop at the
+    limit".
 
     Parameters
     ----------
     window : ``m``, samples of the short window (0 or >= the look-back's ``W``: off).
-    threshold : the smallest mu gap that counts as a drop.
+    threshold : the floor of the bar (the smallest gap that counts as a drop).
     z : the gap must also exceed ``z`` times its running RMS.
     hold : steps of the conservative estimate after the last detection.
     K : best models averaged for the short window's mu (the estimator's ``K``).
@@ -109,11 +113,12 @@ class DropDetector:
         check_value("DropDetector window", window, integer(0))
         check_value("DropDetector hold", hold, integer(1))
         check_value("DropDetector K", K, integer(1))
-        for name, v in (("threshold", threshold), ("z", z)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "threshold" and v == 0):
-                raise LlampcInputError(f"DropDetector {name} must be finite and {'> 0' if name == 'threshold' else '>= 0'}, "
-                                       f"got {v!r}")
-        self.window, self.threshold, self.hold, self.K, self.z = int(window), float(threshold), int(hold), int(K), float(z)
+        for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0")):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and (v > 0 or (v == 0 and least == ">= 0"))):
+                raise LlampcInputError(f"DropDetector {name} must be finite and {least}, got {v!r}")
+        self.window, self.threshold, self.hold = int(window), float(threshold), int(hold)
+        self.K, self.z = int(K), float(z)
         self.reset()
 
     @classmethod
@@ -134,8 +139,6 @@ class DropDetector:
         """Steps with a detection since the last reset."""
         self.mu_recent = float("nan")
         """The short window's mean mu of the last :meth:`update` (NaN when not computed)."""
-        self.recent_idx = np.zeros(0, np.int64)
-        """The short window's ``K`` best models at the last :meth:`update` (best first)."""
         self._left = 0
         self._mu_hold = math.inf
         self._ms: float | None = None  # running mean square of the gap
@@ -149,11 +152,10 @@ class DropDetector:
         """One step after ``estimator.update_from(lookback)``: detect, and while a detection is held
         keep ``estimator.mu`` at the conservative estimate. Returns ``estimator.mu``."""
         self.mu_recent = float("nan")
-        self.recent_idx = np.zeros(0, np.int64)
         if self.window <= 0 or self.window >= lookback.window or not lookback.ready or estimator.mu_bar is None:
             self.active = False
             return estimator.mu
-        idx = self.recent_idx = lookback.recent_best_k(self.K, self.window)
+        idx = lookback.recent_best_k(self.K, self.window)
         if idx.size:
             mu = lookback.bank.mu.take(idx)
             self.mu_recent = float(np.add.reduce(mu) / mu.size)
@@ -164,9 +166,7 @@ class DropDetector:
                     self._mu_hold = math.inf
                 self._left = self.hold
                 self.detections += 1
-                # the drop as seen by the short window, noise-free; with noise (a higher bar) less by as much
-                # as noise raised the bar, and scaled down once it is more than twice the floor: a false
-                # alarm then costs little
+                # the gap, less the noise's share of the bar, scaled down beyond twice the floor
                 taken = (gap - bar + self.threshold) * min(1.0, 2.0 * self.threshold / bar)
                 self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
