@@ -130,7 +130,7 @@ def test_drop_detector_threshold_grows_with_observation_noise():
     _, _, noisy = _drop_race(lambda t: 1.0, 150, noise=1.0)
     assert quiet.gap_threshold == quiet.threshold  # noise-free: the floor
     assert noisy.gap_threshold > 2 * noisy.threshold  # the short window scatters: a higher bar
-    assert noisy.detections <= 15  # of 140 steps: the bar keeps false alarms rare
+    assert noisy.detections == 0  # the bar is far above its floor: the detector stands down
 
 
 class _Look:
@@ -152,9 +152,10 @@ def test_drop_detector_holds_the_lowest_estimate_then_releases():
     from llampc.adaptation.friction import DropDetector
 
     look, est = _Look(), FrictionEstimator(gamma=0.5, mu0=1.0)
-    drop = DropDetector(window=2, threshold=0.05, hold=3, z=0.0)
-    est.update(1.0)
-    assert drop.update(look, est) == 1.0 and drop.detections == 0 and not drop.active
+    drop = DropDetector(window=2, threshold=0.05, hold=3, z=0.0)  # z = 0: the bar is the floor
+    for _ in range(DropDetector.WARMUP + 1):  # steady grip while the bar settles; no detection
+        est.update(1.0)
+        assert drop.update(look, est) == 1.0 and drop.detections == 0 and not drop.active
     look.mu_recent = 0.6  # the short window sees the drop: taken at once, not smoothed
     est.update(1.0)
     assert drop.update(look, est) == 0.6 and drop.active and drop.detections == 1

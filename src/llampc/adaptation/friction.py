@@ -90,12 +90,14 @@ class DropDetector:
     to its step's bar, so that a drop barely raises it). With observation noise the short window
     scatters, the gaps reach the bar often and the bar rises with them.
 
-    At a detection the estimate drops at once (not smoothed) by the gap, noise-free; with noise less
-    by as much as the noise raised the bar, and scaled down once the bar is over twice the floor (a
-    false alarm then costs little). For ``hold`` steps after the last detection it cannot rise again.
-    Only the friction estimate (hence the planner's speeds) changes; the MPC keeps the full window's
-    model. Without a detection nothing changes. Figures: benchmarks/README.md, "Sudden drop at the
-    limit".
+    At a detection the estimate drops at once (not smoothed) by the gap, less by as much as noise
+    raised the bar; for ``hold`` steps after the last detection it cannot rise again. Only the
+    friction estimate (hence the planner's speeds) changes; the MPC keeps the full window's model.
+    The detector acts only after :data:`WARMUP` gaps (its bar has settled) and while the bar is at
+    most :data:`NOISE_LIMIT` times its floor: with observation noise at the ORCA test bed's level the
+    bar is 4-5 times the floor, the short window cannot tell a drop from its scatter, and acting on
+    it cost lap time without fewer spins, so there the detector stands down. Without a detection
+    nothing changes. Figures: benchmarks/README.md, "Sudden drop at the limit".
 
     Parameters
     ----------
@@ -108,6 +110,12 @@ class DropDetector:
 
     RMS_RATE = 0.02
     """Weight of a new squared gap in the running mean square (a time constant of 50 steps)."""
+
+    WARMUP = 50
+    """Gaps seen before the first detection (the bar's time constant: it has settled by then)."""
+
+    NOISE_LIMIT = 2.0
+    """The detector acts only while its bar is at most this many times its floor."""
 
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0):
         check_value("DropDetector window", window, integer(0))
@@ -142,6 +150,7 @@ class DropDetector:
         self._left = 0
         self._mu_hold = math.inf
         self._ms: float | None = None  # running mean square of the gap
+        self._seen = 0  # gaps seen
 
     @property
     def gap_threshold(self) -> float:
@@ -161,13 +170,14 @@ class DropDetector:
             self.mu_recent = float(np.add.reduce(mu) / mu.size)
             gap = estimator.mu_bar - self.mu_recent
             bar = self.gap_threshold
-            if gap > bar:
+            self._seen += 1
+            # acts only once the bar has settled, and while it is near its floor (see the class docstring)
+            if gap > bar and self._seen > self.WARMUP and bar <= self.NOISE_LIMIT * self.threshold:
                 if self._left == 0:
                     self._mu_hold = math.inf
                 self._left = self.hold
                 self.detections += 1
-                # the gap, less the noise's share of the bar, scaled down beyond twice the floor
-                taken = (gap - bar + self.threshold) * min(1.0, 2.0 * self.threshold / bar)
+                taken = gap - (bar - self.threshold)  # the gap, less the noise's share of the bar
                 self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
             self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
