@@ -2,7 +2,7 @@
 
 For every track, scenario, bank size and seed it races
 
-* ``before``: LLA-MPC with the detector off (``[lookback] drop_window = 0``: main's behaviour),
+* ``before``: LLA-MPC with the detector off (``[lookback] drop_samples = 0``: main's behaviour),
 * ``after``: LLA-MPC with the package defaults (the detector on),
 * ``oracle``: the Oracle once per track and scenario (it does not depend on the seed or the bank),
 
@@ -28,7 +28,7 @@ import time
 
 TRACKS = {"ethz": "/work/shared/tracks/ethz.csv", "ethzmobil": "/work/shared/tracks/ethzmobil.csv",
           "switchback": ""}
-VARIANTS = {"before": {"lookback": {"drop_window": 0}}, "after": {}}
+VARIANTS = {"before": {"lookback": {"drop_samples": 0}}, "after": {}}
 
 
 def one_race(track: str, scenario: str, variant: str, seed: int, bank_size: int, laps: int) -> dict:

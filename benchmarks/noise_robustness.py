@@ -49,10 +49,10 @@ VARIANTS = ("oracle clean", "lla clean", "oracle raw", "lla raw", "oracle ekf", 
 
 def tables_for(defaults: str, variant: str, drop: str = "on") -> tuple[dict, dict]:
     """(RaceSettings overrides, tables) of a variant under ``defaults`` (see ``--defaults``); ``drop =
-    "off"`` turns LLA-MPC's friction-drop detector off (``[lookback] drop_window = 0``)."""
+    "off"`` turns LLA-MPC's friction-drop detector off (``[lookback] drop_samples = 0``)."""
     top, tables = {}, {}
     if drop == "off" and variant.startswith("lla"):
-        tables["lookback"] = {"drop_window": 0}
+        tables["lookback"] = {"drop_samples": 0}
     if defaults == "new":
         top["model_top_k"] = 100
         tables["planner"] = {"reference": "min-time"}
@@ -122,7 +122,7 @@ def main():
     ap.add_argument("--level", choices=sorted(LEVELS), default="legacy")
     ap.add_argument("--defaults", choices=("package", "today", "new"), default="package")
     ap.add_argument("--drop", choices=("on", "off"), default="on",
-                    help="LLA-MPC's friction-drop detector (off: [lookback] drop_window = 0, as before it existed)")
+                    help="LLA-MPC's friction-drop detector (off: [lookback] drop_samples = 0, as before it existed)")
     ap.add_argument("--laps", type=int, default=3)
     ap.add_argument("--bank-size", type=int, default=20000)
     ap.add_argument("--jobs", type=int, default=1)

@@ -173,9 +173,9 @@ def test_drop_detector_settings():
     from llampc.adaptation.friction import DropDetector
 
     bank = sample_bank(5, None, np.random.default_rng(0))
-    assert DropDetector.from_lookback(LookBack(bank, drop_window=0)) is None  # off
-    assert DropDetector.from_lookback(LookBack(bank, window=2, drop_window=2)) is None  # not below W: off
-    d = DropDetector.from_lookback(LookBack(bank, drop_window=3, drop_threshold=0.1, drop_z=2.0, drop_hold=4), K=7)
+    assert DropDetector.from_lookback(LookBack(bank, drop_samples=0)) is None  # off
+    assert DropDetector.from_lookback(LookBack(bank, window=2, drop_samples=2)) is None  # not below W: off
+    d = DropDetector.from_lookback(LookBack(bank, drop_samples=3, drop_threshold=0.1, drop_z=2.0, drop_hold=4), K=7)
     assert (d.window, d.threshold, d.z, d.hold, d.K) == (3, 0.1, 2.0, 4, 7)
     for kw in (dict(threshold=0.0), dict(threshold=float("nan")), dict(threshold=True), dict(z=-1.0), dict(hold=0),
                dict(window=-1)):

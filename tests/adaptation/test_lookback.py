@@ -210,7 +210,7 @@ def test_lookback_input_errors():
     ("threads", 1.0, "threads = 1.0: must be an integer in [1, 1024]"),
     ("resync_every", -1, "resync_every = -1: must be an integer >= 1"),
     ("prepare_ahead", 1, "prepare_ahead = 1: must be true, false or 'auto'"),
-    ("drop_window", -1, "drop_window = -1: must be an integer >= 0"),
+    ("drop_samples", -1, "drop_samples = -1: must be an integer >= 0"),
     ("drop_threshold", 0.0, "drop_threshold = 0.0: must be in (0.0, 10.0]"),
     ("drop_z", -1.0, "drop_z = -1.0: must be in [0.0, 100.0]"),
     ("drop_hold", 0, "drop_hold = 0: must be an integer >= 1"),
@@ -241,8 +241,8 @@ def test_lookback_table_keys_and_errors():
     # a race's [lookback] table: every option but the top-level window, dt and backend
     validate_tables({"lookback": {"weights": [1, 1, 1, 1, 1, 2], "substeps": 2, "threads": 1,
                                   "resync_every": 10, "prepare_ahead": "auto"}})
-    with pytest.raises(ConfigError, match=r"unknown key 'windw' \(did you mean 'drop_window'\?\); known keys: weights, substeps, threads, "
-                                          r"resync_every, prepare_ahead, drop_window, drop_threshold, drop_z, "
+    with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
+                                          r"resync_every, prepare_ahead, drop_samples, drop_threshold, drop_z, "
                                           r"drop_hold$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):

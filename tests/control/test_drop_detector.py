@@ -17,7 +17,7 @@ def test_the_detector_follows_the_lookback_settings():
     assert isinstance(ctrl.drop, DropDetector) and ctrl.drop.K == 7  # on by default, K of the estimator
     s = ctrl.lookback.settings
     assert (ctrl.drop.window, ctrl.drop.threshold, ctrl.drop.z, ctrl.drop.hold) == (
-        s.drop_window, s.drop_threshold, s.drop_z, s.drop_hold)
+        s.drop_samples, s.drop_threshold, s.drop_z, s.drop_hold)
     assert ctrl.drop.window < ctrl.lookback.window
-    assert _controller(drop_window=0).drop is None  # off: the look-back alone, as before the detector
-    assert _controller(window=2, drop_window=2).drop is None
+    assert _controller(drop_samples=0).drop is None  # off: the look-back alone, as before the detector
+    assert _controller(window=2, drop_samples=2).drop is None

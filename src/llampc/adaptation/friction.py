@@ -131,10 +131,10 @@ class DropDetector:
 
     @classmethod
     def from_lookback(cls, lookback, K: int = 1) -> "DropDetector | None":
-        """The detector of ``lookback.settings`` (``drop_window``, ``drop_threshold``, ``drop_z``,
-        ``drop_hold``), or None when it is off there (``drop_window`` 0 or not below the window)."""
+        """The detector of ``lookback.settings`` (``drop_samples``, ``drop_threshold``, ``drop_z``,
+        ``drop_hold``), or None when it is off there (``drop_samples`` 0 or not below the window)."""
         s = lookback.settings
-        m = int(getattr(s, "drop_window", 0))
+        m = int(getattr(s, "drop_samples", 0))
         if m <= 0 or m >= lookback.window:
             return None
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z)

@@ -79,7 +79,7 @@ so the simplest one stays (figures: benchmarks/README.md). In SI units the yaw-r
 ``[0, 0, 0, 1, 1, 1]`` give the same selections."""
 
 
-DEFAULT_DROP_WINDOW = 2
+DEFAULT_DROP_SAMPLES = 2
 """Short window of the friction-drop detector [samples] (see
 :class:`~llampc.adaptation.friction.DropDetector` and benchmarks/README.md, "Sudden drop")."""
 
@@ -117,7 +117,7 @@ class LookBackSettings:
                                         "controller's preparation phase, after the input is sent, so the next "
                                         "step only compares (same results; lower input latency): true, false, "
                                         "or 'auto' (with the C kernel)", check=_bool_or_auto)
-    drop_window: int = setting(DEFAULT_DROP_WINDOW, "friction-drop detector (LLA-MPC): samples of the short "
+    drop_samples: int = setting(DEFAULT_DROP_SAMPLES, "friction-drop detector (LLA-MPC): samples of the short "
                                "window compared with the full one (0: off; off too when not below window)",
                                check=integer(0))
     drop_threshold: float = setting(DEFAULT_DROP_THRESHOLD, "friction-drop detector: a drop is detected when "
@@ -145,7 +145,7 @@ class LookBack:
     Parameters
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
-    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_window, drop_threshold,
+    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
     drop_z, drop_hold : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
@@ -160,14 +160,14 @@ class LookBack:
     def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
                  backend: str = _DEFAULTS.backend, dt: float = _DEFAULTS.dt, substeps: int = _DEFAULTS.substeps,
                  threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
-                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_window: int = _DEFAULTS.drop_window,
+                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_samples: int = _DEFAULTS.drop_samples,
                  drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
                  drop_hold: int = _DEFAULTS.drop_hold):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
                              threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
-                             drop_window=drop_window, drop_threshold=drop_threshold, drop_z=drop_z,
+                             drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
                              drop_hold=drop_hold)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
