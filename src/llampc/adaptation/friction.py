@@ -94,10 +94,10 @@ class DropDetector:
     raised the bar; for ``hold`` steps after the last detection it cannot rise again. Only the
     friction estimate (hence the planner's speeds) changes; the MPC keeps the full window's model.
     The detector acts only after :data:`WARMUP` gaps (its bar has settled) and while the bar is at
-    most :data:`NOISE_LIMIT` times its floor: with observation noise at the ORCA test bed's level the
-    bar is 4-5 times the floor, the short window cannot tell a drop from its scatter, and acting on
-    it cost lap time without fewer spins, so there the detector stands down. Without a detection
-    nothing changes. Figures: benchmarks/README.md, "Sudden drop at the limit".
+    most :data:`NOISE_LIMIT` times its floor: with observation noise the bar rises well above its
+    floor, the short window cannot tell a drop from its scatter, and acting on it cost lap time
+    without fewer spins, so there the detector stands down. Without a detection nothing changes.
+    Figures: benchmarks/README.md, "Sudden drop at the limit".
 
     Parameters
     ----------
