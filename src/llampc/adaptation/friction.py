@@ -77,3 +77,113 @@ class FrictionEstimator:
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
         return self.update(mean)
+
+
+class DropDetector:
+    """Detector of a sudden friction drop in the look-back, and the conservative estimate after one.
+
+    The full window (``W`` samples) follows a drop only once about half of it holds samples after the
+    drop; a short window of the last ``m`` samples follows within a step or two, but scatters more.
+    A drop is *detected* when the mean mu of the ``K`` best models of the short window is below the
+    full window's (``estimator.mu_bar``) by more than the bar ``max(threshold, z * rms)``; ``rms`` is
+    the running root mean square of that gap (time constant ``1 / RMS_RATE`` steps; each gap clipped
+    to its step's bar, so that a drop barely raises it). With observation noise the short window
+    scatters, the gaps reach the bar often and the bar rises with them.
+
+    At a detection the estimate drops at once (not smoothed) by the gap, less by as much as noise
+    raised the bar; for ``hold`` steps after the last detection it cannot rise again. Only the
+    friction estimate (hence the planner's speeds) changes; the MPC keeps the full window's model.
+    The detector acts only after :data:`WARMUP` gaps (its bar has settled) and while the bar is at
+    most :data:`NOISE_LIMIT` times its floor: with observation noise the bar rises well above its
+    floor, the short window cannot tell a drop from its scatter, and acting on it cost lap time
+    without fewer spins, so there the detector stands down. Without a detection nothing changes.
+    Figures: benchmarks/README.md, "Sudden drop at the limit".
+
+    Parameters
+    ----------
+    window : ``m``, samples of the short window (0 or >= the look-back's ``W``: off).
+    threshold : the floor of the bar (the smallest gap that counts as a drop).
+    z : the gap must also exceed ``z`` times its running RMS.
+    hold : steps of the conservative estimate after the last detection.
+    K : best models averaged for the short window's mu (the estimator's ``K``).
+    """
+
+    RMS_RATE = 0.02
+    """Weight of a new squared gap in the running mean square (a time constant of 50 steps)."""
+
+    WARMUP = 50
+    """Gaps seen before the first detection (the bar's time constant: it has settled by then)."""
+
+    NOISE_LIMIT = 2.0
+    """The detector acts only while its bar is at most this many times its floor."""
+
+    def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0):
+        check_value("DropDetector window", window, integer(0))
+        check_value("DropDetector hold", hold, integer(1))
+        check_value("DropDetector K", K, integer(1))
+        for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0")):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and (v > 0 or (v == 0 and least == ">= 0"))):
+                raise LlampcInputError(f"DropDetector {name} must be finite and {least}, got {v!r}")
+        self.window, self.threshold, self.hold = int(window), float(threshold), int(hold)
+        self.K, self.z = int(K), float(z)
+        self.reset()
+
+    @classmethod
+    def from_lookback(cls, lookback, K: int = 1) -> "DropDetector | None":
+        """The detector of ``lookback.settings`` (``drop_samples``, ``drop_threshold``, ``drop_z``,
+        ``drop_hold``), or None when it is off there (``drop_samples`` 0 or not below the window)."""
+        s = lookback.settings
+        m = int(getattr(s, "drop_samples", 0))
+        if m <= 0 or m >= lookback.window:
+            return None
+        return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z)
+
+    def reset(self) -> None:
+        """No detection seen."""
+        self.active = False
+        """Whether a detection is being held (the estimate is conservative)."""
+        self.detections = 0
+        """Steps with a detection since the last reset."""
+        self.mu_recent = float("nan")
+        """The short window's mean mu of the last :meth:`update` (NaN when not computed)."""
+        self._left = 0
+        self._mu_hold = math.inf
+        self._ms: float | None = None  # running mean square of the gap
+        self._seen = 0  # gaps seen
+
+    @property
+    def gap_threshold(self) -> float:
+        """The gap that counts as a drop now: ``max(threshold, z * rms)``."""
+        return max(self.threshold, self.z * math.sqrt(self._ms)) if self._ms is not None else self.threshold
+
+    def update(self, lookback, estimator: FrictionEstimator) -> float:
+        """One step after ``estimator.update_from(lookback)``: detect, and while a detection is held
+        keep ``estimator.mu`` at the conservative estimate. Returns ``estimator.mu``."""
+        self.mu_recent = float("nan")
+        if self.window <= 0 or self.window >= lookback.window or not lookback.ready or estimator.mu_bar is None:
+            self.active = False
+            return estimator.mu
+        idx = lookback.recent_best_k(self.K, self.window)
+        if idx.size:
+            mu = lookback.bank.mu.take(idx)
+            self.mu_recent = float(np.add.reduce(mu) / mu.size)
+            gap = estimator.mu_bar - self.mu_recent
+            bar = self.gap_threshold
+            self._seen += 1
+            # acts only once the bar has settled, and while it is near its floor (see the class docstring)
+            if gap > bar and self._seen > self.WARMUP and bar <= self.NOISE_LIMIT * self.threshold:
+                if self._left == 0:
+                    self._mu_hold = math.inf
+                self._left = self.hold
+                self.detections += 1
+                taken = gap - (bar - self.threshold)  # the gap, less the noise's share of the bar
+                self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
+            g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
+            self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
+        self.active = self._left > 0
+        if self.active:
+            self._left -= 1
+            self._mu_hold = min(self._mu_hold, estimator.mu)
+            estimator.mu = self._mu_hold
+        return estimator.mu
