@@ -292,7 +292,8 @@ def _first_per_controller(records, track: str) -> list:
 
 
 def fig_mu(records, fig_dir: Path, track: str) -> Path | None:
-    """The plant's friction and every controller's estimate (first finished seed) on ``track``."""
+    """Every controller's estimate (first finished seed) on ``track`` over its own run's plant friction
+    (wide, light line of the same colour: ``linear-decay`` starts at the end of that run's lap 1)."""
     from .plots import pyplot
 
     runs = [(r, tr) for r in _first_per_controller(records, track) for tr in [r.trace()]
@@ -300,12 +301,12 @@ def fig_mu(records, fig_dir: Path, track: str) -> Path | None:
     if not runs:
         return None
     fig, ax = pyplot().subplots(figsize=(7.5, 3.2))
-    longest = max(runs, key=lambda rt: rt[1]["t"][-1])[1]
-    ax.plot(longest["t"], longest["mu_true"], color="k", lw=1.8, label="plant")
-    for r, tr in runs:
-        ax.plot(tr["t"], tr["mu_est"], lw=1.1, color=CONTROLLER_COLOURS.get(r.spec.controller_key, "tab:blue"),
-                ls="--" if r.spec.controller_key == "oracle" else "-",
+    for r, tr in runs:  # the change follows the distance driven, so each run has its own plant curve
+        colour = CONTROLLER_COLOURS.get(r.spec.controller_key, "tab:blue")
+        ax.plot(tr["t"], tr["mu_true"], color=colour, lw=2.4, alpha=0.35)
+        ax.plot(tr["t"], tr["mu_est"], lw=1.0, color=colour, ls="--" if r.spec.controller_key == "oracle" else "-",
                 label=f"{r.spec.controller_key} (seed {r.spec.seed}, {r.summary.get('end_reason', '').split(':')[0]})")
+    ax.plot([], [], color="0.5", lw=2.4, alpha=0.35, label="plant (wide, light: per run)")
     ax.set(xlabel="t [s]", ylabel="mu", title=f"{track}: friction estimate against the plant's ({SCENARIO})")
     ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
