@@ -41,7 +41,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..vehicle import G, VehicleParams
 from .friction import FrictionSchedule
-from .plant import SimulationError, StepResult, _Progress
+from .plant import SimulationError, StepResult, _PlantClock, _Progress
 
 NMB = 29
 """States of the multibody model."""
@@ -142,7 +142,7 @@ class MBModel:
         return x
 
 
-class CommonRoadPlant:
+class CommonRoadPlant(_PlantClock):
     """The multibody car on a track with a friction schedule (the :class:`~llampc.simulation.interface.Plant`
     interface; same stepping, progress and on-track semantics as :class:`~llampc.simulation.Simulator`).
 
@@ -198,10 +198,6 @@ class CommonRoadPlant:
         self._theta = oracle_theta(self.params, self._factor)
 
     @property
-    def t(self) -> float:
-        return self._t0 + self._k * self.dt
-
-    @property
     def x(self) -> np.ndarray:
         self._require()
         return self._mb[list(_BODY)].copy()
@@ -211,18 +207,6 @@ class CommonRoadPlant:
         """The full 29-state of the multibody model (copy)."""
         self._require()
         return self._mb.copy()
-
-    @property
-    def s(self) -> float:
-        return self._s
-
-    @property
-    def lap(self) -> int:
-        return self._lap
-
-    @property
-    def u_prev(self) -> np.ndarray:
-        return self._u_prev.copy()
 
     @property
     def friction_factor(self) -> float:

@@ -159,7 +159,32 @@ def start_state(track, v0: float = 0.1, path=None) -> np.ndarray:
     return np.array([xy[0], xy[1], float(heading), float(v0), 0.0, 0.0])
 
 
-class Simulator:
+class _PlantClock:
+    """Time, progress, laps and last applied input of a plant (shared by every plant class): the
+    plant sets ``_t0``, ``_k``, ``dt``, ``_s``, ``_lap`` and ``_u_prev``."""
+
+    @property
+    def t(self) -> float:
+        """Current time [s]."""
+        return self._t0 + self._k * self.dt
+
+    @property
+    def s(self) -> float:
+        """Unwrapped progress along the track [m]."""
+        return self._s
+
+    @property
+    def lap(self) -> int:
+        """Completed laps."""
+        return self._lap
+
+    @property
+    def u_prev(self) -> np.ndarray:
+        """The input applied in the last step (copy)."""
+        return self._u_prev.copy()
+
+
+class Simulator(_PlantClock):
     """The true car on a track with a friction schedule.
 
     Parameters
@@ -226,27 +251,10 @@ class Simulator:
         self._theta = th
 
     @property
-    def t(self) -> float:
-        """Current time [s]."""
-        return self._t0 + self._k * self.dt
-
-    @property
     def x(self) -> np.ndarray:
         """Current state (copy), shape ``(6,)``."""
         self._require()
         return self._x.copy()
-
-    @property
-    def s(self) -> float:
-        return self._s
-
-    @property
-    def lap(self) -> int:
-        return self._lap
-
-    @property
-    def u_prev(self) -> np.ndarray:
-        return self._u_prev.copy()
 
     def _require(self):
         if self._x is None:
