@@ -175,10 +175,14 @@ def test_no_partial_summary_when_writing_fails(tmp_path, monkeypatch):
 
 
 _INTERRUPT_SCRIPT = """
-import os, sys, time
+import os, signal, sys, time
 from types import SimpleNamespace
 import numpy as np
 from llampc.experiments import sweep as sw
+
+# a terminal's Ctrl-C: started from a background job SIGINT is inherited as ignored, and Python then
+# installs no KeyboardInterrupt handler; restore it so the test does not depend on how it was started
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 def race(spec):
     if spec.seed >= 2:
