@@ -217,26 +217,15 @@ def run_paper(args) -> int:
         raise ConfigError(f"--workers {workers}: must be >= 1")
     if args.gif_frames < 0:
         raise ConfigError(f"--gif-frames {args.gif_frames}: must be >= 0")
-    extra = {"backend": args.backend, "workers": workers, "quick": bool(args.quick),
-             "arguments": {k: (v if isinstance(v, (int, float, bool, type(None))) else str(v))
-                           for k, v in vars(args).items() if k != "func"}}
+    extra = dict(_manifest_extra(args, workers), quick=bool(args.quick))
     failed_now = []
     if not args.report_only:
         print(f"llampc reproduce: {len(sw.dedupe(grid, across_groups=True))} runs into {out}/runs ({args.backend}, {workers} worker"
               f"{'s' if workers != 1 else ''})", file=sys.stderr)
-        try:
-            outcome = sw.run_sweep(grid, out, workers=workers, backend=args.backend,
-                                   ray_address=args.ray_address, rerun=args.rerun)
-        except KeyboardInterrupt:
-            print(f"llampc reproduce: interrupted; finished runs are kept in {out}/runs, "
-                  f"rerun the same command to resume", file=sys.stderr)
+        outcome = _run_grid(grid, out, args, workers)
+        if outcome is None:
             return 130
         failed_now = outcome.failed
-        print(f"{len(outcome.ran)} runs now ({len(outcome.ran) - len(outcome.failed)} done, "
-              f"{len(outcome.failed)} failed), {len(outcome.skipped)} already done, "
-              f"{outcome.wall_s:.0f} s", file=sys.stderr)
-        for rid in outcome.failed[:10]:
-            print(f"  failed {rid}: {outcome.errors.get(rid)} (see {out}/runs/{rid}/error.json)", file=sys.stderr)
         extra["sweep_wall_s"] = outcome.wall_s
     paths = write_report(grid, out, figures=not args.no_figures, gif=args.gif_frames > 0,
                          gif_frames=max(args.gif_frames, 1), command=sys.argv, extra=extra)
@@ -250,6 +239,33 @@ def run_paper(args) -> int:
     if counts["failed"] or counts["missing"]:
         print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(recs)}", file=sys.stderr)
     return 1 if failed_now or counts["failed"] else 0
+
+
+def _manifest_extra(args, workers: int) -> dict:
+    """What the manifest records of the command line: backend, workers and every argument."""
+    return {"backend": args.backend, "workers": workers,
+            "arguments": {k: (v if isinstance(v, (int, float, bool, type(None))) else str(v))
+                          for k, v in vars(args).items() if k != "func"}}
+
+
+def _run_grid(grid, folder, args, workers: int, run_fn=None):
+    """Run ``grid`` into ``folder`` (the sweep's resume, workers and backend) and print what ran; the
+    sweep's outcome, or None when interrupted (finished runs are kept)."""
+    from ..experiments import sweep as sw
+
+    try:
+        outcome = sw.run_sweep(grid, folder, run_fn=run_fn, workers=workers, backend=args.backend,
+                               ray_address=args.ray_address, rerun=args.rerun)
+    except KeyboardInterrupt:
+        print(f"llampc reproduce: interrupted; finished runs are kept in {folder}/runs, "
+              f"rerun the same command to resume", file=sys.stderr)
+        return None
+    print(f"{len(outcome.ran)} runs now ({len(outcome.ran) - len(outcome.failed)} done, "
+          f"{len(outcome.failed)} failed), {len(outcome.skipped)} already done, "
+          f"{outcome.wall_s:.0f} s", file=sys.stderr)
+    for rid in outcome.failed[:10]:
+        print(f"  failed {rid}: {outcome.errors.get(rid)} (see {folder}/runs/{rid}/error.json)", file=sys.stderr)
+    return outcome
 
 
 # -- --suite high-fidelity ---------------------------------------------------------------------------
@@ -293,27 +309,16 @@ def run_highfidelity(args) -> int:
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be >= 1")
-    extra = {"backend": args.backend, "workers": workers,
-             "arguments": {k: (v if isinstance(v, (int, float, bool, type(None))) else str(v))
-                           for k, v in vars(args).items() if k != "func"}}
+    extra = _manifest_extra(args, workers)
     failed_now = []
     if not args.report_only:
         hs.require_extra()
         print(f"llampc reproduce --suite high-fidelity: {len(grid)} runs into {folder}/runs ({args.backend}, "
               f"{workers} worker{'s' if workers != 1 else ''})", file=sys.stderr)
-        try:
-            outcome = sw.run_sweep(grid, folder, run_fn=hs.run_fn(folder), workers=workers, backend=args.backend,
-                                   ray_address=args.ray_address, rerun=args.rerun)
-        except KeyboardInterrupt:
-            print(f"llampc reproduce: interrupted; finished runs are kept in {folder}/runs, "
-                  f"rerun the same command to resume", file=sys.stderr)
+        outcome = _run_grid(grid, folder, args, workers, run_fn=hs.run_fn(folder))
+        if outcome is None:
             return 130
         failed_now = outcome.failed
-        print(f"{len(outcome.ran)} runs now ({len(outcome.ran) - len(outcome.failed)} done, "
-              f"{len(outcome.failed)} failed), {len(outcome.skipped)} already done, "
-              f"{outcome.wall_s:.0f} s", file=sys.stderr)
-        for rid in outcome.failed[:10]:
-            print(f"  failed {rid}: {outcome.errors.get(rid)} (see {folder}/runs/{rid}/error.json)", file=sys.stderr)
         extra["sweep_wall_s"] = outcome.wall_s
     paths = hs.write_suite_report(grid, args.out, figures=not args.no_figures, command=sys.argv, extra=extra)
     print(f"report: {paths.report_html}\ntable: {paths.table_md}\nresults: {paths.results_csv}")
