@@ -127,8 +127,8 @@ class LookBackSettings:
                             "its running RMS (with observation noise the short window scatters)",
                             check=in_range(0.0, 100.0))
     drop_hold: int = setting(DEFAULT_DROP_HOLD, "friction-drop detector: steps after the last detection "
-                             "during which the estimate cannot rise and the MPC uses the short window's "
-                             "models", check=integer(1))
+                             "during which the friction estimate cannot rise (the MPC keeps the full "
+                             "window's models)", check=integer(1))
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
