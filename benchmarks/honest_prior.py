@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from llampc.experiments.metrics import change_end
 from llampc.experiments.runner import RaceSettings, run_race
 
 SHARED = os.environ.get("LLAMPC_SHARED", "/work/shared")
@@ -64,18 +65,6 @@ def race(track: str, exp: int, controller: str, seed: int, config: dict, base: s
     s = RaceSettings(track=TRACKS[track], scenario=f"paper-exp{exp}", controller=controller, seed=seed, **kw)
     r = run_race(s, tables)
     return r.summary, r.trace
-
-
-def change_end(t: np.ndarray, mu_true: np.ndarray) -> float | None:
-    """End of the friction change: the last step of a sudden drop (changes on consecutive steps for less
-    than 1 s), or the onset of a gradual one; ``None`` if mu never changes."""
-    ch = np.flatnonzero(np.abs(np.diff(mu_true)) > 0)
-    if ch.size == 0:
-        return None
-    run = ch[: np.argmax(np.diff(np.append(ch, ch[-1] + 2)) > 1) + 1]
-    if t[run[-1] + 1] - t[run[0]] < 1.0:
-        return float(t[run[-1] + 1])
-    return float(t[ch[0]])
 
 
 def metrics(summary: dict, trace: dict, oracle: dict) -> dict:

@@ -88,3 +88,14 @@ def test_mu_error_after_change_counts_from_settle_time_after_first_move():
     mu_est = np.array([0.5] * 5 + [0.9] * 5)  # 0.1 off from t = 5 on
     assert mu_error_after_change({"t": t, "mu_true": mu_true, "mu_est": mu_est}, settle_s=2.0) == pytest.approx(0.1)
     assert mu_error_after_change({"t": t, "mu_true": np.ones(10), "mu_est": mu_est}) is None
+
+
+def test_change_end_is_the_end_of_a_sudden_drop_and_the_onset_of_a_gradual_one():
+    from llampc.experiments.metrics import change_end
+
+    t = np.arange(200) * 0.02
+    sudden = np.where(t < 1.0, 1.0, 0.6)  # one step
+    assert change_end(t, sudden) == pytest.approx(1.0)
+    gradual = np.clip(1.0 - 0.1 * np.maximum(t - 0.5, 0.0), 0.6, None)  # falls from 0.5 s for 2 s+
+    assert change_end(t, gradual) == pytest.approx(0.5)  # where the ramp starts
+    assert change_end(t, np.ones(200)) is None

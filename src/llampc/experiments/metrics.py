@@ -79,3 +79,15 @@ def mu_error_after_change(trace: dict, settle_s: float = 2.0) -> float | None:
         return None
     keep = (t >= t[moved[0]] + settle_s) & np.isfinite(me)
     return float(np.mean(np.abs(me[keep] - mt[keep]))) if keep.any() else None
+
+
+def change_end(t: np.ndarray, mu_true: np.ndarray) -> float | None:
+    """End of the friction change: the last step of a sudden drop (consecutive changes for less than
+    1 s), or the onset of a gradual one; ``None`` if mu never changes."""
+    ch = np.flatnonzero(np.abs(np.diff(mu_true)) > 0)
+    if ch.size == 0:
+        return None
+    run = ch[: np.argmax(np.diff(np.append(ch, ch[-1] + 2)) > 1) + 1]
+    if t[run[-1] + 1] - t[run[0]] < 1.0:
+        return float(t[run[-1] + 1])
+    return float(t[ch[0]])

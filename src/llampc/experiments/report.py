@@ -36,6 +36,7 @@ from typing import Sequence
 import numpy as np
 
 from .. import __version__
+from .metrics import change_end
 from .outputs import (
     atomic_write_bytes,
     atomic_write_text,
@@ -583,18 +584,6 @@ _PRIOR_FIELDS = ("err2", "errD", "lap_pct", "off")
 def _prior_kind(key: str) -> str | None:
     """``fixed`` / ``fit`` for the honest-prior sweep columns (``lla20k-prior-fixed`` / ``lla20k-prior``)."""
     return "fixed" if key.endswith("-prior-fixed") else "fit" if key.endswith("-prior") else None
-
-
-def change_end(t: np.ndarray, mu_true: np.ndarray) -> float | None:
-    """End of the friction change: the last step of a sudden drop (consecutive changes for less than
-    1 s), or the onset of a gradual one; ``None`` if mu never changes."""
-    ch = np.flatnonzero(np.abs(np.diff(mu_true)) > 0)
-    if ch.size == 0:
-        return None
-    run = ch[: np.argmax(np.diff(np.append(ch, ch[-1] + 2)) > 1) + 1]
-    if t[run[-1] + 1] - t[run[0]] < 1.0:
-        return float(t[run[-1] + 1])
-    return float(t[ch[0]])
 
 
 def prior_run_metrics(record: RunRecord, oracle_laps: Sequence[float] | None) -> dict | None:
