@@ -208,13 +208,8 @@ def run_paper(args) -> int:
     grid = sw.filter_grid(grid, sw.parse_filters(args.only))
     out = args.out
     if args.list:
-        for spec in sw.dedupe(grid, across_groups=True):
-            print(f"{sw.run_status(out, spec):8s} {spec.run_id}")
-        print(f"{len(sw.dedupe(grid, across_groups=True))} runs")
-        return 0
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ConfigError(f"--workers {workers}: must be >= 1")
+        return _list_grid(sw.dedupe(grid, across_groups=True), out)
+    workers = _workers(args)
     if args.gif_frames < 0:
         raise ConfigError(f"--gif-frames {args.gif_frames}: must be >= 0")
     extra = dict(_manifest_extra(args, workers), quick=bool(args.quick))
@@ -239,6 +234,24 @@ def run_paper(args) -> int:
     if counts["failed"] or counts["missing"]:
         print(f"{counts['failed']} failed and {counts['missing']} missing runs of {len(recs)}", file=sys.stderr)
     return 1 if failed_now or counts["failed"] else 0
+
+
+def _list_grid(grid, folder) -> int:
+    """``--list``: each run's status and id, then the count."""
+    from ..experiments import sweep as sw
+
+    for spec in grid:
+        print(f"{sw.run_status(folder, spec):8s} {spec.run_id}")
+    print(f"{len(grid)} runs")
+    return 0
+
+
+def _workers(args) -> int:
+    """``--workers`` (default: the CPU count), checked."""
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be >= 1")
+    return workers
 
 
 def _manifest_extra(args, workers: int) -> dict:
@@ -302,13 +315,8 @@ def run_highfidelity(args) -> int:
     grid = sw.filter_grid(highfidelity_grid(args), sw.parse_filters(args.only))
     folder = hs.suite_folder(args.out)
     if args.list:
-        for spec in grid:
-            print(f"{sw.run_status(folder, spec):8s} {spec.run_id}")
-        print(f"{len(grid)} runs")
-        return 0
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ConfigError(f"--workers {workers}: must be >= 1")
+        return _list_grid(grid, folder)
+    workers = _workers(args)
     extra = _manifest_extra(args, workers)
     failed_now = []
     if not args.report_only:
