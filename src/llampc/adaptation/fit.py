@@ -58,7 +58,8 @@ class WindowFit:
     @property
     def ready(self) -> bool:
         """Whether the controller uses the estimate: ``warmup`` samples seen since the start and its
-        ``mu_std`` below ``trust`` (else the bank's estimate and model)."""
+        ``mu_std`` below ``trust`` (else the bank's estimate and model; before the first trusted sample
+        the model of ``start_model``)."""
         p = self.posterior
         return (self._seen >= self.settings.warmup and p is not None
                 and bool(p.mu_std < self.settings.trust))

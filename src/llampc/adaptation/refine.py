@@ -60,9 +60,16 @@ class RefineSettings:
     buffer: int = setting(150, "fit: samples kept for the least-squares fit", check=integer(10, 100_000))
     damping: float = setting(1e-2, "fit: initial Levenberg-Marquardt damping", check=positive)
     warmup: int = setting(25, "fit: samples before the controller uses the fit (before: the bank's top-K "
-                              "estimate and model, as without refinement)", check=integer(0, 100_000))
+                              "estimate, the model of start_model)", check=integer(0, 100_000))
     trust: float = setting(0.05, "fit: the controller uses the fit only while its mu_std is below this (else "
-                                 "the bank's top-K estimate and model)", check=positive)
+                                 "the bank's top-K estimate and model; before the first trusted sample the "
+                                 "model of start_model)", check=positive)
+    start_model: str = setting("nominal", "the MPC's model until the estimate is first trusted: 'nominal' (the "
+                                          "vehicle's nominal parameters, as the paper's for the first W samples: the "
+                                          "launch does not load the tyres, and under a wide prior the bank's top-K "
+                                          "model is a high-grip, wrong-shape one); 'bank' (the bank's top-K model). "
+                                          "The planner's mu is the bank's estimate either way",
+                               check=one_of("nominal", "bank"))
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

@@ -225,7 +225,9 @@ class LLAController(MPCController):
     :class:`~llampc.adaptation.refine.BankRefiner`): the friction estimate (smoothed by ``estimator``)
     and the MPC's parameters are its estimate (``model_top_k`` is then not used). Its work on a step's
     sample runs in :meth:`prepare_next` (or, without it, at the start of the next step), so a step
-    uses the estimate of the samples before its own.
+    uses the estimate of the samples before its own. Until its estimate is first trusted the bank's
+    estimate goes to the planner and, with the refiner's ``start_model = "nominal"``, ``nominal`` to
+    the NMPC (else the bank's model).
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -241,6 +243,8 @@ class LLAController(MPCController):
         super().__init__(nmpc, planner)
         self.refiner = refiner
         self._pending = None  # the sample the refiner has not seen yet
+        self._trusted = False  # whether the refiner's estimate has been used since the reset
+        self._start_nominal = getattr(getattr(refiner, "settings", None), "start_model", "bank") == "nominal"
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -287,6 +291,7 @@ class LLAController(MPCController):
         if self.refiner is not None:
             self.refiner.reset()
         self._pending = None
+        self._trusted = False
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -318,6 +323,8 @@ class LLAController(MPCController):
             mu = self.drop.update(self.lookback, self.estimator)
         if best is None:
             theta, index = self.nominal_theta, -1
+        elif self.refiner is not None and self._start_nominal and not self._trusted:
+            theta, index = self.nominal_theta, int(best)  # the refiner's start: see the class docstring
         elif self.model_top_k > 1:
             theta, index = self.lookback.bank.theta[self.lookback.best_k(self.model_top_k)].mean(axis=0), int(best)
         else:
@@ -337,8 +344,9 @@ class LLAController(MPCController):
         """:meth:`adapt` with the refiner: the estimate it made from the samples before this step's
         (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
         self._pending = sample
-        if not self.refiner.ready:  # warming up: the bank's estimate and model
+        if not self.refiner.ready:  # warming up: the bank's estimate (and model, or the nominal one)
             return None
+        self._trusted = True
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok else None)
