@@ -259,3 +259,25 @@ def test_fit_steps_every_lm_every_samples_once_trusted():
     assert moves[1] > trusted and moves[3] < 0.5 * moves[1]
     for fit in fits.values():
         assert abs(fit.posterior.mu - true.mu) < 0.01 and fit.ready
+
+
+def test_fit_detects_changes_only_once_trusted():
+    """A change before the estimate was first trusted is no change of a learned shape: the fit goes on
+    fitting all eight parameters (trusted at once, the same data trigger a detection)."""
+    from llampc.adaptation.fit import WindowFit
+
+    a, b = ORCA.scaled(Df=0.8, Dr=0.8), ORCA.scaled(Df=0.5, Dr=0.5)
+    data = samples(150, true=a.theta, switch=(15, b.theta))
+    bounds = BankBounds(prior="paper")
+    changes = {}
+    for name, kw in (("default", {}), ("trusted at once", {"warmup": 0, "trust": 1e9})):
+        look = LookBack(sample_bank(3000, bounds, np.random.default_rng(5)), window=10, backend="numpy32")
+        fit = WindowFit(RefineSettings(enabled=True, **kw), bounds.box(), look.bank.consts, look.weights, 0.02)
+        trusted_at = None
+        for k, (x, u, xo) in enumerate(data):
+            look.update(x, u, xo)
+            fit.observe(look, x, u, xo)
+            trusted_at = k if trusted_at is None and fit.ready else trusted_at
+        changes[name] = fit.changes
+        assert trusted_at is not None and abs(fit.posterior.mu - b.mu) < 0.02
+    assert changes == {"default": 0, "trusted at once": 1}

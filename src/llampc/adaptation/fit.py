@@ -8,7 +8,8 @@ takes one damped Gauss-Newton (Levenberg-Marquardt) step on ``log theta`` for th
 one-step errors over them, each sample weighted by ``exp(-age / memory)`` (so a friction change is
 followed). The search starts from, and jumps to, the bank's selected model whenever that one predicts
 the buffer ``1 / jump`` times better (the bank is the global search, the fit the local one). When the
-newest ``recent`` samples fit ``change`` times worse than the older ones (a sudden friction change),
+estimate has been trusted once and the newest ``recent`` samples fit ``change`` times worse than the
+older ones (a sudden friction change),
 the buffer restarts with them and only ``Df, Dr`` are fitted for ``memory`` steps, with the shorter
 time constant ``hold_memory x memory``: the shape learned before is kept (two time scales) instead of
 bending to data of two frictions, and the peak forces follow at once. The estimate's spread is
@@ -74,6 +75,7 @@ class WindowFit:
         self._hold = 0
         self._since = 0  # samples since the last LM step
         self.changes = 0
+        self._was_trusted = False  # no change detection before: no shape learned yet to hold
         """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
         self.posterior: Posterior | None = None
 
@@ -134,7 +136,7 @@ class WindowFit:
         if cand is not None and np.sum(r3[-1] ** 2) < self.settings.jump * np.sum(r3[0] ** 2):
             self.log_theta = cand  # the bank's selection predicts the buffer much better: restart there
             return self.step(None)
-        if self._changed(r3[0]):
+        if self._was_trusted and self._changed(r3[0]):
             return self.step(None)
         if light:
             self._since += 1
@@ -163,6 +165,7 @@ class WindowFit:
         else:
             self._lam = min(self._lam * 3.0, self.settings.damping_max)
         self.posterior = self._estimate(JtJ, cost, r.shape[1])
+        self._was_trusted = self._was_trusted or self.ready
         return self.posterior
 
     def _changed(self, r0: np.ndarray) -> bool:

@@ -73,7 +73,8 @@ class RefineSettings:
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))
-    recent: int = setting(10, "fit: samples compared with the older ones to detect a friction change",
+    recent: int = setting(5, "fit: samples compared with the older ones to detect a friction change (only "
+                             "once the estimate has been trusted: before, there is no learned shape to hold)",
                           check=integer(1, 10_000))
     change: float = setting(20.0, "fit: a change is detected when the recent samples' mean error is this many "
                                   "times the older ones'", check=positive)
