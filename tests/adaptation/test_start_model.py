@@ -43,17 +43,22 @@ def drive(planned, start_model, steps=90, true=None):
     return ctrl, out
 
 
-def first_trusted(out) -> int:
-    k = next((i for i, (_, ready, _) in enumerate(out) if ready), None)
-    assert k is not None, "the fit was never trusted: the test drives too short"
-    return k
+def start_end(out, n: int) -> int:
+    """The step that ends the start: the ``n``-th of ``n`` consecutive steps with the fit trusted."""
+    run = 0
+    for i, (_, ready, _) in enumerate(out):
+        run = run + 1 if ready else 0
+        if run == n:
+            return i
+    raise AssertionError("the fit was never trusted long enough: the test drives too short")
 
 
-def test_nominal_start_model_until_the_fit_is_first_trusted(planned):
-    _, out = drive(planned, "nominal")
-    k = first_trusted(out)
-    assert k > 20  # the warm-up: the bank's selection exists long before
-    for theta, _, _ in out[:k]:
+def test_nominal_start_model_until_the_fit_is_trusted_on_start_samples_steps(planned):
+    ctrl, out = drive(planned, "nominal")
+    n = ctrl.refiner.settings.start_samples
+    k = start_end(out, n)
+    assert n > 1 and k > 20  # the warm-up: the bank's selection exists long before
+    for theta, _, _ in out[:k]:  # also on trusted steps before the n-th in a row
         np.testing.assert_array_equal(theta, ORCA.theta)
     for theta, ready, fit in out[k:]:
         if ready:  # then the fit's model, never again the start model
@@ -83,3 +88,5 @@ def test_start_model_is_checked():
     assert RefineSettings().start_model == "nominal"
     with pytest.raises(ConfigError, match="start_model"):
         from_mapping(RefineSettings, {"start_model": "truth"}, where="[refine]")
+    with pytest.raises(ConfigError, match="start_samples"):
+        from_mapping(RefineSettings, {"start_samples": 0}, where="[refine]")

@@ -9,10 +9,10 @@ one-step errors over them, each sample weighted by ``exp(-age / memory)`` (so a 
 followed). The search starts from, and jumps to, the bank's selected model whenever that one predicts
 the buffer ``1 / jump`` times better (the bank is the global search, the fit the local one). When the
 estimate has been trusted once and the newest ``recent`` samples fit ``change`` times worse than the
-older ones (a sudden friction change),
-the buffer restarts with them and only ``Df, Dr`` are fitted for ``memory`` steps, with the shorter
-time constant ``hold_memory x memory``: the shape learned before is kept (two time scales) instead of
-bending to data of two frictions, and the peak forces follow at once. The estimate's spread is
+older ones (a sudden friction change), the buffer restarts with them and only ``Df, Dr`` are fitted
+for ``memory`` steps, with the shorter time constant ``hold_memory x memory``: the shape learned before
+is kept (two time scales) instead of bending to data of two frictions, and the peak forces follow at
+once. The estimate's spread is
 the Gauss-Newton standard deviation of ``mu``, ``sqrt(g' (J'J)^-1 g s^2)``.
 """
 

@@ -64,12 +64,15 @@ class RefineSettings:
     trust: float = setting(0.05, "fit: the controller uses the fit only while its mu_std is below this (else "
                                  "the bank's top-K estimate and model; before the first trusted sample the "
                                  "model of start_model)", check=positive)
-    start_model: str = setting("nominal", "the MPC's model until the estimate is first trusted: 'nominal' (the "
+    start_model: str = setting("nominal", "the MPC's model at the start, until the estimate is trusted: 'nominal' (the "
                                           "vehicle's nominal parameters, as the paper's for the first W samples: the "
                                           "launch does not load the tyres, and under a wide prior the bank's top-K "
                                           "model is a high-grip, wrong-shape one); 'bank' (the bank's top-K model). "
                                           "The planner's mu is the bank's estimate either way",
                                check=one_of("nominal", "bank"))
+    start_samples: int = setting(10, "start_model 'nominal': the start ends once the estimate has been trusted on "
+                                     "this many consecutive samples (a single trusted sample of a fit still "
+                                     "converging can be far off)", check=integer(1, 100_000))
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

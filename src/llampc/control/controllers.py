@@ -225,9 +225,10 @@ class LLAController(MPCController):
     :class:`~llampc.adaptation.refine.BankRefiner`): the friction estimate (smoothed by ``estimator``)
     and the MPC's parameters are its estimate (``model_top_k`` is then not used). Its work on a step's
     sample runs in :meth:`prepare_next` (or, without it, at the start of the next step), so a step
-    uses the estimate of the samples before its own. Until its estimate is first trusted the bank's
-    estimate goes to the planner and, with the refiner's ``start_model = "nominal"``, ``nominal`` to
-    the NMPC (else the bank's model).
+    uses the estimate of the samples before its own. Until its estimate is first trusted (with the
+    refiner's ``start_model = "nominal"``: on ``start_samples`` consecutive steps) the bank's estimate
+    goes to the planner and, with ``start_model = "nominal"``, ``nominal`` to the NMPC (else the bank's
+    model).
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -243,8 +244,11 @@ class LLAController(MPCController):
         super().__init__(nmpc, planner)
         self.refiner = refiner
         self._pending = None  # the sample the refiner has not seen yet
-        self._trusted = False  # whether the refiner's estimate has been used since the reset
-        self._start_nominal = getattr(getattr(refiner, "settings", None), "start_model", "bank") == "nominal"
+        self._trusted = False  # whether the start is over (the refiner's estimate used since the reset)
+        self._ready_run = 0  # consecutive steps with the refiner's estimate trusted
+        rs = getattr(refiner, "settings", None)
+        self._start_nominal = getattr(rs, "start_model", "bank") == "nominal"
+        self._start_samples = int(getattr(rs, "start_samples", 1)) if self._start_nominal else 1
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -292,6 +296,7 @@ class LLAController(MPCController):
             self.refiner.reset()
         self._pending = None
         self._trusted = False
+        self._ready_run = 0
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -344,8 +349,9 @@ class LLAController(MPCController):
         """:meth:`adapt` with the refiner: the estimate it made from the samples before this step's
         (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
         self._pending = sample
-        if not self.refiner.ready:  # warming up: the bank's estimate (and model, or the nominal one)
-            return None
+        self._ready_run = self._ready_run + 1 if self.refiner.ready else 0
+        if not self._trusted and self._ready_run < self._start_samples or not self.refiner.ready:
+            return None  # the start or warming up: the bank's estimate (and model, or the nominal one)
         self._trusted = True
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
