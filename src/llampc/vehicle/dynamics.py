@@ -205,6 +205,24 @@ def ellipse_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
     ])
 
 
+def stiffness_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
+    """Dynamic bicycle with ``B`` as cornering stiffness per axle load (a fourth structure, issue 16).
+
+    :func:`dynamic_bicycle` with ``Bf, Br`` replaced by ``B m g l / (L D)``: the slip stiffness is
+    ``B C m g l / L`` whatever the peak ``D``, as :func:`ellipse_bicycle` has it (and the multibody
+    plant's tyre, ``K_y = p_ky1 F_z``), but without the friction ellipse: the drive force does not take
+    lateral grip. Against the multibody plant the ellipse, fed the bicycle's drive law, removes the
+    rear axle's lateral force under part throttle once ``Dr`` is low, which the look-back answers by
+    raising ``Dr``; this structure's friction follows the plant's (see benchmarks/README.md).
+    """
+    Bf, Br, Cf, Cr, Df, Dr, Cr0, Cr2 = _split(theta, NTHETA)
+    lf, lr, m, _, _, _ = _split(consts, 6)
+    L = lf + lr
+    kf = Bf * (m * G * lr / L) / Df
+    kr = Br * (m * G * lf / L) / Dr
+    return dynamic_bicycle(x, u, ops.stack([kf, kr, Cf, Cr, Df, Dr, Cr0, Cr2]), consts, ops)
+
+
 @dataclass(frozen=True)
 class ModelStructure:
     """A model structure: a pure right-hand side written once for both back ends."""
@@ -237,6 +255,7 @@ MODELS: dict[str, ModelStructure] = {
     "dynamic": ModelStructure("dynamic", dynamic_bicycle, "dynamic bicycle, Pacejka tires"),
     "kinematic": ModelStructure("kinematic", kinematic_bicycle, "kinematic bicycle, relaxed vy/omega"),
     "ellipse": ModelStructure("ellipse", ellipse_bicycle, "dynamic bicycle, friction ellipse, stiffness per load"),
+    "stiffness": ModelStructure("stiffness", stiffness_bicycle, "dynamic bicycle, stiffness per axle load"),
 }
 """Registered model structures by name."""
 
