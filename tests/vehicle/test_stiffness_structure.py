@@ -50,3 +50,24 @@ def test_drive_takes_no_lateral_grip_unlike_the_ellipse():
     for model, kept in ((STF, True), (ELL, False)):
         ay = [model.numpy(X, u, th, FULLSIZE.fixed)[4] + X[3] * X[5] for u in ([0.0, 0.04], [1.0, 0.04])]
         assert bool(ay[1] == pytest.approx(ay[0], rel=1e-9)) is kept
+
+
+def test_a_stiffness_bank_selects_the_model_that_made_the_data():
+    import dataclasses
+
+    from llampc.adaptation import LookBack, sample_bank
+    from llampc.vehicle import rk4
+    from llampc.vehicle.presets import get_preset
+
+    bounds = dataclasses.replace(get_preset("fullsize").bank_bounds(), structures={"stiffness": 1.0})
+    bank = sample_bank(200, bounds, np.random.default_rng(0), nominal=FULLSIZE)
+    assert bank.structures == ("stiffness",)
+    true = 17
+    lb = LookBack(bank, window=10)
+    x = X.copy()
+    for k in range(30):
+        u = np.array([0.3 * np.sin(0.3 * k), 0.05 * np.cos(0.2 * k)])
+        x_next = rk4(STF.numpy, x, u, bank.theta[true], FULLSIZE.fixed, 0.02, 1)
+        best = lb.update(x, u, x_next)
+        x = x_next
+    assert best == true
