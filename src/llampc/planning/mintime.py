@@ -18,7 +18,8 @@ steering rate's bounds of :class:`~llampc.vehicle.InputLimits`; the car's body, 
 ``half_width`` x ``half_length`` about its centre of mass, at least ``allowance`` inside each
 border; ``|chi| <= max_heading_error`` (the model's Pacejka curves keep rising to unrealistic slip
 angles, so without this bound the optimum drifts; see ``shared/reference/time_optimal_laps.md``);
-``vx >= v_min``. IPOPT minimises the lap time. This is the formulation of Christ et al. (2019)
+optionally the body side-slip ``|atan(vy / vx)| <= max_slip`` (at low grip the optimum drifts through
+slow corners even within the heading bound; see benchmarks/README.md); ``vx >= v_min``. IPOPT minimises the lap time. This is the formulation of Christ et al. (2019)
 and TUM's ``mintime`` planner, on the MPC's own model.
 """
 
@@ -48,6 +49,9 @@ class MinTimeSettings:
                             "interval is inaccurate, and the optimiser exploits the error)", check=in_range(1, 100))
     max_heading_error: float = setting(1.0, "bound on |psi - psi_centre| [rad]", check=in_range(0.05, math.pi))
     v_min: float = setting(0.3, "lowest longitudinal speed [m/s] (keeps the slip angles regular)", check=positive)
+    max_slip: float = setting(math.pi / 2, "bound on the body side-slip angle |atan(vy / vx)| [rad] (pi / 2: off); "
+                              "the low-grip optimum otherwise drifts through slow corners at side-slips the "
+                              "MPC cannot follow", check=in_range(0.05, math.pi / 2))
     path: str = setting("fixed", "library: 'fixed' (one path, the nominal friction's lap; the other laps are "
                         "the fastest along it, so a changing estimate changes only the speed) or 'per-mu' "
                         "(each friction's own lap, interpolated)", check=lambda v: None if v in ("fixed", "per-mu")
@@ -138,6 +142,26 @@ def _initial_guess(kappa: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray
     return z, np.tile([0.3, 0.0], (K, 1))
 
 
+def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa):
+    """``(g, lbg, ubg)`` of the node states ``Z (6, K)``: the car body ``allowance`` inside each
+    border (half-widths ``wl, wr (K,)``), the offset on the regular side of the centre of curvature
+    (``kappa (K,)``) and, with ``max_slip`` below pi / 2, ``|vy| <= tan(max_slip) vx`` (two linear
+    constraints: smooth for IPOPT; ``vx >= v_min > 0``)."""
+    import casadi as ca
+
+    K = Z.shape[1]
+    n, chi = Z[0, :], Z[1, :]
+    ext = settings.half_width * ca.cos(chi) + settings.half_length * ca.sqrt(ca.sin(chi) ** 2 + 1e-8)
+    g = [n + ext - ca.DM(wl).T, -n + ext - ca.DM(wr).T, n * ca.DM(kappa).T]  # left, right, singularity
+    ub = [np.full(2 * K, -settings.allowance), np.full(K, 0.98)]
+    if settings.max_slip < math.pi / 2:
+        tv = math.tan(settings.max_slip) * Z[2, :]
+        g += [Z[3, :] - tv, -Z[3, :] - tv]
+        ub.append(np.zeros(2 * K))
+    ub = np.concatenate(ub)
+    return ca.vertcat(*[ca.vec(x) for x in g]), np.full(ub.size, -np.inf), ub
+
+
 def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
                  settings: MinTimeSettings = MinTimeSettings(), warm: MinTimeLap | None = None,
                  path_n: np.ndarray | None = None) -> MinTimeLap:
@@ -164,15 +188,10 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     Z, W = ca.MX.sym("Z", 6, K), ca.MX.sym("W", 2, K)
     znext, dts = F(Z, W, ca.DM(kap.T))
     g_dyn = znext - ca.horzcat(Z[:, 1:], Z[:, :1])  # periodic multiple shooting
-    n, chi = Z[0, :], Z[1, :]
-    ext = settings.half_width * ca.cos(chi) + settings.half_length * ca.sqrt(ca.sin(chi) ** 2 + 1e-8)
-    g_left = n + ext - ca.DM(wl).T           # <= -allowance
-    g_right = -n + ext - ca.DM(wr).T          # <= -allowance
-    g_sing = n * ca.DM(kap[:, 0]).T           # <= 0.98: stays on the regular side of the centre of curvature
-    g = ca.vertcat(ca.vec(g_dyn), ca.vec(g_left), ca.vec(g_right), ca.vec(g_sing))
-    ng = 6 * K
-    lbg = np.concatenate([np.zeros(ng), np.full(3 * K, -np.inf)])
-    ubg = np.concatenate([np.zeros(ng), np.full(2 * K, -settings.allowance), np.full(K, 0.98)])
+    g_path, lb_path, ub_path = _path_constraints(Z, settings, wl, wr, kap[:, 0])
+    g = ca.vertcat(ca.vec(g_dyn), g_path)
+    lbg = np.concatenate([np.zeros(6 * K), lb_path])
+    ubg = np.concatenate([np.zeros(6 * K), ub_path])
 
     big = np.inf
     zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -limits.delta_max])
@@ -408,7 +427,8 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
     settings = settings or PlannerSettings()
     if settings.reference == "min-curvature":
         return plan_track(track, params=params, limits=limits, progress=progress)
-    mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path)
+    mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path,
+                         max_slip=settings.max_slip)
     factors = settings.mu_factors
     with reporter(len(factors), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:

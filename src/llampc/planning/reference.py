@@ -15,6 +15,7 @@ comes from the track point the race-line point projects to (precomputed once).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from statistics import NormalDist
 
@@ -78,6 +79,10 @@ class PlannerSettings:
                                  check=in_range(0.0, 1.0, lo_open=True, hi_open=True))
     allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
+    max_slip: float = setting(math.pi / 2, "min-time: bound on the planned laps' body side-slip angle "
+                              "|atan(vy / vx)| [rad] (pi / 2: off; at low grip the optimum otherwise drifts "
+                              "through slow corners where the MPC cannot follow it)",
+                              check=in_range(0.05, math.pi / 2))
 
     def __post_init__(self):
         if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
