@@ -74,18 +74,22 @@ def test_time_domain_model_driven_by_the_optimal_inputs_follows_the_path(ethzmob
     assert x[3] == pytest.approx(lap.vx[40], abs=0.02)
 
 
-def test_slip_bound_stops_the_low_grip_drift_at_a_small_cost():
-    """At Df, Dr x 0.6 the switchback's lap drifts through its slow corners (body side-slip far above
-    0.6 rad); with ``max_slip = 0.6`` every node keeps |atan(vy / vx)| <= 0.6 and the lap is at most
-    a few per cent slower."""
+def test_slip_and_lateral_speed_bounds_stop_the_low_grip_drift_at_a_small_cost():
+    """At Df, Dr x 0.6 the switchback's lap drifts through its corners (body side-slip far above
+    0.6 rad, sliding at well over 1.1 m/s); with ``max_slip = 0.6`` every node keeps
+    |atan(vy / vx)| <= 0.6, with ``max_lateral_speed = 1.1`` |vy| <= 1.1 m/s, and each lap is at
+    most a few per cent slower."""
     track = load_track("switchback")
     low = ORCA.scaled(Df=0.6, Dr=0.6)
     free = min_time_lap(track, low, settings=MinTimeSettings(intervals=200))
-    bound = min_time_lap(track, low, settings=MinTimeSettings(intervals=200, max_slip=0.6), warm=free)
-    assert free.success and bound.success
-    assert np.max(np.abs(np.arctan2(free.vy, free.vx))) > 0.8
-    assert np.max(np.abs(np.arctan2(bound.vy, bound.vx))) <= 0.6 + 1e-6
-    assert free.lap_time < bound.lap_time < 1.04 * free.lap_time
+    slip = min_time_lap(track, low, settings=MinTimeSettings(intervals=200, max_slip=0.6), warm=free)
+    slide = min_time_lap(track, low, settings=MinTimeSettings(intervals=200, max_lateral_speed=1.1), warm=free)
+    assert free.success and slip.success and slide.success
+    assert np.max(np.abs(np.arctan2(free.vy, free.vx))) > 0.8 and np.max(np.abs(free.vy)) > 1.5
+    assert np.max(np.abs(np.arctan2(slip.vy, slip.vx))) <= 0.6 + 1e-6
+    assert np.max(np.abs(slide.vy)) <= 1.1 + 1e-6
+    for lap in (slip, slide):
+        assert free.lap_time < lap.lap_time < 1.04 * free.lap_time
 
 
 def test_less_grip_is_slower_and_warm_start_is_cheaper(ethzmobil_lap):
@@ -224,11 +228,14 @@ def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(m
 
     monkeypatch.setattr(mintime, "plan_min_time", fake)
     mintime.plan_reference(track, PlannerSettings(path="per-mu", mu_factors=[1.0, 0.6], allowance=0.03,
-                                                  max_slip=0.6))
+                                                  max_slip=0.6, max_lateral_speed=1.1))
     assert seen["factors"] == (1.0, 0.6) and seen["settings"].path == "per-mu"
     assert seen["settings"].allowance == 0.03 and seen["settings"].max_slip == 0.6
+    assert seen["settings"].max_lateral_speed == 1.1
     with pytest.raises(Exception, match="max_slip"):
         PlannerSettings(max_slip=2.0)
+    with pytest.raises(Exception, match="max_lateral_speed"):
+        PlannerSettings(max_lateral_speed=-1.0)
     with pytest.raises(Exception, match="mu_factors"):
         PlannerSettings(mu_factors=[1.0, -0.5])
 

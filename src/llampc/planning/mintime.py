@@ -52,6 +52,9 @@ class MinTimeSettings:
     max_slip: float = setting(math.pi / 2, "bound on the body side-slip angle |atan(vy / vx)| [rad] (pi / 2: off); "
                               "the low-grip optimum otherwise drifts through slow corners at side-slips the "
                               "MPC cannot follow", check=in_range(0.05, math.pi / 2))
+    max_lateral_speed: float = setting(0.0, "bound on the body's lateral speed |vy| [m/s] (0: off): the sliding "
+                                       "speed of a drift, long drifts at speed being the ones the MPC loses",
+                                       check=lambda v: None if v >= 0 else "must be >= 0")
     path: str = setting("fixed", "library: 'fixed' (one path, the nominal friction's lap; the other laps are "
                         "the fastest along it, so a changing estimate changes only the speed) or 'per-mu' "
                         "(each friction's own lap, interpolated)", check=lambda v: None if v in ("fixed", "per-mu")
@@ -145,8 +148,9 @@ def _initial_guess(kappa: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray
 def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa):
     """``(g, lbg, ubg)`` of the node states ``Z (6, K)``: the car body ``allowance`` inside each
     border (half-widths ``wl, wr (K,)``), the offset on the regular side of the centre of curvature
-    (``kappa (K,)``) and, with ``max_slip`` below pi / 2, ``|vy| <= tan(max_slip) vx`` (two linear
-    constraints: smooth for IPOPT; ``vx >= v_min > 0``)."""
+    (``kappa (K,)``), with ``max_slip`` below pi / 2 ``|vy| <= tan(max_slip) vx`` (two linear
+    constraints: smooth for IPOPT; ``vx >= v_min > 0``) and with ``max_lateral_speed`` > 0
+    ``|vy| <= max_lateral_speed``."""
     import casadi as ca
 
     K = Z.shape[1]
@@ -158,6 +162,9 @@ def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa):
         tv = math.tan(settings.max_slip) * Z[2, :]
         g += [Z[3, :] - tv, -Z[3, :] - tv]
         ub.append(np.zeros(2 * K))
+    if settings.max_lateral_speed > 0:
+        g += [Z[3, :], -Z[3, :]]
+        ub.append(np.full(2 * K, settings.max_lateral_speed))
     ub = np.concatenate(ub)
     return ca.vertcat(*[ca.vec(x) for x in g]), np.full(ub.size, -np.inf), ub
 
@@ -428,7 +435,7 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
     if settings.reference == "min-curvature":
         return plan_track(track, params=params, limits=limits, progress=progress)
     mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path,
-                         max_slip=settings.max_slip)
+                         max_slip=settings.max_slip, max_lateral_speed=settings.max_lateral_speed)
     factors = settings.mu_factors
     with reporter(len(factors), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:

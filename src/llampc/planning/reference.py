@@ -83,6 +83,8 @@ class PlannerSettings:
                               "|atan(vy / vx)| [rad] (pi / 2: off; at low grip the optimum otherwise drifts "
                               "through slow corners where the MPC cannot follow it)",
                               check=in_range(0.05, math.pi / 2))
+    max_lateral_speed: float = setting(0.0, "min-time: bound on the planned laps' lateral speed |vy| [m/s] "
+                                       "(0: off; the sliding speed of a drift)", check=non_negative)
 
     def __post_init__(self):
         if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
