@@ -214,6 +214,7 @@ def test_lookback_input_errors():
     ("drop_threshold", 0.0, "drop_threshold = 0.0: must be in (0.0, 10.0]"),
     ("drop_z", -1.0, "drop_z = -1.0: must be in [0.0, 100.0]"),
     ("drop_hold", 0, "drop_hold = 0: must be an integer >= 1"),
+    ("model_mean", "median", "model_mean = 'median': must be one of 'geometric', 'arithmetic'"),
 ])
 def test_lookback_options_are_checked_by_its_settings(option, value, phrase):
     bank = sample_bank(5, None, np.random.default_rng(0))
@@ -243,7 +244,7 @@ def test_lookback_table_keys_and_errors():
                                   "resync_every": 10, "prepare_ahead": "auto"}})
     with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
                                           r"resync_every, prepare_ahead, drop_samples, drop_threshold, drop_z, "
-                                          r"drop_hold$"):
+                                          r"drop_hold, model_mean$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
         with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):
@@ -303,3 +304,51 @@ def test_fused_c_window_equals_the_numpy_bookkeeping(threads):
             np.testing.assert_array_equal(fused.best_k(50), plain.best_k(50))
         x = xo
     assert fused.best == 5 and np.isinf(fused.window_errors[77])
+
+
+def _valley_bank(n=41):
+    """Models along the valley ``Bf Cf Df = nominal``: ``Bf, Cf`` spread +-10 %, ``Df`` compensates."""
+    g = np.linspace(0.9, 1.1, n)
+    theta = np.tile(ORCA.theta, (n * n, 1))
+    b, c = np.meshgrid(g, g[::-1])
+    theta[:, 0] *= b.ravel()
+    theta[:, 2] *= c.ravel()
+    theta[:, 4] /= (b * c).ravel()
+    theta[:, 6] *= np.linspace(0.5, 1.5, n * n)  # a resistance: averaged plainly
+    return ModelBank(theta, 0)
+
+
+@pytest.mark.parametrize("mean", ["geometric", "arithmetic"])
+def test_mean_model_of_a_product_valley(mean):
+    """The best models of a window lie along a product of the tyre factors (here ``Bf Cf Df``, the front
+    cornering stiffness); the geometric mean stays on it, the arithmetic one leaves it with ``Df``
+    too high (Jensen's inequality)."""
+    bank = _valley_bank()
+    look = LookBack(bank, window=3, backend="numpy64", model_mean=mean)
+    assert look.mean_model(bank.n) is None  # before W samples
+    for sample in drive(ORCA.theta, 3):
+        look.update(*sample)
+    theta = look.mean_model(bank.n)  # every model of the bank
+    stiffness = theta[0] * theta[2] * theta[4] / (ORCA.Bf * ORCA.Cf * ORCA.Df)
+    assert theta[6] == pytest.approx(bank.theta[:, 6].mean(), rel=1e-12)  # Cr0: arithmetic either way
+    np.testing.assert_allclose(theta[[1, 3, 5, 7]], ORCA.theta[[1, 3, 5, 7]], rtol=1e-12)
+    if mean == "geometric":
+        assert stiffness == pytest.approx(1.0, abs=1e-12)
+        assert theta[4] / ORCA.Df == pytest.approx(np.exp(-2 * np.log(np.linspace(0.9, 1.1, 41)).mean()), rel=1e-12)
+    else:
+        np.testing.assert_allclose(theta, bank.theta.mean(axis=0), rtol=1e-13)
+        assert stiffness > 1.003  # off the valley
+        assert theta[4] / ORCA.Df > 1.006  # E[1/B] E[1/C] over +-10 %
+
+
+def test_mean_model_of_one_model_is_the_best_and_k_is_checked():
+    bank = _valley_bank(5)
+    look = LookBack(bank, window=2, backend="numpy64")
+    for sample in drive(ORCA.theta, 2):
+        look.update(*sample)
+    np.testing.assert_array_equal(look.mean_model(1), bank.theta[look.best])
+    theta = look.mean_model(4)
+    best = bank.theta[look.best_k(4)]
+    np.testing.assert_allclose(theta[:6], np.exp(np.log(best[:, :6]).mean(axis=0)), rtol=1e-14)
+    with pytest.raises(LlampcInputError, match=r"^LookBack.mean_model: k = 0: must be an integer >= 1$"):
+        look.mean_model(0)

@@ -27,10 +27,10 @@ def test_friction_estimator_k_is_capped_by_the_bank(planned):
     assert ctrl.estimator.K == 50
 
 
-@pytest.mark.parametrize("k", [1, 7])
-def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, monkeypatch):
+@pytest.mark.parametrize("k, mean", [(1, None), (7, None), (7, "arithmetic")])
+def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, mean, monkeypatch):
     """With model_top_k = K the NMPC gets the mean theta of the window's K best models (K = 1: the
-    selected model, the paper's choice)."""
+    selected model, the paper's choice): by default the tyre factors' geometric mean."""
     import numpy as np
 
     from llampc.control.controllers import Observation
@@ -38,7 +38,8 @@ def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, monkeypatch):
     from llampc.vehicle import ORCA, ORCA_LIMITS
 
     track, rl, lib = planned
-    ctrl = build_controller(RaceSettings(controller="lla", bank_size=300, model_top_k=k, window=5), {},
+    tables = {} if mean is None else {"lookback": {"model_mean": mean}}
+    ctrl = build_controller(RaceSettings(controller="lla", bank_size=300, model_top_k=k, window=5), tables,
                             track, rl, lib)
     used = []
     solve = ctrl.nmpc.solve
@@ -54,6 +55,12 @@ def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, monkeypatch):
         x, u_prev = res.x, res.u_applied
     best = ctrl.lookback.best_k(k)
     assert len(best) == k
-    np.testing.assert_array_equal(used[-1], ctrl.lookback.bank.theta[best].mean(axis=0))
+    theta = ctrl.lookback.bank.theta[best]
+    if mean == "arithmetic" or k == 1:
+        np.testing.assert_array_equal(used[-1], theta.mean(axis=0))
+    else:  # Bf .. Dr in log, the resistances Cr0, Cr2 plainly
+        np.testing.assert_allclose(used[-1], np.r_[np.exp(np.log(theta[:, :6]).mean(axis=0)), theta[:, 6:].mean(axis=0)],
+                                   rtol=1e-14)
+        assert not np.allclose(used[-1][:6], theta[:, :6].mean(axis=0), rtol=1e-9, atol=0)
     if k == 1:
         np.testing.assert_array_equal(used[-1], ctrl.lookback.bank.theta[ctrl.lookback.best])

@@ -93,6 +93,20 @@ DEFAULT_DROP_HOLD = 10
 """Steps a detection holds the conservative estimate (the full window ``W``: by then it holds only
 samples after the drop)."""
 
+MODEL_MEANS = ("geometric", "arithmetic")
+"""How :meth:`LookBack.mean_model` averages the best models' ``theta``."""
+
+DEFAULT_MODEL_MEAN = "geometric"
+"""The tyre parameters ``B, C, D`` of the best models are averaged in ``log`` (a geometric mean): only
+products of them are identified (the cornering stiffness ``B C D``, the peak ``D``), the best models lie
+along such a product, and the arithmetic mean of factors constrained by a product is biased high
+(Jensen): at constant grip it put the MPC's ``D`` above the truth, and an optimistic ``D`` costs lap
+time in the hairpins (figures: benchmarks/README.md, "Constant-grip flying laps")."""
+
+_LOG_MEAN = np.array([True] * 6 + [False] * 2)
+"""Columns of ``theta`` averaged in log by the geometric mean: ``Bf, Br, Cf, Cr, Df, Dr`` (> 0 in every
+bank); the resistances ``Cr0, Cr2`` enter additively (and may be 0): arithmetic mean."""
+
 
 def _bool_or_auto(v):
     return None if isinstance(v, (bool, np.bool_)) or v == "auto" else "must be true, false or 'auto'"
@@ -129,6 +143,10 @@ class LookBackSettings:
     drop_hold: int = setting(DEFAULT_DROP_HOLD, "friction-drop detector: steps after the last detection "
                              "during which the friction estimate cannot rise (the MPC keeps the full "
                              "window's models)", check=integer(1))
+    model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
+                              "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
+                              "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
+                              check=one_of(*MODEL_MEANS))
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
@@ -146,7 +164,7 @@ class LookBack:
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
-    drop_z, drop_hold : the fields of
+    drop_z, drop_hold, model_mean : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -154,7 +172,7 @@ class LookBack:
         only) or ``"auto"``: True when :attr:`can_prepare`; the resolved value is :attr:`prepare_ahead`.
         :meth:`prepare` itself works either way. The ``drop_*`` settings are read by the controller's
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
-        :meth:`recent_best_k`, whatever they are).
+        :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`.
     """
 
     def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
@@ -162,13 +180,13 @@ class LookBack:
                  threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
                  prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_samples: int = _DEFAULTS.drop_samples,
                  drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
-                 drop_hold: int = _DEFAULTS.drop_hold):
+                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
                              threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
-                             drop_hold=drop_hold)
+                             drop_hold=drop_hold, model_mean=model_mean)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank
@@ -418,6 +436,23 @@ class LookBack:
             return topk(self._sum, int(k), self._bad if self._row_bad.any() else None, self.settings.threads)
         e = self.window_errors if self._row_bad.any() else self._sum  # no copy when nothing is excluded
         return topk_numpy(e, int(k))
+
+    def mean_model(self, k: int) -> np.ndarray | None:
+        """The mean ``theta (8,)`` of the ``k`` best models of the window (:meth:`best_k`), averaged as
+        ``settings.model_mean`` says (see :data:`DEFAULT_MODEL_MEAN`); None before ``W`` samples or when
+        every model is excluded. ``k = 1``: the best model's own ``theta``, whatever the average."""
+        check_value("LookBack.mean_model: k", k, integer(1))
+        idx = self.best_k(k)
+        if idx.size == 0:
+            return None
+        theta = self.bank.theta[idx]
+        if idx.size == 1:
+            return theta[0].copy()
+        if self.settings.model_mean == "arithmetic":
+            return theta.mean(axis=0)
+        out = theta.mean(axis=0)
+        out[_LOG_MEAN] = np.exp(np.log(theta[:, _LOG_MEAN]).mean(axis=0))
+        return out
 
     def recent_errors(self, m: int) -> np.ndarray:
         """Sum of the errors of the last ``min(m, W, count)`` accepted samples per model, ``(N,)`` float64

@@ -218,7 +218,8 @@ class LLAController(MPCController):
     estimator: a :class:`~llampc.adaptation.FrictionEstimator` (initial mu = 1, paper).
     nominal: parameters used while fewer than W samples are in the window.
     model_top_k: the MPC's parameters are the mean ``theta`` of the ``model_top_k`` best models of
-    the window (1: the selected model, as in the paper). The best models all predicted the window
+    the window (1: the selected model, as in the paper; :meth:`~llampc.adaptation.LookBack.mean_model`,
+    by default a geometric mean of the tyre factors). The best models all predicted the window
     about as well; their mean is a smoother, less noisy choice than the single argmin, whose
     identity can change from step to step.
     refiner: an optional refiner (:class:`~llampc.adaptation.fit.WindowFit` or
@@ -319,7 +320,7 @@ class LLAController(MPCController):
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.model_top_k > 1:
-            theta, index = self.lookback.bank.theta[self.lookback.best_k(self.model_top_k)].mean(axis=0), int(best)
+            theta, index = self.lookback.mean_model(self.model_top_k), int(best)
         else:
             theta, index = self.lookback.bank.theta[best], int(best)
         diag.timings["bank"] = t1 - t0
