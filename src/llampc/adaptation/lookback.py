@@ -101,7 +101,8 @@ DEFAULT_MODEL_MEAN = "geometric"
 products of them are identified (the cornering stiffness ``B C D``, the peak ``D``), the best models lie
 along such a product, and the arithmetic mean of factors constrained by a product is biased high
 (Jensen): at constant grip it put the MPC's ``D`` above the truth, and an optimistic ``D`` costs lap
-time in the hairpins (figures: benchmarks/README.md, "Constant-grip flying laps")."""
+time in the hairpins (figures: benchmarks/README.md, "Measurement notes moved from the code (look-back
+model mean)")."""
 
 _LOG_MEAN = np.array([True] * 6 + [False] * 2)
 """Columns of ``theta`` averaged in log by the geometric mean: ``Bf, Br, Cf, Cr, Df, Dr`` (> 0 in every
