@@ -1,16 +1,21 @@
 """Shared fixtures. Track data of the paper lives in the shared data folder (``$LLAMPC_SHARED``, else
 ``../shared`` beside the checkout: :func:`llampc.tracks.shared_dir`), never copied here.
 
-In CI (``CI=true``) a missing shared file is an error, not a skip."""
+In CI (``CI=true``) a missing shared file is an error, not a skip. Property tests (hypothesis) draw
+their examples deterministically, so the same suite runs the same examples on every machine."""
 
 import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings as hypothesis_settings
 
 from llampc.tracks import SHARED_ENV, shared_dir
 
 SHARED = shared_dir()
+
+hypothesis_settings.register_profile("llampc", derandomize=True)
+hypothesis_settings.load_profile("llampc")
 
 
 def shared_path(*parts) -> Path:

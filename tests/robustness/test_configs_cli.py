@@ -4,7 +4,7 @@ traceback; random configs are either accepted (a valid RaceSettings) or refused 
 import tomllib
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from llampc.errors import ConfigError, LlampcInputError
@@ -182,9 +182,10 @@ def test_random_tables_are_valid_or_config_errors(tables):
 
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.text(max_size=80))
+@example("\r")  # a bare CR is no TOML newline: an error, not a file read as "\n"
 def test_random_toml_text_is_a_config_or_a_config_error(tmp_path, text):
     p = tmp_path / "r.toml"
-    p.write_text(text)
+    p.write_text(text, newline="")  # the file holds exactly `text` (no newline translation)
     try:
         s, tables = load_config(p)
     except ConfigError as e:

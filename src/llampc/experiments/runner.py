@@ -242,7 +242,7 @@ def load_config(path) -> tuple[RaceSettings, dict[str, Any]]:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))  # TOML's own newlines: a bare CR is an error
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
     except IsADirectoryError:
