@@ -36,11 +36,11 @@ WINDOW = 25
 GRID = np.linspace(0.3, 1.3, 51)
 
 
-def record(track: str, cache: Path) -> dict:
-    """The Oracle's 3-lap linear-decay race at the LLA-MPC's speed scale (cached as .npz)."""
-    path = cache / f"{track}-oracle-{LLA_SPEED_SCALE:g}.npz"
+def record(track: str, cache: Path, speed_scale: float = LLA_SPEED_SCALE) -> dict:
+    """The Oracle's 3-lap linear-decay race at ``speed_scale`` (default the LLA-MPC's; cached as .npz)."""
+    path = cache / f"{track}-oracle-{speed_scale:g}.npz"
     if not path.exists():
-        st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "oracle", 0, 3, speed_scale=LLA_SPEED_SCALE)
+        st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "oracle", 0, 3, speed_scale=speed_scale)
         tr = run_race(st, {}).trace
         cache.mkdir(parents=True, exist_ok=True)
         np.savez(path, **{k: np.asarray(tr[k], float) for k in ("t", *STATES, "d", "delta", "mu_true")})
@@ -106,9 +106,11 @@ def main():
     ap.add_argument("--track", default="Norisring")
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--cache", default="/tmp/hifi-mu")
+    ap.add_argument("--speed-scale", type=float, default=LLA_SPEED_SCALE,
+                    help="speed scale of the recorded Oracle race (default: the LLA-MPC's)")
     args = ap.parse_args()
-    rec = record(args.track, Path(args.cache))
-    print(f"## {args.track}: the Oracle at speed scale {LLA_SPEED_SCALE}, {len(rec['t']) - 1} samples\n")
+    rec = record(args.track, Path(args.cache), args.speed_scale)
+    print(f"## {args.track}: the Oracle at speed scale {args.speed_scale}, {len(rec['t']) - 1} samples\n")
     print("| structure | windows | mean family mu at f = 1 (truth 1.049) | at f = 0.6 (truth 0.629) |\n|---|---|---|---|")
     for s in STRUCTURES:
         best, truth, masks = family_windows(rec, s)
