@@ -114,7 +114,7 @@ class BankBounds:
                          "all eight bounds are given", check=one_of(*PRIORS))
     structures: dict[str, float] = setting({"dynamic": 1.0}, "model structures of the bank and the fraction of "
                                            "the models of each (names of llampc.vehicle.MODELS: dynamic, "
-                                           "kinematic, ellipse); every structure reads the same bounds",
+                                           "kinematic, ellipse, stiffness); every structure reads the same bounds",
                                            check=_structures)
 
     def __post_init__(self):
