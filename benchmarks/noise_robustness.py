@@ -47,10 +47,16 @@ TRACKS = {"ethz": "/work/shared/tracks/ethz.csv", "ethzmobil": "/work/shared/tra
 VARIANTS = ("oracle clean", "lla clean", "oracle raw", "lla raw", "oracle ekf", "lla ekf")
 
 
-def tables_for(defaults: str, variant: str, drop: str = "on") -> tuple[dict, dict]:
+def tables_for(defaults: str, variant: str, drop: str = "on", prior: str = "default",
+               extra: dict | None = None) -> tuple[dict, dict]:
     """(RaceSettings overrides, tables) of a variant under ``defaults`` (see ``--defaults``); ``drop =
-    "off"`` turns LLA-MPC's friction-drop detector off (``[lookback] drop_samples = 0``)."""
+    "off"`` turns LLA-MPC's friction-drop detector off (``[lookback] drop_samples = 0``); ``prior =
+    "paper"``: LLA-MPC's bank on the paper's prior with bank refinement (``--prior``); ``extra``:
+    tables merged into every noisy variant's (``--tables``)."""
     top, tables = {}, {}
+    if prior == "paper" and variant.startswith("lla"):
+        tables["bank"] = {"prior": "paper"}
+        tables["refine"] = {"enabled": True}
     if drop == "off" and variant.startswith("lla"):
         tables["lookback"] = {"drop_samples": 0}
     if defaults == "new":
@@ -61,6 +67,8 @@ def tables_for(defaults: str, variant: str, drop: str = "on") -> tuple[dict, dic
         tables["planner"] = {"reference": "min-curvature"}
     if not variant.endswith("clean"):
         tables["estimator"] = {"mode": "on" if variant.endswith("ekf") else "off"}
+        for name, table in (extra or {}).items():
+            tables[name] = {**tables.get(name, {}), **table}
     return top, tables
 
 
@@ -68,7 +76,8 @@ def one_race(job):
     from llampc.experiments.runner import RaceSettings, run_race
 
     track, scenario, variant, seed, a = job
-    top, tables = tables_for(a["defaults"], variant, a.get("drop", "on"))
+    top, tables = tables_for(a["defaults"], variant, a.get("drop", "on"), a.get("prior", "default"),
+                             a.get("tables"))
     noise = None if variant.endswith("clean") else list(LEVELS[a["level"]])
     settings = RaceSettings(track=TRACKS.get(track, track), controller=variant.split()[0], scenario=scenario,
                             laps=a["laps"], bank_size=a["bank_size"], seed=seed, state_noise=noise, **top)
@@ -88,7 +97,8 @@ def _mean(vals):
 
 def print_table(rows, a) -> None:
     print(f"# noise level {a.level} = [{', '.join(f'{v:.4g}' for v in LEVELS[a.level])}], defaults {a.defaults}, "
-          f"drop detector {getattr(a, 'drop', 'on')}, "
+          f"drop detector {getattr(a, 'drop', 'on')}, prior {getattr(a, 'prior', 'default')}, "
+          f"tables {json.dumps(getattr(a, 'tables', {}))}, "
           f"N = {a.bank_size}, {a.laps} laps, seeds {a.seeds}")
     print("# race = all laps [s] (mean over seeds); vs clean = excess over the noise-free Oracle; "
           "vs oracle = LLA over the Oracle with the same noise and estimator; off = off-track time mean/max [s]")
@@ -123,6 +133,10 @@ def main():
     ap.add_argument("--defaults", choices=("package", "today", "new"), default="package")
     ap.add_argument("--drop", choices=("on", "off"), default="on",
                     help="LLA-MPC's friction-drop detector (off: [lookback] drop_samples = 0, as before it existed)")
+    ap.add_argument("--prior", choices=("default", "paper"), default="default",
+                    help="LLA-MPC's bank prior: default, or paper ([bank] prior = 'paper' with [refine] enabled)")
+    ap.add_argument("--tables", type=json.loads, default={}, metavar="JSON",
+                    help='settings tables merged into every noisy variant\'s, e.g. \'{"estimator": {"adapt_steps": 5}}\'')
     ap.add_argument("--laps", type=int, default=3)
     ap.add_argument("--bank-size", type=int, default=20000)
     ap.add_argument("--jobs", type=int, default=1)
@@ -135,7 +149,8 @@ def main():
         a.seeds = sorted({r["seed"] for r in rows if r["variant"] != "oracle clean"})
         print_table(rows, a)
         return
-    args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size, "drop": a.drop}
+    args = {"defaults": a.defaults, "level": a.level, "laps": a.laps, "bank_size": a.bank_size, "drop": a.drop,
+            "prior": a.prior, "tables": a.tables}
     jobs = [(t, sc, v, sd, args) for t in a.tracks for sc in a.scenarios for v in a.variants
             for sd in (a.seeds[:1] if v == "oracle clean" else a.seeds)]
     t0 = time.perf_counter()
