@@ -19,12 +19,13 @@ Figures of its effect: benchmarks/README.md and ``benchmarks/noise_robustness.py
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import ConfigError
-from ..settings import one_of, setting, validate
+from ..settings import integer, one_of, setting, validate
 from ..vehicle import ORCA
 from ..vehicle.dynamics import dynamic_bicycle
 from ..vehicle.integrators import rk4
@@ -47,6 +48,10 @@ def _stds(v, n: int = 6):
     if len(v) != n or any(not math.isfinite(x) or x < 0 for x in v):
         return f"must be {n} finite standard deviations >= 0 for [x, y, psi, vx, vy, omega]"
     return None
+
+
+def _fraction(v):
+    return None if 0 < v < 1 else "must be in (0, 1)"
 
 
 def _zero_or_at_least_one(v):
@@ -76,6 +81,15 @@ class EstimatorSettings:
                                       "of a velocity component whose recent innovations are larger than the filter expects "
                                       "(a model gone wrong: a friction drop the controller has not caught yet); "
                                       "0 = a fixed process noise", check=_zero_or_at_least_one)
+
+    fall_window: int = setting(10, "friction-fall margin (only with the estimator running): steps over which the fall of "
+                                   "the controller's friction estimate from its highest value is measured; 0 = off",
+                               check=integer(0))
+    fall_threshold: float = setting(0.09, "friction-fall margin: a fall of more than this is taken for a sudden drop "
+                                          "still going on, and the planner plans on the estimate less the fall (its "
+                                          "speeds then lead the estimate's lag, as the look-back's drop detector does "
+                                          "without noise)", check=_fraction)
+    fall_cap: float = setting(0.15, "friction-fall margin: the most taken off the estimate", check=_fraction)
 
     def __post_init__(self):
         validate(self)
@@ -177,6 +191,49 @@ class StateEstimator:
             q[v:] = np.maximum(np.diag(self.Q)[ok][v:], c[v:] - (np.diag(S)[v:] - q[v:]))
             self._c[ok], self._q[ok] = c, q
         return x_new, 0.5 * (P + P.T)
+
+
+class FallMarginPlanner:
+    """A planner that, while the friction estimate falls fast, plans on the estimate less its fall.
+
+    Under observation noise LLA-MPC's drop detector stands down (its short window scatters) and
+    the look-back's estimate lags a sudden drop by up to ~0.2 for ~10 steps: the planner's speeds
+    stay those of the old friction into the next corner, where the car at the limit spins. When
+    the estimate passed to :meth:`reference` is more than ``threshold`` below its highest value
+    of the last ``window`` steps, the drop is taken to go on: the reference is planned on
+    ``mu - min(fall, cap)``. Everything else is the wrapped planner's. See benchmarks/README.md.
+    """
+
+    def __init__(self, planner, window: int, threshold: float, cap: float):
+        self.planner, self.threshold, self.cap = planner, float(threshold), float(cap)
+        self._recent = deque(maxlen=int(window))
+        self.active = False
+        """Whether the last reference was planned on a lowered friction."""
+
+    def reference(self, x, mu: float, *spread):
+        self._recent.append(float(mu))
+        fall = max(self._recent) - float(mu)
+        self.active = fall > self.threshold
+        if self.active:
+            mu = max(float(mu) - min(fall, self.cap), 0.5 * float(mu))
+        return self.planner.reference(x, mu, *spread)
+
+    def reset(self) -> None:
+        self._recent.clear()
+        self.active = False
+        self.planner.reset()
+
+    def __getattr__(self, name):
+        return getattr(self.planner, name)
+
+
+def with_fall_margin(controller, settings: EstimatorSettings) -> None:
+    """Give ``controller`` (a race with the estimator running) the friction-fall margin of ``settings``
+    (:class:`FallMarginPlanner`; nothing when ``fall_window`` is 0 or it has no planner)."""
+    planner = getattr(controller, "planner", None)
+    if settings.fall_window > 0 and planner is not None:
+        controller.planner = FallMarginPlanner(planner, settings.fall_window, settings.fall_threshold,
+                                               settings.fall_cap)
 
 
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:

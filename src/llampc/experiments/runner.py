@@ -515,7 +515,11 @@ class _Race:
 def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = False) -> _Race:
     """Check the settings, then load the track and plan it, and build the controller, the state
     estimator (``[estimator]``, :func:`~llampc.control.estimation.build_estimator`) and the plant."""
-    from ..control.estimation import EstimatorSettings, build_estimator
+    from ..control.estimation import (
+        EstimatorSettings,
+        build_estimator,
+        with_fall_margin,
+    )
     from ..control.factory import build_controller, planner_settings
     from ..simulation import (
         scenario_from_config,
@@ -557,6 +561,7 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     controller.reset(x0)
     if estimator is not None:
         controller.info = dict(getattr(controller, "info", {}), estimator=estimator.settings.model)
+        with_fall_margin(controller, estimator.settings)  # noisy races only: noise-free ones are unchanged
     return _Race(track, raceline, controller, sim, scenario, x0, estimator)
 
 
