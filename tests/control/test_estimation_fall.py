@@ -35,6 +35,7 @@ class Recorder:
 
 
 def planned(mus, window=10, threshold=0.09, cap=0.15):
+    """(the friction planned on, whether lowered) per step of the estimates ``mus``."""
     p = FallMarginPlanner(Recorder(), window, threshold, cap)
     active = []
     for mu in mus:
@@ -78,8 +79,10 @@ def test_the_spread_reset_and_attributes_go_to_the_wrapped_planner():
 def test_a_noisy_race_plans_through_a_sudden_drop_on_less_friction():
     s = dataclasses.replace(RACE, state_noise=NOISE)
     tables = {"scenario": DROP}
-    on = run_race(s, tables)
+    on = run_race(s, {**tables, "estimator": {"fall_window": 10}})
     off = run_race(s, {**tables, "estimator": {"fall_window": 0}})
+    default = run_race(s, tables)                                    # off by default
+    np.testing.assert_array_equal(default.trace["v_ref"], off.trace["v_ref"])
     t, ref_on, ref_off = on.trace["t"], on.trace["v_ref"], off.trace["v_ref"]
     before = t < 0.6
     np.testing.assert_array_equal(ref_on[before], ref_off[before])   # nothing changes before the drop
@@ -91,7 +94,7 @@ def test_a_noisy_race_plans_through_a_sudden_drop_on_less_friction():
 def test_no_noise_no_margin():
     s = dataclasses.replace(RACE, max_time=1.0)
     tables = {"scenario": DROP}
-    a, b = run_race(s, tables), run_race(s, {**tables, "estimator": {"fall_window": 0}})
+    a, b = run_race(s, tables), run_race(s, {**tables, "estimator": {"fall_window": 10}})
     for c in ("x", "y", "vx", "d", "delta", "v_ref"):
         np.testing.assert_array_equal(a.trace[c], b.trace[c])
 

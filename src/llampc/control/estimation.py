@@ -82,10 +82,12 @@ class EstimatorSettings:
                                       "(a model gone wrong: a friction drop the controller has not caught yet); "
                                       "0 = a fixed process noise", check=_zero_or_at_least_one)
 
-    fall_window: int = setting(10, "friction-fall margin (only with the estimator running): steps over which the fall of "
-                                   "the controller's friction estimate from its highest value is measured; 0 = off",
+    fall_window: int = setting(0, "friction-fall margin (only with the estimator running): steps over which the fall of "
+                                  "the controller's friction estimate from its highest value is measured; 0 = off "
+                                  "(the default: it moves spins rather than removing them, see benchmarks/README.md), "
+                                  "10 = the tuned window",
                                check=integer(0))
-    fall_threshold: float = setting(0.09, "friction-fall margin: a fall of more than this is taken for a sudden drop "
+    fall_threshold: float = setting(0.12, "friction-fall margin: a fall of more than this is taken for a sudden drop "
                                           "still going on, and the planner plans on the estimate less the fall (its "
                                           "speeds then lead the estimate's lag, as the look-back's drop detector does "
                                           "without noise)", check=_fraction)
