@@ -199,11 +199,13 @@ class FallMarginPlanner:
     """A planner that, while the friction estimate falls fast, plans on the estimate less its fall.
 
     Under observation noise LLA-MPC's drop detector stands down (its short window scatters) and
-    the look-back's estimate lags a sudden drop by up to ~0.2 for ~10 steps: the planner's speeds
-    stay those of the old friction into the next corner, where the car at the limit spins. When
+    the look-back's estimate lags a sudden drop: the planner's speeds stay those of the old
+    friction into the next corner, where the car at the limit may spin. When
     the estimate passed to :meth:`reference` is more than ``threshold`` below its highest value
     of the last ``window`` steps, the drop is taken to go on: the reference is planned on
-    ``mu - min(fall, cap)``. Everything else is the wrapped planner's. See benchmarks/README.md.
+    ``mu - min(fall, cap)`` (never below half of ``mu``). Everything else is the wrapped planner's.
+    Off by default (``fall_window = 0``): measured, it moves spins rather than removing them (see
+    benchmarks/README.md, "spins after a friction drop").
     """
 
     def __init__(self, planner, window: int, threshold: float, cap: float):
@@ -213,6 +215,7 @@ class FallMarginPlanner:
         """Whether the last reference was planned on a lowered friction."""
 
     def reference(self, x, mu: float, *spread):
+        """The wrapped planner's reference at ``mu``, or at ``mu`` less its fall while it falls fast."""
         self._recent.append(float(mu))
         fall = max(self._recent) - float(mu)
         self.active = fall > self.threshold
@@ -221,11 +224,14 @@ class FallMarginPlanner:
         return self.planner.reference(x, mu, *spread)
 
     def reset(self) -> None:
+        """Forget the recent estimates (and reset the wrapped planner)."""
         self._recent.clear()
         self.active = False
         self.planner.reset()
 
     def __getattr__(self, name):
+        if name == "planner":  # not set yet (a copy being made): no recursion
+            raise AttributeError(name)
         return getattr(self.planner, name)
 
 
