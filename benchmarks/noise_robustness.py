@@ -27,6 +27,7 @@ Usage::
     python benchmarks/noise_robustness.py --tracks ethz --scenarios paper-exp2 --seeds 0 --defaults today
     python benchmarks/noise_robustness.py --json rows.json --jobs 2
     python benchmarks/noise_robustness.py --level orca --drop off --variants "lla ekf"   # without the detector
+    python benchmarks/noise_robustness.py --level orca --prior paper --tables '{"estimator": {"fall_window": 10}}'
 """
 
 from __future__ import annotations
