@@ -515,11 +515,7 @@ class _Race:
 def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = False) -> _Race:
     """Check the settings, then load the track and plan it, and build the controller, the state
     estimator (``[estimator]``, :func:`~llampc.control.estimation.build_estimator`) and the plant."""
-    from ..control.estimation import (
-        EstimatorSettings,
-        build_estimator,
-        with_fall_margin,
-    )
+    from ..control import estimation
     from ..control.factory import build_controller, planner_settings
     from ..simulation import (
         scenario_from_config,
@@ -546,8 +542,8 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     else:
         schedule = scenario_from_name(settings.scenario, track.name)
         scenario = settings.scenario
-    estimator = build_estimator(from_mapping(EstimatorSettings, tables.get("estimator", {}), where="[estimator]"),
-                                settings.state_noise, settings.dt)
+    estimator = estimation.build_estimator(from_mapping(estimation.EstimatorSettings, tables.get("estimator", {}),
+                                                        where="[estimator]"), settings.state_noise, settings.dt)
     psettings = planner_settings(settings, tables)
     raceline, library = _plan(settings, tables, track, vehicle, progress)
     controller = build_controller(settings, tables, track, raceline, library, vehicle=vehicle)
@@ -561,7 +557,7 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     controller.reset(x0)
     if estimator is not None:
         controller.info = dict(getattr(controller, "info", {}), estimator=estimator.settings.model)
-        with_fall_margin(controller, estimator.settings)  # noisy races only: noise-free ones are unchanged
+        estimation.with_fall_margin(controller, estimator.settings)  # noisy races only: noise-free ones are unchanged
     return _Race(track, raceline, controller, sim, scenario, x0, estimator)
 
 
