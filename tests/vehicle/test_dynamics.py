@@ -5,6 +5,7 @@ from scipy.optimize import fsolve
 
 from llampc.vehicle import MODELS, ORCA, G, get_model, rk4
 from llampc.vehicle.dynamics import NUMPY_OPS, V_SLIP_MIN, casadi_ops
+from llampc.vehicle.presets import FULLSIZE
 
 
 def random_batch(rng, n):
@@ -15,17 +16,26 @@ def random_batch(rng, n):
     return x, u, theta
 
 
+def test_every_structure_is_registered():
+    assert set(MODELS) == {"dynamic", "kinematic", "ellipse", "stiffness"}
+
+
 @pytest.mark.parametrize("name", list(MODELS))
-def test_numpy_and_casadi_agree(name):
+@pytest.mark.parametrize("car", [ORCA, FULLSIZE], ids=["orca", "fullsize"])
+def test_numpy_and_casadi_agree(name, car):
     rng = np.random.default_rng(0)
     model = get_model(name)
-    f = model.casadi_function(ORCA.fixed)
+    f = model.casadi_function(car.fixed)
     x, u, theta = random_batch(rng, 200)
-    batch = model.numpy(x, u, theta, ORCA.fixed)
+    if car is FULLSIZE:  # the full-size car's speeds and parameters
+        x[:, 3:5] *= 10.0
+        theta = theta / np.asarray(ORCA.theta) * np.asarray(FULLSIZE.theta)
+    batch = model.numpy(x, u, theta, car.fixed)
     sym = np.array(f.map(200)(x.T, u.T, theta.T)).T
     assert np.max(np.abs(batch - sym) / (1 + np.abs(batch))) < 1e-9
     for i in range(5):  # single-state calls broadcast the same way
-        np.testing.assert_allclose(model.numpy(x[i], u[i], theta[i], ORCA.fixed), batch[i], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(model.numpy(x[i], u[i], theta[i], car.fixed), batch[i], rtol=0,
+                                   atol=1e-12 * (1 + np.abs(batch[i]).max()))
 
 
 def test_bank_broadcast_one_state_many_models():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from llampc.vehicle import MODELS, ORCA, get_model, rk4
+from llampc.vehicle import ORCA, get_model, rk4
 from llampc.vehicle.dynamics import G
 from llampc.vehicle.presets import FULLSIZE
 
@@ -18,14 +18,6 @@ def _same_stiffness(p):
     th[0] *= th[4] / (p.m * G * p.lr / L)
     th[1] *= th[5] / (p.m * G * p.lf / L)
     return th
-
-
-def test_registered_and_numpy_equals_casadi():
-    assert "ellipse" in MODELS
-    f = ELL.casadi_function(FULLSIZE.fixed)
-    for u in ([0.5, 0.05], [-0.6, -0.1], [0.0, 0.0]):
-        np.testing.assert_allclose(np.asarray(f(X, u, FULLSIZE.theta)).ravel(),
-                                   ELL.numpy(X, u, FULLSIZE.theta, FULLSIZE.fixed), rtol=1e-12, atol=1e-9)
 
 
 def test_without_longitudinal_force_it_is_the_dynamic_model():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from llampc.vehicle import MODELS, get_model
+from llampc.vehicle import get_model
 from llampc.vehicle.dynamics import G
 from llampc.vehicle.presets import FULLSIZE
 
@@ -18,14 +18,6 @@ def _dynamic_theta(p):
     th[0] *= (p.m * G * p.lr / L) / th[4]
     th[1] *= (p.m * G * p.lf / L) / th[5]
     return th
-
-
-def test_registered_and_numpy_equals_casadi():
-    assert "stiffness" in MODELS
-    f = STF.casadi_function(FULLSIZE.fixed)
-    for u in ([0.5, 0.05], [-0.6, -0.1], [0.0, 0.0]):
-        np.testing.assert_allclose(np.asarray(f(X, u, FULLSIZE.theta)).ravel(),
-                                   STF.numpy(X, u, FULLSIZE.theta, FULLSIZE.fixed), rtol=1e-12, atol=1e-9)
 
 
 @pytest.mark.parametrize("friction", [1.0, 0.6])
