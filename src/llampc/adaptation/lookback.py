@@ -461,9 +461,12 @@ class LookBack:
         Costs ``O(m N)``: the short window of :class:`~llampc.adaptation.friction.DropDetector`."""
         check_value("LookBack.recent_errors: m", m, integer(1))
         m = min(int(m), self.window, self.count)
-        out = np.zeros(self.bank.n, np.float64)
-        for i in range(m):
-            out += self._ring[(self._pos - 1 - i) % self.window]
+        rows = [(self._pos - 1 - i) % self.window for i in range(m)]
+        if m < 2:  # (float64 sums in the same order as a zero-started loop: bit for bit the same)
+            return self._ring[rows[0]].astype(np.float64) if m else np.zeros(self.bank.n, np.float64)
+        out = np.add(self._ring[rows[0]], self._ring[rows[1]], dtype=np.float64)  # one pass, no zeroed buffer
+        for r in rows[2:]:
+            out += self._ring[r]
         return out
 
     def recent_best_k(self, k: int, m: int) -> np.ndarray:
