@@ -87,24 +87,32 @@ def dynamic_bicycle_forces(x, u, theta, consts, ops=NUMPY_OPS):
     return Frx, Ffy, Fry, alpha_f, alpha_r
 
 
-def bicycle_rhs(x, u, Frx, Ffy, Fry, consts, ops=NUMPY_OPS):
+def bicycle_rhs(x, u, Frx, Ffy, Fry, consts, ops=NUMPY_OPS, Ffx=None):
     """The six rigid-body equations of the bicycle model given the forces ``Frx, Ffy, Fry`` [N].
 
     ``xdot = [vx cos psi - vy sin psi, vx sin psi + vy cos psi, omega,
     (Frx - Ffy sin delta)/m + vy omega, (Fry + Ffy cos delta)/m - vx omega,
     (Ffy lf cos delta - Fry lr)/Iz]``. Any tire model (Pacejka, a learned one) plugs in here.
+    ``Ffx``: a longitudinal force of the front wheel [N] (wheel frame, e.g. braking), turned with it
+    (None: no such force, and the equations above exactly).
     """
     _, _, psi, vx, vy, omega = _split(x, NX)
     _, delta = _split(u, NU)
     lf, lr, m, Iz, _, _ = _split(consts, 6)
     cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
+    if Ffx is None:
+        ax, ay, yaw = (Frx - Ffy * sdel) / m, (Fry + Ffy * cdel) / m, (Ffy * lf * cdel - Fry * lr) / Iz
+    else:
+        ax = (Frx + Ffx * cdel - Ffy * sdel) / m
+        ay = (Fry + Ffx * sdel + Ffy * cdel) / m
+        yaw = ((Ffy * cdel + Ffx * sdel) * lf - Fry * lr) / Iz
     return ops.stack([
         vx * cpsi - vy * spsi,
         vx * spsi + vy * cpsi,
         omega,
-        (Frx - Ffy * sdel) / m + vy * omega,
-        (Fry + Ffy * cdel) / m - vx * omega,
-        (Ffy * lf * cdel - Fry * lr) / Iz,
+        ax + vy * omega,
+        ay - vx * omega,
+        yaw,
     ])
 
 
@@ -191,18 +199,7 @@ def ellipse_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
     peak ``D`` (friction) leaves the linear range as it is, as on the road.
     """
     Ffx, Frx, Ffy, Fry = ellipse_bicycle_forces(x, u, theta, consts, ops)
-    _, _, psi, vx, vy, omega = _split(x, NX)
-    _, delta = _split(u, NU)
-    lf, lr, m, Iz, _, _ = _split(consts, 6)
-    cpsi, spsi, cdel, sdel = ops.cos(psi), ops.sin(psi), ops.cos(delta), ops.sin(delta)
-    return ops.stack([
-        vx * cpsi - vy * spsi,
-        vx * spsi + vy * cpsi,
-        omega,
-        (Frx + Ffx * cdel - Ffy * sdel) / m + vy * omega,
-        (Fry + Ffx * sdel + Ffy * cdel) / m - vx * omega,
-        ((Ffy * cdel + Ffx * sdel) * lf - Fry * lr) / Iz,
-    ])
+    return bicycle_rhs(x, u, Frx, Ffy, Fry, consts, ops, Ffx=Ffx)
 
 
 def stiffness_bicycle(x, u, theta, consts, ops=NUMPY_OPS):
