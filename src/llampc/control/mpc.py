@@ -112,6 +112,20 @@ class MPCSettings:
                                "accuracy", check=non_negative)
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)
+    rti_max_iter: int = setting(1, "'rti' only: most Gauss-Newton steps per sample. Steps after the first are "
+                                "full steps (no line search), re-linearised at the last step's solution "
+                                "and warm-started from it; a failed one keeps the last solution. 1 = the "
+                                "classic real-time iteration", check=positive)
+    rti_reiterate_tol: float = setting(0.0, "'rti' with rti_max_iter > 1: take a further step only while the "
+                                       "last one moved more than this (see rti_reiterate_on); 0 = always "
+                                       "take rti_max_iter steps", check=non_negative)
+    rti_reiterate_on: str = setting("u0", "what rti_reiterate_tol measures of the last step: 'u0' = max "
+                                    "|change| of the applied input u_0 (duty cycle, steering [rad]), 'step' "
+                                    "= the step's inf-norm over all decision variables (scaled units)",
+                                    check=one_of("u0", "step"))
+    rti_step: str = setting("full", "'rti' with rti_max_iter > 1: the steps after the first: 'full' (no line "
+                            "search), 'half' (half the step) or 'merit' (the 'sqp' line search on the L1 merit)",
+                            check=one_of("full", "half", "merit"))
     sqp_max_iter: int = setting(50, "most SQP iterations for solver 'sqp'", check=positive)
     sqp_tol: float = setting(1e-6, "'sqp' stops when max |w_new - w| <= sqp_tol (scaled units)", check=positive)
     sqp_merit_mu: float = setting(1e3, "weight of the constraint violation in the L1 merit function "
@@ -329,6 +343,9 @@ class NMPC:
         self.limits = limits
         self.failures = 0
         self.qp_retries = 0
+        self.rti_extra_failures = 0
+        """How often a Gauss-Newton step after the first ('rti', ``rti_max_iter > 1``) failed and the
+        last step's solution was kept."""
         """How often the fast QP solve failed and HPIPM's robust mode was tried."""
         self.qp_iterations = 0
         """Interior-point iterations of the last QP solve ('rti'/'sqp'; 0 before)."""
@@ -390,10 +407,13 @@ class NMPC:
         self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
         self._qk = np.repeat(np.asarray(pb.q_stage[1:], float), 2)   # weights of |ref_k|^2 in the constant
         self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
+        self._jit_iter_job = None               # a compile of the builder at any w ('rti' extra steps)
         if s.jit and s.solver == "rti":
             self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
             self.jit_status = "compiling"
             self._poll_jit()
+            if s.rti_max_iter > 1:
+                self._jit_iter_job = jit_compile(self._qp_iter, wait=not s.jit_background)
 
     def _make_conic(self, name, qp, ng_stage, robust: bool):
         """HPIPM with the stage structure for the 'rti'/'sqp' QPs: as the settings say, or in its
@@ -535,7 +555,10 @@ class NMPC:
         if not ok:
             return w, False, f"qp failed: hpipm status {qst}", 1, np.nan
         x = np.asarray(x_new.full(), float).reshape(-1)
-        return x, True, "rti", 1, self._rti_cost(x, qp_cost, np.asarray(w.full(), float).reshape(-1), P)
+        w = np.asarray(w.full(), float).reshape(-1)
+        if self.settings.rti_max_iter > 1:
+            return self._rti_more(x, qp_cost, w, xu, P)
+        return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
 
     def _rti_warm(self, xu, P):
         """One Gauss-Newton step at the shifted previous solution, on the bound numpy buffers."""
@@ -554,6 +577,8 @@ class NMPC:
         w = self._out_shift[0]
         if st["success"]:
             x = self._out_qp[0].copy()
+            if self.settings.rti_max_iter > 1:
+                return self._rti_more(x, float(self._out_qp[1][0]), w.copy(), xu, P)
             return x, True, "rti", 1, self._rti_cost(x, float(self._out_qp[1][0]), w, P)
         # the fast solve failed: HPIPM's robust mode once, on the same data (DM path, rare)
         import casadi as ca
@@ -566,6 +591,59 @@ class NMPC:
             return w, False, f"qp failed: hpipm status {qst}", 1, np.nan
         x = np.asarray(x.full(), float).reshape(-1)
         return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
+
+    def _rti_more(self, x, qp_cost: float, w, xu, P):
+        """Further full Gauss-Newton steps after the first (``[mpc] rti_max_iter``), each re-linearised
+        at the last solution ``x`` (linearised at ``w``), its QP's interior point warm-started from
+        ``x`` (HPIPM's warm start is primal only), while the last step moved more than
+        ``rti_reiterate_tol``. A failed or non-finite step keeps ``x`` (counted in
+        :attr:`NMPC.rti_extra_failures`). Returns what :meth:`_solve_rti` returns."""
+        s = self.settings
+        it = 1
+        while it < s.rti_max_iter and self._rti_moved(x, w) > s.rti_reiterate_tol:
+            g, A, lba, uba, lbx, ubx = self._qp_iter_fn().call([x, xu, P])
+            out = self._conic.call([self._H, g, A, lba, uba, lbx, ubx, x, *self._lam0])
+            st = self._conic.stats()
+            self.qp_iterations += int(st.get("iter_count", 0))
+            x_new = np.asarray(out[0].full(), float).reshape(-1)
+            if not st["success"] or not np.all(np.isfinite(x_new)):
+                self.rti_extra_failures += 1
+                break
+            it += 1
+            if s.rti_step == "full":
+                w, x, qp_cost = x, x_new, float(out[1])
+            else:       # a shortened step: its cost is not the QP's, evaluated at the end
+                w, x, qp_cost = x, self._shortened(x, x_new, P), np.nan
+        cost = self._rti_cost(x, qp_cost, w, P) if np.isfinite(qp_cost) else float(self._f_J.call([x, P])[0])
+        return x, True, "rti", it, cost
+
+    def _shortened(self, x, x_new, P):
+        """The step ``x -> x_new`` halved (``rti_step = 'half'``) or line-searched (``'merit'``)."""
+        if self.settings.rti_step == "half":
+            return x + 0.5 * (x_new - x)
+        return np.asarray(self._line_search(x, x_new - x, P), float).reshape(-1)
+
+    def _rti_moved(self, x, w) -> float:
+        """How far the step ``w -> x`` moved, as ``[mpc] rti_reiterate_on`` says (0 tolerance: inf)."""
+        s = self.settings
+        if s.rti_reiterate_tol <= 0:
+            return np.inf
+        if s.rti_reiterate_on == "u0":
+            sl = slice(NZ + NV + NX, 2 * NZ + NV)         # u_0 = the inputs of z_1
+            return float(np.max(np.abs(x[sl] - w[sl])))
+        return float(np.max(np.abs(x - w)))
+
+    def _qp_iter_fn(self):
+        """The QP builder at any ``w`` (compiled once its JIT compile is done, else interpreted)."""
+        job = self._jit_iter_job
+        if job is not None and job.done():
+            self._jit_iter_job = None
+            g, status = job.load()
+            if g is not None:
+                g, status = self._verified(self._qp_iter, g, status)
+            if g is not None:
+                self._qp_iter = g
+        return self._qp_iter
 
     def _bind_rti_buffers(self) -> None:
         """Bind preallocated numpy arrays to the QP builder and the QP solver (``casadi.Function.buffer``):
