@@ -512,3 +512,117 @@ def test_friction_scaled_predicts_with_the_nominal_shape_at_the_given_friction()
     assert np.max(np.abs(a.x - c.x)) > 1e-3
     with pytest.raises(LlampcInputError, match="friction_scaled"):
         friction_scaled(None, ORCA.theta)
+
+
+# -- adaptive real-time iteration (rti_max_iter) -------------------------------------------------
+def test_adaptive_rti_options_are_validated():
+    for bad in ({"rti_max_iter": 0}, {"rti_reiterate_tol": -0.1}, {"rti_step": "quarter"},
+                {"rti_reiterate_on": "cost"}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            MPCSettings(**bad)
+    s = MPCSettings()
+    assert (s.rti_max_iter, s.rti_reiterate_tol, s.rti_step) == (1, 0.0, "full")   # the classic RTI
+
+
+def test_one_rti_iteration_or_a_trigger_that_never_fires_is_the_classic_step_exactly():
+    base = _circle_steps(NMPC(MPCSettings(solver="rti")), 12)
+    one = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=1, rti_step="half", rti_reiterate_tol=0.5)), 12)
+    never = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=3, rti_reiterate_tol=1e9)), 12)
+    for a, b, c in zip(base, one, never, strict=True):
+        for r in (b, c):
+            np.testing.assert_array_equal(r.u, a.u)
+            np.testing.assert_array_equal(r.x, a.x)
+            assert r.cost == a.cost and r.iterations == 1
+
+
+def _distance_to_converged(settings, x0, u_prev, ref, bnd, converged, warm=False):
+    """How far ``settings``' plan is from ``converged``: its objective's distance (a Gauss-Newton
+    iterate off the dynamics' manifold has a lower one); ``warm``: the second solve of the same
+    data (the warm-started step on the buffers, from the first solution shifted)."""
+    nmpc = NMPC(settings)
+    r = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    if warm:
+        r = nmpc.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert r.success
+    return abs(r.cost - converged.cost), r
+
+
+@pytest.mark.parametrize("step,warm", [("full", False), ("half", False), ("merit", False), ("full", True),
+                                       ("half", True)])
+def test_more_rti_iterations_move_the_plan_towards_the_converged_solution(step, warm):
+    """From the forward simulation (the first step) or the shifted first solution (a warm step) one
+    Gauss-Newton step is far from the converged solution (IPOPT's); every further step of the same
+    sample must bring the plan closer to it."""
+    h = 8
+    x0, u_prev, ref, bnd = fixed_problem(h)
+    conv = NMPC(MPCSettings(horizon=h, solver="ipopt")).solve(x0, u_prev, ref, bnd, ORCA.theta)
+    assert conv.success
+    errs, iters = [], []
+    for n in (1, 2, 3):
+        e, r = _distance_to_converged(MPCSettings(horizon=h, solver="rti", hpipm_tol=0, rti_max_iter=n,
+                                                  rti_step=step), x0, u_prev, ref, bnd, conv, warm)
+        errs.append(e)
+        iters.append(r.iterations)
+    assert iters == [1, 2, 3]
+    assert errs[0] > 1e-3                                   # the single step is not converged here
+    assert all(b < a for a, b in zip(errs, errs[1:], strict=False)), errs
+    assert errs[-1] < 0.5 * errs[0]
+
+
+def test_adaptive_rti_reiterates_only_where_the_first_step_moved_the_input():
+    """The trigger: with a tolerance between the small moves of a settled circle and the large
+    ones of the start, only the first steps take a second iteration."""
+    rs = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=2, rti_reiterate_tol=0.01)), 40)
+    iters = np.array([r.iterations for r in rs])
+    assert iters[0] == 2 and np.all(iters[-10:] == 1)
+    step = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=2, rti_reiterate_tol=1e-12,
+                                          rti_reiterate_on="step")), 5)
+    assert all(r.iterations == 2 for r in step)
+
+
+class _FailingAfterFirst:
+    """The fast HPIPM solver whose fresh buffers (one per QP solve, :meth:`NMPC._bind_qp`) report
+    failure from the second on: the first, warm-started step succeeds, every step after it fails."""
+
+    def __init__(self, conic):
+        self.conic, self.buffers = conic, 0
+
+    def buffer(self):
+        fb, run = self.conic.buffer()
+        self.buffers += 1
+        return (fb if self.buffers == 1 else _FailedStats(fb)), run
+
+    def __getattr__(self, name):
+        return getattr(self.conic, name)
+
+
+class _FailedStats:
+    def __init__(self, fb):
+        self.fb = fb
+
+    def stats(self):
+        return {**self.fb.stats(), "success": False}
+
+    def __getattr__(self, name):
+        return getattr(self.fb, name)
+
+
+def test_a_failed_extra_rti_iteration_keeps_the_first_steps_solution():
+    """Only the QPs after the first may fail: no public way makes them fail alone, so the private
+    solver is wrapped (and the warm start copied, so that both controllers solve the same QP)."""
+    x0, u_prev, ref, bnd = fixed_problem()
+    a = NMPC(MPCSettings(solver="rti"))
+    b = NMPC(MPCSettings(solver="rti", rti_max_iter=3))
+    ra0 = a.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    b.solve(x0, u_prev, ref, bnd, ORCA.theta)
+    b._prev_w = np.asarray(a._prev_w).copy()
+    b._conic = _FailingAfterFirst(b._conic)
+    b._in_shift = None                              # rebind the buffers to the wrapped solver
+    ra = a.solve(ra0.x[1], ra0.u[0], ref, bnd, ORCA.theta)
+    rb = b.solve(ra0.x[1], ra0.u[0], ref, bnd, ORCA.theta)
+    assert b._conic.buffers == 2                    # the first step, then one failed extra step
+    assert rb.success and rb.fallback == "none" and rb.iterations == 1
+    assert b.rti_extra_failures == 1 and b.failures == 0
+    np.testing.assert_array_equal(rb.u, ra.u)
+    np.testing.assert_array_equal(rb.x, ra.x)
+    assert rb.cost == ra.cost

@@ -408,6 +408,7 @@ class NMPC:
         self._qk = np.repeat(np.asarray(pb.q_stage[1:], float), 2)   # weights of |ref_k|^2 in the constant
         self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
         self._jit_iter_job = None               # a compile of the builder at any w ('rti' extra steps)
+        self._fb_iter = None                    # its buffer, bound at the first extra warm step
         if s.jit and s.solver == "rti":
             self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
             self.jit_status = "compiling"
@@ -601,21 +602,41 @@ class NMPC:
         s = self.settings
         it = 1
         while it < s.rti_max_iter and self._rti_moved(x, w) > s.rti_reiterate_tol:
-            g, A, lba, uba, lbx, ubx = self._qp_iter_fn().call([x, xu, P])
-            out = self._conic.call([self._H, g, A, lba, uba, lbx, ubx, x, *self._lam0])
-            st = self._conic.stats()
+            x_new, new_cost, st = self._extra_qp(x, xu, P)
             self.qp_iterations += int(st.get("iter_count", 0))
-            x_new = np.asarray(out[0].full(), float).reshape(-1)
             if not st["success"] or not np.all(np.isfinite(x_new)):
                 self.rti_extra_failures += 1
                 break
             it += 1
             if s.rti_step == "full":
-                w, x, qp_cost = x, x_new, float(out[1])
+                w, x, qp_cost = x, x_new, new_cost
             else:       # a shortened step: its cost is not the QP's, evaluated at the end
                 w, x, qp_cost = x, self._shortened(x, x_new, P), np.nan
         cost = self._rti_cost(x, qp_cost, w, P) if np.isfinite(qp_cost) else float(self._f_J.call([x, P])[0])
         return x, True, "rti", it, cost
+
+    def _extra_qp(self, x, xu, P):
+        """``(solution, qp_cost, HPIPM's stats)`` of the QP linearised at ``x`` (a step after the
+        first): on the bound numpy buffers (the builder's outputs are the first step's QP inputs),
+        or CasADi's DM path before they are bound (the first step of a race)."""
+        f = self._qp_iter_fn()
+        if self._in_shift is None:
+            g, A, lba, uba, lbx, ubx = f.call([x, xu, P])
+            out = self._conic.call([self._H, g, A, lba, uba, lbx, ubx, x, *self._lam0])
+            return np.asarray(out[0].full(), float).reshape(-1), float(out[1]), self._conic.stats()
+        if self._fb_iter is None:
+            self._fb_iter, self._run_iter = f.buffer()
+            for i, a in enumerate((self._out_shift[0], self._in_shift[1], self._in_shift[2])):
+                self._fb_iter.set_arg(i, memoryview(a))
+            for i, a in enumerate(self._out_shift[1:]):
+                self._fb_iter.set_res(i, memoryview(a))
+        np.copyto(self._out_shift[0], x)          # the linearisation point, also the QP's x0
+        np.copyto(self._in_shift[1], xu)
+        np.copyto(self._in_shift[2], P)
+        self._run_iter()
+        self._bind_qp()
+        self._run_qp()
+        return self._out_qp[0].copy(), float(self._out_qp[1][0]), self._fb_qp.stats()
 
     def _shortened(self, x, x_new, P):
         """The step ``x -> x_new`` halved (``rti_step = 'half'``) or line-searched (``'merit'``)."""
@@ -642,7 +663,7 @@ class NMPC:
             if g is not None:
                 g, status = self._verified(self._qp_iter, g, status)
             if g is not None:
-                self._qp_iter = g
+                self._qp_iter, self._fb_iter = g, None     # rebind the buffers to the compiled builder
         return self._qp_iter
 
     def _bind_rti_buffers(self) -> None:
@@ -651,6 +672,7 @@ class NMPC:
         benchmarks/README.md). Every input and output has its own array (no aliasing between a
         function's inputs and outputs); the builder's outputs are the solver's inputs."""
         f, c = self._qp_shift, self._conic
+        self._fb_iter = None                      # the extra steps' builder: bound again to the new arrays
         self._fb_shift, self._run_shift = f.buffer()
         self._in_shift = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]     # w_prev, xu, P
         self._out_shift = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]  # w, g, A, lba, uba, lbx, ubx
