@@ -33,7 +33,13 @@ Solvers (:attr:`MPCSettings.solver`):
   both run on preallocated numpy buffers (``casadi.Function.buffer``: no numpy <-> DM conversion)
   with the same results as CasADi's ``call``. The first step, and the one after a failure, starts
   from a forward simulation instead. ``benchmarks/README.md`` has the figures and what else was
-  tried;
+  tried. With :attr:`MPCSettings.rti_max_iter` > 1 (adaptive RTI, off by default) further steps
+  follow in the same sample, each re-linearised at the last solution with the QP builder at any
+  ``w`` (JIT-compiled like the first) and HPIPM warm-started from it, while the last step moved
+  more than :attr:`MPCSettings.rti_reiterate_tol`; full steps can cycle between two plans where the
+  linearisation is poor (the steering then chatters at its rate bound), so
+  :attr:`MPCSettings.rti_step` can halve them or line-search them (benchmarks/README.md,
+  "Adaptive real-time iteration");
 * ``"sqp"``: the same step iterated until the step is below :attr:`MPCSettings.sqp_tol`;
 * ``"ipopt"``: reference path, IPOPT with the exact Hessian, converged.
 """
