@@ -119,9 +119,9 @@ class MPCSettings:
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)
     rti_max_iter: int = setting(1, "'rti' only: most Gauss-Newton steps per sample. Steps after the first are "
-                                "full steps (no line search), re-linearised at the last step's solution "
-                                "and warm-started from it; a failed one keeps the last solution. 1 = the "
-                                "classic real-time iteration", check=positive)
+                                "re-linearised at the last step's solution and warm-started from it (their "
+                                "length: rti_step); a failed one keeps the last solution. 1 = the classic "
+                                "real-time iteration", check=positive)
     rti_reiterate_tol: float = setting(0.0, "'rti' with rti_max_iter > 1: take a further step only while the "
                                        "last one moved more than this (see rti_reiterate_on); 0 = always "
                                        "take rti_max_iter steps", check=non_negative)
@@ -349,12 +349,13 @@ class NMPC:
         self.limits = limits
         self.failures = 0
         self.qp_retries = 0
+        """How often the fast QP solve failed and HPIPM's robust mode was tried."""
         self.rti_extra_failures = 0
         """How often a Gauss-Newton step after the first ('rti', ``rti_max_iter > 1``) failed and the
         last step's solution was kept."""
-        """How often the fast QP solve failed and HPIPM's robust mode was tried."""
         self.qp_iterations = 0
-        """Interior-point iterations of the last QP solve ('rti'/'sqp'; 0 before)."""
+        """Interior-point iterations of the last QP solve ('rti'/'sqp'; 0 before; 'rti' with
+        ``rti_max_iter > 1``: of all the QPs of the last call)."""
         self.jit_status = "off"
         """'off' | 'compiling' (on the JIT thread; interpreted until then) | 'compiled' | 'cached'
         (the QP builder runs compiled) | why it fell back to the interpreted builder."""
@@ -600,7 +601,7 @@ class NMPC:
         return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
 
     def _rti_more(self, x, qp_cost: float, w, xu, P):
-        """Further full Gauss-Newton steps after the first (``[mpc] rti_max_iter``), each re-linearised
+        """Further Gauss-Newton steps after the first (``[mpc] rti_max_iter``, ``rti_step``), each re-linearised
         at the last solution ``x`` (linearised at ``w``), its QP's interior point warm-started from
         ``x`` (HPIPM's warm start is primal only), while the last step moved more than
         ``rti_reiterate_tol``. A failed or non-finite step keeps ``x`` (counted in
