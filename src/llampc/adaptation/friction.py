@@ -117,16 +117,20 @@ class DropDetector:
     NOISE_LIMIT = 2.0
     """The detector acts only while its bar is at most this many times its floor."""
 
-    def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0):
+    def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
+                 noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0):
         check_value("DropDetector window", window, integer(0))
         check_value("DropDetector hold", hold, integer(1))
         check_value("DropDetector K", K, integer(1))
-        for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0")):
+        check_value("DropDetector noise_window", noise_window, integer(0))
+        for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0"), ("noise_k", noise_k, ">= 0"),
+                               ("noise_h", noise_h, "> 0")):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             if not (ok and (v > 0 or (v == 0 and least == ">= 0"))):
                 raise LlampcInputError(f"DropDetector {name} must be finite and {least}, got {v!r}")
         self.window, self.threshold, self.hold = int(window), float(threshold), int(hold)
         self.K, self.z = int(K), float(z)
+        self.noise_window, self.noise_k, self.noise_h = int(noise_window), float(noise_k), float(noise_h)
         self.reset()
 
     @classmethod
@@ -137,7 +141,9 @@ class DropDetector:
         m = int(getattr(s, "drop_samples", 0))
         if m <= 0 or m >= lookback.window:
             return None
-        return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z)
+        mn = int(getattr(s, "drop_noise_samples", 0))
+        return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
+                   getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0))
 
     def reset(self) -> None:
         """No detection seen."""
@@ -151,6 +157,14 @@ class DropDetector:
         self._mu_hold = math.inf
         self._ms: float | None = None  # running mean square of the gap
         self._seen = 0  # gaps seen
+        self.noisy = False
+        """Whether the noise test runs (latched once the bar has risen above its noise limit)."""
+        self.mu_noise = float("nan")
+        """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
+        self.cusum = 0.0
+        """The noise test's cumulative sum of normalised gaps (a drop is detected above ``noise_h``)."""
+        self._ms_n: float | None = None  # running mean square of the noise test's gap
+        self._seen_n = 0
 
     @property
     def gap_threshold(self) -> float:
@@ -181,9 +195,41 @@ class DropDetector:
                 self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
             self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
+            if self.noise_window > 0 and not self.noisy:
+                self.noisy = self._seen > self.WARMUP and bar > self.NOISE_LIMIT * self.threshold
+            if self.noisy:
+                self._noise_test(lookback, estimator)
         self.active = self._left > 0
         if self.active:
             self._left -= 1
             self._mu_hold = min(self._mu_hold, estimator.mu)
             estimator.mu = self._mu_hold
         return estimator.mu
+
+    def _noise_test(self, lookback, estimator: FrictionEstimator) -> None:
+        """The test under observation noise (once :attr:`noisy`): a one-sided CUSUM of the gap between
+        the full window's mean mu and that of the last ``noise_window`` samples, in units of its running
+        RMS, ``S = max(0, S + gap / rms - noise_k)``; above ``noise_h`` a drop is detected and held as
+        by the noise-free test, at the short window's estimate. A longer short window scatters less,
+        and a drop's gaps persist over steps where the scatter's do not."""
+        idx = lookback.recent_best_k(self.K, self.noise_window)
+        if not idx.size:
+            return
+        mu = lookback.bank.mu.take(idx)
+        self.mu_noise = float(np.add.reduce(mu) / mu.size)
+        gap = estimator.mu_bar - self.mu_noise
+        self._seen_n += 1
+        if self._seen_n > self.WARMUP:  # the RMS has settled
+            rms = max(math.sqrt(self._ms_n), 1e-9)
+            self.cusum = min(2.0 * self.noise_h, max(0.0, self.cusum + gap / rms - self.noise_k))
+            if self.cusum > self.noise_h:
+                if self._left == 0:
+                    self._mu_hold = math.inf
+                self._left = self.hold
+                self.detections += 1
+                self._mu_hold = min(self._mu_hold, self.mu_noise + rms)  # less the short window's scatter
+        if self._ms_n is not None:
+            g2 = min(gap * gap, 9.0 * self._ms_n)  # winsorised at 3 RMS
+        else:
+            g2 = gap * gap
+        self._ms_n = g2 if self._ms_n is None else self._ms_n + self.RMS_RATE * (g2 - self._ms_n)

@@ -93,6 +93,16 @@ DEFAULT_DROP_HOLD = 10
 """Steps a detection holds the conservative estimate (the full window ``W``: by then it holds only
 samples after the drop)."""
 
+DEFAULT_DROP_NOISE_SAMPLES = 5
+"""Short window of the friction-drop detector's test under observation noise [samples] (see
+:meth:`~llampc.adaptation.friction.DropDetector.update` and benchmarks/README.md, issue 15 noise)."""
+
+DEFAULT_DROP_NOISE_K = 1.0
+"""CUSUM allowance of the noise test [RMS of its gap]."""
+
+DEFAULT_DROP_NOISE_H = 3.0
+"""CUSUM level of the noise test at which a drop is detected [RMS of its gap]."""
+
 MODEL_MEANS = ("geometric", "arithmetic")
 """How :meth:`LookBack.mean_model` averages the best models' ``theta``."""
 
@@ -144,6 +154,14 @@ class LookBackSettings:
     drop_hold: int = setting(DEFAULT_DROP_HOLD, "friction-drop detector: steps after the last detection "
                              "during which the friction estimate cannot rise (the MPC keeps the full "
                              "window's models)", check=integer(1))
+    drop_noise_samples: int = setting(DEFAULT_DROP_NOISE_SAMPLES, "friction-drop detector under observation noise "
+                                      "(only once the noise-free test stands down): samples of its short window "
+                                      "(0: off; off too when not below window)", check=integer(0))
+    drop_noise_k: float = setting(DEFAULT_DROP_NOISE_K, "friction-drop detector under noise: allowance of the CUSUM "
+                                  "of the gap in units of its running RMS (subtracted per step)",
+                                  check=in_range(0.0, 100.0))
+    drop_noise_h: float = setting(DEFAULT_DROP_NOISE_H, "friction-drop detector under noise: a drop is detected when "
+                                  "the CUSUM exceeds this", check=in_range(0.0, 1000.0, lo_open=True))
     model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
@@ -181,13 +199,16 @@ class LookBack:
                  threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
                  prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_samples: int = _DEFAULTS.drop_samples,
                  drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
-                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean):
+                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
+                 drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
+                 drop_noise_h: float = _DEFAULTS.drop_noise_h):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
                              threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
-                             drop_hold=drop_hold, model_mean=model_mean)
+                             drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
+                             drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank
