@@ -77,12 +77,13 @@ def test_update_from_gives_np_mean_bit_for_bit(K):
 
 def _drop_race(grip, steps, seed=0, noise=0.0, detector=True):
     """Open-loop racing inputs on the true plant with friction ``grip(t)``: mu error per step of the
-    default look-back and estimator, with or without the drop detector of the look-back's settings."""
+    default look-back (without the noise test: see :func:`_drop_race_with`) and estimator, with or
+    without the drop detector of the look-back's settings."""
     from llampc.adaptation.friction import DropDetector
     from llampc.vehicle import get_model, rk4
 
     F = get_model("dynamic").numpy
-    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)))
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=0)
     est = FrictionEstimator(gamma=0.6, K=100)  # the race's defaults
     drop = DropDetector.from_lookback(look, est.K) if detector else None
     rng = np.random.default_rng(seed + 100)
@@ -130,7 +131,7 @@ def test_drop_detector_threshold_grows_with_observation_noise():
     _, _, noisy = _drop_race(lambda t: 1.0, 150, noise=1.0)
     assert quiet.gap_threshold == quiet.threshold  # noise-free: the floor
     assert noisy.gap_threshold > 2 * noisy.threshold  # the short window scatters: a higher bar
-    assert noisy.detections == 0  # the bar is far above its floor: the detector stands down
+    assert noisy.detections == 0  # the bar is far above its floor: the noise-free test stands down
 
 
 class _Look:
@@ -181,3 +182,155 @@ def test_drop_detector_settings():
                dict(window=-1)):
         with pytest.raises(LlampcInputError):
             DropDetector(**{**dict(window=2, threshold=0.05, hold=10), **kw})
+
+
+# -- the drop tests under observation noise (issue 15) ----------------------------------------------
+
+def test_noise_cusum_ignores_scatter_and_detects_a_persistent_gap():
+    from llampc.adaptation.friction import NoiseCusum
+
+    rng = np.random.default_rng(3)
+    c = NoiseCusum(k=1.0, h=3.0)
+    warm = [c.update(0.05 * g) for g in rng.standard_normal(NoiseCusum.WARMUP)]
+    assert not any(warm) and c.value == 0.0  # no sum during the warm-up
+    assert 0.03 < c.rms < 0.07  # the scatter's RMS is learned
+    false = sum(c.update(0.05 * g) for g in rng.standard_normal(500))
+    assert false < 10  # white scatter: the allowance k keeps the sum near 0 (< 2 % of the steps)
+    while c.value > 0:  # let the sum settle at 0
+        c.update(-0.05)
+    rms = c.rms
+    hits = [c.update(2 * rms) for _ in range(10)]  # a drop: gaps of 2 RMS on consecutive steps
+    assert hits[:3] == [False] * 3 and all(hits[4:])  # S grows by 1 a step: detected at the 4th or 5th
+    assert c.value == 2 * c.h  # capped: the detection ends soon after the gaps do
+    assert [c.update(0.0) for _ in range(4)] == [True, True, False, False]  # S = 5, 4, 3, 2
+    c.reset()
+    assert c.value == 0.0 and np.isnan(c.rms)
+
+
+def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0):
+    """Like :func:`_drop_race`, under the orca-level noise, with the noise test's window ``noise_samples``
+    (0: off); the mu error per step and the detector."""
+    from llampc.adaptation.friction import DropDetector
+    from llampc.vehicle import get_model, rk4
+
+    F = get_model("dynamic").numpy
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=noise_samples)
+    est = FrictionEstimator(gamma=0.6, K=100)
+    drop = DropDetector.from_lookback(look, est.K)
+    rng = np.random.default_rng(seed + 100)
+    x = prev = np.array([0, 0, 0, 1.0, 0, 0])
+    err = []
+    for k in range(steps):
+        t = 0.02 * k
+        u = np.array([0.55 + 0.25 * np.sin(2 * np.pi * 0.3 * t + 1.0),
+                      (0.2 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.7 * t)])
+        xn = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
+        obs = xn + noise * rng.standard_normal(6) * np.array([0.002, 0.002, 0.017, 0.05, 0.05, 0.02])
+        look.update(prev, u, obs)
+        est.update_from(look)
+        err.append(drop.update(look, est) - ORCA.mu * grip(t + 0.02))
+        x, prev = xn, obs
+    return np.array(err), drop
+
+
+def test_noise_test_runs_only_under_noise():
+    _, quiet = _drop_race_with(lambda t: 1.0, 150, 0, 5, noise=0.0)
+    assert not quiet.noisy and np.isnan(quiet.mu_noise) and quiet.detections == 0  # noise-free: never runs
+    off, d_off = _drop_race_with(lambda t: 1.0, 150, 1, 0)
+    on, d_on = _drop_race_with(lambda t: 1.0, 150, 1, 5)
+    assert not d_off.noisy and d_on.noisy  # latched once the noise-free test's bar stood down
+    np.testing.assert_array_equal(on[:100], off[:100])  # latched after ~50 gaps, then a warm-up of 50
+
+
+def test_noise_test_detects_a_persistent_gap_and_holds_the_short_window():
+    from llampc.adaptation.friction import DropDetector, NoiseCusum
+
+    look, est = _Look(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5)
+    rng = np.random.default_rng(1)
+    for _ in range(DropDetector.WARMUP + NoiseCusum.WARMUP + 60):  # the short window scatters (+-0.08)
+        look.mu_recent = 0.9 + 0.08 * rng.standard_normal()
+        est.update(0.9)
+        drop.update(look, est)
+    assert drop.noisy and drop.gap_threshold > 2 * drop.threshold  # the noise-free test stands down
+    before = drop.detections
+    assert before <= 3  # the scatter alone: (almost) no detection
+    while drop.active or drop.cusum > 0:  # settle
+        look.mu_recent = 0.95
+        est.update(0.9)
+        drop.update(look, est)
+    outs = []
+    for _ in range(8):  # a drop: the short window 0.2 (about 2.5 RMS) lower on consecutive steps
+        look.mu_recent = 0.7
+        est.update(0.9)
+        outs.append(drop.update(look, est))
+    assert drop.detections > before and drop.active
+    assert outs[0] == 0.9 and outs[-1] < 0.9 - 0.1  # not at the first step; then held near the short window
+    assert outs[-1] >= 0.7  # the short window's estimate plus its scatter's RMS
+
+
+def test_peak_drop_test_holds_the_scaled_estimate():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            assert m == 5 and factors.min() < 0.6 and factors.max() > 1.1
+            return self.c
+
+    fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    test = PeakDropTest(samples=5, hold=3, k=1.0, h=3.0)
+    rng = np.random.default_rng(0)
+    for _ in range(NoiseCusum.WARMUP + 20):  # scatter of +-0.025 in c around 1
+        fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+        est.update(0.9)
+        assert test.update(fit, 0.9, est) == 0.9 and not test.active
+    fit.c = 0.7  # the fit's shape with 0.7 x the peak forces predicts the last samples best: a drop
+    outs = []
+    for _ in range(3):
+        est.update(0.9)
+        outs.append(test.update(fit, 0.9, est))
+    assert test.active and test.detections >= 1 and outs[-1] < 0.7 * 0.9 + 0.05  # the scaled estimate
+    fit.c = 1.0
+    est.update(0.9)
+    assert test.update(fit, 0.9, est) == outs[-1]  # held, cannot rise
+    test.reset()
+    assert test.detections == 0 and not test.active
+    with pytest.raises(LlampcInputError):
+        PeakDropTest(samples=0, hold=3, k=1.0, h=3.0)
+
+
+def test_fit_peak_scale_finds_the_scaled_peak_forces():
+    from llampc.adaptation import BankBounds
+    from llampc.adaptation.fit import WindowFit
+    from llampc.adaptation.friction import PEAK_FACTORS
+    from llampc.adaptation.refine import RefineSettings
+    from llampc.vehicle import get_model, rk4
+
+    F = get_model("dynamic").numpy
+    bounds = BankBounds(prior="paper")
+    fit = WindowFit(RefineSettings(enabled=True), bounds.box(), ORCA.fixed, np.ones(6), 0.02)
+    assert fit.peak_scale(5, PEAK_FACTORS) is None  # no estimate yet
+    fit.log_theta = np.log(ORCA.theta)
+    x = np.array([0.0, 0.0, 0.3, 1.5, 0.0, 0.0])
+    for k in range(12):  # the plant's peak forces are 0.7 x those of the estimate
+        u = np.array([0.6, 0.3 * np.sin(0.4 * k)])
+        xn = rk4(F, x, u, ORCA.scaled(Df=0.7, Dr=0.7).theta, ORCA.fixed, 0.02, 1)
+        fit.add(x, u, xn)
+        x = xn
+    assert fit.peak_scale(5, PEAK_FACTORS) == pytest.approx(0.7)
+    assert fit.peak_scale(100, PEAK_FACTORS) is None  # fewer samples than asked
+
+
+def test_noise_test_settings_are_validated():
+    from llampc.adaptation import LookBackSettings
+    from llampc.adaptation.friction import DropDetector
+
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    d = DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_noise_k=0.5, drop_noise_h=2.0))
+    assert (d.noise_window, d.noise_k, d.noise_h) == (4, 0.5, 2.0)
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=10)).noise_window == 0  # not below W: off
+    for kw in (dict(drop_noise_samples=-1), dict(drop_noise_k=-0.1), dict(drop_noise_h=0.0)):
+        with pytest.raises(LlampcInputError):
+            LookBackSettings(**kw)

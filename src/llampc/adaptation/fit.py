@@ -90,11 +90,19 @@ class WindowFit:
         self._pos = (i + 1) % self._x.shape[0]
         self._n = min(self._n + 1, self._x.shape[0])
 
-    def _residuals(self, log_thetas: np.ndarray) -> np.ndarray:
-        """Weighted residuals ``(k, n, 6)`` of the parameter sets ``exp(log_thetas) (k, 8)`` on the buffer."""
+    def _residuals(self, log_thetas: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """Weighted residuals ``(k, n, 6)`` of the parameter sets ``exp(log_thetas) (k, 8)`` on the buffer
+        (``idx``: on those rows of it only, without the forgetting weights)."""
+        if idx is not None:
+            return (self._one_step(log_thetas, self._x[idx][None], self._u[idx][None]) - self._d[idx][None]) * self.sw
         n = self._n
-        x0 = self._x[:n][None]
-        u = self._u[:n][None]
+        r = self._one_step(log_thetas, self._x[:n][None], self._u[:n][None]) - self._d[:n][None]
+        age = (self._pos - 1 - np.arange(n)) % self._x.shape[0]
+        tau = self.settings.memory * (self.settings.hold_memory if self._hold > 0 else 1.0)
+        return r * (self.sw * np.exp(-0.5 * age / tau)[:, None])
+
+    def _one_step(self, log_thetas: np.ndarray, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One-step increments ``(k, n, 6)`` of the parameter sets from ``x0 (1, n, 6)``."""
         th = np.exp(log_thetas)[:, None, :]
         h = self.dt / self.substeps
         x = np.broadcast_to(x0, (th.shape[0],) + x0.shape[1:])
@@ -104,10 +112,19 @@ class WindowFit:
             k3 = self._rhs(x + 0.5 * h * k2, u, th, self.consts, NUMPY_OPS)
             k4 = self._rhs(x + h * k3, u, th, self.consts, NUMPY_OPS)
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        r = (x - x0) - self._d[:n][None]
-        age = (self._pos - 1 - np.arange(n)) % self._x.shape[0]
-        tau = self.settings.memory * (self.settings.hold_memory if self._hold > 0 else 1.0)
-        return r * (self.sw * np.exp(-0.5 * age / tau)[:, None])
+        return x - x0
+
+    def peak_scale(self, m: int, factors: np.ndarray) -> float | None:
+        """The factor of ``factors`` on the estimate's ``Df, Dr`` whose model predicts the last ``m``
+        samples best (the shape held: a drop test under noise, :class:`~llampc.adaptation.friction.PeakDropTest`);
+        None before an estimate or ``m`` samples."""
+        if self.log_theta is None or self._n < m:
+            return None
+        idx = (self._pos - 1 - np.arange(int(m))) % self._x.shape[0]
+        th = np.repeat(self.log_theta[None], len(factors), axis=0)
+        th[:, 4:6] += np.log(np.asarray(factors, np.float64))[:, None]
+        r = self._residuals(th, idx)
+        return float(factors[int(np.argmin(np.einsum("kni,kni->k", r, r)))])
 
     def observe(self, look, x_prev, u_prev, x_obs) -> Posterior | None:
         """Add the sample the look-back ``look`` has just taken and step from its selection."""

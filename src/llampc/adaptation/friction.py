@@ -161,10 +161,7 @@ class DropDetector:
         """Whether the noise test runs (latched once the bar has risen above its noise limit)."""
         self.mu_noise = float("nan")
         """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
-        self.cusum = 0.0
-        """The noise test's cumulative sum of normalised gaps (a drop is detected above ``noise_h``)."""
-        self._ms_n: float | None = None  # running mean square of the noise test's gap
-        self._seen_n = 0
+        self._cusum = NoiseCusum(self.noise_k, self.noise_h)
 
     @property
     def gap_threshold(self) -> float:
@@ -206,30 +203,124 @@ class DropDetector:
             estimator.mu = self._mu_hold
         return estimator.mu
 
+    @property
+    def cusum(self) -> float:
+        """The noise test's CUSUM (:class:`NoiseCusum`; 0 before it runs)."""
+        return self._cusum.value
+
     def _noise_test(self, lookback, estimator: FrictionEstimator) -> None:
-        """The test under observation noise (once :attr:`noisy`): a one-sided CUSUM of the gap between
-        the full window's mean mu and that of the last ``noise_window`` samples, in units of its running
-        RMS, ``S = max(0, S + gap / rms - noise_k)``; above ``noise_h`` a drop is detected and held as
-        by the noise-free test, at the short window's estimate. A longer short window scatters less,
-        and a drop's gaps persist over steps where the scatter's do not."""
+        """The test under observation noise (once :attr:`noisy`): the :class:`NoiseCusum` of the gap
+        between the full window's mean mu and that of the last ``noise_window`` samples; a detection
+        is held as by the noise-free test, at the short window's estimate plus the gap's RMS. A longer
+        short window scatters less, and a drop's gaps persist over steps where the scatter's do not."""
         idx = lookback.recent_best_k(self.K, self.noise_window)
         if not idx.size:
             return
         mu = lookback.bank.mu.take(idx)
         self.mu_noise = float(np.add.reduce(mu) / mu.size)
-        gap = estimator.mu_bar - self.mu_noise
-        self._seen_n += 1
-        if self._seen_n > self.WARMUP:  # the RMS has settled
-            rms = max(math.sqrt(self._ms_n), 1e-9)
-            self.cusum = min(2.0 * self.noise_h, max(0.0, self.cusum + gap / rms - self.noise_k))
-            if self.cusum > self.noise_h:
+        rms = self._cusum.rms
+        if self._cusum.update(estimator.mu_bar - self.mu_noise):
+            if self._left == 0:
+                self._mu_hold = math.inf
+            self._left = self.hold
+            self.detections += 1
+            self._mu_hold = min(self._mu_hold, self.mu_noise + rms)  # less the short window's scatter
+
+
+class NoiseCusum:
+    """One-sided CUSUM of a friction gap (full-window estimate less a short window's) in units of its
+    running RMS (at least ``floor``): ``S = min(2 h, max(0, S + gap / rms - k))``; :meth:`update` says
+    whether ``S > h``.
+
+    Under observation noise a short window's estimate scatters as much as a drop's first steps; a
+    drop's gaps persist over steps, the scatter's do not. The RMS is the plain one of the first
+    :data:`WARMUP` gaps (no sum before), then forgets with time constant ``1 / RMS_RATE`` steps, each
+    squared gap winsorised at 3 RMS (a drop barely raises it); the cap at ``2 h`` ends a detection within a few steps once the gaps are gone.
+    """
+
+    RMS_RATE = DropDetector.RMS_RATE
+    WARMUP = DropDetector.WARMUP
+
+    def __init__(self, k: float, h: float, floor: float = 1e-9):
+        self.k, self.h, self.floor = float(k), float(h), float(floor)
+        self.reset()
+
+    def reset(self) -> None:
+        """No gap seen."""
+        self.value = 0.0
+        """The cumulative sum ``S``."""
+        self._ms: float | None = None
+        self._seen = 0
+
+    @property
+    def rms(self) -> float:
+        """The running RMS of the gaps so far (NaN before the first)."""
+        return float("nan") if self._ms is None else max(math.sqrt(self._ms), self.floor)
+
+    def update(self, gap: float) -> bool:
+        """Add ``gap``; whether a drop is detected (``S > h``, only after the warm-up)."""
+        self._seen += 1
+        g2, detected = gap * gap, False
+        if self._seen > self.WARMUP:  # the RMS has settled: the sum runs, the squares are winsorised
+            rms = self.rms
+            self.value = min(2.0 * self.h, max(0.0, self.value + gap / rms - self.k))
+            detected = self.value > self.h
+            g2 = min(g2, 9.0 * rms * rms)
+        rate = max(self.RMS_RATE, 1.0 / self._seen)  # the plain mean during the warm-up, then forgetting
+        self._ms = g2 if self._ms is None else self._ms + rate * (g2 - self._ms)
+        return detected
+
+
+PEAK_FACTORS = np.round(np.arange(0.5, 1.2001, 0.025), 3)
+"""Factors of ``Df, Dr`` that :class:`PeakDropTest` tries on the short window (steps of 0.025)."""
+
+
+class PeakDropTest:
+    """Drop test under observation noise for the refined estimate (``[refine]`` fit, wide prior).
+
+    The bank's short window is no reference there (with a wide prior its mu is biased), but the fit
+    has learned the tyre shape: the 1-D family "the fit's model with ``Df, Dr`` scaled by ``c``"
+    (:data:`PEAK_FACTORS`) is compared on the last ``samples`` samples
+    (:meth:`~llampc.adaptation.fit.WindowFit.peak_scale`), the gap ``mu (1 - c)`` goes through a
+    :class:`NoiseCusum`, and a detection holds the estimate at ``c mu`` plus the gap's RMS for
+    ``hold`` steps after the last one (the fit's own change test, a ratio of errors, cannot see a
+    drop under the noise floor). Used by the controller only in races with observation noise.
+    """
+
+    RMS_FLOOR = 0.01
+    """Least RMS of the gap (its resolution is ``mu`` times the factors' step: most gaps are 0)."""
+
+    def __init__(self, samples: int, hold: int, k: float, h: float):
+        check_value("PeakDropTest samples", samples, integer(1))
+        check_value("PeakDropTest hold", hold, integer(1))
+        self.samples, self.hold = int(samples), int(hold)
+        self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
+        self.reset()
+
+    def reset(self) -> None:
+        """No detection, no gap seen."""
+        self._cusum.reset()
+        self.detections = 0
+        """Steps with a detection since the last reset."""
+        self.active = False
+        """Whether a detection is being held."""
+        self._left, self._mu_hold = 0, math.inf
+
+    def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
+        """One step after ``estimator.update(mu_fit)``: test the fit's last samples, and while a
+        detection is held keep ``estimator.mu`` at the conservative estimate. Returns it."""
+        c = fit.peak_scale(self.samples, PEAK_FACTORS)
+        if c is not None:
+            rms = self._cusum.rms
+            if self._cusum.update(mu_fit * (1.0 - c)):
                 if self._left == 0:
                     self._mu_hold = math.inf
                 self._left = self.hold
                 self.detections += 1
-                self._mu_hold = min(self._mu_hold, self.mu_noise + rms)  # less the short window's scatter
-        if self._ms_n is not None:
-            g2 = min(gap * gap, 9.0 * self._ms_n)  # winsorised at 3 RMS
-        else:
-            g2 = gap * gap
-        self._ms_n = g2 if self._ms_n is None else self._ms_n + self.RMS_RATE * (g2 - self._ms_n)
+                self._mu_hold = min(self._mu_hold, c * mu_fit + rms)
+        self.active = self._left > 0
+        if self.active:
+            self._left -= 1
+            self._mu_hold = min(self._mu_hold, estimator.mu)
+            estimator.mu = self._mu_hold
+        return estimator.mu

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..adaptation.friction import DropDetector
+from ..adaptation.friction import DropDetector, PeakDropTest
 from ..settings import check_value, integer
 from ..vehicle import ORCA, VehicleParams
 
@@ -257,6 +257,8 @@ class LLAController(MPCController):
         self.drop = (DropDetector.from_lookback(lookback, estimator.K) if hasattr(lookback, "settings")
                      and hasattr(estimator, "K") else None)
         """The friction-drop detector of the look-back's ``drop_*`` settings (None when off)."""
+        self.peak_drop: PeakDropTest | None = None
+        """The refined estimate's drop test under observation noise (see :meth:`expect_noise`; None: off)."""
         self.nominal_theta = nominal.theta
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
@@ -287,12 +289,24 @@ class LLAController(MPCController):
                      else u)
         self.lookback.prepare(self._x_prev, u_applied)  # _x_prev: this step's accepted observation
 
+    def expect_noise(self) -> None:
+        """The race observes the state through noise (its state estimator runs): with a refiner that
+        has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale`, its estimate gets the noise drop test
+        :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's ``drop_noise_*`` settings;
+        off when ``drop_noise_samples`` is 0). Noise-free races never call this."""
+        s = getattr(self.lookback, "settings", None)
+        m = int(getattr(s, "drop_noise_samples", 0))
+        if m > 0 and hasattr(self.refiner, "peak_scale"):
+            self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h)
+
     def reset(self, x0):
         super().reset(x0)
         self.lookback.reset()
         self.estimator.reset()
         if self.drop is not None:
             self.drop.reset()
+        if self.peak_drop is not None:
+            self.peak_drop.reset()
         if self.refiner is not None:
             self.refiner.reset()
         self._pending = None
@@ -357,6 +371,8 @@ class LLAController(MPCController):
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok else None)
+        if ok and self.peak_drop is not None:
+            mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
         diag.mu_std = post.mu_std if ok else float("nan")
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1

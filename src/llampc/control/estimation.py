@@ -244,6 +244,16 @@ def with_fall_margin(controller, settings: EstimatorSettings) -> None:
                                                settings.fall_cap)
 
 
+def for_noisy_race(controller, settings: EstimatorSettings) -> None:
+    """What a race with the estimator running (observation noise) changes in its controller: the
+    friction-fall margin of ``settings`` (:func:`with_fall_margin`) and the controller's noise-only
+    drop tests (its ``expect_noise()``, where it has one). Noise-free races are unchanged."""
+    with_fall_margin(controller, settings)
+    expect = getattr(controller, "expect_noise", None)
+    if expect is not None:
+        expect()
+
+
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:
     """The race's estimator, or ``None`` when it is off (:meth:`EstimatorSettings.enabled`).
 

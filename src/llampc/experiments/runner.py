@@ -557,7 +557,7 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
     controller.reset(x0)
     if estimator is not None:
         controller.info = dict(getattr(controller, "info", {}), estimator=estimator.settings.model)
-        estimation.with_fall_margin(controller, estimator.settings)  # noisy races only: noise-free ones are unchanged
+        estimation.for_noisy_race(controller, estimator.settings)  # noisy races only: noise-free ones are unchanged
     return _Race(track, raceline, controller, sim, scenario, x0, estimator)
 
 
