@@ -207,9 +207,9 @@ def test_noise_cusum_ignores_scatter_and_detects_a_persistent_gap():
     assert c.value == 0.0 and np.isnan(c.rms)
 
 
-def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0):
-    """Like :func:`_drop_race`, under the orca-level noise, with the noise test's window ``noise_samples``
-    (0: off); the mu error per step and the detector."""
+def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0, expect=True):
+    """Like :func:`_drop_race`, under the orca-level noise (times ``noise``), with the noise test's window
+    ``noise_samples`` (0: off) and the race's noise flag ``expect``; the mu error per step and the detector."""
     from llampc.adaptation.friction import DropDetector
     from llampc.vehicle import get_model, rk4
 
@@ -217,6 +217,8 @@ def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0):
     look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=noise_samples)
     est = FrictionEstimator(gamma=0.6, K=100)
     drop = DropDetector.from_lookback(look, est.K)
+    if expect:
+        drop.expect_noise()
     rng = np.random.default_rng(seed + 100)
     x = prev = np.array([0, 0, 0, 1.0, 0, 0])
     err = []
@@ -236,6 +238,8 @@ def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0):
 def test_noise_test_runs_only_under_noise():
     _, quiet = _drop_race_with(lambda t: 1.0, 150, 0, 5, noise=0.0)
     assert not quiet.noisy and np.isnan(quiet.mu_noise) and quiet.detections == 0  # noise-free: never runs
+    _, unflagged = _drop_race_with(lambda t: 1.0, 150, 1, 5, expect=False)
+    assert not unflagged.noise_expected and not unflagged.noisy  # a race not flagged noisy: never runs
     off, d_off = _drop_race_with(lambda t: 1.0, 150, 1, 0)
     on, d_on = _drop_race_with(lambda t: 1.0, 150, 1, 5)
     assert not d_off.noisy and d_on.noisy  # latched once the noise-free test's bar stood down
@@ -247,6 +251,7 @@ def test_noise_test_detects_a_persistent_gap_and_holds_the_short_window():
 
     look, est = _Look(), FrictionEstimator(gamma=1.0, mu0=0.9)
     drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5)
+    drop.expect_noise()
     rng = np.random.default_rng(1)
     for _ in range(DropDetector.WARMUP + NoiseCusum.WARMUP + 60):  # the short window scatters (+-0.08)
         look.mu_recent = 0.9 + 0.08 * rng.standard_normal()
@@ -334,3 +339,28 @@ def test_noise_test_settings_are_validated():
     for kw in (dict(drop_noise_samples=-1), dict(drop_noise_k=-0.1), dict(drop_noise_h=0.0)):
         with pytest.raises(LlampcInputError):
             LookBackSettings(**kw)
+
+
+def test_controller_turns_the_noise_tests_on_only_when_told_of_noise():
+    from llampc.adaptation import BankBounds
+    from llampc.adaptation.fit import WindowFit
+    from llampc.adaptation.friction import PeakDropTest
+    from llampc.adaptation.refine import RefineSettings
+    from llampc.control.controllers import LLAController
+    from llampc.control.estimation import EstimatorSettings, for_noisy_race
+
+    def controller(refine=False, **lookback):
+        look = LookBack(sample_bank(50, None, np.random.default_rng(0)), backend="numpy32", **lookback)
+        fit = (WindowFit(RefineSettings(enabled=True), BankBounds(prior="paper").box(), look.bank.consts,
+                         look.weights, 0.02) if refine else None)
+        return LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=7), refiner=fit)
+
+    plain, refined = controller(), controller(refine=True)
+    assert not plain.drop.noise_expected and plain.peak_drop is None  # as built: noise-free
+    for_noisy_race(plain, EstimatorSettings())  # what the race runner does when its estimator runs
+    assert plain.drop.noise_expected and plain.peak_drop is None  # no fit: no peak test
+    refined.expect_noise()
+    assert refined.drop.noise_expected and isinstance(refined.peak_drop, PeakDropTest)
+    off = controller(refine=True, drop_noise_samples=0)
+    off.expect_noise()
+    assert not off.drop.noise_expected and off.peak_drop is None  # drop_noise_samples = 0: both off

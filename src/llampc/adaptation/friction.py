@@ -96,8 +96,11 @@ class DropDetector:
     The detector acts only after :data:`WARMUP` gaps (its bar has settled) and while the bar is at
     most :data:`NOISE_LIMIT` times its floor: with observation noise the bar rises well above its
     floor, the short window cannot tell a drop from its scatter, and acting on it cost lap time
-    without fewer spins, so there the detector stands down. Without a detection nothing changes.
-    Figures: benchmarks/README.md, "Sudden drop at the limit".
+    without fewer spins, so there the noise-free test stands down. In a race with observation noise
+    (:meth:`expect_noise`), once it has (:attr:`noisy`, latched), the *noise test* runs instead when
+    ``noise_window > 0`` (:meth:`_noise_test`: a CUSUM of the gap to a longer short window,
+    :class:`NoiseCusum`). Noise-free races never run it, and without a detection nothing changes. Figures: benchmarks/README.md, "Sudden drop at the limit"
+    and "A drop test under observation noise".
 
     Parameters
     ----------
@@ -106,6 +109,8 @@ class DropDetector:
     z : the gap must also exceed ``z`` times its running RMS.
     hold : steps of the conservative estimate after the last detection.
     K : best models averaged for the short window's mu (the estimator's ``K``).
+    noise_window, noise_k, noise_h : the noise test's short window (0 or >= ``W``: off), CUSUM
+        allowance and level (:class:`NoiseCusum`).
     """
 
     RMS_RATE = 0.02
@@ -131,7 +136,15 @@ class DropDetector:
         self.window, self.threshold, self.hold = int(window), float(threshold), int(hold)
         self.K, self.z = int(K), float(z)
         self.noise_window, self.noise_k, self.noise_h = int(noise_window), float(noise_k), float(noise_h)
+        self.noise_expected = False
+        """Whether the observations are noisy (:meth:`expect_noise`): only then may the noise test run."""
         self.reset()
+
+    def expect_noise(self) -> None:
+        """The race observes the state through noise (its state estimator runs): the noise test may
+        run (when ``noise_window > 0``). Not for noise-free races: their bar too can rise above its
+        noise limit (a small bank: 0.14 on the default constant race at N = 5000)."""
+        self.noise_expected = self.noise_window > 0
 
     @classmethod
     def from_lookback(cls, lookback, K: int = 1) -> "DropDetector | None":
@@ -158,7 +171,8 @@ class DropDetector:
         self._ms: float | None = None  # running mean square of the gap
         self._seen = 0  # gaps seen
         self.noisy = False
-        """Whether the noise test runs (latched once the bar has risen above its noise limit)."""
+        """Whether the noise test runs (after :meth:`expect_noise`, latched once the bar has risen above
+        its noise limit)."""
         self.mu_noise = float("nan")
         """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._cusum = NoiseCusum(self.noise_k, self.noise_h)
@@ -192,7 +206,7 @@ class DropDetector:
                 self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
             self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
-            if self.noise_window > 0 and not self.noisy:
+            if self.noise_expected and not self.noisy:
                 self.noisy = self._seen > self.WARMUP and bar > self.NOISE_LIMIT * self.threshold
             if self.noisy:
                 self._noise_test(lookback, estimator)

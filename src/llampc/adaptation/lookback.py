@@ -183,7 +183,7 @@ class LookBack:
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
-    drop_z, drop_hold, model_mean : the fields of
+    drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its

@@ -290,10 +290,14 @@ class LLAController(MPCController):
         self.lookback.prepare(self._x_prev, u_applied)  # _x_prev: this step's accepted observation
 
     def expect_noise(self) -> None:
-        """The race observes the state through noise (its state estimator runs): with a refiner that
-        has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale`, its estimate gets the noise drop test
-        :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's ``drop_noise_*`` settings;
-        off when ``drop_noise_samples`` is 0). Noise-free races never call this."""
+        """The race observes the state through noise (its state estimator runs): the drop detector's
+        noise test may run (:meth:`~llampc.adaptation.friction.DropDetector.expect_noise`), and with a
+        refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
+        noise drop test :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's
+        ``drop_noise_*`` settings; both off when ``drop_noise_samples`` is 0). Noise-free races never
+        call this."""
+        if self.drop is not None:
+            self.drop.expect_noise()
         s = getattr(self.lookback, "settings", None)
         m = int(getattr(s, "drop_noise_samples", 0))
         if m > 0 and hasattr(self.refiner, "peak_scale"):
