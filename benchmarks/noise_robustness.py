@@ -28,6 +28,8 @@ Usage::
     python benchmarks/noise_robustness.py --json rows.json --jobs 2
     python benchmarks/noise_robustness.py --level orca --drop off --variants "lla ekf"   # without the detector
     python benchmarks/noise_robustness.py --level orca --prior paper --tables '{"estimator": {"fall_window": 10}}'
+    python benchmarks/noise_robustness.py --level orca --variants "lla ekf" --tables '{"lookback": {"drop_noise_samples": 0}}'
+        # without the drop tests under noise (issue 15: the look-back's CUSUM test, the fit's peak test)
 """
 
 from __future__ import annotations

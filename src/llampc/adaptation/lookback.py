@@ -95,7 +95,8 @@ samples after the drop)."""
 
 DEFAULT_DROP_NOISE_SAMPLES = 5
 """Short window of the friction-drop detector's test under observation noise [samples] (see
-:meth:`~llampc.adaptation.friction.DropDetector.update` and benchmarks/README.md, issue 15 noise)."""
+:meth:`~llampc.adaptation.friction.DropDetector.update` and benchmarks/README.md, "a drop test under
+observation noise")."""
 
 DEFAULT_DROP_NOISE_K = 1.0
 """CUSUM allowance of the noise test [RMS of its gap]."""
