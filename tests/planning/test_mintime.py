@@ -92,6 +92,55 @@ def test_slip_and_lateral_speed_bounds_stop_the_low_grip_drift_at_a_small_cost()
         assert free.lap_time < lap.lap_time < 1.04 * free.lap_time
 
 
+def test_scale_free_lateral_speed_bound_follows_friction_width_and_scale():
+    """``lateral_speed_ratio x sqrt(mu g w)``: the same ratio gives a car and track k times larger
+    sqrt(k) times the bound (the Froude scaling of speeds), a lap at 0.6 of the friction sqrt(0.6)
+    times it (the time scaling of a lap); with ``max_lateral_speed`` too, the smaller one binds."""
+    from llampc.planning.mintime import lateral_speed_bound
+
+    wl, wr = np.array([0.2, 0.3]), np.array([0.2, 0.1])
+    st = MinTimeSettings(lateral_speed_ratio=1.1)
+    b = lateral_speed_bound(st, 0.9, wl, wr)
+    np.testing.assert_allclose(b, 1.1 * np.sqrt(0.9 * 9.81 * 0.2))
+    np.testing.assert_allclose(lateral_speed_bound(st, 0.9, 100 * wl, 100 * wr), 10 * b)
+    np.testing.assert_allclose(lateral_speed_bound(st, 0.54, wl, wr), np.sqrt(0.6) * b)
+    both = MinTimeSettings(lateral_speed_ratio=1.1, max_lateral_speed=1.0)
+    np.testing.assert_allclose(lateral_speed_bound(both, 0.9, wl, wr), np.minimum(b, 1.0))
+    assert lateral_speed_bound(MinTimeSettings(), 0.9, wl, wr) is None
+
+
+def test_scale_free_lateral_speed_bound_holds_in_the_low_grip_lap():
+    track = load_track("switchback")
+    low = ORCA.scaled(Df=0.6, Dr=0.6)
+    lap = min_time_lap(track, low, settings=MinTimeSettings(intervals=200, lateral_speed_ratio=1.0))
+    _, _, wl, wr = track.interpolate(lap.s)
+    bound = np.sqrt(low.mu * 9.81 * 0.5 * (wl + wr))
+    assert lap.success and np.max(np.abs(lap.vy) - bound) <= 1e-6
+    assert np.max(np.abs(lap.vy) / bound) > 0.99  # it binds (the free lap slides at well over 1.5 m/s)
+
+
+def test_low_grip_laps_of_a_library_take_their_own_allowance(tmp_path, monkeypatch):
+    """``allowance_low``: the top friction's lap keeps ``allowance`` to the borders, the others
+    come closer (down to ``allowance_low``); off (-1), every lap keeps ``allowance``."""
+    from llampc.planning import mintime
+
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    track = load_track("oval")
+
+    def clearance(lib, st):
+        _, _, wl, wr = track.interpolate(lib.s)
+        return np.min(np.minimum(wl[None] - lib.n, wr[None] + lib.n), axis=1) - st.half_width
+
+    both = MinTimeSettings(intervals=120, path="per-mu", allowance=0.03)
+    low = MinTimeSettings(intervals=120, path="per-mu", allowance=0.03, allowance_low=0.01)
+    c_both = clearance(mintime.plan_min_time(track, settings=both, factors=(1.0, 0.6)), both)
+    c_low = clearance(mintime.plan_min_time(track, settings=low, factors=(1.0, 0.6)), low)
+    assert np.all(c_both >= 0.03 - 1e-6) and c_low[1] >= 0.03 - 1e-6  # index 1: the top friction
+    assert 0.01 - 1e-6 <= c_low[0] < 0.02
+    assert mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, both, (1.0,)) != \
+        mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, low, (1.0,))
+
+
 def test_less_grip_is_slower_and_warm_start_is_cheaper(ethzmobil_lap):
     track, lap = ethzmobil_lap
     low = min_time_lap(track, ORCA.scaled(Df=0.8, Dr=0.8), settings=LIMIT, warm=lap)
@@ -228,10 +277,16 @@ def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(m
 
     monkeypatch.setattr(mintime, "plan_min_time", fake)
     mintime.plan_reference(track, PlannerSettings(path="per-mu", mu_factors=[1.0, 0.6], allowance=0.03,
-                                                  max_slip=0.6, max_lateral_speed=1.1))
+                                                  max_slip=0.6, max_lateral_speed=1.1, lateral_speed_ratio=0.9,
+                                                  allowance_low=0.01))
     assert seen["factors"] == (1.0, 0.6) and seen["settings"].path == "per-mu"
     assert seen["settings"].allowance == 0.03 and seen["settings"].max_slip == 0.6
-    assert seen["settings"].max_lateral_speed == 1.1
+    assert seen["settings"].max_lateral_speed == 1.1 and seen["settings"].lateral_speed_ratio == 0.9
+    assert seen["settings"].allowance_low == 0.01
+    with pytest.raises(Exception, match="lateral_speed_ratio"):
+        PlannerSettings(lateral_speed_ratio=-0.1)
+    with pytest.raises(Exception, match="allowance_low"):
+        PlannerSettings(allowance_low=-2.0)
     with pytest.raises(Exception, match="max_slip"):
         PlannerSettings(max_slip=2.0)
     with pytest.raises(Exception, match="max_lateral_speed"):

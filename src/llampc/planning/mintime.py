@@ -19,7 +19,8 @@ steering rate's bounds of :class:`~llampc.vehicle.InputLimits`; the car's body, 
 border; ``|chi| <= max_heading_error`` (the model's Pacejka curves keep rising to unrealistic slip
 angles, so without this bound the optimum drifts; see ``shared/reference/time_optimal_laps.md``);
 optionally the body side-slip ``|atan(vy / vx)| <= max_slip`` (at low grip the optimum drifts through
-slow corners even within the heading bound; see benchmarks/README.md); ``vx >= v_min``. IPOPT minimises the lap time. This is the formulation of Christ et al. (2019)
+slow corners even within the heading bound; see benchmarks/README.md) and the lateral speed
+(:func:`lateral_speed_bound`); ``vx >= v_min``. IPOPT minimises the lap time. This is the formulation of Christ et al. (2019)
 and TUM's ``mintime`` planner, on the MPC's own model.
 """
 
@@ -34,6 +35,7 @@ from ..errors import LlampcInputError
 from ..settings import in_range, positive, setting, validate
 from ..vehicle import ORCA, ORCA_LIMITS, InputLimits, VehicleParams
 from ..vehicle.dynamics import casadi_ops, dynamic_bicycle
+from ..vehicle.params import G
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,13 @@ class MinTimeSettings:
     max_lateral_speed: float = setting(0.0, "bound on the body's lateral speed |vy| [m/s] (0: off): the sliding "
                                        "speed of a drift, long drifts at speed being the ones the MPC loses",
                                        check=lambda v: None if v >= 0 else "must be >= 0")
+    lateral_speed_ratio: float = setting(0.0, "scale-free bound on the lateral speed: |vy| <= ratio x sqrt(mu g w) "
+                                         "with the lap's friction mu and the track's local half-width w (0: "
+                                         "off); ratio 1: a slide stopped sideways at full grip within half the "
+                                         "half-width", check=lambda v: None if v >= 0 else "must be >= 0")
+    allowance_low: float = setting(-1.0, "allowance [m] of the laps below the grid's top friction (< 0: "
+                                   "allowance); the top lap also serves the standing start",
+                                   check=lambda v: None if v >= -1.0 else "must be >= -1")
     path: str = setting("fixed", "library: 'fixed' (one path, the nominal friction's lap; the other laps are "
                         "the fastest along it, so a changing estimate changes only the speed) or 'per-mu' "
                         "(each friction's own lap, interpolated)", check=lambda v: None if v in ("fixed", "per-mu")
@@ -145,12 +154,26 @@ def _initial_guess(kappa: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray
     return z, np.tile([0.3, 0.0], (K, 1))
 
 
-def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa):
+def lateral_speed_bound(settings: MinTimeSettings, mu: float, wl, wr) -> np.ndarray | None:
+    """Bound on ``|vy|`` at each node [m/s] (``None``: none): the smaller of ``max_lateral_speed``
+    and ``lateral_speed_ratio x sqrt(mu g w)`` (``w``: the half-width ``(wl + wr) / 2`` there). The
+    ratio's form is scale-free and follows the time scaling of a lap with friction (speeds ~ sqrt(mu));
+    see benchmarks/README.md."""
+    bounds = []
+    if settings.max_lateral_speed > 0:
+        bounds.append(np.full(np.size(wl), settings.max_lateral_speed))
+    if settings.lateral_speed_ratio > 0:
+        w = 0.5 * (np.asarray(wl, float) + np.asarray(wr, float))
+        bounds.append(settings.lateral_speed_ratio * np.sqrt(float(mu) * G * np.maximum(w, 0.0)))
+    return np.minimum.reduce(bounds) if bounds else None
+
+
+def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa, mu):
     """``(g, lbg, ubg)`` of the node states ``Z (6, K)``: the car body ``allowance`` inside each
     border (half-widths ``wl, wr (K,)``), the offset on the regular side of the centre of curvature
     (``kappa (K,)``), with ``max_slip`` below pi / 2 ``|vy| <= tan(max_slip) vx`` (two linear
-    constraints: smooth for IPOPT; ``vx >= v_min > 0``) and with ``max_lateral_speed`` > 0
-    ``|vy| <= max_lateral_speed``."""
+    constraints: smooth for IPOPT; ``vx >= v_min > 0``) and ``|vy|`` within
+    :func:`lateral_speed_bound` (friction ``mu``)."""
     import casadi as ca
 
     K = Z.shape[1]
@@ -162,9 +185,10 @@ def _path_constraints(Z, settings: MinTimeSettings, wl, wr, kappa):
         tv = math.tan(settings.max_slip) * Z[2, :]
         g += [Z[3, :] - tv, -Z[3, :] - tv]
         ub.append(np.zeros(2 * K))
-    if settings.max_lateral_speed > 0:
+    vy_max = lateral_speed_bound(settings, mu, wl, wr)
+    if vy_max is not None:
         g += [Z[3, :], -Z[3, :]]
-        ub.append(np.full(2 * K, settings.max_lateral_speed))
+        ub.append(np.concatenate([vy_max, vy_max]))
     ub = np.concatenate(ub)
     return ca.vertcat(*[ca.vec(x) for x in g]), np.full(ub.size, -np.inf), ub
 
@@ -195,7 +219,7 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     Z, W = ca.MX.sym("Z", 6, K), ca.MX.sym("W", 2, K)
     znext, dts = F(Z, W, ca.DM(kap.T))
     g_dyn = znext - ca.horzcat(Z[:, 1:], Z[:, :1])  # periodic multiple shooting
-    g_path, lb_path, ub_path = _path_constraints(Z, settings, wl, wr, kap[:, 0])
+    g_path, lb_path, ub_path = _path_constraints(Z, settings, wl, wr, kap[:, 0], params.mu)
     g = ca.vertcat(ca.vec(g_dyn), g_path)
     lbg = np.concatenate([np.zeros(6 * K), lb_path])
     ubg = np.concatenate([np.zeros(6 * K), ub_path])
@@ -314,11 +338,12 @@ def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLim
         factors = sorted(factors, key=lambda f: (abs(f - 1.0), -f))
     for i, f in enumerate(factors):
         p = params.scaled(Df=f, Dr=f)
+        st = _lap_settings(settings, f < max(factors))
         # warm start from the solved friction nearest to this one (a far one can leave IPOPT infeasible)
         warm = solved[min(solved, key=lambda g: abs(g - f))] if solved else None
-        lap = min_time_lap(track, p, limits, settings, warm=warm, path_n=path_n)
+        lap = min_time_lap(track, p, limits, st, warm=warm, path_n=path_n)
         if not lap.success and warm is not None:  # a poor warm start: try cold once
-            lap = min_time_lap(track, p, limits, settings, path_n=path_n)
+            lap = min_time_lap(track, p, limits, st, path_n=path_n)
         if lap.success:
             laps.append(lap)
             mus.append(float(p.mu))
@@ -341,6 +366,15 @@ def build_min_time_library(track, params: VehicleParams = ORCA, limits: InputLim
                           lap_times=np.array([laps[i].lap_time for i in order]))
 
 
+def _lap_settings(settings: MinTimeSettings, below_top: bool) -> MinTimeSettings:
+    """The settings of one lap of a library: ``allowance_low`` (when set) below the top friction."""
+    import dataclasses
+
+    if below_top and settings.allowance_low >= 0:
+        return dataclasses.replace(settings, allowance=settings.allowance_low)
+    return settings
+
+
 MIN_TIME_CACHE_FORMAT = 1
 """Version of the min-time cache-entry layout (bump to invalidate old entries)."""
 
@@ -360,10 +394,17 @@ def min_time_cache_key(track, params: VehicleParams, limits: InputLimits, settin
     feed_digest(h, [np.asarray(track.centre), np.asarray(track.w_left), np.asarray(track.w_right)])
     feed_digest(h, {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)})
     feed_digest(h, dataclasses.asdict(limits))
-    feed_digest(h, to_dict(settings))
+    fields = to_dict(settings)
+    for name, off in _KEY_OFF.items():  # options added later: off, they keep the entries made before them
+        if fields.get(name) == off:
+            fields.pop(name)
+    feed_digest(h, fields)
     feed_digest(h, [float(f) for f in factors])
     return h.hexdigest()
 
+
+_KEY_OFF = {"lateral_speed_ratio": 0.0, "allowance_low": -1.0}
+"""Settings left out of the cache key at these (off) values."""
 
 _LIB_ARRAYS = ("s", "centre", "normal", "mus", "n", "v", "lap_times")
 
@@ -435,7 +476,8 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
     if settings.reference == "min-curvature":
         return plan_track(track, params=params, limits=limits, progress=progress)
     mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path,
-                         max_slip=settings.max_slip, max_lateral_speed=settings.max_lateral_speed)
+                         max_slip=settings.max_slip, max_lateral_speed=settings.max_lateral_speed,
+                         lateral_speed_ratio=settings.lateral_speed_ratio, allowance_low=settings.allowance_low)
     factors = settings.mu_factors
     with reporter(len(factors), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:

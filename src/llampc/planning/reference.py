@@ -85,6 +85,13 @@ class PlannerSettings:
                               check=in_range(0.05, math.pi / 2))
     max_lateral_speed: float = setting(0.0, "min-time: bound on the planned laps' lateral speed |vy| [m/s] "
                                        "(0: off; the sliding speed of a drift)", check=non_negative)
+    lateral_speed_ratio: float = setting(0.0, "min-time: scale-free bound on the planned laps' lateral speed, "
+                                         "|vy| <= ratio x sqrt(mu g w) with each lap's friction mu and the "
+                                         "track's local half-width w (0: off; 1: a slide stopped sideways at "
+                                         "full grip within half the half-width)", check=non_negative)
+    allowance_low: float = setting(-1.0, "min-time: allowance [m] of the laps below the grid's top friction "
+                                   "(< 0: allowance); the top lap is also the standing start's",
+                                   check=lambda v: None if v >= -1.0 else "must be >= -1")
 
     def __post_init__(self):
         if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
