@@ -364,3 +364,36 @@ def test_held_line_meets_the_new_one_where_they_cross():
     np.testing.assert_allclose(n[K // 2 + 1:K - 20], 0.0, atol=2e-4)                   # the new line after it
     step = np.linalg.norm(np.diff(np.vstack([pl.xy, pl.xy[:1]]), axis=0), axis=1)
     assert step.max() < 1.1 * step.min() + 1e-3
+
+
+def test_start_hold_keeps_the_first_path_at_its_own_time_scaled_speeds():
+    """``path_start_hold``: in the first ``hold`` seconds an estimate far below the start's friction
+    does not move the path; the speeds are capped by the start lap's, time-scaled by
+    sqrt(mu / mu_start), even where the lower friction's own lap is faster at a node. After the hold,
+    the same estimate moves the path."""
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    K = 200
+    s = np.arange(K) * track.length / K
+    centre, _, _, _ = track.interpolate(s)
+    lib = MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length, mus=[0.5, 1.0],
+                         n=np.stack([np.zeros(K), np.full(K, 0.01)]),
+                         v=np.stack([np.full(K, 1.8), np.full(K, 2.0)]), lap_times=[6.0, 5.0])
+    st = PlannerSettings(path_lock=0.4, path_start_hold=0.5)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=st)
+    x = np.array([*(lib.centre[20] + 0.01 * lib.normal[20]), 0.0, 1.0, 0.0, 0.0])
+    pl.reference(x, 1.0)
+    for _ in range(20):  # 0.4 s < hold
+        ref = pl.reference(x, 0.5)
+        np.testing.assert_allclose(track.project(pl.xy)[1], 0.01, atol=2e-4)
+        np.testing.assert_allclose(ref.v, 2.0 * np.sqrt(0.5), rtol=1e-9)
+    for _ in range(10):  # past the hold
+        ref = pl.reference(x, 0.5)
+    assert np.min(track.project(pl.xy)[1]) < 2e-4  # moved (held near the car, the new lap further on)
+    np.testing.assert_allclose(ref.v, np.minimum(1.8, 2.0 * np.sqrt(0.5)), rtol=1e-9)  # the held part
+    free = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    free.reference(x, 1.0)
+    free.reference(x, 0.5)
+    assert np.min(track.project(free.xy)[1]) < 2e-4  # without the hold it moves at once

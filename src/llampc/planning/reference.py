@@ -73,6 +73,10 @@ class PlannerSettings:
                                      "friction (the nominal one) from the path's; the speeds follow every "
                                      "change; with path_lock > 0",
                                      check=in_range(0.0, 1.0))
+    path_start_hold: float = setting(0.0, "per-mu min-time path: the path stays the first one for this time [s] "
+                                     "from the start (a friction estimate's start-up transient does not move "
+                                     "it), driven at most at its own lap's speeds time-scaled to the estimate, "
+                                     "x sqrt(mu / mu_path); 0: off; with path_lock > 0", check=non_negative)
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
@@ -177,6 +181,8 @@ class Planner:
         """Hold the line under the car until it meets the new mu's line (:meth:`_blend_to`)."""
         self._n_cur = self._held = None
         self._mu_p = self._mu_v = self._target_mu = None
+        self._steps = 0
+        """Calls of :meth:`_blend_to` since the start (``path_start_hold``)."""
         self._hyst = settings.path_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
         """Friction change [-] that moves a per-mu path (``path_hysteresis`` of the library's top friction)."""
         self._window = 48
@@ -244,7 +250,9 @@ class Planner:
         first = self._n_cur is None
         moved = first
         mu_c = min(max(mu, float(lib.mus[0])), float(lib.mus[-1]))  # the laps are clamped at the grid's ends
-        if first or abs(mu_c - self._mu_p) > self._hyst:
+        self._steps = 0 if first else self._steps + 1
+        hold = self._steps * self.dt < self.settings.path_start_hold
+        if first or (not hold and abs(mu_c - self._mu_p) > self._hyst):
             self._mu_p = mu_c
             n_t = self._target_path(mu_c)
             if first:
@@ -254,6 +262,8 @@ class Planner:
         n_t = self._target_path(self._mu_p)
         a, b, f = lib.interpolation(mu)
         v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
+        if hold and mu < self._mu_p:  # the start's path at its own lap's speeds, time-scaled (feasible)
+            v_t = np.minimum(v_t, self._scaled(lib.speed(self._mu_p)) * np.sqrt(mu / self._mu_p))
         if self._held is None:
             if not first and mu == self._mu_v:
                 return
