@@ -238,7 +238,7 @@ class Planner:
 
         The target is the lap at the path friction ``mu_p``, which follows ``mu`` (clamped to the grid)
         only when it moves by more than ``path_hysteresis`` (the estimate's jitter does not move the
-        path); its speeds are the laps' at ``mu``. When the path moves, the current line is held from
+        path) and not in the first ``path_start_hold`` seconds; its speeds are the laps' at ``mu``. When the path moves, the current line is held from
         ``L = path_lock * vx`` behind the car's node ``i`` to where it meets the target's line first at
         least ``L`` ahead (the first crossing of the two, else their closest node), and joined to it
         there; the held nodes behind the car are handed over once they are ``L`` behind it. A held
@@ -260,10 +260,7 @@ class Planner:
             else:
                 moved = self._hold_until_lines_meet(n_t, i, vx)
         n_t = self._target_path(self._mu_p)
-        a, b, f = lib.interpolation(mu)
-        v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
-        if hold and mu < self._mu_p:  # the start's path at its own lap's speeds, time-scaled (feasible)
-            v_t = np.minimum(v_t, self._scaled(lib.speed(self._mu_p)) * np.sqrt(mu / self._mu_p))
+        v_t = self._target_speeds(mu, hold)
         if self._held is None:
             if not first and mu == self._mu_v:
                 return
@@ -287,6 +284,16 @@ class Planner:
             self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
+
+    def _target_speeds(self, mu: float, hold: bool) -> np.ndarray:
+        """The laps' speeds at ``mu``; during ``path_start_hold`` (``hold``) at most the start path's
+        own lap's, time-scaled to ``mu`` (feasible on that path)."""
+        lib = self.library
+        a, b, f = lib.interpolation(mu)
+        v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
+        if hold and mu < self._mu_p:
+            v_t = np.minimum(v_t, self._scaled(lib.speed(self._mu_p)) * np.sqrt(mu / self._mu_p))
+        return v_t
 
     def _hold_until_lines_meet(self, n_t: np.ndarray, i: int, vx: float) -> bool:
         """Start a transition to the line ``n_t``: hold the current line from ``L`` behind node ``i``
