@@ -5,6 +5,10 @@ selected model (``model_top_k = 1``, the paper's) or the mean of the K best.
     python benchmarks/mintime_grid.py [--tracks ethz,ethzmobil] [--seeds 10] [--model-top-k 1 100] [--reference min-time]
         [--planner '{"path": "per-mu"}']
 
+The per-mu candidate of benchmarks/README.md ("Per-mu paths at low grip, part 3", F):
+``--planner '{"path": "per-mu", "mu_factors": [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4], "allowance": 0.02,
+"allowance_low": 0.01, "lateral_speed_ratio": 1.1, "path_start_hold": 1.0}' --model-top-k 100``.
+
 ``--tracks`` also takes built-in tracks (oval, kidney, sprint, switchback: no published limit).
 Prints one row per (track, scenario, controller): laps (mean over seeds), lap 2 against the
 published limit, the LLA / Oracle lap ratio range, the worst time off track, how many runs left
