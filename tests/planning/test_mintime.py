@@ -92,6 +92,55 @@ def test_slip_and_lateral_speed_bounds_stop_the_low_grip_drift_at_a_small_cost()
         assert free.lap_time < lap.lap_time < 1.04 * free.lap_time
 
 
+def test_scale_free_lateral_speed_bound_follows_friction_width_and_scale():
+    """``lateral_speed_ratio x sqrt(mu g w)``: the same ratio gives a car and track k times larger
+    sqrt(k) times the bound (the Froude scaling of speeds), a lap at 0.6 of the friction sqrt(0.6)
+    times it (the time scaling of a lap); with ``max_lateral_speed`` too, the smaller one binds."""
+    from llampc.planning.mintime import lateral_speed_bound
+
+    wl, wr = np.array([0.2, 0.3]), np.array([0.2, 0.1])
+    st = MinTimeSettings(lateral_speed_ratio=1.1)
+    b = lateral_speed_bound(st, 0.9, wl, wr)
+    np.testing.assert_allclose(b, 1.1 * np.sqrt(0.9 * 9.81 * 0.2))
+    np.testing.assert_allclose(lateral_speed_bound(st, 0.9, 100 * wl, 100 * wr), 10 * b)
+    np.testing.assert_allclose(lateral_speed_bound(st, 0.54, wl, wr), np.sqrt(0.6) * b)
+    both = MinTimeSettings(lateral_speed_ratio=1.1, max_lateral_speed=1.0)
+    np.testing.assert_allclose(lateral_speed_bound(both, 0.9, wl, wr), np.minimum(b, 1.0))
+    assert lateral_speed_bound(MinTimeSettings(), 0.9, wl, wr) is None
+
+
+def test_scale_free_lateral_speed_bound_holds_in_the_low_grip_lap():
+    track = load_track("switchback")
+    low = ORCA.scaled(Df=0.6, Dr=0.6)
+    lap = min_time_lap(track, low, settings=MinTimeSettings(intervals=200, lateral_speed_ratio=1.0))
+    _, _, wl, wr = track.interpolate(lap.s)
+    bound = np.sqrt(low.mu * 9.81 * 0.5 * (wl + wr))
+    assert lap.success and np.max(np.abs(lap.vy) - bound) <= 1e-6
+    assert np.max(np.abs(lap.vy) / bound) > 0.99  # it binds (the free lap slides at well over 1.5 m/s)
+
+
+def test_low_grip_laps_of_a_library_take_their_own_allowance(tmp_path, monkeypatch):
+    """``allowance_low``: the top friction's lap keeps ``allowance`` to the borders, the others
+    come closer (down to ``allowance_low``); off (-1), every lap keeps ``allowance``."""
+    from llampc.planning import mintime
+
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    track = load_track("oval")
+
+    def clearance(lib, st):
+        _, _, wl, wr = track.interpolate(lib.s)
+        return np.min(np.minimum(wl[None] - lib.n, wr[None] + lib.n), axis=1) - st.half_width
+
+    both = MinTimeSettings(intervals=120, path="per-mu", allowance=0.03)
+    low = MinTimeSettings(intervals=120, path="per-mu", allowance=0.03, allowance_low=0.01)
+    c_both = clearance(mintime.plan_min_time(track, settings=both, factors=(1.0, 0.6)), both)
+    c_low = clearance(mintime.plan_min_time(track, settings=low, factors=(1.0, 0.6)), low)
+    assert np.all(c_both >= 0.03 - 1e-6) and c_low[1] >= 0.03 - 1e-6  # index 1: the top friction
+    assert 0.01 - 1e-6 <= c_low[0] < 0.02
+    assert mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, both, (1.0,)) != \
+        mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, low, (1.0,))
+
+
 def test_less_grip_is_slower_and_warm_start_is_cheaper(ethzmobil_lap):
     track, lap = ethzmobil_lap
     low = min_time_lap(track, ORCA.scaled(Df=0.8, Dr=0.8), settings=LIMIT, warm=lap)
@@ -228,10 +277,16 @@ def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(m
 
     monkeypatch.setattr(mintime, "plan_min_time", fake)
     mintime.plan_reference(track, PlannerSettings(path="per-mu", mu_factors=[1.0, 0.6], allowance=0.03,
-                                                  max_slip=0.6, max_lateral_speed=1.1))
+                                                  max_slip=0.6, max_lateral_speed=1.1, lateral_speed_ratio=0.9,
+                                                  allowance_low=0.01))
     assert seen["factors"] == (1.0, 0.6) and seen["settings"].path == "per-mu"
     assert seen["settings"].allowance == 0.03 and seen["settings"].max_slip == 0.6
-    assert seen["settings"].max_lateral_speed == 1.1
+    assert seen["settings"].max_lateral_speed == 1.1 and seen["settings"].lateral_speed_ratio == 0.9
+    assert seen["settings"].allowance_low == 0.01
+    with pytest.raises(Exception, match="lateral_speed_ratio"):
+        PlannerSettings(lateral_speed_ratio=-0.1)
+    with pytest.raises(Exception, match="allowance_low"):
+        PlannerSettings(allowance_low=-2.0)
     with pytest.raises(Exception, match="max_slip"):
         PlannerSettings(max_slip=2.0)
     with pytest.raises(Exception, match="max_lateral_speed"):
@@ -309,3 +364,36 @@ def test_held_line_meets_the_new_one_where_they_cross():
     np.testing.assert_allclose(n[K // 2 + 1:K - 20], 0.0, atol=2e-4)                   # the new line after it
     step = np.linalg.norm(np.diff(np.vstack([pl.xy, pl.xy[:1]]), axis=0), axis=1)
     assert step.max() < 1.1 * step.min() + 1e-3
+
+
+def test_start_hold_keeps_the_first_path_at_its_own_time_scaled_speeds():
+    """``path_start_hold``: in the first ``hold`` seconds an estimate far below the start's friction
+    does not move the path; the speeds are capped by the start lap's, time-scaled by
+    sqrt(mu / mu_start), even where the lower friction's own lap is faster at a node. After the hold,
+    the same estimate moves the path."""
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner
+
+    track = load_track("oval")
+    K = 200
+    s = np.arange(K) * track.length / K
+    centre, _, _, _ = track.interpolate(s)
+    lib = MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length, mus=[0.5, 1.0],
+                         n=np.stack([np.zeros(K), np.full(K, 0.01)]),
+                         v=np.stack([np.full(K, 1.8), np.full(K, 2.0)]), lap_times=[6.0, 5.0])
+    st = PlannerSettings(path_lock=0.4, path_start_hold=0.5)
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=st)
+    x = np.array([*(lib.centre[20] + 0.01 * lib.normal[20]), 0.0, 1.0, 0.0, 0.0])
+    pl.reference(x, 1.0)
+    for _ in range(20):  # 0.4 s < hold
+        ref = pl.reference(x, 0.5)
+        np.testing.assert_allclose(track.project(pl.xy)[1], 0.01, atol=2e-4)
+        np.testing.assert_allclose(ref.v, 2.0 * np.sqrt(0.5), rtol=1e-9)
+    for _ in range(10):  # past the hold
+        ref = pl.reference(x, 0.5)
+    assert np.min(track.project(pl.xy)[1]) < 2e-4  # moved (held near the car, the new lap further on)
+    np.testing.assert_allclose(ref.v, np.minimum(1.8, 2.0 * np.sqrt(0.5)), rtol=1e-9)  # the held part
+    free = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    free.reference(x, 1.0)
+    free.reference(x, 0.5)
+    assert np.min(track.project(free.xy)[1]) < 2e-4  # without the hold it moves at once

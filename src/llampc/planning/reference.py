@@ -73,6 +73,10 @@ class PlannerSettings:
                                      "friction (the nominal one) from the path's; the speeds follow every "
                                      "change; with path_lock > 0",
                                      check=in_range(0.0, 1.0))
+    path_start_hold: float = setting(0.0, "per-mu min-time path: the path stays the first one for this time [s] "
+                                     "from the start (a friction estimate's start-up transient does not move "
+                                     "it), driven at most at its own lap's speeds time-scaled to the estimate, "
+                                     "x sqrt(mu / mu_path); 0: off; with path_lock > 0", check=non_negative)
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
@@ -85,6 +89,13 @@ class PlannerSettings:
                               check=in_range(0.05, math.pi / 2))
     max_lateral_speed: float = setting(0.0, "min-time: bound on the planned laps' lateral speed |vy| [m/s] "
                                        "(0: off; the sliding speed of a drift)", check=non_negative)
+    lateral_speed_ratio: float = setting(0.0, "min-time: scale-free bound on the planned laps' lateral speed, "
+                                         "|vy| <= ratio x sqrt(mu g w) with each lap's friction mu and the "
+                                         "track's local half-width w (0: off; 1: a slide stopped sideways at "
+                                         "full grip within half the half-width)", check=non_negative)
+    allowance_low: float = setting(-1.0, "min-time: allowance [m] of the laps below the grid's top friction "
+                                   "(< 0: allowance); the top lap is also the standing start's",
+                                   check=lambda v: None if v >= -1.0 else "must be >= -1")
 
     def __post_init__(self):
         if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
@@ -170,6 +181,8 @@ class Planner:
         """Hold the line under the car until it meets the new mu's line (:meth:`_blend_to`)."""
         self._n_cur = self._held = None
         self._mu_p = self._mu_v = self._target_mu = None
+        self._steps = 0
+        """Calls of :meth:`_blend_to` since the start (``path_start_hold``)."""
         self._hyst = settings.path_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
         """Friction change [-] that moves a per-mu path (``path_hysteresis`` of the library's top friction)."""
         self._window = 48
@@ -225,7 +238,7 @@ class Planner:
 
         The target is the lap at the path friction ``mu_p``, which follows ``mu`` (clamped to the grid)
         only when it moves by more than ``path_hysteresis`` (the estimate's jitter does not move the
-        path); its speeds are the laps' at ``mu``. When the path moves, the current line is held from
+        path) and not in the first ``path_start_hold`` seconds; its speeds are the laps' at ``mu``. When the path moves, the current line is held from
         ``L = path_lock * vx`` behind the car's node ``i`` to where it meets the target's line first at
         least ``L`` ahead (the first crossing of the two, else their closest node), and joined to it
         there; the held nodes behind the car are handed over once they are ``L`` behind it. A held
@@ -237,7 +250,9 @@ class Planner:
         first = self._n_cur is None
         moved = first
         mu_c = min(max(mu, float(lib.mus[0])), float(lib.mus[-1]))  # the laps are clamped at the grid's ends
-        if first or abs(mu_c - self._mu_p) > self._hyst:
+        self._steps = 0 if first else self._steps + 1
+        hold = self._steps * self.dt < self.settings.path_start_hold
+        if first or (not hold and abs(mu_c - self._mu_p) > self._hyst):
             self._mu_p = mu_c
             n_t = self._target_path(mu_c)
             if first:
@@ -245,8 +260,7 @@ class Planner:
             else:
                 moved = self._hold_until_lines_meet(n_t, i, vx)
         n_t = self._target_path(self._mu_p)
-        a, b, f = lib.interpolation(mu)
-        v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
+        v_t = self._target_speeds(mu, hold)
         if self._held is None:
             if not first and mu == self._mu_v:
                 return
@@ -270,6 +284,16 @@ class Planner:
             self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
+
+    def _target_speeds(self, mu: float, hold: bool) -> np.ndarray:
+        """The laps' speeds at ``mu``; during ``path_start_hold`` (``hold``) at most the start path's
+        own lap's, time-scaled to ``mu`` (feasible on that path)."""
+        lib = self.library
+        a, b, f = lib.interpolation(mu)
+        v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
+        if hold and mu < self._mu_p:
+            v_t = np.minimum(v_t, self._scaled(lib.speed(self._mu_p)) * np.sqrt(mu / self._mu_p))
+        return v_t
 
     def _hold_until_lines_meet(self, n_t: np.ndarray, i: int, vx: float) -> bool:
         """Start a transition to the line ``n_t``: hold the current line from ``L`` behind node ``i``
