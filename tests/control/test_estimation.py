@@ -97,8 +97,11 @@ def test_race_with_the_estimator_is_deterministic_and_uses_it(noisy_race):
     for c in COLS + ("d", "delta"):
         np.testing.assert_array_equal(a.trace[c], b.trace[c])
     assert not np.array_equal(a.trace["delta"], off.trace["delta"])
-    # the controller drives from the estimate: in the same time the car gets further than on raw observations
-    assert a.trace["s"][-1] > off.trace["s"][-1] + 0.05
+    # the controller drives from the estimate: in the same time the car gets further than on raw
+    # observations, and its progress is closer to the noise-free race's
+    clean = run_race(FAST)
+    assert a.trace["s"][-1] > off.trace["s"][-1]
+    assert abs(a.trace["s"][-1] - clean.trace["s"][-1]) < abs(off.trace["s"][-1] - clean.trace["s"][-1])
 
 
 def test_no_noise_no_estimator():

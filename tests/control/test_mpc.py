@@ -461,7 +461,7 @@ def test_rti_buffers_give_the_call_path_solution_step_after_step():
         xn = nmpc._conic.call([nmpc._H, g, A, lba, uba, lbx, ubx, w, *nmpc._lam0])[0]
         expected.append(np.asarray(xn.full()).reshape(-1))
 
-    nmpc = NMPC(MPCSettings(solver="rti"))
+    nmpc = NMPC(MPCSettings(solver="rti", rti_max_iter=1))   # the first step only
     results = _circle_steps(nmpc, 25, hook)
     assert expected[0] is None and all(e is not None for e in expected[1:])
     for r, e in zip(results[1:], expected[1:], strict=True):
@@ -474,8 +474,8 @@ def test_rti_buffers_give_the_call_path_solution_step_after_step():
 def test_rti_fast_qp_failure_is_retried_in_robust_mode_on_the_buffer_path():
     """With one interior-point iteration allowed the fast QP solve fails every step; the robust
     retry must then give what HPIPM's robust mode gives as the fast solver (same data, fresh memory)."""
-    weak = NMPC(MPCSettings(solver="rti", hpipm_iter_max=1))
-    robust = NMPC(MPCSettings(solver="rti", hpipm_mode="robust", hpipm_iter_max=200, hpipm_warm_start=False,
+    weak = NMPC(MPCSettings(solver="rti", hpipm_iter_max=1, rti_max_iter=1))
+    robust = NMPC(MPCSettings(solver="rti", rti_max_iter=1, hpipm_mode="robust", hpipm_iter_max=200, hpipm_warm_start=False,
                               hpipm_tol=0))
     a = _circle_steps(weak, 6)
     b = []   # `robust` driven along exactly the states `weak` saw
@@ -521,11 +521,11 @@ def test_adaptive_rti_options_are_validated():
         with pytest.raises(ConfigError, match=next(iter(bad))):
             MPCSettings(**bad)
     s = MPCSettings()
-    assert (s.rti_max_iter, s.rti_reiterate_tol, s.rti_step) == (1, 0.0, "full")   # the classic RTI
+    assert (s.rti_max_iter, s.rti_reiterate_tol, s.rti_step) == (3, 0.05, "half")   # the adaptive RTI
 
 
 def test_one_rti_iteration_or_a_trigger_that_never_fires_is_the_classic_step_exactly():
-    base = _circle_steps(NMPC(MPCSettings(solver="rti")), 12)
+    base = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=1)), 12)
     one = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=1, rti_step="half", rti_reiterate_tol=0.5)), 12)
     never = _circle_steps(NMPC(MPCSettings(solver="rti", rti_max_iter=3, rti_reiterate_tol=1e9)), 12)
     for a, b, c in zip(base, one, never, strict=True):
@@ -559,7 +559,7 @@ def test_more_rti_iterations_move_the_plan_towards_the_converged_solution(step, 
     assert conv.success
     errs, iters = [], []
     for n in (1, 2, 3):
-        e, r = _distance_to_converged(MPCSettings(horizon=h, solver="rti", hpipm_tol=0, rti_max_iter=n,
+        e, r = _distance_to_converged(MPCSettings(horizon=h, solver="rti", hpipm_tol=0, rti_max_iter=n, rti_reiterate_tol=0,
                                                   rti_step=step), x0, u_prev, ref, bnd, conv, warm)
         errs.append(e)
         iters.append(r.iterations)
@@ -611,7 +611,7 @@ def test_a_failed_extra_rti_iteration_keeps_the_first_steps_solution():
     """Only the QPs after the first may fail: no public way makes them fail alone, so the private
     solver is wrapped (and the warm start copied, so that both controllers solve the same QP)."""
     x0, u_prev, ref, bnd = fixed_problem()
-    a = NMPC(MPCSettings(solver="rti"))
+    a = NMPC(MPCSettings(solver="rti", rti_max_iter=1))
     b = NMPC(MPCSettings(solver="rti", rti_max_iter=3))
     ra0 = a.solve(x0, u_prev, ref, bnd, ORCA.theta)
     b.solve(x0, u_prev, ref, bnd, ORCA.theta)

@@ -38,7 +38,10 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     included; the observation at the steps ``nan_at`` has a NaN (a rejected sample)."""
     track, rl, lib = planned
     settings = RaceSettings(controller="lla", bank_size=3000, scenario="sudden", window=5)
-    ctrl = build_controller(settings, {"lookback": {"prepare_ahead": prepare_ahead}}, track, rl, lib)
+    # the classic one-step RTI: its inputs sit at the limits within the QP's tolerance, so the plant
+    # clips some, and the clipped-input path of the preparation is exercised
+    tables = {"lookback": {"prepare_ahead": prepare_ahead}, "mpc": {"rti_max_iter": 1}}
+    ctrl = build_controller(settings, tables, track, rl, lib)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
                     dt=settings.dt, substeps=settings.plant_substeps)
     x0 = start_state(track)

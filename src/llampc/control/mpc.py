@@ -33,7 +33,7 @@ Solvers (:attr:`MPCSettings.solver`):
   both run on preallocated numpy buffers (``casadi.Function.buffer``: no numpy <-> DM conversion)
   with the same results as CasADi's ``call``. The first step, and the one after a failure, starts
   from a forward simulation instead. ``benchmarks/README.md`` has the figures and what else was
-  tried. With :attr:`MPCSettings.rti_max_iter` > 1 (adaptive RTI, off by default) further steps
+  tried. With :attr:`MPCSettings.rti_max_iter` > 1 (adaptive RTI, the default: up to 3 steps) further steps
   follow in the same sample, each re-linearised at the last solution with the QP builder at any
   ``w`` (JIT-compiled like the first) and HPIPM warm-started from it, while the last step moved
   more than :attr:`MPCSettings.rti_reiterate_tol`; full steps can cycle between two plans where the
@@ -118,18 +118,18 @@ class MPCSettings:
                                "accuracy", check=non_negative)
     hpipm_mu0: float = setting(0.0, "HPIPM initial barrier parameter (0 = HPIPM's default for the mode)",
                                check=non_negative)
-    rti_max_iter: int = setting(1, "'rti' only: most Gauss-Newton steps per sample. Steps after the first are "
+    rti_max_iter: int = setting(3, "'rti' only: most Gauss-Newton steps per sample. Steps after the first are "
                                 "re-linearised at the last step's solution and warm-started from it (their "
                                 "length: rti_step); a failed one keeps the last solution. 1 = the classic "
                                 "real-time iteration", check=positive)
-    rti_reiterate_tol: float = setting(0.0, "'rti' with rti_max_iter > 1: take a further step only while the "
+    rti_reiterate_tol: float = setting(0.05, "'rti' with rti_max_iter > 1: take a further step only while the "
                                        "last one moved more than this (see rti_reiterate_on); 0 = always "
                                        "take rti_max_iter steps", check=non_negative)
     rti_reiterate_on: str = setting("u0", "what rti_reiterate_tol measures of the last step: 'u0' = max "
                                     "|change| of the applied input u_0 (duty cycle, steering [rad]), 'step' "
                                     "= the step's inf-norm over all decision variables (scaled units)",
                                     check=one_of("u0", "step"))
-    rti_step: str = setting("full", "'rti' with rti_max_iter > 1: the steps after the first: 'full' (no line "
+    rti_step: str = setting("half", "'rti' with rti_max_iter > 1: the steps after the first: 'full' (no line "
                             "search), 'half' (half the step) or 'merit' (the 'sqp' line search on the L1 merit)",
                             check=one_of("full", "half", "merit"))
     sqp_max_iter: int = setting(50, "most SQP iterations for solver 'sqp'", check=positive)
