@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from llampc.adaptation import FrictionEstimator, LookBack, sample_bank
+from llampc.adaptation import FamilyFrictionEstimator, FrictionEstimator, LookBack, sample_bank
 from llampc.experiments.highfidelity import LLA_SPEED_SCALE, race_settings
 from llampc.experiments.runner import run_race
 from llampc.simulation.commonroad import oracle_theta
@@ -94,11 +94,41 @@ def bank_replay(rec: dict, structure: str, n: int, seed: int = 0) -> np.ndarray:
     return mu
 
 
+def family_replay(rec: dict, structure: str = "stiffness", memory: float = 5.0, gate=(0.25, -0.1, 0.3)):
+    """The gated family estimate (``[lookback] mu_family``) per sample, and the share of gated samples."""
+    lb = LookBack(sample_bank(1, None, np.random.default_rng(0), nominal=FULLSIZE), window=WINDOW)
+    est = FamilyFrictionEstimator(FULLSIZE, structure, memory, gate, window=WINDOW)
+    x0, u, x1, _, _ = samples(rec)
+    mu = np.empty(len(u))
+    for k in range(len(u)):
+        lb.update(x0[k], u[k], x1[k])
+        mu[k] = est.update_from(lb)
+    return mu, est.n_gated / len(u)
+
+
 def phases(mt: np.ndarray, t: np.ndarray) -> dict:
     """Masks of the samples before the decay, during it (from 2 s after its start) and after it."""
     t0 = t[np.flatnonzero(np.diff(mt) != 0)[0]]
     low = mt <= mt.min() + 1e-4
     return {"before": t < t0, "decay": (t >= t0 + 2) & ~low, "after (0.6 x)": low, "from 2 s": t >= t0 + 2}
+
+
+def _row(name: str, e: np.ndarray, mt: np.ndarray, t: np.ndarray) -> str:
+    return f"| {name} | " + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values()) + " |"
+
+
+def print_families_and_banks(rec: dict, n: int) -> None:
+    """The family table per window kind and the bank replays per structure."""
+    print("| structure | windows | mean family mu at f = 1 (truth 1.049) | at f = 0.6 (truth 0.629) |\n|---|---|---|---|")
+    for s in STRUCTURES:
+        best, truth, masks = family_windows(rec, s)
+        for name, m in masks.items():
+            hi, lo = m & (truth > 1.04), m & (truth < 0.64)
+            print(f"| {s} | {name} | {best[hi].mean():.3f} | {best[lo].mean():.3f} |")
+    _, _, _, mt, t = samples(rec)
+    print(f"\n| bank ({n}, preset prior) | " + " | ".join(f"{p} bias / mae" for p in phases(mt, t)) + " |\n|---|" + "---|" * 4)
+    for s in STRUCTURES:
+        print(_row(s, bank_replay(rec, s, n) - mt, mt, t))
 
 
 def main():
@@ -108,22 +138,21 @@ def main():
     ap.add_argument("--cache", default="/tmp/hifi-mu")
     ap.add_argument("--speed-scale", type=float, default=LLA_SPEED_SCALE,
                     help="speed scale of the recorded Oracle race (default: the LLA-MPC's)")
+    ap.add_argument("--memory", type=float, nargs="+", default=[5.0],
+                    help="time constants [s] of the gated family estimate ([lookback] mu_family) to replay")
+    ap.add_argument("--family-only", action="store_true", help="only the gated family estimates")
     args = ap.parse_args()
     rec = record(args.track, Path(args.cache), args.speed_scale)
     print(f"## {args.track}: the Oracle at speed scale {args.speed_scale}, {len(rec['t']) - 1} samples\n")
-    print("| structure | windows | mean family mu at f = 1 (truth 1.049) | at f = 0.6 (truth 0.629) |\n|---|---|---|---|")
-    for s in STRUCTURES:
-        best, truth, masks = family_windows(rec, s)
-        for name, m in masks.items():
-            hi, lo = m & (truth > 1.04), m & (truth < 0.64)
-            print(f"| {s} | {name} | {best[hi].mean():.3f} | {best[lo].mean():.3f} |")
-    print(f"\n| bank ({args.n}, preset prior) | " + " | ".join(f"{p} bias / mae" for p in phases(*samples(rec)[3:]))
-          + " |\n|---|" + "---|" * 4)
+    if not args.family_only:
+        print_families_and_banks(rec, args.n)
     _, _, _, mt, t = samples(rec)
+    print("\n| gated family estimate (mu_family) | " + " | ".join(f"{p} bias / mae" for p in phases(mt, t))
+          + " |\n|---|" + "---|" * 4)
     for s in STRUCTURES:
-        e = bank_replay(rec, s, args.n) - mt
-        print(f"| {s} | " + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values())
-              + " |")
+        for memory in args.memory:
+            mu, share = family_replay(rec, s, memory)
+            print(_row(f"{s}, memory {memory:g} s ({share:.0%} of samples gated)", mu - mt, mt, t))
 
 
 if __name__ == "__main__":

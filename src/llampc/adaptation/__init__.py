@@ -11,7 +11,7 @@ Typical use::
 """
 
 from .bank import MAX_BANK, BankBounds, ModelBank, sample_bank
-from .friction import DEFAULT_GAMMA, FrictionEstimator
+from .friction import DEFAULT_GAMMA, FamilyFrictionEstimator, FrictionEstimator
 from .kernels import (
     BACKENDS,
     BankKernel,
@@ -27,7 +27,7 @@ from .kernels import (
 from .lookback import DEFAULT_WEIGHTS, DEFAULT_WINDOW, LookBack, LookBackSettings
 
 __all__ = [
-    "MAX_BANK", "BankBounds", "ModelBank", "sample_bank", "DEFAULT_GAMMA", "FrictionEstimator",
+    "MAX_BANK", "BankBounds", "ModelBank", "sample_bank", "DEFAULT_GAMMA", "FrictionEstimator", "FamilyFrictionEstimator",
     "BACKENDS", "BankKernel", "CKernel", "GroupedKernel", "NumpyKernel", "available_backends",
     "c_available", "c_build_info", "make_kernel", "resolve_backend", "DEFAULT_WEIGHTS",
     "DEFAULT_WINDOW", "LookBack", "LookBackSettings",

@@ -187,3 +187,111 @@ class DropDetector:
             self._mu_hold = min(self._mu_hold, estimator.mu)
             estimator.mu = self._mu_hold
         return estimator.mu
+
+
+FAMILY_GRID = np.linspace(0.3, 1.3, 101)
+"""Friction factors ``g`` (times the nominal car's peaks) of :class:`FamilyFrictionEstimator`'s family."""
+
+
+class FamilyFrictionEstimator:
+    """Friction estimate of a one-parameter friction family, fitted on gated samples only.
+
+    The family is the nominal car in one model structure with its peaks ``Df, Dr x g`` (``g`` on
+    :data:`FAMILY_GRID`; ``B`` per axle load as the structure has it). Each accepted sample whose window
+    passes the gate (``gate = (turn, brake, throttle)``: ``|vx omega| > turn x mu g`` at the sample's
+    start and every drive command of the last ``window`` samples in ``(brake, throttle)``) adds every
+    member's one-step error to a sum that forgets with the time constant ``memory``; the estimate is the
+    argmin ``g`` (refined by a parabola through its neighbours) times the nominal ``mu``, held between
+    gated samples. Why: against the multibody plant a bank's ``Df / (m g)`` reads the tyre friction
+    right only in some windows (the ``stiffness`` structure: part-throttle and coasting turns), and the
+    bank's other parameters pull its estimate to the prior's middle (benchmarks/README.md, "Gated family
+    friction estimate"). :attr:`model_theta` is the family's model at the estimate, ``Df, Dr x g``,
+    ``Bf, Br / g`` (the Oracle's rule) for the MPC.
+    """
+
+    def __init__(self, nominal, structure: str = "stiffness", memory: float = 5.0, gate=(0.25, -0.1, 0.3),
+                 window: int = 25, dt: float = 0.02, weights=None, substeps: int = 1, mu0: float = 1.0):
+        from .bank import ModelBank
+        from .lookback import LookBack, LookBackSettings
+
+        s = LookBackSettings(window=window, dt=dt, substeps=substeps, mu_family=structure, mu_memory=memory,
+                             mu_gate=gate, **({} if weights is None else {"weights": weights}))
+        if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
+            raise LlampcInputError(f"FamilyFrictionEstimator mu0 must be finite and > 0, got {mu0!r}")
+        theta = np.array(nominal.theta, float)[None, :].repeat(FAMILY_GRID.size, axis=0)
+        theta[:, [4, 5]] *= FAMILY_GRID[:, None]
+        if structure == "dynamic":  # B per peak force: the stiffness stays when B moves as 1 / g
+            theta[:, [0, 1]] /= FAMILY_GRID[:, None]
+        bank = ModelBank(theta, 0, (structure,), nominal.fixed)
+        self._lb = LookBack(bank, window=1, weights=s.weights, backend="numpy", dt=s.dt, substeps=s.substeps)
+        self.settings = s
+        self.nominal, self.mu0 = nominal, float(mu0)
+        self._lam = math.exp(-s.dt / s.mu_memory)
+        self._mu_nominal = float(nominal.mu)
+        self.reset()
+
+    @classmethod
+    def from_lookback(cls, lookback, nominal, mu0: float = 1.0) -> "FamilyFrictionEstimator":
+        """The estimator of ``lookback.settings`` (``mu_family``, ``mu_memory``, ``mu_gate``, the window,
+        weights, step and substeps)."""
+        s = lookback.settings
+        return cls(nominal, s.mu_family, s.mu_memory, s.mu_gate, s.window, s.dt, s.weights, s.substeps, mu0)
+
+    def reset(self) -> None:
+        """Back to ``mu0``: no sample seen, the error sum empty."""
+        self._lb.reset()
+        self._sum = np.zeros(FAMILY_GRID.size)
+        self._d = np.full(self.settings.window, np.nan)
+        self._pos = 0
+        self.mu = self.mu0
+        """The current estimate."""
+        self.mu_bar: float | None = None
+        """The last fitted estimate (None before the first gated sample)."""
+        self.mu_std = float("nan")
+        """No spread (the interface of :class:`FrictionEstimator`)."""
+        self.model_theta: np.ndarray | None = None
+        """The family's ``theta (8,)`` at the estimate (the Oracle's rule; None before the first fit)."""
+        self.n_gated = 0
+        """Gated samples since the last reset."""
+
+    def gated(self, x_prev) -> bool:
+        """Whether the window ending with the last sample (start state ``x_prev``) passes the gate."""
+        turn, brake, throttle = self.settings.mu_gate
+        d = self._d
+        return (bool(np.all(np.isfinite(d))) and abs(x_prev[3] * x_prev[5]) > turn * self.mu * 9.81
+                and float(d.min()) > brake and float(d.max()) < throttle)
+
+    def update_from(self, lookback) -> float:
+        """One step with the look-back's last accepted sample (:attr:`LookBack.last_sample`): forget, add
+        the family's errors when gated, refit; the estimate is held otherwise."""
+        self._sum *= self._lam
+        sample = None if lookback.last_rejected else lookback.last_sample
+        if sample is None:
+            return self.mu
+        x_prev, u_prev, x_obs = sample
+        self._d[self._pos] = u_prev[0]
+        self._pos = (self._pos + 1) % self._d.size
+        self._lb.update(x_prev, u_prev, x_obs)
+        if not self.gated(x_prev):
+            return self.mu
+        e = self._lb.window_errors
+        if not np.all(np.isfinite(e)):
+            return self.mu
+        self._sum += e
+        self.n_gated += 1
+        return self._fit()
+
+    def _fit(self) -> float:
+        j = int(np.argmin(self._sum))
+        g = float(FAMILY_GRID[j])
+        if 0 < j < FAMILY_GRID.size - 1:  # the parabola through the argmin and its neighbours
+            a, b, c = self._sum[j - 1: j + 2]
+            den = a - 2.0 * b + c
+            if den > 0:
+                g += 0.5 * (a - c) / den * float(FAMILY_GRID[1] - FAMILY_GRID[0])
+        self.mu_bar = self.mu = g * self._mu_nominal
+        th = np.array(self.nominal.theta, float)
+        th[[4, 5]] *= g
+        th[[0, 1]] /= g
+        self.model_theta = th
+        return self.mu

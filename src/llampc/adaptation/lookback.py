@@ -93,6 +93,11 @@ DEFAULT_DROP_HOLD = 10
 """Steps a detection holds the conservative estimate (the full window ``W``: by then it holds only
 samples after the drop)."""
 
+DEFAULT_MU_GATE = (0.25, -0.1, 0.3)
+"""Window gate of the family friction estimate (``mu_family``): ``(turn, brake, throttle)``: a sample counts
+when the lateral acceleration ``|vx omega|`` at its start is above ``turn x mu g`` and every drive
+command ``d`` of the window's samples is in ``(brake, throttle)`` (a part-throttle or coasting turn)."""
+
 MODEL_MEANS = ("geometric", "arithmetic")
 """How :meth:`LookBack.mean_model` averages the best models' ``theta``."""
 
@@ -107,6 +112,22 @@ model mean)")."""
 _LOG_MEAN = np.array([True] * 6 + [False] * 2)
 """Columns of ``theta`` averaged in log by the geometric mean: ``Bf, Br, Cf, Cr, Df, Dr`` (> 0 in every
 bank); the resistances ``Cr0, Cr2`` enter additively (and may be 0): arithmetic mean."""
+
+
+def _mu_family(v):
+    from ..vehicle import MODELS
+
+    return None if v == "off" or v in MODELS else f"must be 'off' or a model structure ({', '.join(MODELS)})"
+
+
+def _mu_gate(v):
+    try:
+        a = np.asarray(v, np.float64)
+    except (TypeError, ValueError):
+        return "must be three numbers [turn, brake, throttle]"
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        return "must be three finite numbers [turn, brake, throttle]"
+    return None if a[0] >= 0 and a[1] < a[2] else "needs turn >= 0 and brake < throttle"
 
 
 def _bool_or_auto(v):
@@ -148,10 +169,21 @@ class LookBackSettings:
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
                               check=one_of(*MODEL_MEANS))
+    mu_family: str = setting("off", "friction estimate of LLA-MPC: 'off' (the bank's best models) or a model "
+                             "structure whose one-parameter friction family (the nominal car, peaks Df, Dr x g) "
+                             "is fitted to the gated samples (FamilyFrictionEstimator; the MPC gets the "
+                             "family's model)", check=_mu_family)
+    mu_memory: float = setting(5.0, "family friction estimate: time constant [s] of its forgetting error sum",
+                               check=in_range(0.02, 1e4))
+    mu_gate: tuple[float, ...] = setting(DEFAULT_MU_GATE, "family friction estimate: the samples it uses, "
+                                         "[turn, brake, throttle]: |vx omega| above turn x mu g and the window's "
+                                         "drive commands all in (brake, throttle)", check=_mu_gate)
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
             object.__setattr__(self, "weights", tuple(float(w) for w in np.asarray(self.weights, np.float64)))
+        if _mu_gate(self.mu_gate) is None:
+            object.__setattr__(self, "mu_gate", tuple(float(w) for w in np.asarray(self.mu_gate, np.float64)))
         validate(self)
 
 
@@ -165,7 +197,7 @@ class LookBack:
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
-    drop_z, drop_hold, model_mean : the fields of
+    drop_z, drop_hold, model_mean, mu_family, mu_memory, mu_gate : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -174,6 +206,8 @@ class LookBack:
         :meth:`prepare` itself works either way. The ``drop_*`` settings are read by the controller's
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
         :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`.
+        The ``mu_*`` settings are read by the controller's factory
+        (:class:`~llampc.adaptation.friction.FamilyFrictionEstimator`; :attr:`last_sample`).
     """
 
     def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
@@ -181,13 +215,16 @@ class LookBack:
                  threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
                  prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_samples: int = _DEFAULTS.drop_samples,
                  drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
-                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean):
+                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
+                 mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory,
+                 mu_gate=_DEFAULTS.mu_gate):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
                              threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
-                             drop_hold=drop_hold, model_mean=model_mean)
+                             drop_hold=drop_hold, model_mean=model_mean, mu_family=mu_family,
+                             mu_memory=mu_memory, mu_gate=mu_gate)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank
@@ -241,6 +278,9 @@ class LookBack:
         """Updates since the last reset that used a prepared prediction (the others: the fused path)."""
         self.last_rejected = False
         """Whether the last ``update`` rejected its sample."""
+        self.last_sample: tuple | None = None
+        """The last accepted sample ``(x_prev, u_prev, x_obs)`` (float64 arrays; None before one or
+        after a rejected one)."""
         self.best: int | None = None
         """Index of the selected model (``None`` before ``W`` samples or when all are excluded)."""
         self._topk_cache: np.ndarray | None = None  # the fused top-k of the current sums (or None)
@@ -340,9 +380,11 @@ class LookBack:
         if not ((prepared or (np.isfinite(x_prev).all() and np.isfinite(u_prev).all()))
                 and np.isfinite(x_obs).all()):
             self.last_rejected = True
+            self.last_sample = None
             self.n_rejected += 1
             return self.best
         self.last_rejected = False
+        self.last_sample = (x_prev, u_prev, x_obs)
         slot = self._pos
         row = self._ring[slot]
         if self._fused is not None:

@@ -335,6 +335,9 @@ class LLAController(MPCController):
             theta, index = self.lookback.mean_model(self.model_top_k), int(best)
         else:
             theta, index = self.lookback.bank.theta[best], int(best)
+        family = getattr(self.estimator, "model_theta", None)  # FamilyFrictionEstimator: its model
+        if family is not None and best is not None:
+            theta = family
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index

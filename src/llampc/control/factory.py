@@ -116,7 +116,7 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
     if name == "oracle":
         return OracleController(nmpc, planner)
     if name == "lla":
-        from ..adaptation import BankBounds, FrictionEstimator, LookBack, sample_bank
+        from ..adaptation import BankBounds, FamilyFrictionEstimator, FrictionEstimator, LookBack, sample_bank
 
         bank_table = dict(tables.get("bank", {}))
         bounds = (from_mapping(BankBounds, bank_table, where="[bank]") if bank_table
@@ -126,7 +126,10 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
         if "threads" not in tables.get("lookback", {}) and bank_threads_from_env() is not None:
             lb = dataclasses.replace(lb, threads=bank_threads_from_env())
         lookback = LookBack.from_settings(bank, lb)
-        estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
+        if lb.mu_family != "off":  # the gated family fit ([lookback] mu_family; no drop detector)
+            estimator = FamilyFrictionEstimator.from_lookback(lookback, params)
+        else:
+            estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
         ctrl = LLAController(nmpc, planner, lookback, estimator, params,
                              model_top_k=min(settings.model_top_k, settings.bank_size),
                              refiner=build_refiner(tables, bounds, settings.seed, lookback, params))
