@@ -22,7 +22,12 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from llampc.adaptation import FamilyFrictionEstimator, FrictionEstimator, LookBack, sample_bank
+from llampc.adaptation import (
+    FamilyFrictionEstimator,
+    FrictionEstimator,
+    LookBack,
+    sample_bank,
+)
 from llampc.experiments.highfidelity import LLA_SPEED_SCALE, race_settings
 from llampc.experiments.runner import run_race
 from llampc.simulation.commonroad import oracle_theta
@@ -113,6 +118,25 @@ def phases(mt: np.ndarray, t: np.ndarray) -> dict:
     return {"before": t < t0, "decay": (t >= t0 + 2) & ~low, "after (0.6 x)": low, "from 2 s": t >= t0 + 2}
 
 
+def closed_loop(track: str, family: str, memory: float) -> None:
+    """One LLA-MPC race of the high-fidelity configuration with ``[lookback] mu_family`` (``off``: the
+    preset); prints its end, laps, time off track, step times and the mu error per phase."""
+    import time
+
+    st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "lla", 0, 3)
+    tables = {} if family == "off" else {"lookback": {"mu_family": family, "mu_memory": memory}}
+    t0 = time.perf_counter()
+    res = run_race(st, tables)
+    wall = time.perf_counter() - t0
+    tr, sm = res.trace, res.summary
+    mt, t = np.asarray(tr["mu_true"], float), np.asarray(tr["t"], float)
+    e = np.asarray(tr["mu_est"], float) - mt
+    laps = " ".join(f"{x:.2f}" for x in sm["lap_times_s"])
+    print(f"| {track} | {family} {memory:g} s | {sm['end_reason']} | {laps} | {sm['violation_time_s']:.2f} | "
+          + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values())
+          + f" | {sm['step_time_ms']['median']:.1f} / {sm['step_time_ms']['p99']:.1f} | {wall:.0f} |", flush=True)
+
+
 def _row(name: str, e: np.ndarray, mt: np.ndarray, t: np.ndarray) -> str:
     return f"| {name} | " + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values()) + " |"
 
@@ -141,7 +165,12 @@ def main():
     ap.add_argument("--memory", type=float, nargs="+", default=[5.0],
                     help="time constants [s] of the gated family estimate ([lookback] mu_family) to replay")
     ap.add_argument("--family-only", action="store_true", help="only the gated family estimates")
+    ap.add_argument("--race", nargs=2, metavar=("FAMILY", "MEMORY"),
+                    help="instead: one closed-loop LLA-MPC race on --track with [lookback] mu_family = FAMILY "
+                    "('off': the preset) and mu_memory = MEMORY")
     args = ap.parse_args()
+    if args.race:
+        return closed_loop(args.track, args.race[0], float(args.race[1]))
     rec = record(args.track, Path(args.cache), args.speed_scale)
     print(f"## {args.track}: the Oracle at speed scale {args.speed_scale}, {len(rec['t']) - 1} samples\n")
     if not args.family_only:

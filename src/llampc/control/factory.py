@@ -116,7 +116,13 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
     if name == "oracle":
         return OracleController(nmpc, planner)
     if name == "lla":
-        from ..adaptation import BankBounds, FamilyFrictionEstimator, FrictionEstimator, LookBack, sample_bank
+        from ..adaptation import (
+            BankBounds,
+            FamilyFrictionEstimator,
+            FrictionEstimator,
+            LookBack,
+            sample_bank,
+        )
 
         bank_table = dict(tables.get("bank", {}))
         bounds = (from_mapping(BankBounds, bank_table, where="[bank]") if bank_table
