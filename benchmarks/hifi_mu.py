@@ -118,12 +118,12 @@ def phases(mt: np.ndarray, t: np.ndarray) -> dict:
     return {"before": t < t0, "decay": (t >= t0 + 2) & ~low, "after (0.6 x)": low, "from 2 s": t >= t0 + 2}
 
 
-def closed_loop(track: str, family: str, memory: float) -> None:
+def closed_loop(track: str, family: str, memory: float, speed_scale: float = LLA_SPEED_SCALE) -> None:
     """One LLA-MPC race of the high-fidelity configuration with ``[lookback] mu_family`` (``off``: the
     preset); prints its end, laps, time off track, step times and the mu error per phase."""
     import time
 
-    st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "lla", 0, 3)
+    st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "lla", 0, 3, speed_scale=speed_scale)
     tables = {} if family == "off" else {"lookback": {"mu_family": family, "mu_memory": memory}}
     t0 = time.perf_counter()
     res = run_race(st, tables)
@@ -132,7 +132,7 @@ def closed_loop(track: str, family: str, memory: float) -> None:
     mt, t = np.asarray(tr["mu_true"], float), np.asarray(tr["t"], float)
     e = np.asarray(tr["mu_est"], float) - mt
     laps = " ".join(f"{x:.2f}" for x in sm["lap_times_s"])
-    print(f"| {track} | {family} {memory:g} s | {sm['end_reason']} | {laps} | {sm['violation_time_s']:.2f} | "
+    print(f"| {track} | {family} {memory:g} s, speed {speed_scale:g} | {sm['end_reason']} | {laps} | {sm['violation_time_s']:.2f} | "
           + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values())
           + f" | {sm['step_time_ms']['median']:.1f} / {sm['step_time_ms']['p99']:.1f} | {wall:.0f} |", flush=True)
 
@@ -168,9 +168,11 @@ def main():
     ap.add_argument("--race", nargs=2, metavar=("FAMILY", "MEMORY"),
                     help="instead: one closed-loop LLA-MPC race on --track with [lookback] mu_family = FAMILY "
                     "('off': the preset) and mu_memory = MEMORY")
+    ap.add_argument("--race-speed-scale", type=float, default=LLA_SPEED_SCALE,
+                    help="the LLA-MPC's speed scale in --race (default: the preset's)")
     args = ap.parse_args()
     if args.race:
-        return closed_loop(args.track, args.race[0], float(args.race[1]))
+        return closed_loop(args.track, args.race[0], float(args.race[1]), args.race_speed_scale)
     rec = record(args.track, Path(args.cache), args.speed_scale)
     print(f"## {args.track}: the Oracle at speed scale {args.speed_scale}, {len(rec['t']) - 1} samples\n")
     if not args.family_only:

@@ -84,6 +84,16 @@ def build_refiner(tables, bounds, seed: int, lookback, nominal=ORCA):
     return BankRefiner(rs, bounds.box(nominal), np.random.default_rng([seed, 15]))
 
 
+def friction_estimator(settings, lookback, nominal):
+    """LLA-MPC's friction estimator: the bank's ``mu_top_k`` best models smoothed by ``gamma``, or with
+    ``[lookback] mu_family`` the gated family fit (it has no ``K``: no drop detector)."""
+    from ..adaptation import FamilyFrictionEstimator, FrictionEstimator
+
+    if lookback.settings.mu_family != "off":
+        return FamilyFrictionEstimator.from_lookback(lookback, nominal)
+    return FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
+
+
 def build_controller(settings, tables, track, raceline, library, vehicle=None):
     """The controller ``settings.controller`` with its NMPC and planner.
 
@@ -116,13 +126,7 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
     if name == "oracle":
         return OracleController(nmpc, planner)
     if name == "lla":
-        from ..adaptation import (
-            BankBounds,
-            FamilyFrictionEstimator,
-            FrictionEstimator,
-            LookBack,
-            sample_bank,
-        )
+        from ..adaptation import BankBounds, LookBack, sample_bank
 
         bank_table = dict(tables.get("bank", {}))
         bounds = (from_mapping(BankBounds, bank_table, where="[bank]") if bank_table
@@ -132,11 +136,7 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
         if "threads" not in tables.get("lookback", {}) and bank_threads_from_env() is not None:
             lb = dataclasses.replace(lb, threads=bank_threads_from_env())
         lookback = LookBack.from_settings(bank, lb)
-        if lb.mu_family != "off":  # the gated family fit ([lookback] mu_family; no drop detector)
-            estimator = FamilyFrictionEstimator.from_lookback(lookback, params)
-        else:
-            estimator = FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
-        ctrl = LLAController(nmpc, planner, lookback, estimator, params,
+        ctrl = LLAController(nmpc, planner, lookback, friction_estimator(settings, lookback, params), params,
                              model_top_k=min(settings.model_top_k, settings.bank_size),
                              refiner=build_refiner(tables, bounds, settings.seed, lookback, params))
         ctrl.info = {"bank_backend": getattr(lookback, "backend_name", settings.bank_backend)}
