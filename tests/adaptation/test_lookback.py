@@ -244,7 +244,7 @@ def test_lookback_table_keys_and_errors():
                                   "resync_every": 10, "prepare_ahead": "auto"}})
     with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
                                           r"resync_every, prepare_ahead, drop_samples, drop_threshold, drop_z, "
-                                          r"drop_hold, model_mean$"):
+                                          r"drop_hold, model_mean, mu_family, mu_memory, mu_gate$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
         with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):
