@@ -1,15 +1,20 @@
-"""Why the full-size LLA-MPC's friction estimate is off, per bank structure (issue 16, helper hifimu).
+"""Why the full-size LLA-MPC's friction estimate is off, per bank structure, and the gated family fit (issue 16).
 
 Records the Oracle's 3-lap ``linear-decay`` race of a TUM circuit on the ``commonroad-mb`` plant at
 the LLA-MPC's speed scale (cached), then replays its samples (1) through each structure's
 one-parameter friction family (the nominal shape, peaks ``Df, Dr x g``; the best ``g`` of each
 window of W = 25 samples, split by what the window holds: braking in a turn, a turn on part throttle
-or coasting) and (2) through a look-back over a bank of the preset's prior in each structure (the
-race's estimator: the 100 best models, gamma 0.6). Prints the mean estimate against the truth at
-full grip (f = 1) and at 0.6, and the bank's signed error before, during and after the decay.
+or coasting), (2) through a look-back over a bank of the preset's prior in each structure (the
+race's estimator: the 100 best models, gamma 0.6) and (3) through the gated family estimate
+(``[lookback] mu_family``, :class:`~llampc.adaptation.FamilyFrictionEstimator`) per structure.
+Prints the mean estimate against the truth at full grip (f = 1) and at 0.6, and the signed / absolute
+error before, during and after the decay.
 
 Usage: ``python benchmarks/hifi_mu.py [--track Norisring] [--n 3000] [--cache /tmp/hifi-mu]`` (a
-few minutes).
+few minutes); ``--family-only --memory 5 10`` only (3) (under a minute);
+``--race stiffness 10 [--race-speed-scale 0.85]``: instead one closed-loop LLA-MPC race of the
+high-fidelity configuration with ``[lookback] mu_family = "stiffness"``, ``mu_memory = 10`` (``off``:
+the preset), printed as a table row (2-7 minutes).
 """
 
 from __future__ import annotations
@@ -99,7 +104,7 @@ def bank_replay(rec: dict, structure: str, n: int, seed: int = 0) -> np.ndarray:
     return mu
 
 
-def family_replay(rec: dict, structure: str = "stiffness", memory: float = 5.0, gate=(0.25, -0.1, 0.3)):
+def family_replay(rec: dict, structure: str = "stiffness", memory: float = 10.0, gate=(0.25, -0.1, 0.3)):
     """The gated family estimate (``[lookback] mu_family``) per sample, and the share of gated samples."""
     lb = LookBack(sample_bank(1, None, np.random.default_rng(0), nominal=FULLSIZE), window=WINDOW)
     est = FamilyFrictionEstimator(FULLSIZE, structure, memory, gate, window=WINDOW)
@@ -162,7 +167,7 @@ def main():
     ap.add_argument("--cache", default="/tmp/hifi-mu")
     ap.add_argument("--speed-scale", type=float, default=LLA_SPEED_SCALE,
                     help="speed scale of the recorded Oracle race (default: the LLA-MPC's)")
-    ap.add_argument("--memory", type=float, nargs="+", default=[5.0],
+    ap.add_argument("--memory", type=float, nargs="+", default=[10.0],
                     help="time constants [s] of the gated family estimate ([lookback] mu_family) to replay")
     ap.add_argument("--family-only", action="store_true", help="only the gated family estimates")
     ap.add_argument("--race", nargs=2, metavar=("FAMILY", "MEMORY"),

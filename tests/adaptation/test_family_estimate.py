@@ -89,7 +89,7 @@ def test_bad_settings_give_a_clear_error(table):
 
 def test_default_is_off_and_the_bank_estimate_stays():
     s = LookBackSettings()
-    assert s.mu_family == "off" and s.mu_gate == (0.25, -0.1, 0.3) and s.mu_memory == 5.0
+    assert s.mu_family == "off" and s.mu_gate == (0.25, -0.1, 0.3) and s.mu_memory == 10.0
 
 
 def test_lla_controller_with_mu_family_plans_and_predicts_with_the_family():

@@ -209,7 +209,7 @@ class FamilyFrictionEstimator:
     ``Bf, Br / g`` (the Oracle's rule) for the MPC.
     """
 
-    def __init__(self, nominal, structure: str = "stiffness", memory: float = 5.0, gate=(0.25, -0.1, 0.3),
+    def __init__(self, nominal, structure: str = "stiffness", memory: float = 10.0, gate=(0.25, -0.1, 0.3),
                  window: int = 25, dt: float = 0.02, weights=None, substeps: int = 1, mu0: float = 1.0):
         from .bank import ModelBank
         from .lookback import LookBack, LookBackSettings

@@ -173,7 +173,7 @@ class LookBackSettings:
                              "structure whose one-parameter friction family (the nominal car, peaks Df, Dr x g) "
                              "is fitted to the gated samples (FamilyFrictionEstimator; the MPC gets the "
                              "family's model)", check=_mu_family)
-    mu_memory: float = setting(5.0, "family friction estimate: time constant [s] of its forgetting error sum",
+    mu_memory: float = setting(10.0, "family friction estimate: time constant [s] of its forgetting error sum",
                                check=in_range(0.02, 1e4))
     mu_gate: tuple[float, ...] = setting(DEFAULT_MU_GATE, "family friction estimate: the samples it uses, "
                                          "[turn, brake, throttle]: |vx omega| above turn x mu g and the window's "
