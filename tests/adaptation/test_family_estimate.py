@@ -122,3 +122,13 @@ def test_lla_controller_with_mu_family_plans_and_predicts_with_the_family():
         x, u_prev = res.x, res.u_applied
     assert ctrl.estimator.n_gated > 0 and ctrl.estimator.mu != 1.0
     np.testing.assert_array_equal(used[-1], ctrl.estimator.model_theta)
+
+
+def test_the_full_size_car_uses_the_stiffness_family_and_orca_the_bank():
+    from llampc.experiments.highfidelity import MU_FAMILY, vehicle_tables
+    from llampc.vehicle.presets import get_preset
+
+    full = get_preset("fullsize")
+    assert MU_FAMILY == "stiffness" and vehicle_tables({}, full)["lookback"]["mu_family"] == "stiffness"
+    assert vehicle_tables({"lookback": {"mu_family": "off"}}, full)["lookback"]["mu_family"] == "off"
+    assert "lookback" not in vehicle_tables({}, get_preset("orca"))

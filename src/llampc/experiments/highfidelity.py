@@ -23,9 +23,14 @@ SPEED_SCALE = 0.85
 bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
 LLA_SPEED_SCALE = 0.75
 """The LLA-MPC's factor on the planned speed profile in a high-fidelity race (the Oracle's and the
-nominal MPC's: :data:`SPEED_SCALE`): a margin for the friction estimate, which the multibody car's
-data pin down only near the tyres' limit and which may lie above the truth in between (see
-benchmarks/README.md)."""
+nominal MPC's: :data:`SPEED_SCALE`): a margin for the friction estimate. With :data:`MU_FAMILY` the
+estimate keeps within the 0.05 target at this scale; at 0.85 the laps come within 2-3 % of the
+Oracle's but the estimate reads lower (see benchmarks/README.md, "Gated family friction estimate")."""
+MU_FAMILY = "stiffness"
+"""The full-size LLA-MPC's friction estimate (``[lookback] mu_family``): the ``stiffness`` structure's
+one-parameter friction family fitted on part-throttle and coasting turns only
+(:class:`~llampc.adaptation.FamilyFrictionEstimator`); the bank's own estimate is compressed towards its
+prior's middle on this plant (benchmarks/README.md, "Gated family friction estimate")."""
 LLA_BANK_SIZE = 5000
 """Models in the LLA bank of a high-fidelity race: the friction-ellipse structure runs on the numpy
 kernel (not the compiled one), so a bank of this size keeps the step within the period."""
@@ -61,11 +66,12 @@ def plan_fullsize(track, vehicle, planner_settings=None, progress: bool = False)
 
 
 def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> dict:
-    """``tables`` with the ``[planner]`` and ``[mpc]`` defaults of ``vehicle`` (its half-width,
-    corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, the friction-scaled MPC model
-    (``[mpc] friction_scaled``: the Oracle's rule at the given parameters' friction; the bank sets the
-    friction, the plant's tyre the shape) and :data:`SPEED_SCALE` when the race's ``speed_scale`` is
-    the default 1) where the tables do not set them; unchanged for ``orca``."""
+    """``tables`` with the ``[planner]``, ``[mpc]`` and ``[lookback]`` defaults of ``vehicle`` (its
+    half-width, corridor margin, the min-curvature reference, :data:`MPC_WEIGHTS`, the friction-scaled
+    MPC model (``[mpc] friction_scaled``: the Oracle's rule at the given parameters' friction; the
+    estimate sets the friction, the plant's tyre the shape), the friction estimate :data:`MU_FAMILY`
+    and :data:`SPEED_SCALE` when the race's ``speed_scale`` is the default 1) where the tables do not
+    set them; unchanged for ``orca``."""
     if vehicle.name == "orca":
         return tables
     planner = dict(tables.get("planner", {}))
@@ -79,7 +85,9 @@ def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> d
     for key, value in MPC_WEIGHTS.items():
         mpc.setdefault(key, value)
     mpc.setdefault("friction_scaled", True)
-    return dict(tables, planner=planner, mpc=mpc)
+    lookback = dict(tables.get("lookback", {}))
+    lookback.setdefault("mu_family", MU_FAMILY)
+    return dict(tables, planner=planner, mpc=mpc, lookback=lookback)
 
 
 def race_settings(track, controller: str, seed: int = 0, laps: int = 3, bank_size: int = LLA_BANK_SIZE,
