@@ -14,7 +14,7 @@ Usage: ``python benchmarks/hifi_mu.py [--track Norisring] [--n 3000] [--cache /t
 few minutes); ``--family-only --memory 5 10`` only (3) (under a minute);
 ``--race stiffness 10 [--race-speed-scale 0.85]``: instead one closed-loop LLA-MPC race of the
 high-fidelity configuration with ``[lookback] mu_family = "stiffness"``, ``mu_memory = 10`` (``off``:
-the preset), printed as a table row (2-7 minutes).
+the bank's estimate), printed as a table row (2-7 minutes).
 """
 
 from __future__ import annotations
@@ -125,11 +125,11 @@ def phases(mt: np.ndarray, t: np.ndarray) -> dict:
 
 def closed_loop(track: str, family: str, memory: float, speed_scale: float = LLA_SPEED_SCALE) -> None:
     """One LLA-MPC race of the high-fidelity configuration with ``[lookback] mu_family`` (``off``: the
-    preset); prints its end, laps, time off track, step times and the mu error per phase."""
+    bank's estimate, the preset before the family); prints its end, laps, time off track, step times and the mu error per phase."""
     import time
 
     st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "lla", 0, 3, speed_scale=speed_scale)
-    tables = {} if family == "off" else {"lookback": {"mu_family": family, "mu_memory": memory}}
+    tables = {"lookback": {"mu_family": "off"} if family == "off" else {"mu_family": family, "mu_memory": memory}}
     t0 = time.perf_counter()
     res = run_race(st, tables)
     wall = time.perf_counter() - t0

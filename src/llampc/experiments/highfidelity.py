@@ -24,8 +24,8 @@ bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/R
 LLA_SPEED_SCALE = 0.75
 """The LLA-MPC's factor on the planned speed profile in a high-fidelity race (the Oracle's and the
 nominal MPC's: :data:`SPEED_SCALE`): a margin for the friction estimate. With :data:`MU_FAMILY` the
-estimate keeps within the 0.05 target at this scale; at 0.85 the laps come within 2-3 % of the
-Oracle's but the estimate reads lower (see benchmarks/README.md, "Gated family friction estimate")."""
+estimate meets the issue's friction target at this scale; at the Oracle's scale the laps come close to
+the Oracle's but the estimate reads lower (see benchmarks/README.md, "Gated family friction estimate")."""
 MU_FAMILY = "stiffness"
 """The full-size LLA-MPC's friction estimate (``[lookback] mu_family``): the ``stiffness`` structure's
 one-parameter friction family fitted on part-throttle and coasting turns only
