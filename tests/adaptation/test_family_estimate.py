@@ -60,6 +60,17 @@ def test_holds_between_gated_samples_and_reset_forgets():
     assert est.mu == 1.0 and est.n_gated == 0 and est.model_theta is None
 
 
+def test_each_sample_counts_once():
+    est = _drive(FamilyFrictionEstimator(FULLSIZE, "stiffness", window=10), d=0.1, steps=20)
+    lb = LookBack(sample_bank(1, None, np.random.default_rng(0), nominal=FULLSIZE), window=10)
+    x, u = np.array([0.0, 0.0, 0.0, 20.0, 1.0, 0.3]), np.array([0.1, 0.1])
+    lb.update(x, u, _plant_step(x, u))
+    n = est.n_gated
+    est.update_from(lb)
+    est.update_from(lb)  # no new sample: not counted again
+    assert est.n_gated == n + 1
+
+
 def test_forgets_with_its_memory():
     est = FamilyFrictionEstimator(FULLSIZE, "stiffness", memory=0.2, window=10)
     _drive(est, d=0.1, steps=60, g=1.0)

@@ -243,6 +243,7 @@ class FamilyFrictionEstimator:
         self._sum = np.zeros(FAMILY_GRID.size)
         self._d = np.full(self.settings.window, np.nan)
         self._pos = 0
+        self._seen = -1  # the look-back's count at the last sample used
         self.mu = self.mu0
         """The current estimate."""
         self.mu_bar: float | None = None
@@ -262,12 +263,13 @@ class FamilyFrictionEstimator:
                 and float(d.min()) > brake and float(d.max()) < throttle)
 
     def update_from(self, lookback) -> float:
-        """One step with the look-back's last accepted sample (:attr:`LookBack.last_sample`): forget, add
-        the family's errors when gated, refit; the estimate is held otherwise."""
+        """One step with the look-back's last accepted sample (:attr:`LookBack.last_sample`; each sample
+        once): forget, add the family's errors when gated, refit; the estimate is held otherwise."""
         self._sum *= self._lam
         sample = None if lookback.last_rejected else lookback.last_sample
-        if sample is None:
+        if sample is None or lookback.count == self._seen:  # no new sample since the last call
             return self.mu
+        self._seen = lookback.count
         x_prev, u_prev, x_obs = sample
         self._d[self._pos] = u_prev[0]
         self._pos = (self._pos + 1) % self._d.size
