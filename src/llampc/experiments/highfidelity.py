@@ -21,11 +21,12 @@ benchmarks/README.md)."""
 SPEED_SCALE = 0.85
 """The full-size car's factor on the planned speed profile when the race keeps the default (the
 bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
-LLA_SPEED_SCALE = 0.75
+LLA_SPEED_SCALE = 0.8
 """The LLA-MPC's factor on the planned speed profile in a high-fidelity race (the Oracle's and the
 nominal MPC's: :data:`SPEED_SCALE`): a margin for the friction estimate. With :data:`MU_FAMILY` the
-estimate meets the issue's friction target at this scale; at the Oracle's scale the laps come close to
-the Oracle's but the estimate reads lower (see benchmarks/README.md, "Gated family friction estimate")."""
+estimate meets the issue's friction target at this scale and the races are a little shorter than the
+bank's at 0.75; at the Oracle's scale the estimate reads lower (see benchmarks/README.md, "Gated
+family friction estimate")."""
 MU_FAMILY = "stiffness"
 """The full-size LLA-MPC's friction estimate (``[lookback] mu_family``): the ``stiffness`` structure's
 one-parameter friction family fitted on part-throttle and coasting turns only
