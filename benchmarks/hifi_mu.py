@@ -1,15 +1,20 @@
-"""Why the full-size LLA-MPC's friction estimate is off, per bank structure (issue 16, helper hifimu).
+"""Why the full-size LLA-MPC's friction estimate is off, per bank structure, and the gated family fit (issue 16).
 
 Records the Oracle's 3-lap ``linear-decay`` race of a TUM circuit on the ``commonroad-mb`` plant at
 the LLA-MPC's speed scale (cached), then replays its samples (1) through each structure's
 one-parameter friction family (the nominal shape, peaks ``Df, Dr x g``; the best ``g`` of each
 window of W = 25 samples, split by what the window holds: braking in a turn, a turn on part throttle
-or coasting) and (2) through a look-back over a bank of the preset's prior in each structure (the
-race's estimator: the 100 best models, gamma 0.6). Prints the mean estimate against the truth at
-full grip (f = 1) and at 0.6, and the bank's signed error before, during and after the decay.
+or coasting), (2) through a look-back over a bank of the preset's prior in each structure (the
+race's estimator: the 100 best models, gamma 0.6) and (3) through the gated family estimate
+(``[lookback] mu_family``, :class:`~llampc.adaptation.FamilyFrictionEstimator`) per structure.
+Prints the mean estimate against the truth at full grip (f = 1) and at 0.6, and the signed / absolute
+error before, during and after the decay.
 
 Usage: ``python benchmarks/hifi_mu.py [--track Norisring] [--n 3000] [--cache /tmp/hifi-mu]`` (a
-few minutes).
+few minutes); ``--family-only --memory 5 10`` only (3) (under a minute);
+``--race stiffness 10 [--race-speed-scale 0.85]``: instead one closed-loop LLA-MPC race of the
+high-fidelity configuration with ``[lookback] mu_family = "stiffness"``, ``mu_memory = 10`` (``off``:
+the bank's estimate), printed as a table row (2-7 minutes).
 """
 
 from __future__ import annotations
@@ -22,7 +27,12 @@ from pathlib import Path
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from llampc.adaptation import FrictionEstimator, LookBack, sample_bank
+from llampc.adaptation import (
+    FamilyFrictionEstimator,
+    FrictionEstimator,
+    LookBack,
+    sample_bank,
+)
 from llampc.experiments.highfidelity import LLA_SPEED_SCALE, race_settings
 from llampc.experiments.runner import run_race
 from llampc.simulation.commonroad import oracle_theta
@@ -94,11 +104,60 @@ def bank_replay(rec: dict, structure: str, n: int, seed: int = 0) -> np.ndarray:
     return mu
 
 
+def family_replay(rec: dict, structure: str = "stiffness", memory: float = 10.0, gate=(0.25, -0.1, 0.3)):
+    """The gated family estimate (``[lookback] mu_family``) per sample, and the share of gated samples."""
+    lb = LookBack(sample_bank(1, None, np.random.default_rng(0), nominal=FULLSIZE), window=WINDOW)
+    est = FamilyFrictionEstimator(FULLSIZE, structure, memory, gate, window=WINDOW)
+    x0, u, x1, _, _ = samples(rec)
+    mu = np.empty(len(u))
+    for k in range(len(u)):
+        lb.update(x0[k], u[k], x1[k])
+        mu[k] = est.update_from(lb)
+    return mu, est.n_gated / len(u)
+
+
 def phases(mt: np.ndarray, t: np.ndarray) -> dict:
     """Masks of the samples before the decay, during it (from 2 s after its start) and after it."""
     t0 = t[np.flatnonzero(np.diff(mt) != 0)[0]]
     low = mt <= mt.min() + 1e-4
     return {"before": t < t0, "decay": (t >= t0 + 2) & ~low, "after (0.6 x)": low, "from 2 s": t >= t0 + 2}
+
+
+def closed_loop(track: str, family: str, memory: float, speed_scale: float = LLA_SPEED_SCALE) -> None:
+    """One LLA-MPC race of the high-fidelity configuration with ``[lookback] mu_family`` (``off``: the
+    bank's estimate, the preset before the family); prints its end, laps, time off track, step times and the mu error per phase."""
+    import time
+
+    st = race_settings(SHARED / "tracks" / "tum" / f"{track}.csv", "lla", 0, 3, speed_scale=speed_scale)
+    tables = {"lookback": {"mu_family": "off"} if family == "off" else {"mu_family": family, "mu_memory": memory}}
+    t0 = time.perf_counter()
+    res = run_race(st, tables)
+    wall = time.perf_counter() - t0
+    tr, sm = res.trace, res.summary
+    mt, t = np.asarray(tr["mu_true"], float), np.asarray(tr["t"], float)
+    e = np.asarray(tr["mu_est"], float) - mt
+    laps = " ".join(f"{x:.2f}" for x in sm["lap_times_s"])
+    print(f"| {track} | {family} {memory:g} s, speed {speed_scale:g} | {sm['end_reason']} | {laps} | {sm['violation_time_s']:.2f} | "
+          + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values())
+          + f" | {sm['step_time_ms']['median']:.1f} / {sm['step_time_ms']['p99']:.1f} | {wall:.0f} |", flush=True)
+
+
+def _row(name: str, e: np.ndarray, mt: np.ndarray, t: np.ndarray) -> str:
+    return f"| {name} | " + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values()) + " |"
+
+
+def print_families_and_banks(rec: dict, n: int) -> None:
+    """The family table per window kind and the bank replays per structure."""
+    print("| structure | windows | mean family mu at f = 1 (truth 1.049) | at f = 0.6 (truth 0.629) |\n|---|---|---|---|")
+    for s in STRUCTURES:
+        best, truth, masks = family_windows(rec, s)
+        for name, m in masks.items():
+            hi, lo = m & (truth > 1.04), m & (truth < 0.64)
+            print(f"| {s} | {name} | {best[hi].mean():.3f} | {best[lo].mean():.3f} |")
+    _, _, _, mt, t = samples(rec)
+    print(f"\n| bank ({n}, preset prior) | " + " | ".join(f"{p} bias / mae" for p in phases(mt, t)) + " |\n|---|" + "---|" * 4)
+    for s in STRUCTURES:
+        print(_row(s, bank_replay(rec, s, n) - mt, mt, t))
 
 
 def main():
@@ -108,22 +167,28 @@ def main():
     ap.add_argument("--cache", default="/tmp/hifi-mu")
     ap.add_argument("--speed-scale", type=float, default=LLA_SPEED_SCALE,
                     help="speed scale of the recorded Oracle race (default: the LLA-MPC's)")
+    ap.add_argument("--memory", type=float, nargs="+", default=[10.0],
+                    help="time constants [s] of the gated family estimate ([lookback] mu_family) to replay")
+    ap.add_argument("--family-only", action="store_true", help="only the gated family estimates")
+    ap.add_argument("--race", nargs=2, metavar=("FAMILY", "MEMORY"),
+                    help="instead: one closed-loop LLA-MPC race on --track with [lookback] mu_family = FAMILY "
+                    "('off': the preset) and mu_memory = MEMORY")
+    ap.add_argument("--race-speed-scale", type=float, default=LLA_SPEED_SCALE,
+                    help="the LLA-MPC's speed scale in --race (default: the preset's)")
     args = ap.parse_args()
+    if args.race:
+        return closed_loop(args.track, args.race[0], float(args.race[1]), args.race_speed_scale)
     rec = record(args.track, Path(args.cache), args.speed_scale)
     print(f"## {args.track}: the Oracle at speed scale {args.speed_scale}, {len(rec['t']) - 1} samples\n")
-    print("| structure | windows | mean family mu at f = 1 (truth 1.049) | at f = 0.6 (truth 0.629) |\n|---|---|---|---|")
-    for s in STRUCTURES:
-        best, truth, masks = family_windows(rec, s)
-        for name, m in masks.items():
-            hi, lo = m & (truth > 1.04), m & (truth < 0.64)
-            print(f"| {s} | {name} | {best[hi].mean():.3f} | {best[lo].mean():.3f} |")
-    print(f"\n| bank ({args.n}, preset prior) | " + " | ".join(f"{p} bias / mae" for p in phases(*samples(rec)[3:]))
-          + " |\n|---|" + "---|" * 4)
+    if not args.family_only:
+        print_families_and_banks(rec, args.n)
     _, _, _, mt, t = samples(rec)
+    print("\n| gated family estimate (mu_family) | " + " | ".join(f"{p} bias / mae" for p in phases(mt, t))
+          + " |\n|---|" + "---|" * 4)
     for s in STRUCTURES:
-        e = bank_replay(rec, s, args.n) - mt
-        print(f"| {s} | " + " | ".join(f"{e[m].mean():+.3f} / {np.abs(e[m]).mean():.3f}" for m in phases(mt, t).values())
-              + " |")
+        for memory in args.memory:
+            mu, share = family_replay(rec, s, memory)
+            print(_row(f"{s}, memory {memory:g} s ({share:.0%} of samples gated)", mu - mt, mt, t))
 
 
 if __name__ == "__main__":
