@@ -21,9 +21,9 @@ def planned():
     return (track,) + tuple(plan_track(track))
 
 
-def drive(planned, start_model, steps=90, true=None):
+def drive(planned, start_model, steps=150, true=None):
     """A closed loop under the paper prior with the fit; per step: the NMPC's model, whether the fit's
-    estimate was used and that estimate's theta."""
+    estimate was used, that estimate's theta and the planner's mu."""
     track, rl, lib = planned
     settings = RaceSettings(controller="lla", bank_size=2000, seed=1)
     tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, "start_model": start_model}}
@@ -36,7 +36,8 @@ def drive(planned, start_model, steps=90, true=None):
     for _ in range(steps):
         u = ctrl.step(Observation(t=sim.t, x=x.copy(), u_prev=u_prev))
         fit = ctrl.refiner
-        out.append((ctrl.model_theta.copy(), fit.ready, None if fit.posterior is None else fit.posterior.theta.copy()))
+        out.append((ctrl.model_theta.copy(), fit.ready, None if fit.posterior is None else fit.posterior.theta.copy(),
+                    ctrl.diagnostics.mu_est))
         ctrl.prepare_next()
         res = sim.step(u)
         x, u_prev = res.x, res.u_applied
@@ -46,7 +47,7 @@ def drive(planned, start_model, steps=90, true=None):
 def start_end(out, n: int) -> int:
     """The step that ends the start: the ``n``-th of ``n`` consecutive steps with the fit trusted."""
     run = 0
-    for i, (_, ready, _) in enumerate(out):
+    for i, (_, ready, *_) in enumerate(out):
         run = run + 1 if ready else 0
         if run == n:
             return i
@@ -58,9 +59,10 @@ def test_nominal_start_model_until_the_fit_is_trusted_on_start_samples_steps(pla
     n = ctrl.refiner.settings.start_samples
     k = start_end(out, n)
     assert n > 1 and k > 20  # the warm-up: the bank's selection exists long before
-    for theta, _, _ in out[:k]:  # also on trusted steps before the n-th in a row
+    for theta, _, _, mu in out[:k]:  # also on trusted steps before the n-th in a row
         np.testing.assert_array_equal(theta, ORCA.theta)
-    for theta, ready, fit in out[k:]:
+        assert mu == ctrl.estimator.mu0  # and the planner on the nominal friction
+    for theta, ready, fit, _ in out[k:]:
         if ready:  # then the fit's model, never again the start model
             np.testing.assert_array_equal(theta, fit)
     assert not np.array_equal(out[k][0], ORCA.theta)
@@ -69,14 +71,14 @@ def test_nominal_start_model_until_the_fit_is_trusted_on_start_samples_steps(pla
 def test_nominal_start_model_is_the_vehicles_not_the_plants(planned):
     """The start model is the controller's nominal vehicle, whatever the plant's truth."""
     _, out = drive(planned, "nominal", steps=15, true=ORCA.scaled(Df=0.7, Dr=0.7))
-    for theta, _, _ in out:
+    for theta, *_ in out:
         np.testing.assert_array_equal(theta, ORCA.theta)
 
 
 def test_bank_start_model_uses_the_banks_top_k_models(planned):
     ctrl, out = drive(planned, "bank", steps=40)
     w = ctrl.lookback.window
-    before = [theta for theta, ready, _ in out[w:] if not ready]
+    before = [theta for theta, ready, *_ in out[w:] if not ready]
     assert before, "the fit was trusted at once: nothing to compare"
     assert all(not np.array_equal(theta, ORCA.theta) for theta in before)
     # the bank's models lie in the paper prior around nominal, not on it

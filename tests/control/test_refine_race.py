@@ -10,24 +10,28 @@ from llampc.planning.reference import Planner, PlannerSettings
 from llampc.tracks import DEFAULT_TRACK, load_track
 
 SHORT = dict(controller="lla", scenario="constant", laps=1, max_time=1.5, bank_size=2000)
+REFINED = {"bank": {"prior": "paper"}, "refine": {"enabled": True, "start_samples": 10}}   # a short start
 
 
 @pytest.fixture(scope="module")
 def refined():
-    return run_race(RaceSettings(seed=3, **SHORT), {"bank": {"prior": "paper"}, "refine": {"enabled": True}})
+    return run_race(RaceSettings(seed=3, **{**SHORT, "max_time": 3.0}), REFINED)
 
 
 def test_refined_race_records_the_spread(refined):
     tr, s = refined.trace, refined.summary
     assert SPREAD_COLUMN in tr and len(tr[SPREAD_COLUMN]) == len(tr["t"])
     std = tr[SPREAD_COLUMN]
-    assert np.all(np.isnan(std[:9])) and np.all(np.isfinite(std[10:])) and np.all(std[10:] >= 0)
+    # the start (nominal model, the planner on mu0 = 1, no spread) ends once the fit is trusted
+    k = int(np.argmax(tr["mu_est"] != 1.0))
+    assert k > 10 and np.all(tr["mu_est"][:k] == 1.0) and np.all(np.isnan(std[:k]))
+    assert np.all(np.isfinite(std[k:])) and np.all(std[k:] >= 0)
     assert s["mu_std_mean"] == pytest.approx(np.mean(std[np.isfinite(std)]))
     assert np.all(np.isfinite(tr["mu_est"]))
 
 
 def test_refined_race_is_reproducible(refined):
-    again = run_race(RaceSettings(seed=3, **SHORT), {"bank": {"prior": "paper"}, "refine": {"enabled": True}})
+    again = run_race(RaceSettings(seed=3, **{**SHORT, "max_time": 3.0}), REFINED)
     np.testing.assert_array_equal(again.trace["mu_est"], refined.trace["mu_est"])
     np.testing.assert_array_equal(again.trace["x"], refined.trace["x"])
 

@@ -79,7 +79,30 @@ class FrictionEstimator:
         return self.update(mean)
 
 
-class DropDetector:
+class _HeldDetection:
+    """What a drop test does on a detection: hold the estimate at the lowest conservative value seen,
+    for ``hold`` steps after the last detection (the fields ``hold``, ``detections``, ``active``,
+    ``_left`` and ``_mu_hold`` are the test's)."""
+
+    def _detect(self, mu_hold: float) -> None:
+        """A detection with the conservative estimate ``mu_hold``."""
+        if self._left == 0:
+            self._mu_hold = math.inf
+        self._left = self.hold
+        self.detections += 1
+        self._mu_hold = min(self._mu_hold, mu_hold)
+
+    def _held(self, estimator: FrictionEstimator) -> float:
+        """While a detection is held, ``estimator.mu`` at the held estimate; returns ``estimator.mu``."""
+        self.active = self._left > 0
+        if self.active:
+            self._left -= 1
+            self._mu_hold = min(self._mu_hold, estimator.mu)
+            estimator.mu = self._mu_hold
+        return estimator.mu
+
+
+class DropDetector(_HeldDetection):
     """Detector of a sudden friction drop in the look-back, and the conservative estimate after one.
 
     The full window (``W`` samples) follows a drop only once about half of it holds samples after the
@@ -198,24 +221,15 @@ class DropDetector:
             self._seen += 1
             # acts only once the bar has settled, and while it is near its floor (see the class docstring)
             if gap > bar and self._seen > self.WARMUP and bar <= self.NOISE_LIMIT * self.threshold:
-                if self._left == 0:
-                    self._mu_hold = math.inf
-                self._left = self.hold
-                self.detections += 1
                 taken = gap - (bar - self.threshold)  # the gap, less the noise's share of the bar
-                self._mu_hold = min(self._mu_hold, estimator.mu_bar - taken)
+                self._detect(estimator.mu_bar - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
             self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
             if self.noise_expected and not self.noisy:
                 self.noisy = self._seen > self.WARMUP and bar > self.NOISE_LIMIT * self.threshold
             if self.noisy:
                 self._noise_test(lookback, estimator)
-        self.active = self._left > 0
-        if self.active:
-            self._left -= 1
-            self._mu_hold = min(self._mu_hold, estimator.mu)
-            estimator.mu = self._mu_hold
-        return estimator.mu
+        return self._held(estimator)
 
     @property
     def cusum(self) -> float:
@@ -234,11 +248,7 @@ class DropDetector:
         self.mu_noise = float(np.add.reduce(mu) / mu.size)
         rms = self._cusum.rms
         if self._cusum.update(estimator.mu_bar - self.mu_noise):
-            if self._left == 0:
-                self._mu_hold = math.inf
-            self._left = self.hold
-            self.detections += 1
-            self._mu_hold = min(self._mu_hold, self.mu_noise + rms)  # less the short window's scatter
+            self._detect(self.mu_noise + rms)  # less the short window's scatter
 
 
 class NoiseCusum:
@@ -289,7 +299,7 @@ PEAK_FACTORS = np.round(np.arange(0.5, 1.2001, 0.025), 3)
 """Factors of ``Df, Dr`` that :class:`PeakDropTest` tries on the short window (steps of 0.025)."""
 
 
-class PeakDropTest:
+class PeakDropTest(_HeldDetection):
     """Drop test under observation noise for the refined estimate (``[refine]`` fit, wide prior).
 
     The bank's short window is no reference there (with a wide prior its mu is biased), but the fit
@@ -327,17 +337,8 @@ class PeakDropTest:
         if c is not None:
             rms = self._cusum.rms
             if self._cusum.update(mu_fit * (1.0 - c)):
-                if self._left == 0:
-                    self._mu_hold = math.inf
-                self._left = self.hold
-                self.detections += 1
-                self._mu_hold = min(self._mu_hold, c * mu_fit + rms)
-        self.active = self._left > 0
-        if self.active:
-            self._left -= 1
-            self._mu_hold = min(self._mu_hold, estimator.mu)
-            estimator.mu = self._mu_hold
-        return estimator.mu
+                self._detect(c * mu_fit + rms)
+        return self._held(estimator)
 
 
 FAMILY_GRID = np.linspace(0.3, 1.3, 101)

@@ -67,12 +67,13 @@ class RefineSettings:
     start_model: str = setting("nominal", "the MPC's model at the start, until the estimate is trusted: 'nominal' (the "
                                           "vehicle's nominal parameters, as the paper's for the first W samples: the "
                                           "launch does not load the tyres, and under a wide prior the bank's top-K "
-                                          "model is a high-grip, wrong-shape one); 'bank' (the bank's top-K model). "
-                                          "The planner's mu is the bank's estimate either way",
+                                          "model is a high-grip, wrong-shape one) and the planner on the estimator's "
+                                          "mu0 (the nominal friction); 'bank' (the bank's top-K model and estimate)",
                                check=one_of("nominal", "bank"))
-    start_samples: int = setting(10, "start_model 'nominal': the start ends once the estimate has been trusted on "
-                                     "this many consecutive samples (a single trusted sample of a fit still "
-                                     "converging can be far off)", check=integer(1, 100_000))
+    start_samples: int = setting(50, "start_model 'nominal': the start ends once the estimate has been trusted on "
+                                     "this many consecutive samples (a fit trusted on launch data alone can be "
+                                     "far off: see benchmarks/README.md, 'The start after the adaptive RTI')",
+                                 check=integer(1, 100_000))
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

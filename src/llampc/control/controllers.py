@@ -227,9 +227,9 @@ class LLAController(MPCController):
     and the MPC's parameters are its estimate (``model_top_k`` is then not used). Its work on a step's
     sample runs in :meth:`prepare_next` (or, without it, at the start of the next step), so a step
     uses the estimate of the samples before its own. Until its estimate is first trusted (with the
-    refiner's ``start_model = "nominal"``: on ``start_samples`` consecutive steps) the bank's estimate
-    goes to the planner and, with ``start_model = "nominal"``, ``nominal`` to the NMPC (else the bank's
-    model).
+    refiner's ``start_model = "nominal"``: on ``start_samples`` consecutive steps) the planner gets,
+    with ``start_model = "nominal"``, the estimator's ``mu0`` and the NMPC ``nominal`` (as the paper's
+    first W samples), else the bank's estimate and model.
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
@@ -341,10 +341,13 @@ class LLAController(MPCController):
             out = self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
             if out is not None:
                 return out
-        mu = self.estimator.update_from(self.lookback)
-        diag.mu_std = self.estimator.mu_std
-        if self.drop is not None:
-            mu = self.drop.update(self.lookback, self.estimator)
+        if self.refiner is not None and self._start_nominal and not self._trusted:
+            mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
+        else:
+            mu = self.estimator.update_from(self.lookback)
+            diag.mu_std = self.estimator.mu_std
+            if self.drop is not None:
+                mu = self.drop.update(self.lookback, self.estimator)
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.refiner is not None and self._start_nominal and not self._trusted:

@@ -557,15 +557,16 @@ class NMPC:
         return self._rti_warm(xu, P)
 
     def _rti_from_simulation(self, xu, P):
-        """One Gauss-Newton step at the forward simulation (CasADi's DM path; rare)."""
+        """One Gauss-Newton step at the forward simulation (CasADi's DM path; rare; never followed by
+        the adaptive RTI's further steps)."""
         w, g, A, lba, uba, lbx, ubx = self._qp_init.call([xu, P])
         x_new, qp_cost, ok, qst = self._qp([self._H, g, A, lba, uba, lbx, ubx, w, *self._lam0])
         if not ok:
             return w, False, f"qp failed: hpipm status {qst}", 1, np.nan
+        # one step only, whatever rti_max_iter: further steps from the forward simulation made the
+        # next (warm) QP fail at a standing start (HPIPM: minimum step length), robust retry included
         x = np.asarray(x_new.full(), float).reshape(-1)
         w = np.asarray(w.full(), float).reshape(-1)
-        if self.settings.rti_max_iter > 1:
-            return self._rti_more(x, qp_cost, w, xu, P)
         return x, True, "rti", 1, self._rti_cost(x, qp_cost, w, P)
 
     def _rti_warm(self, xu, P):
@@ -624,13 +625,9 @@ class NMPC:
 
     def _extra_qp(self, x, xu, P):
         """``(solution, qp_cost, HPIPM's stats)`` of the QP linearised at ``x`` (a step after the
-        first): on the bound numpy buffers (the builder's outputs are the first step's QP inputs),
-        or CasADi's DM path before they are bound (the first step of a race)."""
+        first, only after a warm first step): on the bound numpy buffers (the builder's outputs are
+        the first step's QP inputs)."""
         f = self._qp_iter_fn()
-        if self._in_shift is None:
-            g, A, lba, uba, lbx, ubx = f.call([x, xu, P])
-            out = self._conic.call([self._H, g, A, lba, uba, lbx, ubx, x, *self._lam0])
-            return np.asarray(out[0].full(), float).reshape(-1), float(out[1]), self._conic.stats()
         if self._fb_iter is None:
             self._fb_iter, self._run_iter = f.buffer()
             for i, a in enumerate((self._out_shift[0], self._in_shift[1], self._in_shift[2])):
