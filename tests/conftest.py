@@ -42,3 +42,31 @@ def ethzmobil_csv() -> Path:
 def shared():
     """``shared(*parts) -> Path`` inside the shared data folder (an error in CI when missing, else a skip)."""
     return shared_path
+
+
+@pytest.fixture
+def drive_recording_nmpc(monkeypatch):
+    """``drive(ctrl, track, steps=12)``: the controller in closed loop with the nominal ORCA plant from
+    the track's start; returns the parameters ``p`` the NMPC was given at each solve."""
+    import numpy as np
+
+    from llampc.control.controllers import Observation
+    from llampc.simulation import Simulator, start_state
+    from llampc.vehicle import ORCA, ORCA_LIMITS
+
+    def drive(ctrl, track, steps: int = 12):
+        used = []
+        solve = ctrl.nmpc.solve
+        monkeypatch.setattr(ctrl.nmpc, "solve", lambda *a, **kw: used.append(np.array(a[4])) or solve(*a, **kw))
+        sim = Simulator(ORCA, ORCA_LIMITS, track=track)
+        x = start_state(track)
+        sim.reset(x)
+        ctrl.reset(x)
+        u_prev = np.zeros(2)
+        for _ in range(steps):
+            u = ctrl.step(Observation(t=sim.t, x=x, u_prev=u_prev))
+            res = sim.step(u)
+            x, u_prev = res.x, res.u_applied
+        return used
+
+    return drive

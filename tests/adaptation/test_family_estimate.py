@@ -103,34 +103,20 @@ def test_default_is_off_and_the_bank_estimate_stays():
     assert s.mu_family == "off" and s.mu_gate == (0.25, -0.1, 0.3) and s.mu_memory == 10.0
 
 
-def test_lla_controller_with_mu_family_plans_and_predicts_with_the_family():
+def test_lla_controller_with_mu_family_plans_and_predicts_with_the_family(drive_recording_nmpc):
     """``[lookback] mu_family``: the factory gives LLA-MPC the family estimator (no drop detector), and
     once it has fitted, the NMPC predicts with the family's model at its estimate."""
-    from llampc.control.controllers import Observation
     from llampc.control.factory import build_controller
     from llampc.experiments.runner import RaceSettings
     from llampc.planning import plan_track
-    from llampc.simulation import Simulator, start_state
     from llampc.tracks import load_track
-    from llampc.vehicle import ORCA, ORCA_LIMITS
 
     track = load_track("oval")
     rl, lib = plan_track(track)
     tables = {"lookback": {"mu_family": "dynamic", "mu_gate": [0.0, -1.1, 1.1]}}  # every window gated
     ctrl = build_controller(RaceSettings(controller="lla", bank_size=50, window=5), tables, track, rl, lib)
     assert isinstance(ctrl.estimator, FamilyFrictionEstimator) and ctrl.drop is None
-    used = []
-    solve = ctrl.nmpc.solve
-    ctrl.nmpc.solve = lambda *a, **kw: used.append(np.array(a[4])) or solve(*a, **kw)
-    sim = Simulator(ORCA, ORCA_LIMITS, track=track)
-    x = start_state(track)
-    sim.reset(x)
-    ctrl.reset(x)
-    u_prev = np.zeros(2)
-    for _ in range(12):
-        u = ctrl.step(Observation(t=sim.t, x=x, u_prev=u_prev))
-        res = sim.step(u)
-        x, u_prev = res.x, res.u_applied
+    used = drive_recording_nmpc(ctrl, track)
     assert ctrl.estimator.n_gated > 0 and ctrl.estimator.mu != 1.0
     np.testing.assert_array_equal(used[-1], ctrl.estimator.model_theta)
 

@@ -75,20 +75,14 @@ def test_update_from_gives_np_mean_bit_for_bit(K):
 
 # -- the friction-drop detector -------------------------------------------------------------------
 
-def _drop_race(grip, steps, seed=0, noise=0.0, detector=True):
-    """Open-loop racing inputs on the true plant with friction ``grip(t)``: mu error per step of the
-    default look-back (without the noise test: see :func:`_drop_race_with`) and estimator, with or
-    without the drop detector of the look-back's settings."""
-    from llampc.adaptation.friction import DropDetector
+def _open_loop_samples(look, grip, steps, seed, noise):
+    """Open-loop racing inputs on the true plant with friction ``grip(t)``, fed to ``look`` step by
+    step (observations under the orca-level noise times ``noise``); yields each step's time ``t``."""
     from llampc.vehicle import get_model, rk4
 
     F = get_model("dynamic").numpy
-    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=0)
-    est = FrictionEstimator(gamma=0.6, K=100)  # the race's defaults
-    drop = DropDetector.from_lookback(look, est.K) if detector else None
     rng = np.random.default_rng(seed + 100)
     x = prev = np.array([0, 0, 0, 1.0, 0, 0])  # the true state and the last observation
-    err, mus = [], []
     for k in range(steps):
         t = 0.02 * k
         u = np.array([0.55 + 0.25 * np.sin(2 * np.pi * 0.3 * t + 1.0),
@@ -96,12 +90,26 @@ def _drop_race(grip, steps, seed=0, noise=0.0, detector=True):
         xn = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
         obs = xn + noise * rng.standard_normal(6) * np.array([0.002, 0.002, 0.017, 0.05, 0.05, 0.02])
         look.update(prev, u, obs)
+        yield t
+        x, prev = xn, obs
+
+
+def _drop_race(grip, steps, seed=0, noise=0.0, detector=True):
+    """Open-loop racing inputs on the true plant with friction ``grip(t)``: mu error per step of the
+    default look-back (without the noise test: see :func:`_drop_race_with`) and estimator, with or
+    without the drop detector of the look-back's settings."""
+    from llampc.adaptation.friction import DropDetector
+
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=0)
+    est = FrictionEstimator(gamma=0.6, K=100)  # the race's defaults
+    drop = DropDetector.from_lookback(look, est.K) if detector else None
+    err, mus = [], []
+    for t in _open_loop_samples(look, grip, steps, seed, noise):
         mu = est.update_from(look)
         if drop is not None:
             mu = drop.update(look, est)
         mus.append(mu)
         err.append(mu - ORCA.mu * grip(t + 0.02))
-        x, prev = xn, obs
     return np.array(err), np.array(mus), drop
 
 
@@ -211,27 +219,16 @@ def _drop_race_with(grip, steps, seed, noise_samples, noise=1.0, expect=True):
     """Like :func:`_drop_race`, under the orca-level noise (times ``noise``), with the noise test's window
     ``noise_samples`` (0: off) and the race's noise flag ``expect``; the mu error per step and the detector."""
     from llampc.adaptation.friction import DropDetector
-    from llampc.vehicle import get_model, rk4
 
-    F = get_model("dynamic").numpy
     look = LookBack(sample_bank(20000, None, np.random.default_rng(seed)), drop_noise_samples=noise_samples)
     est = FrictionEstimator(gamma=0.6, K=100)
     drop = DropDetector.from_lookback(look, est.K)
     if expect:
         drop.expect_noise()
-    rng = np.random.default_rng(seed + 100)
-    x = prev = np.array([0, 0, 0, 1.0, 0, 0])
     err = []
-    for k in range(steps):
-        t = 0.02 * k
-        u = np.array([0.55 + 0.25 * np.sin(2 * np.pi * 0.3 * t + 1.0),
-                      (0.2 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.7 * t)])
-        xn = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
-        obs = xn + noise * rng.standard_normal(6) * np.array([0.002, 0.002, 0.017, 0.05, 0.05, 0.02])
-        look.update(prev, u, obs)
+    for t in _open_loop_samples(look, grip, steps, seed, noise):
         est.update_from(look)
         err.append(drop.update(look, est) - ORCA.mu * grip(t + 0.02))
-        x, prev = xn, obs
     return np.array(err), drop
 
 

@@ -28,31 +28,16 @@ def test_friction_estimator_k_is_capped_by_the_bank(planned):
 
 
 @pytest.mark.parametrize("k, mean", [(1, None), (7, None), (7, "arithmetic")])
-def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, mean, monkeypatch):
+def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, mean, drive_recording_nmpc):
     """With model_top_k = K the NMPC gets the mean theta of the window's K best models (K = 1: the
     selected model, the paper's choice): by default the tyre factors' geometric mean."""
     import numpy as np
-
-    from llampc.control.controllers import Observation
-    from llampc.simulation import Simulator, start_state
-    from llampc.vehicle import ORCA, ORCA_LIMITS
 
     track, rl, lib = planned
     tables = {} if mean is None else {"lookback": {"model_mean": mean}}
     ctrl = build_controller(RaceSettings(controller="lla", bank_size=300, model_top_k=k, window=5), tables,
                             track, rl, lib)
-    used = []
-    solve = ctrl.nmpc.solve
-    monkeypatch.setattr(ctrl.nmpc, "solve", lambda *a, **kw: used.append(np.array(a[4])) or solve(*a, **kw))
-    sim = Simulator(ORCA, ORCA_LIMITS, track=track)
-    x = start_state(track)
-    sim.reset(x)
-    ctrl.reset(x)
-    u_prev = np.zeros(2)
-    for _ in range(12):
-        u = ctrl.step(Observation(t=sim.t, x=x, u_prev=u_prev))
-        res = sim.step(u)
-        x, u_prev = res.x, res.u_applied
+    used = drive_recording_nmpc(ctrl, track)
     best = ctrl.lookback.best_k(k)
     assert len(best) == k
     theta = ctrl.lookback.bank.theta[best]
