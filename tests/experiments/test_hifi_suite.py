@@ -45,11 +45,14 @@ def _listing(capsys, *args):
 
 def test_grid_listing_filters_and_settings(circuits, tmp_path, capsys):
     rows = _listing(capsys, "--tracks-dir", str(circuits), "--tracks", "Alpha,Beta", "--out", str(tmp_path / "o"))
-    assert len(rows) == 2 * 3 * hs.DEFAULT_RUNS and {r[0] for r in rows} == {"pending"}
+    # LLA-MPC per seed; the Oracle and the nominal MPC, whose races the seed does not reach, once
+    assert len(rows) == 2 * (hs.DEFAULT_RUNS + 2) and {r[0] for r in rows} == {"pending"}
     ids = [r[1] for r in rows]
     assert ids[0].startswith("Alpha-linear-decay-oracle-s0-L3-")
     assert any(i.startswith(f"Beta-linear-decay-lla5k-N5000-W25-s{hs.DEFAULT_RUNS - 1}-L3-") for i in ids)
     assert len(set(ids)) == len(ids)
+    assert [i.rsplit("-", 2)[0] for i in ids if "-oracle-" in i] == ["Alpha-linear-decay-oracle-s0",
+                                                                      "Beta-linear-decay-oracle-s0"]
     rows = _listing(capsys, "--tracks-dir", str(circuits), "--tracks", "Alpha", "--runs", "3", "--laps", "1",
                     "--bank-sizes", "500", "--only", "controller=lla", "--out", str(tmp_path / "o"))
     assert [r[1].rsplit("-", 1)[0] for r in rows] == [f"Alpha-linear-decay-lla500-N500-W25-s{k}-L1" for k in range(3)]
@@ -62,6 +65,12 @@ def test_grid_listing_filters_and_settings(circuits, tmp_path, capsys):
         if spec.controller != "lla":
             want.pop("bank_size"), want.pop("window"), got.pop("bank_size"), got.pop("window")
         assert got == want and got["plant"] == "commonroad-mb" and got["scenario"] == hs.SCENARIO
+    # with observation noise the seed reaches every race: each controller runs per seed
+    keys = [s.controller_key for s in hs.suite_grid({"Alpha": str(circuits / "Alpha.csv")}, range(2),
+                                                    bank_size=300, overrides={"state_noise": [0.01] * 6})]
+    assert sorted(keys) == sorted(["oracle", "lla300", "nominal"] * 2)
+    assert [s.controller_key for s in hs.suite_grid({"Alpha": str(circuits / "Alpha.csv")}, range(2),
+                                                    bank_size=300)] == ["oracle", "lla300", "lla300", "nominal"]
 
 
 @pytest.mark.parametrize("args, words", [

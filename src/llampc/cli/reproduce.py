@@ -41,7 +41,9 @@ def register(sub) -> None:
                         "the multibody plant on TUM circuits, into OUT/high-fidelity/)")
     p.add_argument("--out", type=Path, default=Path("docs/results"), metavar="DIR",
                    help="output folder (default: docs/results); runs go to DIR/runs/<run_id>/")
-    p.add_argument("--runs", type=int, metavar="K", help="seeds per cell: 0..K-1 (default 10; --quick: 1)")
+    p.add_argument("--runs", type=int, metavar="K",
+                   help="seeds per cell: 0..K-1 (default 10; --quick: 1; high-fidelity: 2, the Oracle and the "
+                        "nominal MPC once, as their seed draws nothing)")
     p.add_argument("--workers", type=int, metavar="J",
                    help=f"parallel races (default: the number of CPUs, here {os.cpu_count()}); 1 = in this process")
     p.add_argument("--only", action="append", metavar="KEY=VALUE[,KEY=VALUE]",

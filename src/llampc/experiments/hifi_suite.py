@@ -118,23 +118,34 @@ def _non_default(settings) -> dict:
     return {k: v for k, v in dataclasses.asdict(settings).items() if k in ALWAYS_KEPT or v != defaults[k]}
 
 
+def seed_reaches(settings: dict) -> bool:
+    """Whether a race's seed changes it: it seeds only the bank's sampling (LLA-MPC), APACRace's
+    network and the observation noise (``RaceSettings.seed``); the Oracle and the nominal MPC without
+    noise draw nothing."""
+    return settings.get("controller") in ("lla", "apacrace") or settings.get("state_noise") is not None
+
+
 def suite_grid(circuits: dict[str, str], seeds: Iterable[int] = range(DEFAULT_RUNS), *,
                laps: int = DEFAULT_LAPS, bank_size: int = DEFAULT_BANK_SIZE,
                overrides: dict | None = None) -> list[RunSpec]:
     """circuits x controllers x seeds, each race from :func:`~llampc.experiments.highfidelity.race_settings`
-    (``overrides``: further ``RaceSettings`` fields, e.g. ``max_time``)."""
+    (``overrides``: further ``RaceSettings`` fields, e.g. ``max_time``). A race its seed does not reach
+    (see :func:`seed_reaches`) runs for the first seed only: the others would repeat it."""
     from .highfidelity import race_settings
 
+    seeds = [int(s) for s in seeds]
     grid = []
     for name, path in circuits.items():
         for c in suite_controllers(bank_size):
             for seed in seeds:
-                settings = _non_default(race_settings(path, c.controller, int(seed), int(laps), int(bank_size),
+                settings = _non_default(race_settings(path, c.controller, seed, int(laps), int(bank_size),
                                                       **(overrides or {})))
+                if seed != seeds[0] and not seed_reaches(settings):
+                    continue
                 if c.controller != "lla":
                     settings.pop("bank_size", None)
                     settings.pop("window", None)
-                grid.append(RunSpec(name, SCENARIO, c.key, int(seed), settings, {}, SUITE))
+                grid.append(RunSpec(name, SCENARIO, c.key, seed, settings, {}, SUITE))
     return grid
 
 
