@@ -416,7 +416,7 @@ def test_jit_compiles_in_the_background_and_swaps_in_mid_race(tmp_path, monkeypa
         np.testing.assert_array_equal(ra.x, rb.x)
         assert ra.cost == rb.cost
     assert statuses[0] == "compiling" and statuses[-1] == "compiled"
-    assert len(list((tmp_path / "jit").glob("qp_shift-*.so"))) == 1
+    assert len(list((tmp_path / "jit").glob("qp_data-*.so"))) == 1   # the adaptive RTI: one builder, at any w
     c = NMPC(MPCSettings(horizon=h, solver="rti", jit=True, jit_background=False))
     assert c.jit_status == "cached"
 

@@ -368,6 +368,7 @@ class NMPC:
         pb = build_problem(self.model, s, limits)
         self.nw, self.ng = pb.nw, int(pb.g.shape[0])
         self._f_J = ca.Function("J", [pb.w, pb.P], [pb.J])
+        self._fb_J = None                         # its buffer (NMPC._objective), bound at the first use
         if s.solver == "ipopt":
             self._setup_ipopt(pb)
         else:
@@ -416,12 +417,19 @@ class NMPC:
         self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
         self._jit_iter_job = None               # a compile of the builder at any w ('rti' extra steps)
         self._fb_iter = None                    # its buffer, bound at the first extra warm step
+        # the adaptive RTI builds its first QP as its further ones: the shifted warm start (a small
+        # function), then the builder at any w, so every step of a sample runs one builder's code, warm
+        # in the cache (the same QP solutions; see benchmarks/README.md, "Step time")
+        self._split = s.solver == "rti" and s.rti_max_iter > 1
+        self._w_shift = ca.Function("w_shift", [pb.w_prev, xu, P], [ca.densify(pb.w_shift)])
         if s.jit and s.solver == "rti":
-            self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
             self.jit_status = "compiling"
-            self._poll_jit()
-            if s.rti_max_iter > 1:
+            if self._split:
                 self._jit_iter_job = jit_compile(self._qp_iter, wait=not s.jit_background)
+                self._qp_iter_fn()
+            else:
+                self._jit_job = jit_compile(self._qp_shift, wait=not s.jit_background)
+                self._poll_jit()
 
     def _make_conic(self, name, qp, ng_stage, robust: bool):
         """HPIPM with the stage structure for the 'rti'/'sqp' QPs: as the settings say, or in its
@@ -447,9 +455,12 @@ class NMPC:
     def wait_jit(self, timeout: float | None = None) -> str:
         """Block until a background compile of the QP builder has finished (or ``timeout`` [s]) and
         swap the compiled builder in; returns :attr:`jit_status`."""
-        if self._jit_job is not None:
-            self._jit_job.wait(timeout)
-            self._poll_jit()
+        for job in (self._jit_job, self._jit_iter_job):
+            if job is not None:
+                job.wait(timeout)
+        self._poll_jit()
+        if self._split:
+            self._qp_iter_fn()
         return self.jit_status
 
     def _poll_jit(self) -> None:
@@ -578,7 +589,11 @@ class NMPC:
         np.copyto(self._in_shift[0], self._prev_w)
         np.copyto(self._in_shift[1], xu)
         np.copyto(self._in_shift[2], P)
-        self._run_shift()
+        if self._split:
+            self._run_w_shift()         # the warm start into _out_shift[0], then the QP at it
+            self._run_builder()
+        else:
+            self._run_shift()
         self._bind_qp()
         self._run_qp()
         st = self._fb_qp.stats()
@@ -620,13 +635,24 @@ class NMPC:
                 w, x, qp_cost = x, x_new, new_cost
             else:       # a shortened step: its cost is not the QP's, evaluated at the end
                 w, x, qp_cost = x, self._shortened(x, x_new, P), np.nan
-        cost = self._rti_cost(x, qp_cost, w, P) if np.isfinite(qp_cost) else float(self._f_J.call([x, P])[0])
+        cost = self._rti_cost(x, qp_cost, w, P) if np.isfinite(qp_cost) else self._objective(x, P)
         return x, True, "rti", it, cost
 
     def _extra_qp(self, x, xu, P):
         """``(solution, qp_cost, HPIPM's stats)`` of the QP linearised at ``x`` (a step after the
         first, only after a warm first step): on the bound numpy buffers (the builder's outputs are
         the first step's QP inputs)."""
+        np.copyto(self._out_shift[0], x)          # the linearisation point, also the QP's x0
+        np.copyto(self._in_shift[1], xu)
+        np.copyto(self._in_shift[2], P)
+        self._run_builder()
+        self._bind_qp()
+        self._run_qp()
+        return self._out_qp[0].copy(), float(self._out_qp[1][0]), self._fb_qp.stats()
+
+    def _run_builder(self) -> None:
+        """The QP builder at any ``w`` on the bound buffers: the QP data at ``w = _out_shift[0]``
+        (with ``xu, P = _in_shift[1:]``) into ``_out_shift[1:]``."""
         f = self._qp_iter_fn()
         if self._fb_iter is None:
             self._fb_iter, self._run_iter = f.buffer()
@@ -634,13 +660,7 @@ class NMPC:
                 self._fb_iter.set_arg(i, memoryview(a))
             for i, a in enumerate(self._out_shift[1:]):
                 self._fb_iter.set_res(i, memoryview(a))
-        np.copyto(self._out_shift[0], x)          # the linearisation point, also the QP's x0
-        np.copyto(self._in_shift[1], xu)
-        np.copyto(self._in_shift[2], P)
         self._run_iter()
-        self._bind_qp()
-        self._run_qp()
-        return self._out_qp[0].copy(), float(self._out_qp[1][0]), self._fb_qp.stats()
 
     def _shortened(self, x, x_new, P):
         """The step ``x -> x_new`` halved (``rti_step = 'half'``) or line-searched (``'merit'``)."""
@@ -658,6 +678,19 @@ class NMPC:
             return float(np.max(np.abs(x[sl] - w[sl])))
         return float(np.max(np.abs(x - w)))
 
+    def _objective(self, x, P) -> float:
+        """The objective at ``x`` (``self._f_J``) on bound numpy buffers: the same evaluation as its
+        ``call`` without the numpy <-> DM conversions (the adaptive RTI's shortened steps)."""
+        if self._fb_J is None:
+            self._fb_J, self._run_J = self._f_J.buffer()
+            self._J_io = [np.zeros(self.nw), np.zeros(self._f_J.nnz_in(1)), np.zeros(1)]
+            for i, a in enumerate(self._J_io):
+                (self._fb_J.set_arg(i, memoryview(a)) if i < 2 else self._fb_J.set_res(0, memoryview(a)))
+        np.copyto(self._J_io[0], x)
+        np.copyto(self._J_io[1], P)
+        self._run_J()
+        return float(self._J_io[2][0])
+
     def _qp_iter_fn(self):
         """The QP builder at any ``w`` (compiled once its JIT compile is done, else interpreted)."""
         job = self._jit_iter_job
@@ -668,6 +701,7 @@ class NMPC:
                 g, status = self._verified(self._qp_iter, g, status)
             if g is not None:
                 self._qp_iter, self._fb_iter = g, None     # rebind the buffers to the compiled builder
+            self.jit_status = status
         return self._qp_iter
 
     def _bind_rti_buffers(self) -> None:
@@ -684,6 +718,10 @@ class NMPC:
             self._fb_shift.set_arg(i, memoryview(a))
         for i, a in enumerate(self._out_shift):
             self._fb_shift.set_res(i, memoryview(a))
+        self._fb_ws, self._run_w_shift = self._w_shift.buffer()   # the split first step's warm start
+        for i, a in enumerate(self._in_shift):
+            self._fb_ws.set_arg(i, memoryview(a))
+        self._fb_ws.set_res(0, memoryview(self._out_shift[0]))
         w, g, A, lba, uba, lbx, ubx = self._out_shift
         given = {"h": np.asarray(self._H.nonzeros(), float), "g": g, "a": A, "lba": lba, "uba": uba,
                  "lbx": lbx, "ubx": ubx, "x0": w}
