@@ -60,11 +60,10 @@ def _instrument(loop):
 
 
 def main(argv=None):
-    from llampc.experiments.bench import _make_loop, parse_config
+    from llampc.experiments.bench import _make_loop, default_track, parse_config
     from llampc.experiments.runner import RaceSettings
     from llampc.planning import plan_track
     from llampc.tracks import load_track
-    from llampc.experiments.bench import default_track
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", nargs="+", default=["lla-2e4", "oracle"])
