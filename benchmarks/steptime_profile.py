@@ -31,6 +31,7 @@ class _PhaseClock:
 
     def __init__(self):
         self.acc = {}
+        self.gn_steps = 0  # Gauss-Newton steps of the last NMPC solve
 
     def wrap(self, obj, attr, name):
         f = getattr(obj, attr)
@@ -38,7 +39,10 @@ class _PhaseClock:
         def wrapped(*a, **k):
             t0 = time.thread_time()
             try:
-                return f(*a, **k)
+                out = f(*a, **k)
+                if name == "mpc":
+                    self.gn_steps = int(out.iterations)
+                return out
             finally:
                 self.acc[name] = self.acc.get(name, 0.0) + time.thread_time() - t0
 
@@ -100,7 +104,7 @@ def main(argv=None):
                 r["step"].append(t1 - t0)
                 r["prep"].append(t2 - t1)
                 r["prep_wall"].append(w2 - w1)
-                r["iters"].append(getattr(lp.controller.nmpc, "last_iterations", 0))
+                r["iters"].append(ck.gn_steps)
                 for n, v in ck.acc.items():
                     r["ph"].setdefault(n, []).append(v)
             _advance(lp)
@@ -111,6 +115,9 @@ def main(argv=None):
               f"max {_pct(r['step'], 100):.3f} | prep med {_pct(r['prep'], 50):.3f} p99 {_pct(r['prep'], 99):.3f} "
               f"(wall med {_pct(r['prep_wall'], 50):.3f}) | step+prep p99 {_pct(tot, 99):.3f} | "
               f"phases med/p99: {ph}")
+        it, mp = np.asarray(r["iters"]), np.asarray(r["ph"].get("mpc", [0.0] * len(r["iters"])))
+        by = ", ".join(f"{n} steps: {np.sum(it == n)} x {1e3 * mp[it == n].mean():.3f}" for n in np.unique(it))
+        print(f"{'':28s} mean NMPC time by Gauss-Newton steps per sample: {by}")
     if prof is not None:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(a.cprofile)
