@@ -63,7 +63,7 @@ def _fused(settings):
 
 
 def main(argv=None):
-    from llampc.control.mpc import MPCSettings, NMPC
+    from llampc.control.mpc import NMPC, MPCSettings
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=350)

@@ -124,3 +124,33 @@ def test_lookback_best_k_fused_into_the_window_pass_equals_numpy(threads, k):
         expect = topk_numpy(look.window_errors, k) if look.ready else np.zeros(0, np.int64)
         np.testing.assert_array_equal(look.best_k(k), expect)
     assert fused >= 10  # the fused path ran (not after a resync, nor before the first call)
+
+
+@needs_c
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("prepare", [False, True])
+def test_fused_recent_top_k_equals_the_top_k_of_the_recent_errors(threads, prepare):
+    """The drop detector's short-window top-K, computed inside the fused window pass after a first
+    call, is exactly the top-K of :meth:`LookBack.recent_errors` at every step (several chunks of
+    models, both threads' heaps merged, the window filling up, a sample whose errors are all
+    non-finite, and a second (k, m) that is computed as before)."""
+    rng = np.random.default_rng(threads)
+    bank = sample_bank(5000, None, rng)
+    look = LookBack(bank, window=6, backend="c", threads=threads)
+    assert look.recent_best_k(50, 2).size == 0            # no sample yet; the call sets the hint
+    x = np.array([0.0, 0.0, 0.3, 2.0, 0.1, 0.5])
+    for step in range(30):
+        u = np.array([0.2 + 0.1 * np.sin(step), 0.2 * np.cos(step)])
+        x_obs = x + rng.normal(0, [0.01, 0.01, 0.01, 0.05, 0.05, 0.2])
+        if step == 12:
+            x_obs[3] = 1e39                               # float32 overflow: every error non-finite
+        if prepare:
+            assert look.prepare(x, u)
+        look.update(x, u, x_obs)
+        for k, m in ((50, 2), (7, 3)):
+            got = look.recent_best_k(k, m)
+            np.testing.assert_array_equal(got, topk_numpy(look.recent_errors(m), k))
+        if step in (12, 13):
+            assert look.recent_best_k(50, 2).size == 0    # the non-finite sample is in the short window
+        x = x_obs if step != 12 else x
+    assert look._recent_cache is not None                  # the fused path ran (not only the fallback)

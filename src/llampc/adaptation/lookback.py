@@ -273,6 +273,10 @@ class LookBack:
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
+        # the same for recent_best_k(k, m) (the drop detector's short window): after a first call, each
+        # fused update also computes the top-k of the last m rows' sums in its pass
+        self._recent_hint: tuple[int, int] | None = None
+        self._recent_buf: np.ndarray | None = None
         # preparation phase: the increments (allocated on the first prepare) and the inputs they are for
         self._pred: np.ndarray | None = None
         self._prep_key: tuple | None = None
@@ -306,6 +310,7 @@ class LookBack:
         self.best: int | None = None
         """Index of the selected model (``None`` before ``W`` samples or when all are excluded)."""
         self._topk_cache: np.ndarray | None = None  # the fused top-k of the current sums (or None)
+        self._recent_cache: np.ndarray | None = None  # the fused recent top-k of the last rows (or None)
 
     @property
     def backend_name(self) -> str:
@@ -352,6 +357,7 @@ class LookBack:
             self._row_bad |= ~np.isfinite(cols).all(axis=1)
         self._prep_key = None
         self._topk_cache = None
+        self._recent_cache = None
         if self.count >= self.window:
             self.best = self._select()
 
@@ -436,23 +442,34 @@ class LookBack:
         self.best = self._select() if self.count >= self.window else None
         return self.best
 
+    def _recent_arg(self, slot: int) -> tuple | None:
+        """The kernel's ``recent`` argument for the update into ring row ``slot`` (see
+        :meth:`recent_best_k`), or None: no hint, or fewer than its ``m`` rows after the update."""
+        if self._recent_hint is None:
+            return None
+        m = self._recent_hint[1]
+        if m > self.window or self.count + 1 < m:
+            return None
+        return self._ring, tuple((slot - i) % self.window for i in range(1, m)), self._recent_buf
+
     def _update_fused(self, x_prev, u_prev, x_obs, slot, row, prepared=False) -> int | None:
         self._topk_cache = None
+        self._recent_cache = None
         ready_after = self.count + 1 >= self.window
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
+        rc = self._recent_arg(slot)
         if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
             r = self._predictor.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
-                                                   self.count >= self.window, tk)
+                                                   self.count >= self.window, tk, rc)
         else:
             r = self._fused.window_step(x_prev, u_prev, x_obs, self.dt, row, self._sum, self._bad,
-                                        self.count >= self.window, tk)
+                                        self.count >= self.window, tk, rc)
+        idx, nbad, cache = r[0], r[1], None
         if tk is not None:
-            idx, nbad, m = r
-            cache = tk[:m].copy()
-        else:
-            idx, nbad = r
-            cache = None
+            cache = tk[:r[2]].copy()
+        if rc is not None:
+            self._recent_cache = self._recent_buf[:r[3]].copy()
         self._row_bad[slot] = nbad > 0
         self._pos = (slot + 1) % self.window
         self.count += 1
@@ -535,8 +552,19 @@ class LookBack:
 
     def recent_best_k(self, k: int, m: int) -> np.ndarray:
         """Like :meth:`best_k`, over the last ``m`` accepted samples only (:meth:`recent_errors`):
-        indices of the ``k`` best models, best first, int64; empty before the first sample."""
+        indices of the ``k`` best models, best first, int64; empty before the first sample.
+
+        With the fused C window, the first call (``2 <= m <= 65``) makes the following updates compute
+        the top-``k`` of its ``(k, m)`` inside their window pass (the same indices: the same float64
+        sums, an exact top-K); ``recent_best_k`` with that ``(k, m)`` then returns it (other ones are
+        computed as before)."""
         check_value("LookBack.recent_best_k: k", k, integer(1))
+        check_value("LookBack.recent_best_k: m", m, integer(1))
+        if self._recent_cache is not None and (int(k), int(m)) == self._recent_hint:
+            return self._recent_cache.copy()
+        if self._fused is not None and self._recent_hint is None and k <= self.bank.n and 2 <= m <= 65:
+            self._recent_hint = (int(k), int(m))
+            self._recent_buf = np.empty(int(k), np.int64)
         e = self.recent_errors(m)
         if self.count == 0:
             return np.zeros(0, np.int64)

@@ -244,7 +244,7 @@ class CKernel(BankKernel):
         return not self._any_bad
 
     def window_step(self, x_prev, u_prev, x_obs, dt, row, wsum, bad, subtract_old: bool,
-                    topk_out: np.ndarray | None = None) -> tuple:
+                    topk_out: np.ndarray | None = None, recent: tuple | None = None) -> tuple:
         """Errors and look-back window bookkeeping in one pass (used by :class:`~llampc.adaptation.LookBack`).
 
         ``row`` (n,) float32: the ring row, on entry the errors leaving the window (subtracted from
@@ -254,14 +254,19 @@ class CKernel(BankKernel):
         validated and finite (float64). Returns ``(argmin of wsum over models with bad == 0, or -1;
         number of non-finite new errors)``. With ``topk_out`` (contiguous int64 ``(k,)``, ``1 <= k <= n``)
         the same pass also writes :func:`topk` ``(wsum, k, bad)`` of the updated sums there and a third
-        value, how many of them are valid.
+        value, how many of them are valid. With ``recent = (ring, rows, out)`` (``ring`` the contiguous
+        float32 ``(W, n)`` ring that holds ``row``, ``rows`` a tuple of 1..64 indices of its older rows,
+        newest first, ``out`` contiguous int64 ``(k2,)``) it also writes :func:`topk` ``(e, k2)`` of the
+        recent sums ``e = row + ring[rows[0]] + ...`` (float64, in that order: the look-back's
+        :meth:`~llampc.adaptation.LookBack.recent_errors`) to ``out`` and returns a fourth value, how
+        many (the third is then 0 without ``topk_out``).
         """
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
         a = self._args(x_prev, u_prev, dobs, float(dt))
-        if topk_out is None:
+        if topk_out is None and recent is None:
             return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old))
-        return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old), topk_out)
+        return self._mod.lookback_dynamic(*a, row, wsum, bad, bool(subtract_old), topk_out, recent)
 
     # -- preparation phase (LookBack.prepare): the prediction split from the comparison -------------
     def prediction_buffer(self) -> np.ndarray:
@@ -278,16 +283,16 @@ class CKernel(BankKernel):
                                   tuple(u_prev.tolist()), self._w, float(dt), self.substeps, self.threads, pred)
 
     def window_from_prediction(self, pred, x_prev, x_obs, row, wsum, bad, subtract_old: bool,
-                               topk_out: np.ndarray | None = None) -> tuple:
+                               topk_out: np.ndarray | None = None, recent: tuple | None = None) -> tuple:
         """:meth:`window_step` with the increments :meth:`predict` stored in ``pred`` for this ``x_prev``
         (and the ``u_prev`` of the sample): the errors against ``x_obs - x_prev`` by the same float32
         arithmetic, so bit-identical errors, sums, argmin and top-K; same arguments and return value."""
         dobs = x_obs - x_prev
         dobs[2] = math.remainder(dobs[2], TWO_PI)
         a = (pred, self.n, tuple(dobs.tolist()), self._w, self.compare_threads, row, wsum, bad, bool(subtract_old))
-        if topk_out is None:
+        if topk_out is None and recent is None:
             return self._mod.window_pred_dynamic(*a)
-        return self._mod.window_pred_dynamic(*a, topk_out)
+        return self._mod.window_pred_dynamic(*a, topk_out, recent)
 
 
 class GroupedKernel(BankKernel):

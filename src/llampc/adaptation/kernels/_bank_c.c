@@ -30,6 +30,7 @@
 #include <omp.h>
 #endif
 
+#define RECENT_MAX 64  /* most ring rows of the fused recent top-K (the look-back's short window) */
 #define V_SLIP_MIN 0.1f
 #define V_ROLL 0.01f
 #define HALF_PI_F 1.57079632679489661923f
@@ -674,13 +675,23 @@ static void heap_sift_up(kv_t *h, Py_ssize_t i)
 }
 
 /* Push the models lo..hi-1 into the bounded max-heap h (capacity k, current size *size). */
+static void topk_range_at(const double *restrict e, Py_ssize_t off, const int *restrict bad, Py_ssize_t lo,
+                          Py_ssize_t hi, Py_ssize_t k, kv_t *h, Py_ssize_t *size);
+
 static void topk_range(const double *restrict e, const int *restrict bad, Py_ssize_t lo, Py_ssize_t hi,
                        Py_ssize_t k, kv_t *h, Py_ssize_t *size)
+{
+    topk_range_at(e, 0, bad, lo, hi, k, h, size);
+}
+
+/* topk_range with the key of model j at e[j - off] (a chunk's own buffer of keys: off = its first model). */
+static void topk_range_at(const double *restrict e, Py_ssize_t off, const int *restrict bad, Py_ssize_t lo,
+                          Py_ssize_t hi, Py_ssize_t k, kv_t *h, Py_ssize_t *size)
 {
     Py_ssize_t sz = *size;
     Py_ssize_t j = lo;
     for (; j < hi && sz < k; ++j) {  /* fill the heap */
-        double v = e[j];
+        double v = e[j - off];
         if (!finite_bits(v) || (bad != NULL && bad[j] != 0)) continue;
         h[sz].key = v; h[sz].idx = j;
         heap_sift_up(h, sz);
@@ -688,7 +699,7 @@ static void topk_range(const double *restrict e, const int *restrict bad, Py_ssi
     }
     double thr = sz > 0 ? h[0].key : 0.0;  /* the worst kept key (finite) */
     for (; j < hi; ++j) {
-        double v = e[j];
+        double v = e[j - off];
         if (!(v <= thr)) continue;  /* the common case; +inf and larger keys (and NaN) leave here */
         if (!finite_bits(v) || (bad != NULL && bad[j] != 0)) continue;
         if (v < thr || j < h[0].idx) {  /* j > every kept index of this range, but not of earlier ones */
@@ -742,7 +753,24 @@ typedef struct {
     kv_t *heaps;
     Py_ssize_t *sizes;
     chunk_res_t *res;
+    const float *old[RECENT_MAX];  /* recent top-K (nold > 0): the older ring rows, newest first */
+    int nold;
+    Py_ssize_t k2;
+    kv_t *heaps2;
+    Py_ssize_t *sizes2;
 } window_ctx_t;
+
+/* The recent sums of one chunk (LookBack.recent_errors): the new row plus the older rows, newest first, in
+ * float64 and in that order ((new + old0) + old1 + ...), as the numpy code it replaces adds them; compiled
+ * without fast math so that the order stays. */
+BANK_CLONES NO_FAST_MATH static void
+recent_chunk(Py_ssize_t lo, Py_ssize_t m, const float *restrict rw, const float *const *old, int nold,
+             double *restrict out)
+{
+    for (Py_ssize_t j = 0; j < m; ++j) out[j] = (double)rw[lo + j] + (double)old[0][lo + j];
+    for (int r = 1; r < nold; ++r)
+        for (Py_ssize_t j = 0; j < m; ++j) out[j] += (double)old[r][lo + j];
+}
 
 /* One chunk of window_pass: the errors (from pred, or the fused kernel), the window bookkeeping, and the
  * top-K of the updated sums into thread t's heap (with top-K) while they are in cache (each thread sees its
@@ -758,6 +786,11 @@ static void window_one_chunk(void *ctx, Py_ssize_t c, int t)
         bank_chunk(x->th, x->n, lo, hi, x->jb, e);
     window_chunk(lo, hi - lo, e, x->rw, x->sm, x->bd, x->subtract_old, &x->res[c]);
     if (x->heaps != NULL) topk_range(x->sm, x->bd, lo, hi, x->k, x->heaps + (Py_ssize_t)t * x->k, x->sizes + t);
+    if (x->heaps2 != NULL) {  /* the recent top-K: the new row is in cache now */
+        double e2[CHUNK];
+        recent_chunk(lo, hi - lo, x->rw, x->old, x->nold, e2);
+        topk_range_at(e2, lo, NULL, lo, hi, x->k2, x->heaps2 + (Py_ssize_t)t * x->k2, x->sizes2 + t);
+    }
 }
 
 /* The window pass shared by lookback_dynamic (pred == NULL: the errors of each chunk computed from theta by
@@ -766,35 +799,48 @@ static void window_one_chunk(void *ctx, Py_ssize_t c, int t)
  * window_chunk, the optional top-K (k of them into tk_out), the argmin over chunks.  Called with the buffers
  * validated and the GIL held (released around the parallel part).  Returns the tuple of lookback_dynamic or
  * NULL. */
+/* The recent top-K of a window pass (window_call): the older ring rows, newest first, and where its k2 indices go. */
+typedef struct { const float *old[RECENT_MAX]; int nold; Py_ssize_t k2; long long *out; } recent_t;
+
 static PyObject *
 window_pass(const job_t *jb, const float *th, const float *pred, Py_ssize_t n, float *rw, double *sm, int *bd,
-            int subtract_old, long long *tk_out, Py_ssize_t k)
+            int subtract_old, long long *tk_out, Py_ssize_t k, const recent_t *rc)
 {
     PyObject *ret = NULL;
     const int have_tk = tk_out != NULL;
     const Py_ssize_t nchunks = (n + CHUNK - 1) / CHUNK;
     const int nt = pass_threads(nchunks, jb->nthreads);
     chunk_res_t *res = (chunk_res_t *)PyMem_RawMalloc((size_t)(nchunks > 0 ? nchunks : 1) * sizeof(chunk_res_t));
-    kv_t *heaps = NULL;
-    Py_ssize_t *sizes = NULL;
+    kv_t *heaps = NULL, *heaps2 = NULL;
+    Py_ssize_t *sizes = NULL, *sizes2 = NULL;
     if (res == NULL) { PyErr_NoMemory(); goto done; }
     if (have_tk && heaps_new(nt, k, &heaps, &sizes) < 0) goto done;
-    Py_ssize_t m = 0;
-    window_ctx_t x = {jb, th, pred, n, k, rw, sm, bd, subtract_old, heaps, sizes, res};
+    if (rc != NULL && heaps_new(nt, rc->k2, &heaps2, &sizes2) < 0) goto done;
+    Py_ssize_t m = 0, m2 = 0;
+    window_ctx_t x = {jb, th, pred, n, k, rw, sm, bd, subtract_old, heaps, sizes, res, {NULL}, 0, 0, heaps2, sizes2};
+    if (rc != NULL) {
+        for (int r = 0; r < rc->nold; ++r) x.old[r] = rc->old[r];
+        x.nold = rc->nold;
+        x.k2 = rc->k2;
+    }
     Py_BEGIN_ALLOW_THREADS
     for_each_chunk(nchunks, nt, window_one_chunk, &x);
     if (have_tk) m = merge_heaps(heaps, sizes, nt, k, tk_out);
+    if (rc != NULL) m2 = merge_heaps(heaps2, sizes2, nt, rc->k2, rc->out);
     Py_END_ALLOW_THREADS
     {
         Py_ssize_t nbad = 0;
         for (Py_ssize_t c = 0; c < nchunks; ++c) nbad += res[c].nbad;
         const Py_ssize_t idx = window_argmin(res, nchunks, n, sm, bd);
-        ret = have_tk ? Py_BuildValue("nnn", idx, nbad, m) : Py_BuildValue("nn", idx, nbad);
+        if (rc != NULL) ret = Py_BuildValue("nnnn", idx, nbad, m, m2);
+        else ret = have_tk ? Py_BuildValue("nnn", idx, nbad, m) : Py_BuildValue("nn", idx, nbad);
     }
 done:
     PyMem_RawFree(res);
     PyMem_RawFree(heaps);
     PyMem_RawFree(sizes);
+    PyMem_RawFree(heaps2);
+    PyMem_RawFree(sizes2);
     return ret;
 }
 
@@ -802,23 +848,49 @@ done:
  * checks of the window buffers, window_pass (see there for th and pred). */
 static PyObject *
 window_call(const char *who, const job_t *jb, const float *th, const float *pred, Py_ssize_t n, Py_buffer *row,
-            Py_buffer *sum, Py_buffer *bad, int subtract_old, PyObject *tk_obj)
+            Py_buffer *sum, Py_buffer *bad, int subtract_old, PyObject *tk_obj, PyObject *rc_obj)
 {
-    Py_buffer tko = {0};
-    const int have_tk = tk_obj != Py_None;
+    Py_buffer tko = {0}, ring = {0}, rco = {0};
+    PyObject *rows = NULL;
+    const int have_tk = tk_obj != Py_None, have_rc = rc_obj != Py_None;
     if (have_tk && PyObject_GetBuffer(tk_obj, &tko, PyBUF_WRITABLE) < 0) return NULL;
+    if (have_rc && !PyArg_ParseTuple(rc_obj, "y*O!w*", &ring, &PyTuple_Type, &rows, &rco)) {
+        if (have_tk) PyBuffer_Release(&tko);
+        return NULL;
+    }
     const Py_ssize_t k = have_tk ? tko.len / (Py_ssize_t)sizeof(long long) : 0;
     PyObject *ret = NULL;
+    recent_t rc = {{NULL}, 0, 0, NULL};
+    int rc_ok = 1;
+    if (have_rc) {  /* the ring (W, n) float32, the older rows' indices in it (1..RECENT_MAX), out int64 (k2,) */
+        const Py_ssize_t rowb = n * (Py_ssize_t)sizeof(float), nr = PyTuple_GET_SIZE(rows);
+        const Py_ssize_t W = rowb > 0 ? ring.len / rowb : 0;
+        rc.k2 = rco.len / (Py_ssize_t)sizeof(long long);
+        rc.out = (long long *)rco.buf;
+        rc.nold = (int)nr;
+        rc_ok = rowb > 0 && ring.len == W * rowb && nr >= 1 && nr <= RECENT_MAX && rc.k2 >= 1 && rc.k2 <= n
+                && rco.len == rc.k2 * (Py_ssize_t)sizeof(long long);
+        for (Py_ssize_t r = 0; rc_ok && r < nr; ++r) {
+            const Py_ssize_t i = PyLong_AsSsize_t(PyTuple_GET_ITEM(rows, r));
+            if (i < 0 || i >= W) rc_ok = 0;
+            else rc.old[r] = (const float *)ring.buf + i * n;
+        }
+        PyErr_Clear();
+    }
     if (n < 0 || row->len != (Py_ssize_t)(n * sizeof(float)) || sum->len != (Py_ssize_t)(n * sizeof(double))
         || bad->len != (Py_ssize_t)(n * sizeof(int))
-        || (have_tk && (k < 1 || k > n || tko.len != k * (Py_ssize_t)sizeof(long long)))) {
-        PyErr_Format(PyExc_ValueError, "%s: row must hold n float32, sum n float64, bad n int32, topk_out 1..n int64",
-                     who);
+        || (have_tk && (k < 1 || k > n || tko.len != k * (Py_ssize_t)sizeof(long long))) || !rc_ok) {
+        PyErr_Format(PyExc_ValueError, "%s: row must hold n float32, sum n float64, bad n int32, topk_out 1..n int64, "
+                     "recent (ring (W, n) float32, (1..64 row indices < W), out 1..n int64)", who);
     } else {
         ret = window_pass(jb, th, pred, n, (float *)row->buf, (double *)sum->buf, (int *)bad->buf, subtract_old,
-                          have_tk ? (long long *)tko.buf : NULL, k);
+                          have_tk ? (long long *)tko.buf : NULL, k, have_rc ? &rc : NULL);
     }
     if (have_tk) PyBuffer_Release(&tko);
+    if (have_rc) {
+        PyBuffer_Release(&ring);
+        PyBuffer_Release(&rco);
+    }
     return ret;
 }
 
@@ -829,15 +901,15 @@ static PyObject *
 window_entry(PyObject *args, int from_pred)
 {
     Py_buffer theta = {0}, pred = {0}, row = {0}, sum = {0}, bad = {0};
-    PyObject *tk_obj = Py_None;
+    PyObject *tk_obj = Py_None, *rc_obj = Py_None;
     Py_ssize_t n;
     double cs[6], st[4], u[2], dobs[6], w[6], dt;
     int substeps, nthreads, subtract_old;
-    if (from_pred ? !PyArg_ParseTuple(args, "y*n" JOB_DOBS_FMT "(dddddd)iw*w*w*p|O", &pred, &n, JOB_DOBS_ARGS, &w[0],
+    if (from_pred ? !PyArg_ParseTuple(args, "y*n" JOB_DOBS_FMT "(dddddd)iw*w*w*p|OO", &pred, &n, JOB_DOBS_ARGS, &w[0],
                                       &w[1], &w[2], &w[3], &w[4], &w[5], &nthreads, &row, &sum, &bad, &subtract_old,
-                                      &tk_obj)
-                  : !PyArg_ParseTuple(args, JOB_HEAD_FMT JOB_DOBS_FMT JOB_TAIL_FMT "w*w*w*p|O", JOB_HEAD_ARGS,
-                                      JOB_DOBS_ARGS, JOB_TAIL_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj))
+                                      &tk_obj, &rc_obj)
+                  : !PyArg_ParseTuple(args, JOB_HEAD_FMT JOB_DOBS_FMT JOB_TAIL_FMT "w*w*w*p|OO", JOB_HEAD_ARGS,
+                                      JOB_DOBS_ARGS, JOB_TAIL_ARGS, &row, &sum, &bad, &subtract_old, &tk_obj, &rc_obj))
         return NULL;
     PyObject *ret = NULL;
     job_t jb;
@@ -852,7 +924,7 @@ window_entry(PyObject *args, int from_pred)
                                                     : "lookback_dynamic: theta must hold 8*n float32");
     else if (from_pred || make_job(&jb, cs, st, u, dobs, w, dt, substeps, nthreads) == 0)
         ret = window_call(from_pred ? "window_pred_dynamic" : "lookback_dynamic", &jb, (const float *)theta.buf,
-                          (const float *)pred.buf, n, &row, &sum, &bad, subtract_old, tk_obj);
+                          (const float *)pred.buf, n, &row, &sum, &bad, subtract_old, tk_obj, rc_obj);
     PyBuffer_Release(&theta);
     PyBuffer_Release(&pred);
     PyBuffer_Release(&row);
@@ -998,15 +1070,19 @@ static PyMethodDef methods[] = {
      "sin (1), atan(x / x2) for x2 > 0 (2), small-angle sin (3) and cos (4) (tests)."},
     {"lookback_dynamic", lookback_dynamic, METH_VARARGS,
      "lookback_dynamic(theta_soa, n, consts6, state4, u2, dobs6, weights6, dt, substeps, nthreads, row, sum, bad, "
-     "subtract_old, topk_out=None) -> (argmin or -1, n_nonfinite[, m]): the errors of step_dynamic written into "
-     "the ring row (non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) updated "
-     "in place; with topk_out (int64 (k,)) also the top-k of topk_f64(sum, bad, k) written there (m of them)."},
+     "subtract_old, topk_out=None, recent=None) -> (argmin or -1, n_nonfinite[, m[, m2]]): the errors of step_dynamic "
+     "written into the ring row (non-finite -> inf), with the window sum (float64) and the non-finite counts (int32) "
+     "updated in place; with topk_out (int64 (k,)) also the top-k of topk_f64(sum, bad, k) written there (m of them); "
+     "with recent = (ring (W, n) float32, (older row indices, newest first), out int64 (k2,)) also the top-k2 of "
+     "topk_f64(row + ring[i0] + ring[i1] ... in float64, None, k2) written to out (m2 of them; topk_out is then "
+     "needed, None gives m = 0)."},
     {"predict_dynamic", predict_dynamic, METH_VARARGS,
      "predict_dynamic(theta_soa, n, consts6, state4, u2, weights6, dt, substeps, nthreads, pred) -> None: the RK4 "
      "increments of the n models (the prediction half of lookback_dynamic) into pred, float32 laid out "
      "(ceil(n/1024), 6, 1024): model j, component i at [j // 1024, i, j % 1024]."},
     {"window_pred_dynamic", window_pred_dynamic, METH_VARARGS,
-     "window_pred_dynamic(pred, n, dobs6, weights6, nthreads, row, sum, bad, subtract_old, topk_out=None) -> as "
+     "window_pred_dynamic(pred, n, dobs6, weights6, nthreads, row, sum, bad, subtract_old, topk_out=None, "
+     "recent=None) -> as "
      "lookback_dynamic, with the errors from the increments predict_dynamic stored in pred (bit-identical)."},
     {"topk_f64", topk_f64, METH_VARARGS,
      "topk_f64(e float64 (n,), bad int32 (n,) or None, k, nthreads, out int64 (>= min(k, n),)) -> m: the indices "
