@@ -637,3 +637,19 @@ def test_the_first_step_from_the_forward_simulation_is_one_gauss_newton_step():
     second = nmpc.solve(first.x[1], first.u[0], ref, bnd, ORCA.theta)
     assert first.success and second.success and nmpc.failures == 0
     assert (first.iterations, second.iterations) == (1, 3)
+
+
+@pytest.mark.parametrize("rti_max_iter", [1, 3])
+def test_prepared_qp_buffer_gives_the_same_plans(rti_max_iter):
+    """NMPC.prepare (the preparation phase: the next warm step's QP-solver buffer made ahead) changes
+    no result: plans and costs equal those of an NMPC that makes the buffer in the solve, every step
+    (the classic and the adaptive RTI, whose further steps make their own)."""
+    a = NMPC(MPCSettings(solver="rti", rti_max_iter=rti_max_iter))
+    b = NMPC(MPCSettings(solver="rti", rti_max_iter=rti_max_iter))
+    ra = _circle_steps(a, 25, lambda nmpc, x, u, ref: nmpc.prepare())
+    rb = _circle_steps(b, 25)
+    for p, q in zip(ra, rb, strict=True):
+        assert p.success and q.success
+        np.testing.assert_array_equal(p.u, q.u)
+        np.testing.assert_array_equal(p.x, q.x)
+        assert p.cost == q.cost

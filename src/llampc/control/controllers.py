@@ -140,6 +140,12 @@ class MPCController(Controller):
         """The NMPC solvers this controller may use."""
         return [self.nmpc]
 
+    def prepare_next(self) -> None:
+        """Preparation phase: the NMPC's (:meth:`~llampc.control.mpc.NMPC.prepare`)."""
+        prepare = getattr(self.nmpc, "prepare", None)
+        if prepare is not None:
+            prepare()
+
     def reset(self, x0: np.ndarray) -> None:
         self.planner.reset()
         self.nmpc.reset()
@@ -280,6 +286,7 @@ class LLAController(MPCController):
         if self.refiner is not None:
             self._refine_pending()
         u, self._u_last = self._u_last, None
+        super().prepare_next()
         if u is None or self._x_prev is None or not getattr(self.lookback, "prepare_ahead", False):
             return
         # the plant applies u clipped to the box and steering-rate limits; prepare for exactly that

@@ -415,6 +415,7 @@ class NMPC:
         self._lam0 = [ca.DM.zeros(self.nw), ca.DM.zeros(self.ng), ca.DM(), ca.DM()]
         self._qk = np.repeat(np.asarray(pb.q_stage[1:], float), 2)   # weights of |ref_k|^2 in the constant
         self._in_shift = None   # numpy buffers, bound at the first warm-started RTI step
+        self._next_qp = None    # a fresh QP-solver buffer made by prepare() for the next solve
         self._jit_iter_job = None               # a compile of the builder at any w ('rti' extra steps)
         self._fb_iter = None                    # its buffer, bound at the first extra warm step
         # the adaptive RTI builds its first QP as its further ones: the shifted warm start (a small
@@ -729,16 +730,30 @@ class NMPC:
         self._out_qp = [np.zeros(c.nnz_out(i)) for i in range(c.n_out())]         # x, cost, lam_a, lam_x
         self._out_qp_mv = [memoryview(a) for a in self._out_qp]
         self._A_sp = self._conic.sparsity_in(2)
+        self._next_qp = None                      # a buffer prepare() made for these arrays: not any more
 
     def _bind_qp(self) -> None:
         """A fresh buffer of the QP solver for every solve: a reused one keeps HPIPM's work memory
         from the previous solve, which its warm start then reads (other solutions than the
-        ``call`` path, which gets fresh work vectors)."""
-        self._fb_qp, self._run_qp = self._conic.buffer()
+        ``call`` path, which gets fresh work vectors). The one :meth:`prepare` made, if any."""
+        ready, self._next_qp = self._next_qp, None
+        self._fb_qp, self._run_qp = ready if ready is not None else self._new_qp_buffer()
+
+    def _new_qp_buffer(self) -> tuple:
+        """A fresh buffer of the QP solver bound to the QP's numpy arrays: ``(buffer, run)``."""
+        fb, run = self._conic.buffer()
         for i, a in enumerate(self._in_qp):
-            self._fb_qp.set_arg(i, a)
+            fb.set_arg(i, a)
         for i, a in enumerate(self._out_qp_mv):
-            self._fb_qp.set_res(i, a)
+            fb.set_res(i, a)
+        return fb, run
+
+    def prepare(self) -> None:
+        """Preparation phase (after the input is out, before the next :meth:`solve`): the fresh QP-solver
+        buffer of the next warm RTI step made now, off the feedback path (its creation and binding: see
+        benchmarks/README.md, "Step time"); a fresh buffer either way, so the same results."""
+        if self._in_shift is not None and self._next_qp is None:
+            self._next_qp = self._new_qp_buffer()
 
     def _rti_cost(self, x, qp_cost: float, w, P) -> float:
         """Objective at ``x`` from the QP's own objective ``x'(H0 + eps I)x / 2 + (g0 - eps w)'x``:
