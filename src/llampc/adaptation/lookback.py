@@ -273,8 +273,7 @@ class LookBack:
         # top-k of the new sums (exact, the same as topk) and best_k(k) of that step returns it
         self._k_hint: int | None = None
         self._topk_buf: np.ndarray | None = None
-        # the same for recent_best_k(k, m) (the drop detector's short window): after a first call, each
-        # fused update also computes the top-k of the last m rows' sums in its pass
+        # the same for recent_best_k(k, m), the drop detector's short window (the last m rows' sums)
         self._recent_hint: tuple[int, int] | None = None
         self._recent_buf: np.ndarray | None = None
         # preparation phase: the increments (allocated on the first prepare) and the inputs they are for
