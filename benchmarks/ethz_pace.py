@@ -21,7 +21,7 @@ import numpy as np
 from llampc.vehicle.params import ORCA_HALF_WIDTH
 
 SHARED = os.environ.get("LLAMPC_SHARED", "/work/shared")
-GROUPS = ("ethz", "ethzmobil", "builtin")
+GROUPS = ("ethz", "ethzmobil", "builtin", "oval", "switchback", "kidney", "sprint")
 
 
 def cells(groups):
@@ -33,8 +33,7 @@ def cells(groups):
         out += [("ethz", f"{SHARED}/tracks/ethz.csv", sc) for sc in ("constant", "paper-exp1", "paper-exp2")]
     if "ethzmobil" in groups:
         out += [("ethzmobil", f"{SHARED}/tracks/ethzmobil.csv", "paper-exp3")]
-    if "builtin" in groups:
-        out += [(name, name, "sudden") for name in list_tracks()]
+    out += [(name, name, "sudden") for name in list_tracks() if "builtin" in groups or name in groups]
     return out
 
 
