@@ -119,6 +119,31 @@ def test_scale_free_lateral_speed_bound_holds_in_the_low_grip_lap():
     assert np.max(np.abs(lap.vy) / bound) > 0.99  # it binds (the free lap slides at well over 1.5 m/s)
 
 
+def test_default_drift_bound_holds_the_laps_of_the_default_reference():
+    """The default reference bounds every lap's lateral speed by ``lateral_speed_ratio x sqrt(mu g w)``:
+    without it the oval's nominal lap (whose path every lap of the default library follows) drifts
+    well above the bound, and after a drop the car's body then left the oval (benchmarks/README.md);
+    the bound costs the nominal lap little, and the low-grip lap along its path keeps its own bound."""
+    from llampc.planning.mintime import lateral_speed_bound
+
+    ps = PlannerSettings()
+    assert ps.lateral_speed_ratio > 0
+    track = load_track("oval")
+    body = dict(intervals=200, half_width=ps.half_width, allowance=ps.allowance)
+    st = MinTimeSettings(**body, lateral_speed_ratio=ps.lateral_speed_ratio)
+    free = min_time_lap(track, settings=MinTimeSettings(**body))
+    nominal = min_time_lap(track, settings=st, warm=free)
+    low_params = ORCA.scaled(Df=0.6, Dr=0.6)
+    low = min_time_lap(track, low_params, settings=st, warm=nominal, path_n=nominal.n)
+    assert free.success and nominal.success and low.success
+    _, _, wl, wr = track.interpolate(nominal.s)
+    bound = lateral_speed_bound(st, ORCA.mu, wl, wr)
+    assert np.max(np.abs(free.vy) - bound) > 0.3  # [m/s]: the free lap drifts
+    assert np.max(np.abs(nominal.vy) - bound) <= 1e-6
+    assert np.max(np.abs(low.vy) - lateral_speed_bound(st, low_params.mu, wl, wr)) <= 1e-6
+    assert free.lap_time < nominal.lap_time < 1.02 * free.lap_time
+
+
 def test_low_grip_laps_of_a_library_take_their_own_allowance(tmp_path, monkeypatch):
     """``allowance_low``: the top friction's lap keeps ``allowance`` to the borders, the others
     come closer (down to ``allowance_low``); off (-1), every lap keeps ``allowance``."""

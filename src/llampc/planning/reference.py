@@ -43,7 +43,8 @@ class PlannerSettings:
 
     speed_scale: float = setting(1.0, "factor on the planned speed profile (the paper uses 0.9)",
                                  check=in_range(0.0, 2.0, lo_open=True))
-    boundary_margin: float = setting(0.01, "extra margin [m] of the MPC corridor beyond the car's half-width",
+    boundary_margin: float = setting(0.02, "extra margin [m] of the MPC corridor beyond the car's half-width "
+                                     "(0.02: keeps the whole body inside after a drop; see benchmarks/README.md)",
                                      check=non_negative)
     half_width: float = setting(0.023, "half-width of the car [m] (corridor shrinks by it)", check=non_negative)
     min_speed: float = setting(0.3, "lowest reference speed [m/s] (so the reference always moves on)",
@@ -81,7 +82,7 @@ class PlannerSettings:
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
                                  check=in_range(0.0, 1.0, lo_open=True, hi_open=True))
-    allowance: float = setting(0.02, "min-time: clearance of the car body to each border in the planned laps, "
+    allowance: float = setting(0.01, "min-time: clearance of the car body to each border in the planned laps, "
                                "for tracking error [m]", check=non_negative)
     max_slip: float = setting(math.pi / 2, "min-time: bound on the planned laps' body side-slip angle "
                               "|atan(vy / vx)| [rad] (pi / 2: off; at low grip the optimum otherwise drifts "
@@ -89,7 +90,7 @@ class PlannerSettings:
                               check=in_range(0.05, math.pi / 2))
     max_lateral_speed: float = setting(0.0, "min-time: bound on the planned laps' lateral speed |vy| [m/s] "
                                        "(0: off; the sliding speed of a drift)", check=non_negative)
-    lateral_speed_ratio: float = setting(0.0, "min-time: scale-free bound on the planned laps' lateral speed, "
+    lateral_speed_ratio: float = setting(0.9, "min-time: scale-free bound on the planned laps' lateral speed, "
                                          "|vy| <= ratio x sqrt(mu g w) with each lap's friction mu and the "
                                          "track's local half-width w (0: off; 1: a slide stopped sideways at "
                                          "full grip within half the half-width)", check=non_negative)
