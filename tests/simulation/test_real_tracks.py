@@ -49,20 +49,23 @@ def test_one_lap_on_ethz_with_lap_event_onset(ethz_csv):
 
 
 @pytest.mark.parametrize("fixture", ["ethz_csv", "ethzmobil_csv"])
-def test_on_track_flag_matches_track_is_inside(request, fixture):
-    from llampc.vehicle import ORCA_HALF_WIDTH
+def test_on_track_flag_matches_track_body_inside(request, fixture):
+    """The plant's flag is the whole body's test, which leaves the track before the centre's disc."""
+    from llampc.vehicle import ORCA_HALF_LENGTH, ORCA_HALF_WIDTH
 
     track = tracks_io.load_track(request.getfixturevalue(fixture))
     sim = Simulator(track=track)
     x = start_state(track, 1.0)
     x[2] += 0.4  # aim at the left border: the car leaves the track
     sim.reset(x)
-    flags, truth = [], []
+    flags, truth, disc = [], [], []
     for _ in range(60):
         r = sim.step([0.3, 0.0])
         flags.append(r.on_track)
-        truth.append(bool(track.is_inside(r.x[:2], half_width=ORCA_HALF_WIDTH)))
+        truth.append(bool(track.body_inside(r.x[:2], r.x[2], ORCA_HALF_WIDTH, ORCA_HALF_LENGTH)))
+        disc.append(bool(track.is_inside(r.x[:2], half_width=ORCA_HALF_WIDTH)))
     assert flags == truth and flags[0] and not flags[-1]
+    assert flags.index(False) < disc.index(False)
 
 
 def test_env_on_ethz_with_paper_preset(ethz_csv):

@@ -120,6 +120,20 @@ def test_is_inside_hand_cases():
     np.testing.assert_allclose(n, [0.2, -0.1], atol=1e-9)
 
 
+@pytest.mark.parametrize("psi", [0.0, 0.3, -0.6, 1.2, np.pi / 2, np.pi - 0.2])
+def test_body_inside_against_the_rectangle_on_a_straight(psi):
+    """On the oval's straight (border at n = +-0.25 m) the body reaches ``hw |cos psi| + hl |sin psi|``
+    sideways: 1 mm less is inside, 1 mm more is not, where the centre's disc test still says inside."""
+    t = load_track("oval")
+    hw, hl = 0.023, 0.0475
+    reach = hw * abs(np.cos(psi)) + hl * abs(np.sin(psi))
+    for side in (1, -1):
+        xy = np.array([[0.5, side * (0.25 - reach - 1e-3)], [0.5, side * (0.25 - reach + 1e-3)]])
+        np.testing.assert_array_equal(t.body_inside(xy, [psi, psi], hw, hl), [True, False])
+        assert bool(t.is_inside(xy[1], hw)) == (reach - hw > 1e-3)  # the disc misses the corner
+    np.testing.assert_array_equal(t.body_inside(xy, [psi, psi], hw, 0.0), t.is_inside(xy, hw))
+
+
 def test_track_is_immutable_and_picklable():
     import pickle
     t = load_track("kidney")

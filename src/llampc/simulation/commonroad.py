@@ -161,6 +161,7 @@ class CommonRoadPlant(_PlantClock):
         self.vehicle = vehicle if vehicle is not None else get_preset("fullsize")
         self.model = MBModel(self.vehicle.commonroad_vehicle)
         self.limits, self.half_width = self.vehicle.limits, float(self.vehicle.half_width)
+        self.half_length = float(self.vehicle.half_length)
         self.schedule = schedule if schedule is not None else FrictionSchedule()
         if set(self.schedule.applies_to) - {"Df", "Dr"} or any(set(p.applies_to) - {"Df", "Dr"}
                                                                for p in self.schedule.patches):
@@ -255,7 +256,8 @@ class CommonRoadPlant(_PlantClock):
         x_prev, x_next = self._mb[list(_BODY)], mb[list(_BODY)]
         s_prev = self._s
         if self._progress is not None:
-            self._s, self._lap, on_track = self._progress.update(x_next[:2], self.half_width)
+            self._s, self._lap, on_track = self._progress.update(x_next[:2], self.half_width, x_next[2],
+                                                                 self.half_length)
         else:
             self._s, on_track = s_prev + float(np.hypot(*(x_next[:2] - x_prev[:2]))), True
         k = self._k

@@ -87,7 +87,7 @@ def make_plant(name: str, schedule=None, track=None, dt: float = 0.02, substeps:
         from .plant import Simulator
 
         return Simulator(vehicle.params, vehicle.limits, schedule=schedule, track=track, dt=dt,
-                         substeps=substeps, half_width=vehicle.half_width)
+                         substeps=substeps, half_width=vehicle.half_width, half_length=vehicle.half_length)
     from .commonroad import CommonRoadPlant
 
     return CommonRoadPlant(schedule=schedule, track=track, dt=dt, substeps=substeps, vehicle=vehicle)

@@ -30,6 +30,7 @@ from ..errors import LlampcInputError
 from ..vehicle import (
     NX,
     ORCA,
+    ORCA_HALF_LENGTH,
     ORCA_HALF_WIDTH,
     ORCA_LIMITS,
     G,
@@ -67,7 +68,8 @@ class StepResult:
     lap: int
     """Laps completed at ``t``."""
     on_track: bool
-    """Whether the car's disc of half-width ``ORCA_HALF_WIDTH`` is inside the borders at ``t``."""
+    """Whether the car's body (``half_width`` x ``half_length`` about the centre of mass, as
+    ``Track.body_inside``) is inside the borders at ``t``."""
     progress: float
     """Progress made over the step [m] (``s`` minus the previous ``s``)."""
     step: int
@@ -119,7 +121,9 @@ class _Progress:
     motion subtracts; ``lap = max(0, floor(s_unwrapped / length))``. Unlike ``ProgressTracker``
     this keeps the lateral offset of its one projection per step (previous ``s`` as hint) for the
     on-track test ``-w_right(s) + half_width <= n <= w_left(s) - half_width`` (as
-    ``Track.is_inside``), so a plant step costs one projection, not two. A test checks both agree.
+    ``Track.is_inside``), so a plant step costs one projection, not two; with a body length the
+    four corners of the body must be inside too (as ``Track.body_inside``, one batched projection
+    more). A test checks both agree.
     """
 
     def __init__(self, track, xy):
@@ -133,14 +137,24 @@ class _Progress:
         self._wl = np.append(track.w_left, track.w_left[0]).astype(float)
         self._wr = np.append(track.w_right, track.w_right[0]).astype(float)
 
-    def update(self, xy, half_width: float) -> tuple[float, int, bool]:
-        """Advance to position ``xy``: ``(unwrapped progress, laps, car disc inside the borders)``."""
-        s, n = self.track.project(np.asarray(xy, float), s_hint=self.s_wrapped)
+    def update(self, xy, half_width: float, psi: float = 0.0,
+               half_length: float = 0.0) -> tuple[float, int, bool]:
+        """Advance to position ``xy`` with heading ``psi``: ``(unwrapped progress, laps, car body inside
+        the borders)``; ``half_length = 0``: the disc of ``half_width`` only."""
+        xy = np.asarray(xy, float)
+        s, n = self.track.project(xy, s_hint=self.s_wrapped)
         s, n = float(s), float(n)
         self.s += (s - self.s_wrapped + 0.5 * self.length) % self.length - 0.5 * self.length
         self.s_wrapped = s
         wl, wr = np.interp(s, self._xp, self._wl), np.interp(s, self._xp, self._wr)
         inside = (n <= wl - half_width) and (n >= -wr + half_width)
+        if inside and half_length > 0.0:
+            c, sn = math.cos(psi), math.sin(psi)
+            fwd, left = np.array([c, sn]) * half_length, np.array([-sn, c]) * half_width
+            corners = xy + np.array([fwd + left, fwd - left, -fwd + left, -fwd - left])
+            sc, nc = self.track.project(corners, s_hint=s)
+            wl, wr = np.interp(sc, self._xp, self._wl), np.interp(sc, self._xp, self._wr)
+            inside = bool(np.all((nc <= wl) & (nc >= -wr)))
         return self.s, self.lap, bool(inside)
 
     @property
@@ -196,13 +210,14 @@ class Simulator(_PlantClock):
         ``None``: progress is the odometer (distance driven), ``lap = 0``, always on track.
     dt : control period [s]; substeps : RK4 steps per period; model : ``"dynamic"`` or
         ``"kinematic"``; backend : ``"casadi"`` or ``"numpy"`` (same equations, see module doc).
-    half_width : car half-width for the on-track test [m].
+    half_width, half_length : half of the car body's width and length for the on-track test [m]
+        (every corner of the body inside the borders; ``half_length = 0``: a disc of ``half_width``).
     """
 
     def __init__(self, params: VehicleParams = ORCA, limits: InputLimits = ORCA_LIMITS,
                  schedule: FrictionSchedule | None = None, track=None, dt: float = 0.02,
                  substeps: int = 10, model: str = "dynamic", backend: str = "casadi",
-                 half_width: float = ORCA_HALF_WIDTH):
+                 half_width: float = ORCA_HALF_WIDTH, half_length: float = ORCA_HALF_LENGTH):
         if not (isinstance(substeps, int) and substeps >= 1):
             raise LlampcInputError(f"substeps must be an integer >= 1, got {substeps!r}")
         if not (dt > 0 and math.isfinite(dt)):
@@ -216,7 +231,7 @@ class Simulator(_PlantClock):
         self.params, self.limits = params, limits
         self.schedule = schedule if schedule is not None else FrictionSchedule()
         self.track, self.dt, self.substeps, self.model = track, float(dt), substeps, model
-        self.half_width = float(half_width)
+        self.half_width, self.half_length = float(half_width), float(half_length)
         self._length = float(track.length) if track is not None else None
         if self.schedule.patches and track is None:
             raise LlampcInputError("friction patches need a track (arc length); pass track=...")
@@ -297,12 +312,15 @@ class Simulator(_PlantClock):
         theta = self._theta
         x_next = self._step(self._x, u, theta)
         if not np.all(np.isfinite(x_next)):
-            fmt = lambda a: np.array2string(a, precision=3, separator=", ", max_line_width=10**6)
+            def fmt(a):
+                return np.array2string(a, precision=3, separator=", ", max_line_width=10**6)
+
             raise SimulationError(f"non-finite state at t = {self.t + self.dt:.3f} s (step {self._k}) "
                                   f"applying u = {fmt(u)} from x = {fmt(self._x)}")
         s_prev = self._s
         if self._progress is not None:
-            self._s, self._lap, on_track = self._progress.update(x_next[:2], self.half_width)
+            self._s, self._lap, on_track = self._progress.update(x_next[:2], self.half_width, x_next[2],
+                                                                 self.half_length)
         else:
             self._s = s_prev + float(np.hypot(*(x_next[:2] - self._x[:2])))
             on_track = True

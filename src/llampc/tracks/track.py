@@ -434,6 +434,24 @@ class Track:
         wl, wr = self._widths(s)
         return (n <= wl - half_width) & (n >= -wr + half_width)
 
+    def body_inside(self, xy, psi, half_width: float, half_length: float, s_hint=None):
+        """Whether the car body, a ``2 half_length`` x ``2 half_width`` [m] rectangle about its centre
+        of mass ``xy (*S, 2)`` with heading ``psi (*S,)`` [rad], lies inside both borders -> bool ``(*S,)``:
+        its four corners inside and the disc test of :meth:`is_inside` at the centre (which covers the
+        sides' middles, where a border bulging into a turn's apex would first touch)."""
+        xy = np.asarray(xy, dtype=float)
+        psi = np.asarray(psi, dtype=float)
+        inside = self.is_inside(xy, half_width, s_hint)
+        if half_length <= 0.0:
+            return inside
+        c, sn = np.cos(psi), np.sin(psi)
+        fwd = np.stack([c, sn], axis=-1) * half_length
+        left = np.stack([-sn, c], axis=-1) * half_width
+        hint = None if s_hint is None else np.asarray(s_hint, dtype=float)
+        for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            inside = inside & self.is_inside(xy + a * fwd + b * left, 0.0, hint)
+        return inside
+
     # -- derived tracks -------------------------------------------------------------------------
     def resampled(self, ds: float, smoothing: float = 1e-5, name: str | None = None) -> "Track":
         """A copy with centre points spaced uniformly by about ``ds`` [m] along the arc.

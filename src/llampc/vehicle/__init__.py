@@ -14,6 +14,7 @@ from .params import (
     NU,
     NX,
     ORCA,
+    ORCA_HALF_LENGTH,
     ORCA_HALF_WIDTH,
     ORCA_LIMITS,
     STATE_NAMES,
@@ -25,7 +26,7 @@ from .params import (
 )
 
 __all__ = [
-    "G", "INPUT_NAMES", "NTHETA", "NU", "NX", "ORCA", "ORCA_HALF_WIDTH", "ORCA_LIMITS", "STATE_NAMES",
+    "G", "INPUT_NAMES", "NTHETA", "NU", "NX", "ORCA", "ORCA_HALF_LENGTH", "ORCA_HALF_WIDTH", "ORCA_LIMITS", "STATE_NAMES",
     "THETA_NAMES", "InputLimits", "VehicleParams", "friction_coefficient", "MODELS", "ModelStructure",
     "dynamic_bicycle", "kinematic_bicycle", "get_model", "rk4",
 ]

@@ -177,3 +177,6 @@ ORCA_LIMITS = InputLimits()
 
 ORCA_HALF_WIDTH = 0.023
 """Half of the ORCA car's body width [m] (the 1:43 car is about 46 mm wide)."""
+
+ORCA_HALF_LENGTH = 0.0475
+"""Half of the ORCA car's body length [m] (about 95 mm long)."""

@@ -22,7 +22,14 @@ import dataclasses
 from dataclasses import dataclass
 
 from ..errors import LlampcInputError
-from .params import ORCA, ORCA_HALF_WIDTH, ORCA_LIMITS, InputLimits, VehicleParams
+from .params import (
+    ORCA,
+    ORCA_HALF_LENGTH,
+    ORCA_HALF_WIDTH,
+    ORCA_LIMITS,
+    InputLimits,
+    VehicleParams,
+)
 
 
 @dataclass(frozen=True)
@@ -37,7 +44,7 @@ class VehiclePreset:
     half_width: float
     """Half of the body's width [m] (on-track test, planner corridor)."""
     half_length: float
-    """Half of the body's length [m]."""
+    """Half of the body's length [m] (on-track test: every corner of the body inside the borders)."""
     commonroad_vehicle: int = 0
     """CommonRoad parameter set the plant uses (0: none)."""
     bank_tires: tuple[float, float] = (0.3, 1.3)
@@ -73,7 +80,7 @@ leaves the tyres lateral grip while braking into a turn: the bicycle knows no co
 front wheels within 0.5 rad (the car allows 1.066) at most 0.4 rad/s (the car's limit)."""
 
 PRESETS = {
-    "orca": VehiclePreset("orca", ORCA, ORCA_LIMITS, ORCA_HALF_WIDTH, 0.0475),
+    "orca": VehiclePreset("orca", ORCA, ORCA_LIMITS, ORCA_HALF_WIDTH, ORCA_HALF_LENGTH),
     "fullsize": VehiclePreset("fullsize", FULLSIZE, FULLSIZE_LIMITS, 1.61 / 2, 4.508 / 2, commonroad_vehicle=2,
                               bank_tires=(0.3, 1.2), bank_others=0.1, bank_structure="ellipse"),
 }
