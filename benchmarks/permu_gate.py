@@ -1,0 +1,71 @@
+"""The per-mu gate of issue 14 (benchmarks/README.md, "Per-mu paths at low grip, part 4"): races of
+one [planner] configuration on the gate's cells, one at a time, one JSON line per race.
+
+    python benchmarks/permu_gate.py --cfg F --cells ethz:grip-0.6:oracle:0 ethz:grip-0.6:lla:0-2 \
+        --out results.jsonl
+
+A cell is ``track:scenario:controller:seeds`` (seeds ``a-b`` or ``a``); the track is a built-in name or
+one of the paper's (ethz, ethzmobil, read from the shared folder); ``grip-0.6`` is constant Df, Dr x 0.6
+as in ``mintime_grid.py``; ``default`` is the track's default scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from llampc.experiments.runner import RaceSettings, run_race
+from llampc.tracks import shared_dir
+
+PER_MU = {"path": "per-mu", "mu_factors": [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4], "lateral_speed_ratio": 1.1,
+          "path_start_hold": 1.0}
+CONFIGS = {
+    "default": {},
+    "E": {**PER_MU, "allowance": 0.01},
+    "F": {**PER_MU, "allowance": 0.02, "allowance_low": 0.01},
+}
+"""The candidates of benchmarks/README.md "Per-mu paths at low grip, part 3" (E, F) and the defaults."""
+LOW_GRIP = {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03, "name": "grip-0.6"}
+"""Constant Df, Dr x 0.6 from the second step on (as ``mintime_grid.LOW_GRIP``)."""
+
+
+def race(track: str, scenario: str, controller: str, seed: int, planner: dict) -> dict:
+    """One 3-lap race; its summary with the wall time."""
+    path = str(shared_dir() / "tracks" / f"{track}.csv") if track in ("ethz", "ethzmobil") else track
+    kw = {} if scenario == "default" else {"scenario": "constant" if scenario == "grip-0.6" else scenario}
+    s = RaceSettings(track=path, controller=controller, laps=3, seed=seed, **kw)
+    tables = {"planner": dict(planner)}
+    if scenario == "grip-0.6":
+        tables["scenario"] = LOW_GRIP
+    t0 = time.perf_counter()
+    summary = run_race(s, tables).summary
+    return {"wall_s": time.perf_counter() - t0, **{k: summary[k] for k in
+            ("lap_times_s", "violation_time_s", "end_reason", "scenario")}}
+
+
+def _seeds(text: str) -> list[int]:
+    a, _, b = text.partition("-")
+    return list(range(int(a), int(b or a) + 1))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cfg", default="default", help="one of " + ", ".join(CONFIGS) + " or a JSON [planner] table")
+    ap.add_argument("--cells", nargs="+", required=True)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    planner = CONFIGS[args.cfg] if args.cfg in CONFIGS else json.loads(args.cfg)
+    for cell in args.cells:
+        track, scenario, controller, seeds = cell.split(":")
+        for seed in _seeds(seeds):
+            row = {"cfg": args.cfg, "track": track, "scenario": scenario, "controller": controller, "seed": seed,
+                   **race(track, scenario, controller, seed, planner)}
+            print(json.dumps(row), flush=True)
+            with open(args.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
