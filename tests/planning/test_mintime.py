@@ -141,6 +141,24 @@ def test_low_grip_laps_of_a_library_take_their_own_allowance(tmp_path, monkeypat
         mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, low, (1.0,))
 
 
+def test_steer_margin_keeps_the_laps_steering_inside_the_reserve():
+    """``steer_margin``: the lap steers at most ``(1 - margin) delta_max`` and is no faster than the
+    free lap (which steers beyond the reserve on the oval); its cache entry is another one."""
+    from llampc.planning import mintime
+
+    track = load_track("oval")
+    free = MinTimeSettings(intervals=120)
+    kept = MinTimeSettings(intervals=120, steer_margin=0.2)
+    lap_free = min_time_lap(track, settings=free)
+    lap_kept = min_time_lap(track, settings=kept, warm=lap_free)
+    assert lap_free.success and lap_kept.success
+    assert np.max(np.abs(lap_free.delta)) > 0.8 * ORCA_LIMITS.delta_max + 1e-6
+    assert np.max(np.abs(lap_kept.delta)) <= 0.8 * ORCA_LIMITS.delta_max + 1e-6
+    assert lap_kept.lap_time >= lap_free.lap_time - 1e-6
+    assert mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, free, (1.0,)) != \
+        mintime.min_time_cache_key(track, ORCA, ORCA_LIMITS, kept, (1.0,))
+
+
 def test_less_grip_is_slower_and_warm_start_is_cheaper(ethzmobil_lap):
     track, lap = ethzmobil_lap
     low = min_time_lap(track, ORCA.scaled(Df=0.8, Dr=0.8), settings=LIMIT, warm=lap)
@@ -278,11 +296,13 @@ def test_planner_settings_choose_the_grid_and_the_path_of_the_min_time_library(m
     monkeypatch.setattr(mintime, "plan_min_time", fake)
     mintime.plan_reference(track, PlannerSettings(path="per-mu", mu_factors=[1.0, 0.6], allowance=0.03,
                                                   max_slip=0.6, max_lateral_speed=1.1, lateral_speed_ratio=0.9,
-                                                  allowance_low=0.01))
+                                                  allowance_low=0.01, steer_margin=0.05))
     assert seen["factors"] == (1.0, 0.6) and seen["settings"].path == "per-mu"
     assert seen["settings"].allowance == 0.03 and seen["settings"].max_slip == 0.6
     assert seen["settings"].max_lateral_speed == 1.1 and seen["settings"].lateral_speed_ratio == 0.9
-    assert seen["settings"].allowance_low == 0.01
+    assert seen["settings"].allowance_low == 0.01 and seen["settings"].steer_margin == 0.05
+    with pytest.raises(Exception, match="steer_margin"):
+        PlannerSettings(steer_margin=0.6)
     with pytest.raises(Exception, match="lateral_speed_ratio"):
         PlannerSettings(lateral_speed_ratio=-0.1)
     with pytest.raises(Exception, match="allowance_low"):

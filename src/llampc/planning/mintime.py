@@ -64,6 +64,9 @@ class MinTimeSettings:
     allowance_low: float = setting(-1.0, "allowance [m] of the laps below the grid's top friction (< 0: "
                                    "allowance); the top lap also serves the standing start",
                                    check=lambda v: None if v >= -1.0 else "must be >= -1")
+    steer_margin: float = setting(0.0, "fraction of the steering bound kept in reserve: the laps steer at most "
+                                  "(1 - margin) delta_max, so the MPC keeps steering authority to correct a "
+                                  "tracking error in the steering-limited hairpins (0: off)", check=in_range(0.0, 0.5))
     path: str = setting("fixed", "library: 'fixed' (one path, the nominal friction's lap; the other laps are "
                         "the fastest along it, so a changing estimate changes only the speed) or 'per-mu' "
                         "(each friction's own lap, interpolated)", check=lambda v: None if v in ("fixed", "per-mu")
@@ -225,8 +228,9 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     ubg = np.concatenate([np.zeros(6 * K), ub_path])
 
     big = np.inf
-    zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -limits.delta_max])
-    zhi = np.array([big, settings.max_heading_error, big, big, big, limits.delta_max])
+    steer = limits.delta_max * (1.0 - settings.steer_margin)
+    zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -steer])
+    zhi = np.array([big, settings.max_heading_error, big, big, big, steer])
     wlo = np.array([limits.d_min, -limits.delta_rate_max])
     whi = np.array([limits.d_max, limits.delta_rate_max])
     x = ca.vertcat(ca.vec(Z), ca.vec(W))
@@ -403,7 +407,7 @@ def min_time_cache_key(track, params: VehicleParams, limits: InputLimits, settin
     return h.hexdigest()
 
 
-_KEY_OFF = {"lateral_speed_ratio": 0.0, "allowance_low": -1.0}
+_KEY_OFF = {"lateral_speed_ratio": 0.0, "allowance_low": -1.0, "steer_margin": 0.0}
 """Settings left out of the cache key at these (off) values."""
 
 _LIB_ARRAYS = ("s", "centre", "normal", "mus", "n", "v", "lap_times")
@@ -477,7 +481,8 @@ def plan_reference(track, settings=None, params: VehicleParams = ORCA, limits: I
         return plan_track(track, params=params, limits=limits, progress=progress)
     mt = MinTimeSettings(half_width=settings.half_width, allowance=settings.allowance, path=settings.path,
                          max_slip=settings.max_slip, max_lateral_speed=settings.max_lateral_speed,
-                         lateral_speed_ratio=settings.lateral_speed_ratio, allowance_low=settings.allowance_low)
+                         lateral_speed_ratio=settings.lateral_speed_ratio, allowance_low=settings.allowance_low,
+                         steer_margin=settings.steer_margin)
     factors = settings.mu_factors
     with reporter(len(factors), f"planning min-time laps of {getattr(track, 'name', 'track')}",
                   unit="laps", enabled=progress) as bar:

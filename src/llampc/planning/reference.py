@@ -96,6 +96,10 @@ class PlannerSettings:
     allowance_low: float = setting(-1.0, "min-time: allowance [m] of the laps below the grid's top friction "
                                    "(< 0: allowance); the top lap is also the standing start's",
                                    check=lambda v: None if v >= -1.0 else "must be >= -1")
+    steer_margin: float = setting(0.0, "min-time: fraction of the steering bound the planned laps keep in "
+                                  "reserve (they steer at most (1 - margin) delta_max), so the MPC can still "
+                                  "correct a tracking error in a steering-limited hairpin (0: off)",
+                                  check=in_range(0.0, 0.5))
 
     def __post_init__(self):
         if _factors(self.mu_factors) is None:  # TOML gives a list: store a tuple of floats
