@@ -24,12 +24,13 @@ CONFIGS = {
     "default": {},
     "E": {**PER_MU, "allowance": 0.01},
     "F": {**PER_MU, "allowance": 0.02, "allowance_low": 0.01},
-    "G": {**PER_MU, "allowance": 0.02, "allowance_low": 0.005},
     "H": {**PER_MU, "allowance": 0.02, "allowance_low": 0.01, "steer_margin": 0.05},
-    "F4": {**PER_MU, "mu_factors": [1.0, 0.8, 0.6, 0.4], "allowance": 0.02, "allowance_low": 0.01},
+    "I": {**PER_MU, "allowance": 0.02, "allowance_low": 0.01, "steer_margin": 0.025},
+    "J": {**PER_MU, "allowance": 0.02, "allowance_low": 0.01, "steer_margin": 0.025, "lateral_speed_ratio": 1.2},
 }
 """The candidates of benchmarks/README.md "Per-mu paths at low grip, part 3" (E, F), the defaults, and
-part 4's: G (F with the low laps 0.005 inside the borders), H (F with a 5 % steering reserve) and F4 (F on a 4-lap grid, for planning time)."""
+part 4's: H (F with a 5 % steering reserve, ``steer_margin``), I (2.5 %) and J (I with
+``lateral_speed_ratio`` 1.2)."""
 LOW_GRIP = {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03, "name": "grip-0.6"}
 """Constant Df, Dr x 0.6 from the second step on (as ``mintime_grid.LOW_GRIP``)."""
 

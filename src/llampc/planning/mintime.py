@@ -14,7 +14,8 @@ With ``sdot = (vx cos chi - vy sin chi) / (1 - n kappa(s))`` the time dynamics o
 State ``z = [n, chi, vx, vy, omega, delta]``, control ``w = [d, r]`` (PWM duty, steering rate),
 piecewise constant on ``intervals`` equal steps of ``s``, one RK4 step each (multiple shooting),
 periodic (the state after the last interval is the first). Constraints: the inputs' and the
-steering rate's bounds of :class:`~llampc.vehicle.InputLimits`; the car's body, a rectangle of
+steering rate's bounds of :class:`~llampc.vehicle.InputLimits` (the steering angle optionally
+``steer_margin`` inside its bound, a reserve for the MPC in steering-limited corners); the car's body, a rectangle of
 ``half_width`` x ``half_length`` about its centre of mass, at least ``allowance`` inside each
 border; ``|chi| <= max_heading_error`` (the model's Pacejka curves keep rising to unrealistic slip
 angles, so without this bound the optimum drifts; see ``shared/reference/time_optimal_laps.md``);
