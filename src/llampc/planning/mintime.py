@@ -228,8 +228,7 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     lbg = np.concatenate([np.zeros(6 * K), lb_path])
     ubg = np.concatenate([np.zeros(6 * K), ub_path])
 
-    big = np.inf
-    steer = limits.delta_max * (1.0 - settings.steer_margin)
+    big, steer = np.inf, limits.delta_max * (1.0 - settings.steer_margin)
     zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -steer])
     zhi = np.array([big, settings.max_heading_error, big, big, big, steer])
     wlo = np.array([limits.d_min, -limits.delta_rate_max])
