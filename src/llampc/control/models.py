@@ -40,6 +40,9 @@ class PredictionModel:
     """RK4 sub-steps per sampling period ``Ts`` (``>= 1``)."""
     p_nominal: np.ndarray | None = None
     """Optional default parameter vector ``(n_p,)`` (e.g. the nominal ORCA ``theta``)."""
+    consts: np.ndarray | None = None
+    """The fixed constants ``[lf, lr, m, Iz, Cm1, Cm2]`` of a vehicle-structure model (None for
+    :meth:`from_casadi` models); the NMPC's yaw-rate bound needs the mass."""
 
     def __post_init__(self):
         check_value("PredictionModel.n_p", self.n_p, integer(0))
@@ -83,7 +86,7 @@ class PredictionModel:
             raise LlampcInputError(f"consts must be 6 finite numbers [lf, lr, m, Iz, Cm1, Cm2], got shape {c.shape}")
         cdm = ca.DM(c)
         return cls(name=structure, n_p=NTHETA, rhs=lambda x, u, p: ms.casadi(x, u, p, cdm),
-                   substeps=substeps, p_nominal=ORCA.theta.copy())
+                   substeps=substeps, p_nominal=ORCA.theta.copy(), consts=c.copy())
 
     @classmethod
     def from_casadi(cls, name: str, rhs, n_p: int, substeps: int = 1, p_nominal=None) -> "PredictionModel":

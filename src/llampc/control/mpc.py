@@ -21,7 +21,8 @@ stage controls ``v_k = [du_k (2), s_{k+1} (1)]`` with ``u_k = u_{k-1} + du_k``,
 ``z_{k+1} = [f(x_k, u_k), u_k]``. Input bounds are boxes on ``z_{k+1}``, the steering-rate bound a
 box on ``du_k``; the boundary of stage ``k+1`` is written through the dynamics,
 ``(f(x_k, u_k)_{xy} - c) . n``, which inside the QP is the same row as on ``z_{k+1}`` (same
-linearisation) but belongs to stage ``k``. 8 states, 3 controls, 2 general constraints per stage.
+linearisation) but belongs to stage ``k``. 8 states, 3 controls, 2 general constraints per stage
+(4 with the soft yaw-rate bound :attr:`MPCSettings.yaw_ratio_max`, on the same slack).
 (The earlier 9-state layout and the qrqp/osqp/daqp QP solvers are gone from the library: git
 history keeps them for A/B runs, ``benchmarks/README.md`` their figures.)
 
@@ -153,6 +154,17 @@ class MPCSettings:
                                     "plant) instead of the given parameters themselves: a bank whose selected "
                                     "tyre shape the plant does not follow then sets the friction only")
 
+    yaw_ratio_max: float = setting(0.0, "soft bound on the predicted yaw rate, scale-free: |omega vx| <= "
+                                   "yaw_ratio_max (Df + Dr) / m at stages 1..H, the bound on the lateral "
+                                   "acceleration omega vx of the model p predicted with (its peak tyre forces), "
+                                   "so it follows the friction estimate; its excess is penalised through the "
+                                   "boundary slack s_k (two more rows per stage). 0 = off (the default: the "
+                                   "problem is unchanged); needs a vehicle-structure model (consts, 8 theta)",
+                                   check=non_negative)
+    yaw_ratio_scale: float = setting(0.05, "yaw_ratio_max > 0: metres of boundary slack per unit of excess "
+                                     "of the ratio |omega vx| m / (Df + Dr) over yaw_ratio_max (sets how "
+                                     "soft the bound is against w_slack1, w_slack2) [m]", check=positive)
+
     removed_keys = {
         "qp_layout": "the QP has one stage layout, 'increments' (the 'stacked' layout is in git history "
                      "for A/B runs)",
@@ -246,11 +258,32 @@ def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -
     V = [w[sl] for sl in vi]
     q_stage = [s.q + (s.q_terminal if k == H else 0.0) for k in range(H + 1)]
     J = _objective(s, Z, V, ca.reshape(P[0:2 * H], 2, H), q_stage)
-    g, lbg, ubg = _constraints(model, s.Ts, Z, V, P)
+    g, lbg, ubg = _constraints(model, s.Ts, Z, V, P, _yaw_rows(model, s))
     lbx, ubx = _variable_bounds(H, limits, s.Ts, xu)
     w_prev = ca.SX.sym("w_prev", w.shape[0])
     w_shift, w_init = _warm_starts(model, s.Ts, limits, w_prev, xu, P[8 * H:], H)
-    return Problem(w, P, xu, w_prev, J, g, lbg, ubg, lbx, ubx, w_shift, w_init, [2] * H + [0], q_stage)
+    ng = 4 if s.yaw_ratio_max > 0 else 2
+    return Problem(w, P, xu, w_prev, J, g, lbg, ubg, lbx, ubx, w_shift, w_init, [ng] * H + [0], q_stage)
+
+
+def _yaw_rows(model: PredictionModel, s: MPCSettings):
+    """The soft yaw-rate bound of :attr:`MPCSettings.yaw_ratio_max` as ``rows(x, p, sk) -> (g, lb,
+    ub)`` of one stage (``L rho - s <= L k``, ``L rho + s >= -L k``, ``rho = omega vx m / (Df +
+    Dr)``), or None when it is off. It bounds the yaw overshoot of a flick at the limit (the spins
+    under observation noise, benchmarks/README.md "The flick")."""
+    import casadi as ca
+
+    if s.yaw_ratio_max <= 0:
+        return None
+    if model.consts is None or model.n_p != 8:
+        raise LlampcInputError("[mpc] yaw_ratio_max needs a vehicle-structure model (8 parameters theta "
+                               f"and its constants), got model {model.name!r}")
+    m, k, L = float(model.consts[2]), s.yaw_ratio_max, s.yaw_ratio_scale
+
+    def rows(x, p, sk):
+        rho = L * x[5] * x[3] * m / (p[4] + p[5])
+        return ca.vertcat(rho - sk, rho + sk), ca.vertcat(-ca.inf, -L * k), ca.vertcat(L * k, ca.inf)
+    return rows
 
 
 def _objective(s: MPCSettings, Z, V, ref, q_stage):
@@ -269,10 +302,11 @@ def _objective(s: MPCSettings, Z, V, ref, q_stage):
     return J
 
 
-def _constraints(model: PredictionModel, Ts: float, Z, V, P):
+def _constraints(model: PredictionModel, Ts: float, Z, V, P, yaw_rows=None):
     """``(g, lbg, ubg)``, stage-wise: ``z_{k+1} = [f(x_k, u_k), u_k]``, then the boundary of
     ``p_{k+1}`` through the dynamics (inside the QP the same row as on ``z_{k+1}``, the QP's
-    dynamics being the same linearisation, but stage-wise)."""
+    dynamics being the same linearisation, but stage-wise), then ``yaw_rows`` (if any, see
+    :func:`_yaw_rows`) of ``x_{k+1}``."""
     import casadi as ca
 
     H = len(V)
@@ -291,6 +325,9 @@ def _constraints(model: PredictionModel, Ts: float, Z, V, P):
         g.append(ca.vertcat(proj + sk, proj - sk))
         lbg.append(ca.vertcat(lo[k], -ca.inf))
         ubg.append(ca.vertcat(ca.inf, hi[k]))
+        if yaw_rows is not None:
+            for lst, row in zip((g, lbg, ubg), yaw_rows(xnext, p, sk), strict=True):
+                lst.append(row)
     return ca.vertcat(*g), ca.vertcat(*lbg), ca.vertcat(*ubg)
 
 
