@@ -22,7 +22,8 @@ stage controls ``v_k = [du_k (2), s_{k+1} (1)]`` with ``u_k = u_{k-1} + du_k``,
 box on ``du_k``; the boundary of stage ``k+1`` is written through the dynamics,
 ``(f(x_k, u_k)_{xy} - c) . n``, which inside the QP is the same row as on ``z_{k+1}`` (same
 linearisation) but belongs to stage ``k``. 8 states, 3 controls, 2 general constraints per stage
-(4 with the soft yaw-rate bound :attr:`MPCSettings.yaw_ratio_max`, on the same slack).
+(2 more for each soft stability bound, :attr:`MPCSettings.yaw_ratio_max` and
+:attr:`MPCSettings.rear_slip_max`, on the same slack).
 (The earlier 9-state layout and the qrqp/osqp/daqp QP solvers are gone from the library: git
 history keeps them for A/B runs, ``benchmarks/README.md`` their figures.)
 
@@ -155,15 +156,19 @@ class MPCSettings:
                                     "tyre shape the plant does not follow then sets the friction only")
 
     yaw_ratio_max: float = setting(0.0, "soft bound on the predicted yaw rate, scale-free: |omega vx| <= "
-                                   "yaw_ratio_max (Df + Dr) / m at stages 1..H, the bound on the lateral "
-                                   "acceleration omega vx of the model p predicted with (its peak tyre forces), "
-                                   "so it follows the friction estimate; its excess is penalised through the "
-                                   "boundary slack s_k (two more rows per stage). 0 = off (the default: the "
-                                   "problem is unchanged); needs a vehicle-structure model (consts, 8 theta)",
-                                   check=non_negative)
-    yaw_ratio_scale: float = setting(0.05, "yaw_ratio_max > 0: metres of boundary slack per unit of excess "
-                                     "of the ratio |omega vx| m / (Df + Dr) over yaw_ratio_max (sets how "
-                                     "soft the bound is against w_slack1, w_slack2) [m]", check=positive)
+                                   "yaw_ratio_max (Df + Dr) / m at stages 1..H, a bound on the lateral "
+                                   "acceleration omega vx by the peak tyre forces of the model p predicted "
+                                   "with, so it follows the friction estimate; its excess is penalised through "
+                                   "the boundary slack s_k (two more rows per stage). 0 = off (the default: "
+                                   "the problem is unchanged); needs a vehicle-structure model", check=non_negative)
+    rear_slip_max: float = setting(0.0, "soft bound on the predicted rear slip angle, scale-free: |alpha_r| <= "
+                                   "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
+                                   "model p at stages 1..H, through the boundary slack like yaw_ratio_max. "
+                                   "0 = off (the default); needs a vehicle-structure model", check=non_negative)
+    stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
+                                     "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
+                                     "the peak slip, over its bound (how soft the bounds are against "
+                                     "w_slack1, w_slack2) [m]", check=positive)
 
     removed_keys = {
         "qp_layout": "the QP has one stage layout, 'increments' (the 'stacked' layout is in git history "
@@ -258,32 +263,50 @@ def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -
     V = [w[sl] for sl in vi]
     q_stage = [s.q + (s.q_terminal if k == H else 0.0) for k in range(H + 1)]
     J = _objective(s, Z, V, ca.reshape(P[0:2 * H], 2, H), q_stage)
-    g, lbg, ubg = _constraints(model, s.Ts, Z, V, P, _yaw_rows(model, s))
+    rows = _stability_rows(model, s)
+    g, lbg, ubg = _constraints(model, s.Ts, Z, V, P, rows)
     lbx, ubx = _variable_bounds(H, limits, s.Ts, xu)
     w_prev = ca.SX.sym("w_prev", w.shape[0])
     w_shift, w_init = _warm_starts(model, s.Ts, limits, w_prev, xu, P[8 * H:], H)
-    ng = 4 if s.yaw_ratio_max > 0 else 2
+    ng = 2 + (0 if rows is None else rows.n)
     return Problem(w, P, xu, w_prev, J, g, lbg, ubg, lbx, ubx, w_shift, w_init, [ng] * H + [0], q_stage)
 
 
-def _yaw_rows(model: PredictionModel, s: MPCSettings):
-    """The soft yaw-rate bound of :attr:`MPCSettings.yaw_ratio_max` as ``rows(x, p, sk) -> (g, lb,
-    ub)`` of one stage (``L rho - s <= L k``, ``L rho + s >= -L k``, ``rho = omega vx m / (Df +
-    Dr)``), or None when it is off. It bounds the yaw overshoot of a flick at the limit (the spins
-    under observation noise, benchmarks/README.md "The flick")."""
-    import casadi as ca
+class _StabilityRows:
+    """The soft bounds of :attr:`MPCSettings.yaw_ratio_max` and :attr:`MPCSettings.rear_slip_max`
+    on one stage's state ``x``: ``rows(x, p, sk) -> (g, lb, ub)``, for each bound ``L r - s <= L k``
+    and ``L r + s >= -L k`` (``r`` the bounded ratio, ``L`` = :attr:`MPCSettings.stability_scale`).
+    They bound the yaw overshoot and rear slide of a flick at the limit (the spins under
+    observation noise: benchmarks/README.md, "The flick of ETHZMobil under noise")."""
 
-    if s.yaw_ratio_max <= 0:
-        return None
-    if model.consts is None or model.n_p != 8:
-        raise LlampcInputError("[mpc] yaw_ratio_max needs a vehicle-structure model (8 parameters theta "
-                               f"and its constants), got model {model.name!r}")
-    m, k, L = float(model.consts[2]), s.yaw_ratio_max, s.yaw_ratio_scale
+    def __init__(self, model: PredictionModel, s: MPCSettings):
+        if model.consts is None or model.n_p != 8:
+            raise LlampcInputError("[mpc] yaw_ratio_max and rear_slip_max need a vehicle-structure model "
+                                   f"(8 parameters theta and its constants), got model {model.name!r}")
+        self.lr, self.m = float(model.consts[1]), float(model.consts[2])
+        self.yaw, self.slip, self.L = s.yaw_ratio_max, s.rear_slip_max, s.stability_scale
+        self.n = 2 * (int(self.yaw > 0) + int(self.slip > 0))
 
-    def rows(x, p, sk):
-        rho = L * x[5] * x[3] * m / (p[4] + p[5])
-        return ca.vertcat(rho - sk, rho + sk), ca.vertcat(-ca.inf, -L * k), ca.vertcat(L * k, ca.inf)
-    return rows
+    def __call__(self, x, p, sk):
+        import casadi as ca
+
+        ratios = []
+        if self.yaw > 0:
+            ratios.append((x[5] * x[3] * self.m / (p[4] + p[5]), self.yaw))
+        if self.slip > 0:
+            alpha_r = ca.atan2(x[5] * self.lr - x[4], ca.fmax(x[3], 0.1))
+            ratios.append((alpha_r * p[1] / ca.tan(ca.pi / (2 * p[3])), self.slip))
+        g, lb, ub = [], [], []
+        for r, k in ratios:
+            g += [self.L * r - sk, self.L * r + sk]
+            lb += [-ca.inf, -self.L * k]
+            ub += [self.L * k, ca.inf]
+        return ca.vertcat(*g), ca.vertcat(*lb), ca.vertcat(*ub)
+
+
+def _stability_rows(model: PredictionModel, s: MPCSettings):
+    """The :class:`_StabilityRows` of ``s``, or None when both bounds are off."""
+    return _StabilityRows(model, s) if s.yaw_ratio_max > 0 or s.rear_slip_max > 0 else None
 
 
 def _objective(s: MPCSettings, Z, V, ref, q_stage):
@@ -306,7 +329,7 @@ def _constraints(model: PredictionModel, Ts: float, Z, V, P, yaw_rows=None):
     """``(g, lbg, ubg)``, stage-wise: ``z_{k+1} = [f(x_k, u_k), u_k]``, then the boundary of
     ``p_{k+1}`` through the dynamics (inside the QP the same row as on ``z_{k+1}``, the QP's
     dynamics being the same linearisation, but stage-wise), then ``yaw_rows`` (if any, see
-    :func:`_yaw_rows`) of ``x_{k+1}``."""
+    :class:`_StabilityRows`) of ``x_{k+1}``."""
     import casadi as ca
 
     H = len(V)
