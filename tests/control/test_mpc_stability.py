@@ -67,6 +67,15 @@ def test_yaw_bound_scales_with_the_friction_of_the_predicted_model(theta):
     assert omega_vx == pytest.approx((theta[4] + theta[5]) / M, rel=0.02)
 
 
+def test_a_rear_tyre_without_a_peak_is_not_bound():
+    no_peak = ORCA.theta.copy()
+    no_peak[3] = 0.9                                             # Cr <= 1: the force never peaks
+    _, free = plan(no_peak)
+    _, r = plan(no_peak, rear_slip_max=0.2, stability_scale=1.0)
+    np.testing.assert_allclose(r.u, free.u, atol=1e-4)
+    assert np.max(r.slack) < 1e-6
+
+
 def test_default_scale_is_soft_but_still_pulls_the_slip_down():
     _, free = plan()
     _, r = plan(rear_slip_max=0.2)

@@ -163,8 +163,8 @@ class MPCSettings:
                                    "the problem is unchanged); needs a vehicle-structure model", check=non_negative)
     rear_slip_max: float = setting(0.0, "soft bound on the predicted rear slip angle, scale-free: |alpha_r| <= "
                                    "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
-                                   "model p at stages 1..H, through the boundary slack like yaw_ratio_max. "
-                                   "0 = off (the default); needs a vehicle-structure model", check=non_negative)
+                                   "model p at stages 1..H (none for Cr <= 1: no peak), through the boundary slack "
+                                   "like yaw_ratio_max. 0 = off (the default); needs a vehicle-structure model", check=non_negative)
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
@@ -295,7 +295,9 @@ class _StabilityRows:
             ratios.append((x[5] * x[3] * self.m / (p[4] + p[5]), self.yaw))
         if self.slip > 0:
             alpha_r = ca.atan2(x[5] * self.lr - x[4], ca.fmax(x[3], 0.1))
-            ratios.append((alpha_r * p[1] / ca.tan(ca.pi / (2 * p[3])), self.slip))
+            # a curve with Cr <= 1 has no peak (a wide bank's prior holds such models): no bound
+            per_peak = ca.if_else(p[3] > 1, p[1] / ca.tan(ca.pi / (2 * p[3])), 0)
+            ratios.append((alpha_r * per_peak, self.slip))
         g, lb, ub = [], [], []
         for r, k in ratios:
             g += [self.L * r - sk, self.L * r + sk]
