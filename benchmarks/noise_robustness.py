@@ -30,6 +30,10 @@ Usage::
     python benchmarks/noise_robustness.py --level orca --prior paper --tables '{"estimator": {"fall_window": 10}}'
     python benchmarks/noise_robustness.py --level orca --variants "lla ekf" --tables '{"lookback": {"drop_noise_samples": 0}}'
         # without the drop tests under noise (issue 15: the look-back's CUSUM test, the fit's peak test)
+    python benchmarks/noise_robustness.py --level orca --variants "oracle clean" "oracle ekf" "lla ekf" \
+        --tables '{"mpc": {"rear_slip_max": 0.75}}'
+        # the NMPC's soft rear-slip bound in the noisy races (benchmarks/README.md, "The flick of ETHZMobil
+        # under noise")
 """
 
 from __future__ import annotations
