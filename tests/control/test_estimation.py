@@ -104,6 +104,23 @@ def test_race_with_the_estimator_is_deterministic_and_uses_it(noisy_race):
     assert abs(a.trace["s"][-1] - clean.trace["s"][-1]) < abs(off.trace["s"][-1] - clean.trace["s"][-1])
 
 
+def test_noisy_races_get_the_nmpc_rear_slip_bound_unless_the_mpc_table_sets_one():
+    from llampc.control.estimation import noisy_mpc_tables
+
+    s = dataclasses.replace(FAST, state_noise=NOISE, max_time=1.0)
+    auto, explicit = run_race(s), run_race(s, {"mpc": {"rear_slip_max": EstimatorSettings().rear_slip_max}})
+    none, mpc_off = run_race(s, {"estimator": {"rear_slip_max": 0}}), run_race(s, {"mpc": {"rear_slip_max": 0}})
+    for c in COLS + ("d", "delta"):
+        np.testing.assert_array_equal(auto.trace[c], explicit.trace[c])
+        np.testing.assert_array_equal(none.trace[c], mpc_off.trace[c])
+    est = EstimatorSettings()
+    assert noisy_mpc_tables({}, est, "lla") == {"mpc": {"rear_slip_max": 0.75}}
+    tables = {"mpc": {"rear_slip_max": 0.5, "horizon": 20}}
+    assert noisy_mpc_tables(tables, est, "oracle") is tables                 # the user's value stays
+    assert noisy_mpc_tables({}, est, "apacrace") == {}                       # no tyre model to bound
+    assert noisy_mpc_tables({}, EstimatorSettings(rear_slip_max=0.0), "lla") == {}
+
+
 def test_no_noise_no_estimator():
     s = dataclasses.replace(FAST, max_time=0.6)
     a, b = run_race(s), run_race(s, {"estimator": {"mode": "off", "model": "kinematic"}})

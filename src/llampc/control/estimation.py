@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from ..settings import integer, one_of, setting, validate
+from ..settings import integer, non_negative, one_of, setting, validate
 from ..vehicle import ORCA
 from ..vehicle.dynamics import dynamic_bicycle
 from ..vehicle.integrators import rk4
@@ -92,6 +92,12 @@ class EstimatorSettings:
                                           "speeds then lead the estimate's lag, as the look-back's drop detector does "
                                           "without noise)", check=_fraction)
     fall_cap: float = setting(0.15, "friction-fall margin: the most taken off the estimate", check=_fraction)
+    rear_slip_max: float = setting(0.75, "with the estimator running (observation noise): the NMPC's soft rear-slip "
+                                         "bound ([mpc] rear_slip_max: |alpha_r| below this fraction of the model's "
+                                         "rear peak slip) unless the [mpc] table sets one; a margin against the "
+                                         "spins noise causes (benchmarks/README.md, 'The flick of ETHZMobil under "
+                                         "noise'); 0 = none. Not for APACRace (no tyre model)",
+                                   check=non_negative)
 
     def __post_init__(self):
         validate(self)
@@ -252,6 +258,17 @@ def for_noisy_race(controller, settings: EstimatorSettings) -> None:
     expect = getattr(controller, "expect_noise", None)
     if expect is not None:
         expect()
+
+
+def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str) -> dict:
+    """The settings tables of a race with the estimator running: ``[mpc] rear_slip_max`` from
+    ``settings`` where the ``[mpc]`` table does not set it, for the controllers whose model has a rear
+    tyre (not APACRace's network). Noise-free races never come here: they are unchanged."""
+    mpc = dict(tables.get("mpc", {}))
+    if controller == "apacrace" or "rear_slip_max" in mpc or settings.rear_slip_max <= 0:
+        return tables
+    mpc["rear_slip_max"] = settings.rear_slip_max
+    return dict(tables, mpc=mpc)
 
 
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:

@@ -544,6 +544,8 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
         scenario = settings.scenario
     estimator = estimation.build_estimator(from_mapping(estimation.EstimatorSettings, tables.get("estimator", {}),
                                                         where="[estimator]"), settings.state_noise, settings.dt)
+    if estimator is not None:  # noisy races only
+        tables = estimation.noisy_mpc_tables(tables, estimator.settings, settings.controller)
     psettings = planner_settings(settings, tables)
     raceline, library = _plan(settings, tables, track, vehicle, progress)
     controller = build_controller(settings, tables, track, raceline, library, vehicle=vehicle)
