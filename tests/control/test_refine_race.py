@@ -73,3 +73,19 @@ def test_planner_plans_on_the_quantile():
     np.testing.assert_array_equal(ref(0.1, 0.8).v, ref(0.5, 0.8).v)  # no spread: plans on mu
     with pytest.raises(ConfigError, match="mu_quantile"):
         PlannerSettings(mu_quantile=1.0)
+
+
+def test_the_fit_peak_drop_test_follows_a_noise_free_drop_sooner():
+    """``[refine] peak_drop = "always"`` (the default): without noise too, a sudden drop moves the
+    refined estimate sooner than the fit's own change test alone ("noisy"), and at constant grip
+    before it the estimate is the same (no false detection)."""
+    s = RaceSettings(track="oval", controller="lla", scenario="sudden", laps=2, bank_size=2000, seed=0)
+    err, est = {}, {}
+    for mode in ("always", "noisy"):
+        tr = run_race(s, {"bank": {"prior": "paper"}, "refine": {"enabled": True, "peak_drop": mode}}).trace
+        mt, me = np.asarray(tr["mu_true"]), np.asarray(tr["mu_est"])
+        k0 = int(np.argmax(mt < mt[0] - 1e-9))  # the drop starts
+        assert k0 > 100
+        err[mode], est[mode] = np.abs(me - mt)[k0:k0 + 20].mean(), me[:k0]
+    np.testing.assert_array_equal(est["always"], est["noisy"])
+    assert err["always"] < 0.85 * err["noisy"]

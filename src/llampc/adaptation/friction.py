@@ -300,7 +300,7 @@ PEAK_FACTORS = np.round(np.arange(0.5, 1.2001, 0.025), 3)
 
 
 class PeakDropTest(_HeldDetection):
-    """Drop test under observation noise for the refined estimate (``[refine]`` fit, wide prior).
+    """Drop test of the refined estimate (``[refine]`` fit, wide prior), with or without observation noise.
 
     The bank's short window is no reference there (with a wide prior its mu is biased), but the fit
     has learned the tyre shape: the 1-D family "the fit's model with ``Df, Dr`` scaled by ``c``"
@@ -308,7 +308,8 @@ class PeakDropTest(_HeldDetection):
     (:meth:`~llampc.adaptation.fit.WindowFit.peak_scale`), the gap ``mu (1 - c)`` goes through a
     :class:`NoiseCusum`, and a detection holds the estimate at ``c mu`` plus the gap's RMS for
     ``hold`` steps after the last one (the fit's own change test, a ratio of errors, cannot see a
-    drop under the noise floor). Used by the controller only in races with observation noise.
+    drop under the noise floor, and lags one without noise). Used by the controller in every race
+    with the fit (``[refine] peak_drop``).
     """
 
     RMS_FLOOR = 0.01

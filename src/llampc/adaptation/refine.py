@@ -74,6 +74,11 @@ class RefineSettings:
                                      "this many consecutive samples (a fit trusted on launch data alone can be "
                                      "far off: see benchmarks/README.md, 'The start after the adaptive RTI')",
                                  check=integer(1, 100_000))
+    peak_drop: str = setting("always", "fit: the peak-force drop test of the refined estimate (PeakDropTest on "
+                                       "WindowFit.peak_scale, the look-back's drop_noise_* settings: the estimate "
+                                       "drops at once when a scaling of the fit's peak forces predicts the last "
+                                       "samples better): 'always', or 'noisy' (only in races with observation "
+                                       "noise, as before 2026-12-17)", check=one_of("always", "noisy"))
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

@@ -264,7 +264,9 @@ class LLAController(MPCController):
                      and hasattr(estimator, "K") else None)
         """The friction-drop detector of the look-back's ``drop_*`` settings (None when off)."""
         self.peak_drop: PeakDropTest | None = None
-        """The refined estimate's drop test under observation noise (see :meth:`expect_noise`; None: off)."""
+        """The refined estimate's drop test (``[refine] peak_drop``, :meth:`expect_noise`; None: off)."""
+        if getattr(rs, "peak_drop", "noisy") == "always":
+            self._add_peak_drop()
         self.nominal_theta = nominal.theta
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
@@ -305,9 +307,14 @@ class LLAController(MPCController):
         call this."""
         if self.drop is not None:
             self.drop.expect_noise()
+        self._add_peak_drop()
+
+    def _add_peak_drop(self) -> None:
+        """The refined estimate's :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's
+        ``drop_noise_*`` settings), where the refiner has ``peak_scale`` and ``drop_noise_samples`` > 0."""
         s = getattr(self.lookback, "settings", None)
         m = int(getattr(s, "drop_noise_samples", 0))
-        if m > 0 and hasattr(self.refiner, "peak_scale"):
+        if m > 0 and hasattr(self.refiner, "peak_scale") and self.peak_drop is None:
             self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h)
 
     def reset(self, x0):
