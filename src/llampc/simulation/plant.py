@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import LlampcInputError
+from ..tracks.geometry import body_corners
 from ..vehicle import (
     NX,
     ORCA,
@@ -149,10 +150,7 @@ class _Progress:
         wl, wr = np.interp(s, self._xp, self._wl), np.interp(s, self._xp, self._wr)
         inside = (n <= wl - half_width) and (n >= -wr + half_width)
         if inside and half_length > 0.0:
-            c, sn = math.cos(psi), math.sin(psi)
-            fwd, left = np.array([c, sn]) * half_length, np.array([-sn, c]) * half_width
-            corners = xy + np.array([fwd + left, fwd - left, -fwd + left, -fwd - left])
-            sc, nc = self.track.project(corners, s_hint=s)
+            sc, nc = self.track.project(body_corners(xy, psi, half_width, half_length), s_hint=s)
             wl, wr = np.interp(sc, self._xp, self._wl), np.interp(sc, self._xp, self._wr)
             inside = bool(np.all((nc <= wl) & (nc >= -wr)))
         return self.s, self.lap, bool(inside)

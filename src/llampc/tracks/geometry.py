@@ -124,6 +124,16 @@ class ClosedPolyline:
         return i, t, d2
 
 
+def body_corners(xy, psi, half_width: float, half_length: float) -> np.ndarray:
+    """The four corners ``(*S, 4, 2)`` [m] of a ``2 half_length`` x ``2 half_width`` rectangle about each
+    centre ``xy (*S, 2)`` with heading ``psi (*S,)`` [rad] (front left, front right, rear left, rear right)."""
+    xy, psi = np.asarray(xy, dtype=float), np.asarray(psi, dtype=float)
+    c, sn = np.cos(psi), np.sin(psi)
+    fwd = np.stack([c, sn], axis=-1) * half_length
+    left = np.stack([-sn, c], axis=-1) * half_width
+    return np.stack([xy + fwd + left, xy + fwd - left, xy - fwd + left, xy - fwd - left], axis=-2)
+
+
 def _orient(o, q, r):
     return (q[:, 0] - o[:, 0]) * (r[:, 1] - o[:, 1]) - (q[:, 1] - o[:, 1]) * (r[:, 0] - o[:, 0])
 

@@ -20,7 +20,13 @@ from scipy.interpolate import make_smoothing_spline
 from scipy.spatial import cKDTree
 
 from ..errors import TrackError
-from .geometry import ClosedPolyline, chord_knots, periodic_spline, segments_intersect
+from .geometry import (
+    ClosedPolyline,
+    body_corners,
+    chord_knots,
+    periodic_spline,
+    segments_intersect,
+)
 
 MIN_POINTS = 10
 """Fewest centre points a track may have."""
@@ -440,17 +446,12 @@ class Track:
         its four corners inside and the disc test of :meth:`is_inside` at the centre (which covers the
         sides' middles, where a border bulging into a turn's apex would first touch)."""
         xy = np.asarray(xy, dtype=float)
-        psi = np.asarray(psi, dtype=float)
         inside = self.is_inside(xy, half_width, s_hint)
         if half_length <= 0.0:
             return inside
-        c, sn = np.cos(psi), np.sin(psi)
-        fwd = np.stack([c, sn], axis=-1) * half_length
-        left = np.stack([-sn, c], axis=-1) * half_width
-        hint = None if s_hint is None else np.asarray(s_hint, dtype=float)
-        for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-            inside = inside & self.is_inside(xy + a * fwd + b * left, 0.0, hint)
-        return inside
+        corners = body_corners(xy, psi, half_width, half_length)
+        hint = None if s_hint is None else np.asarray(s_hint, dtype=float)[..., None]
+        return inside & np.all(self.is_inside(corners, 0.0, hint), axis=-1)
 
     # -- derived tracks -------------------------------------------------------------------------
     def resampled(self, ds: float, smoothing: float = 1e-5, name: str | None = None) -> "Track":
