@@ -302,9 +302,9 @@ class LLAController(MPCController):
         """The race observes the state through noise (its state estimator runs): the drop detector's
         noise test may run (:meth:`~llampc.adaptation.friction.DropDetector.expect_noise`), and with a
         refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
-        noise drop test :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's
-        ``drop_noise_*`` settings; both off when ``drop_noise_samples`` is 0). Noise-free races never
-        call this."""
+        drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
+        "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
+        ``drop_noise_samples`` is 0). Noise-free races never call this."""
         if self.drop is not None:
             self.drop.expect_noise()
         self._add_peak_drop()
