@@ -49,6 +49,51 @@ def test_update_from_lookback_mean_of_k_best():
     assert est2.update_from(look) == pytest.approx(0.7 * ORCA.mu)
 
 
+def _ridge_bank(n=41):
+    """Models along the ridge ``B C D = nominal`` on both axles: ``B, C`` within x 1.1^(+-1) (evenly in
+    log), ``Df, Dr`` compensate."""
+    g = np.geomspace(1 / 1.1, 1.1, n)
+    b, c = (a.ravel() for a in np.meshgrid(g, g[::-1]))
+    theta = np.tile(ORCA.theta, (n * n, 1))
+    theta[:, [0, 1]] *= b[:, None]
+    theta[:, [2, 3]] *= c[:, None]
+    theta[:, [4, 5]] /= (b * c)[:, None]
+    return ModelBank(theta, 0)
+
+
+@pytest.mark.parametrize("mean", ["arithmetic", "geometric"])
+def test_friction_of_models_along_a_stiffness_ridge(mean):
+    """A window that pins down only the cornering stiffness B C D: the best models spread along it.
+    The plain mean of their mu reads high (E[1/B] E[1/C] > 1: +0.32 % here); the geometric mean of the
+    peaks reads the nominal friction, the friction of the MPC's (geometric) model."""
+    from llampc.adaptation.friction import DropDetector
+
+    bank = _ridge_bank()
+    look = LookBack(bank, window=1, backend="numpy64", mu_mean=mean, model_mean="geometric")
+    look.update(np.zeros(6), np.zeros(2), np.zeros(6))  # at rest: every model predicts the same
+    est = FrictionEstimator(gamma=1.0, K=bank.n)  # mean=None: the look-back's mu_mean
+    mu = est.update_from(look)
+    theta = look.mean_model(bank.n)
+    if mean == "geometric":
+        assert mu == pytest.approx(ORCA.mu, rel=1e-12)
+        assert mu == pytest.approx((theta[4] + theta[5]) / (ORCA.m * 9.81), rel=1e-12)
+    else:
+        assert mu == pytest.approx(bank.mu.mean(), rel=1e-12) and mu / ORCA.mu > 1.003
+    assert est.mu_std == pytest.approx(bank.mu.std(), rel=1e-9)  # the plain spread either way
+    assert DropDetector.from_lookback(LookBack(bank, mu_mean=mean)).mean == mean
+    own = FrictionEstimator(gamma=1.0, K=bank.n, mean="arithmetic")  # its own average over the look-back's
+    assert own.update_from(look) == pytest.approx(bank.mu.mean(), rel=1e-12)
+
+
+def test_friction_average_is_checked():
+    from llampc.adaptation.friction import DropDetector
+
+    with pytest.raises(LlampcInputError, match=r"^FrictionEstimator mean = 'median': must be one of"):
+        FrictionEstimator(mean="median")
+    with pytest.raises(LlampcInputError, match=r"^DropDetector mean = 'log': must be one of"):
+        DropDetector(2, 0.05, 10, mean="log")
+
+
 @pytest.mark.parametrize("kw", [dict(gamma=0.0), dict(gamma=1.5), dict(mu0=-1.0), dict(K=0), dict(mu0=float("inf"))])
 def test_rejects_bad_settings(kw):
     with pytest.raises(LlampcInputError):

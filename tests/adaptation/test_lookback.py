@@ -215,6 +215,7 @@ def test_lookback_input_errors():
     ("drop_z", -1.0, "drop_z = -1.0: must be in [0.0, 100.0]"),
     ("drop_hold", 0, "drop_hold = 0: must be an integer >= 1"),
     ("model_mean", "median", "model_mean = 'median': must be one of 'geometric', 'arithmetic'"),
+    ("mu_mean", "median", "mu_mean = 'median': must be one of 'geometric', 'arithmetic'"),
 ])
 def test_lookback_options_are_checked_by_its_settings(option, value, phrase):
     bank = sample_bank(5, None, np.random.default_rng(0))
@@ -245,7 +246,7 @@ def test_lookback_table_keys_and_errors():
     with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
                                           r"resync_every, prepare_ahead, drop_samples, drop_threshold, drop_z, "
                                           r"drop_hold, drop_noise_samples, drop_noise_k, drop_noise_h, "
-                                          r"model_mean, mu_family, mu_memory, mu_gate$"):
+                                          r"model_mean, mu_mean, mu_family, mu_memory, mu_gate$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
         with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):

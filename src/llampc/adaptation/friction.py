@@ -13,13 +13,30 @@ import math
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import check_value, integer
+from ..settings import check_value, integer, one_of
+from ..vehicle import friction_coefficient
 
 DEFAULT_GAMMA = 0.3
 """Smoothing factor chosen by ``benchmarks/study_lookback.py`` (a time constant of about 3 steps):
 smaller errors than no smoothing, a faster response than gamma = 0.1 (figures: benchmarks/README.md).
 ``K = 1`` stays the estimator's default as in the paper; averaging the ``K`` best models reduces the
 error further."""
+
+
+def top_k_mu(bank, idx: np.ndarray, mean: str = "arithmetic") -> float:
+    """The friction of the models ``idx`` of ``bank`` (``idx.size >= 1``): the mean of their ``mu``
+    (``"arithmetic"``), or ``(Df + Dr) / (m g)`` of their peaks averaged in log (``"geometric"``).
+
+    Why the geometric mean: a window mostly pins down products of the tyre factors (the cornering
+    stiffness ``B C D``), so the best models spread along such a product, evenly in ``log D``; their
+    plain mean of ``D`` is then high by about half the spread's relative variance (Jensen), more the
+    larger ``K`` and the less informative the window (benchmarks/README.md, "The friction estimate's
+    bias at constant low grip"). It is also the friction of the MPC's model (``model_mean``)."""
+    if mean == "arithmetic":
+        mu = bank.mu.take(idx)
+        return float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
+    peaks = np.exp(np.log(bank.theta[idx][:, 4:6]).mean(axis=0))
+    return float(friction_coefficient(peaks[0], peaks[1], bank.consts[2]))
 
 
 class FrictionEstimator:
@@ -30,14 +47,19 @@ class FrictionEstimator:
     gamma : smoothing factor in ``(0, 1]`` (1: no smoothing).
     mu0 : estimate before the first selection (the paper starts at 1.0).
     K : number of best models averaged for ``mu_bar`` (used by :meth:`update_from`).
+    mean : how they are averaged (:func:`top_k_mu`): ``"arithmetic"``, ``"geometric"``, or None (the
+        default): the look-back's ``settings.mu_mean``.
     """
 
-    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1):
+    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1, mean: str | None = None):
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise LlampcInputError(f"FrictionEstimator gamma must be in (0, 1], got {gamma!r}")
         if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
             raise LlampcInputError(f"FrictionEstimator mu0 must be finite and > 0, got {mu0!r}")
         check_value("FrictionEstimator K", K, integer(1))
+        if mean is not None:
+            check_value("FrictionEstimator mean", mean, one_of("arithmetic", "geometric"))
+        self.mean = mean
         self.gamma = float(gamma)
         self.mu0 = float(mu0)
         self.K = int(K)
@@ -62,7 +84,8 @@ class FrictionEstimator:
         return self.mu
 
     def update_from(self, lookback) -> float:
-        """One step from a :class:`~llampc.adaptation.LookBack`: mean ``mu`` of its ``K`` best models."""
+        """One step from a :class:`~llampc.adaptation.LookBack`: the friction of its ``K`` best models
+        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean)."""
         self.mu_std = float("nan")
         if not lookback.ready:
             return self.update(None)
@@ -76,7 +99,8 @@ class FrictionEstimator:
         mu = lookback.bank.mu.take(idx)
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
-        return self.update(mean)
+        how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", "arithmetic")
+        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how))
 
 
 class _HeldDetection:
@@ -134,6 +158,7 @@ class DropDetector(_HeldDetection):
     K : best models averaged for the short window's mu (the estimator's ``K``).
     noise_window, noise_k, noise_h : the noise test's short window (0 or >= ``W``: off), CUSUM
         allowance and level (:class:`NoiseCusum`).
+    mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's).
     """
 
     RMS_RATE = 0.02
@@ -146,8 +171,10 @@ class DropDetector(_HeldDetection):
     """The detector acts only while its bar is at most this many times its floor."""
 
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
-                 noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0):
+                 noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic"):
         check_value("DropDetector window", window, integer(0))
+        check_value("DropDetector mean", mean, one_of("arithmetic", "geometric"))
+        self.mean = mean
         check_value("DropDetector hold", hold, integer(1))
         check_value("DropDetector K", K, integer(1))
         check_value("DropDetector noise_window", noise_window, integer(0))
@@ -172,14 +199,15 @@ class DropDetector(_HeldDetection):
     @classmethod
     def from_lookback(cls, lookback, K: int = 1) -> "DropDetector | None":
         """The detector of ``lookback.settings`` (``drop_samples``, ``drop_threshold``, ``drop_z``,
-        ``drop_hold``), or None when it is off there (``drop_samples`` 0 or not below the window)."""
+        ``drop_hold``, ``mu_mean``), or None when it is off there (``drop_samples`` 0 or not below the window)."""
         s = lookback.settings
         m = int(getattr(s, "drop_samples", 0))
         if m <= 0 or m >= lookback.window:
             return None
         mn = int(getattr(s, "drop_noise_samples", 0))
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
-                   getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0))
+                   getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
+                   getattr(s, "mu_mean", "arithmetic"))
 
     def reset(self) -> None:
         """No detection seen."""
@@ -214,8 +242,7 @@ class DropDetector(_HeldDetection):
             return estimator.mu
         idx = lookback.recent_best_k(self.K, self.window)
         if idx.size:
-            mu = lookback.bank.mu.take(idx)
-            self.mu_recent = float(np.add.reduce(mu) / mu.size)
+            self.mu_recent = top_k_mu(lookback.bank, idx, self.mean)
             gap = estimator.mu_bar - self.mu_recent
             bar = self.gap_threshold
             self._seen += 1
@@ -244,8 +271,7 @@ class DropDetector(_HeldDetection):
         idx = lookback.recent_best_k(self.K, self.noise_window)
         if not idx.size:
             return
-        mu = lookback.bank.mu.take(idx)
-        self.mu_noise = float(np.add.reduce(mu) / mu.size)
+        self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
         if self._cusum.update(estimator.mu_bar - self.mu_noise):
             self._detect(self.mu_noise + rms)  # less the short window's scatter

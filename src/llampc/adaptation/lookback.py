@@ -120,6 +120,14 @@ along such a product, and the arithmetic mean of factors constrained by a produc
 time in the hairpins (figures: benchmarks/README.md, "Measurement notes moved from the code (look-back
 model mean)")."""
 
+MU_MEANS = MODEL_MEANS
+"""How the friction estimate averages the ``K`` best models' friction (``[lookback] mu_mean``)."""
+
+DEFAULT_MU_MEAN = "arithmetic"
+"""The friction estimate's average of the best models: their ``mu`` plainly (the paper's eq. (9) with ``K``
+models). ``"geometric"`` averages the peaks ``Df, Dr`` in log as :data:`DEFAULT_MODEL_MEAN` does, so the
+estimate is the friction of the MPC's model (see :func:`~llampc.adaptation.friction.top_k_mu`)."""
+
 _LOG_MEAN = np.array([True] * 6 + [False] * 2)
 """Columns of ``theta`` averaged in log by the geometric mean: ``Bf, Br, Cf, Cr, Df, Dr`` (> 0 in every
 bank); the resistances ``Cr0, Cr2`` enter additively (and may be 0): arithmetic mean."""
@@ -188,6 +196,11 @@ class LookBackSettings:
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
                               check=one_of(*MODEL_MEANS))
+    mu_mean: str = setting(DEFAULT_MU_MEAN, "how the friction estimate (and the drop detector) averages the K best "
+                           "models (LLA-MPC mu_top_k > 1): 'arithmetic' (their mu = (Df + Dr) / (m g) plainly) or "
+                           "'geometric' (their Df, Dr averaged in log, as model_mean does: the friction of the "
+                           "MPC's model; the plain mean of peaks that only a product with B, C pins down reads "
+                           "high)", check=one_of(*MU_MEANS))
     mu_family: str = setting("off", "friction estimate of LLA-MPC: 'off' (the bank's best models) or a model "
                              "structure whose one-parameter friction family (the nominal car, peaks Df, Dr x g) "
                              "is fitted to the gated samples (FamilyFrictionEstimator; the MPC gets the "
@@ -216,8 +229,8 @@ class LookBack:
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
-    drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_family, mu_memory,
-    mu_gate : the fields of
+    drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
+    mu_memory, mu_gate : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -225,7 +238,8 @@ class LookBack:
         only) or ``"auto"``: True when :attr:`can_prepare`; the resolved value is :attr:`prepare_ahead`.
         :meth:`prepare` itself works either way. The ``drop_*`` settings are read by the controller's
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
-        :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`.
+        :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`,
+        ``mu_mean`` the one of the friction estimate and the drop detector (read by them).
         The ``mu_*`` settings are read by the controller's factory
         (:class:`~llampc.adaptation.friction.FamilyFrictionEstimator`; :attr:`last_sample`).
     """
@@ -237,7 +251,8 @@ class LookBack:
                  drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
                  drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
                  drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
-                 drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_family: str = _DEFAULTS.mu_family,
+                 drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
+                 mu_family: str = _DEFAULTS.mu_family,
                  mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
@@ -245,7 +260,7 @@ class LookBack:
                              threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
                              drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
-                             drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_family=mu_family,
+                             drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
                              mu_memory=mu_memory, mu_gate=mu_gate)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
