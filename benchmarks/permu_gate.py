@@ -2,11 +2,13 @@
 one [planner] configuration on the gate's cells, one at a time, one JSON line per race.
 
     python benchmarks/permu_gate.py --cfg F --cells ethz:grip-0.6:oracle:0 ethz:grip-0.6:lla:0-2 \
-        --out results.jsonl
+        --out results.jsonl [--tables '{"lookback": {"mu_mean": "geometric"}}']
 
 A cell is ``track:scenario:controller:seeds`` (seeds ``a-b`` or ``a``); the track is a built-in name or
 one of the paper's (ethz, ethzmobil, read from the shared folder); ``grip-0.6`` is constant Df, Dr x 0.6
-as in ``mintime_grid.py``; ``default`` is the track's default scenario.
+as in ``mintime_grid.py``; ``default`` is the track's default scenario. ``--tables``: further tables of
+the races (e.g. ``[lookback]``). Each row also has the friction estimate's mean error and mean absolute
+error from 2 s on (``mu_bias``, ``mu_abs_err``; LLA-MPC).
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
+
+import numpy as np
 
 from llampc.experiments.runner import RaceSettings, run_race
 from llampc.tracks import shared_dir
@@ -35,18 +39,23 @@ LOW_GRIP = {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03, 
 """Constant Df, Dr x 0.6 from the second step on (as ``mintime_grid.LOW_GRIP``)."""
 
 
-def race(track: str, scenario: str, controller: str, seed: int, planner: dict) -> dict:
-    """One 3-lap race; its summary with the wall time."""
+def race(track: str, scenario: str, controller: str, seed: int, planner: dict, extra: dict | None = None) -> dict:
+    """One 3-lap race; its summary with the wall time and the friction estimate's error."""
     path = str(shared_dir() / "tracks" / f"{track}.csv") if track in ("ethz", "ethzmobil") else track
     kw = {} if scenario == "default" else {"scenario": "constant" if scenario == "grip-0.6" else scenario}
     s = RaceSettings(track=path, controller=controller, laps=3, seed=seed, **kw)
-    tables = {"planner": dict(planner)}
+    tables = {**(extra or {}), "planner": dict(planner)}
     if scenario == "grip-0.6":
         tables["scenario"] = LOW_GRIP
     t0 = time.perf_counter()
-    summary = run_race(s, tables).summary
+    result = run_race(s, tables)
+    summary, tr = result.summary, result.trace
+    late = np.asarray(tr["t"]) >= 2.0
+    err = (np.asarray(tr["mu_est"]) - np.asarray(tr["mu_true"]))[late]
     return {"wall_s": time.perf_counter() - t0, **{k: summary[k] for k in
-            ("lap_times_s", "violation_time_s", "end_reason", "scenario")}}
+            ("lap_times_s", "violation_time_s", "end_reason", "scenario")},
+            "mu_bias": float(err.mean()) if err.size else None,
+            "mu_abs_err": float(np.abs(err).mean()) if err.size else None}
 
 
 def _seeds(text: str) -> list[int]:
@@ -59,13 +68,15 @@ def main(argv=None) -> int:
     ap.add_argument("--cfg", default="default", help="one of " + ", ".join(CONFIGS) + " or a JSON [planner] table")
     ap.add_argument("--cells", nargs="+", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--tables", default="{}", help="JSON: further tables of every race (not [planner])")
     args = ap.parse_args(argv)
     planner = CONFIGS[args.cfg] if args.cfg in CONFIGS else json.loads(args.cfg)
+    extra = json.loads(args.tables)
     for cell in args.cells:
         track, scenario, controller, seeds = cell.split(":")
         for seed in _seeds(seeds):
-            row = {"cfg": args.cfg, "track": track, "scenario": scenario, "controller": controller, "seed": seed,
-                   **race(track, scenario, controller, seed, planner)}
+            row = {"cfg": args.cfg, "tables": extra, "track": track, "scenario": scenario, "controller": controller,
+                   "seed": seed, **race(track, scenario, controller, seed, planner, extra)}
             print(json.dumps(row), flush=True)
             with open(args.out, "a") as f:
                 f.write(json.dumps(row) + "\n")
