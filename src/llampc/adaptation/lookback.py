@@ -252,8 +252,7 @@ class LookBack:
                  drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
                  drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
                  drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
-                 mu_family: str = _DEFAULTS.mu_family,
-                 mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate):
+                 mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
