@@ -256,6 +256,8 @@ class LLAController(MPCController):
         rs = getattr(refiner, "settings", None)
         self._start_nominal = getattr(rs, "start_model", "bank") == "nominal"
         self._start_samples = int(getattr(rs, "start_samples", 1)) if self._start_nominal else 1
+        self._hold_untrusted = getattr(rs, "untrusted", "bank") == "hold"
+        self._theta_trusted = None  # the refiner's last trusted model ([refine] untrusted = "hold")
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -330,6 +332,7 @@ class LLAController(MPCController):
         self._pending = None
         self._trusted = False
         self._ready_run = 0
+        self._theta_trusted = None
         self._x_prev = np.array(x0, float)
         self._u_last = None
 
@@ -389,15 +392,21 @@ class LLAController(MPCController):
         (its work on this step's ``sample`` is done in the preparation phase, off the feedback path)."""
         self._pending = sample
         self._ready_run = self._ready_run + 1 if self.refiner.ready else 0
-        if not self._trusted and self._ready_run < self._start_samples or not self.refiner.ready:
+        if not self._trusted and self._ready_run < self._start_samples:
             return None  # the start or warming up: the bank's estimate (and model, or the nominal one)
+        held = not self.refiner.ready  # after the start: [refine] untrusted = "hold" keeps the last trusted
+        if held and (not self._hold_untrusted or self._theta_trusted is None):
+            return None  # the bank's estimate and model
         self._trusted = True
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
-        mu = self.estimator.update(post.mu if ok else None)
-        if ok and self.peak_drop is not None:
+        mu = self.estimator.update(post.mu if ok and not held else None)
+        if ok and not held and self.peak_drop is not None:  # held: the fit's model is not one to test
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
         diag.mu_std = post.mu_std if ok else float("nan")
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
-        return (post.theta if ok else self.nominal_theta), mu, (-1 if best is None else int(best))
+        if ok and not held:
+            self._theta_trusted = post.theta
+        theta = self._theta_trusted if held else (post.theta if ok else self.nominal_theta)
+        return theta, mu, (-1 if best is None else int(best))
