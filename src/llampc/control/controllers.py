@@ -401,7 +401,7 @@ class LLAController(MPCController):
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok and not held else None)
-        if ok and not held and self.peak_drop is not None:  # held: the fit's model is not one to test
+        if ok and self.peak_drop is not None:  # also while held: a drop is still caught
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
         diag.mu_std = post.mu_std if ok else float("nan")
         diag.timings["bank"] = t1 - t0
