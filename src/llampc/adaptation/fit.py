@@ -76,7 +76,6 @@ class WindowFit:
         self._since = 0  # samples since the last LM step
         self.changes = 0
         self._was_trusted = False  # no change detection before: no shape learned yet to hold
-        self._anchor: np.ndarray | None = None  # the learned log theta of the shape prior (shape_std)
         """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
         self.posterior: Posterior | None = None
 
@@ -169,12 +168,8 @@ class WindowFit:
         if self._hold > 0:  # after a detected change: the shape is kept, Df and Dr move
             self._hold -= 1
             J = J * _PEAK
+        JtJ, g = J.T @ J, J.T @ r[0]
         cost = float(r[0] @ r[0])
-        P = self._shape_prior(cost)
-        a = th if P is None else self._anchor
-        P = np.zeros(8) if P is None else P
-        JtJ, g = J.T @ J + np.diag(P), J.T @ r[0] + P * (th - a)
-        cost_p = cost + float(P @ (th - a) ** 2)
         A = JtJ + self._lam * np.diag(np.diag(JtJ) + 1e-12)
         try:
             step = -np.linalg.solve(A, g)
@@ -182,38 +177,13 @@ class WindowFit:
             step = np.zeros(8)
         new = np.clip(th + step, self.lo, self.hi)
         rn = self._residuals(new[None]).ravel()
-        if float(rn @ rn) + float(P @ (new - a) ** 2) < cost_p:
+        if float(rn @ rn) < cost:
             self.log_theta, self._lam = new, max(self._lam / 3.0, 1e-9)
         else:
             self._lam = min(self._lam * 3.0, self.settings.damping_max)
         self.posterior = self._estimate(JtJ, cost, r.shape[1])
         self._was_trusted = self._was_trusted or self.ready
-        self._learn_shape()
         return self.posterior
-
-    def _shape_prior(self, cost: float) -> np.ndarray | None:
-        """The precisions ``(8,)`` of the shape prior (``shape_std``, zero on ``Df, Dr``): the samples'
-        weighted mean squared error over ``shape_std^2`` (a prior worth one sample per residual at that
-        level); None while off or before the shape is learned."""
-        s = self.settings
-        if s.shape_std <= 0 or self._anchor is None:
-            return None
-        n = self._n
-        age = np.arange(n)
-        tau = s.memory * (s.hold_memory if self._hold > 0 else 1.0)
-        wsum = 6.0 * float(np.sum(np.exp(-age / tau)))
-        return (1.0 - _PEAK) * (cost / max(wsum, 1e-300) / s.shape_std ** 2)
-
-    def _learn_shape(self) -> None:
-        """Move the shape prior's centre towards the trusted estimate (time constant ``shape_memory``
-        samples; set at the first trusted estimate, not moved during a hold)."""
-        s = self.settings
-        if s.shape_std <= 0 or not self.ready or self._hold > 0:
-            return
-        if self._anchor is None:
-            self._anchor = self.log_theta.copy()
-        else:
-            self._anchor += min(1.0, s.lm_every / s.shape_memory) * (self.log_theta - self._anchor)
 
     def _changed(self, r0: np.ndarray) -> bool:
         """Whether the newest ``recent`` samples fit the estimate ``change`` times worse than the older

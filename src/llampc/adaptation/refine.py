@@ -85,16 +85,6 @@ class RefineSettings:
                                        "drops at once when a scaling of the fit's peak forces predicts the last "
                                        "samples better): 'always', or 'noisy' (only in races with observation "
                                        "noise, as before 2026-12-17)", check=one_of("always", "noisy"))
-    shape_std: float = setting(0.0, "fit: once trusted, a Gaussian prior of this standard deviation (of log B, C, "
-                                    "Cr0, Cr2) around the slowly learned shape (shape_memory), weighed against the "
-                                    "samples by their own error level: under observation noise the peak forces "
-                                    "are tracked and the shape no longer bends to a few noisy samples (the peak "
-                                    "traded for the shape); without noise the samples' error is small and so is "
-                                    "the prior's pull; 0: off (see benchmarks/README.md, 'The fit under noise')",
-                               check=non_negative)
-    shape_memory: float = setting(500.0, "fit: time constant [samples] of the learned shape the shape_std prior "
-                                         "is centred on (an exponential mean of the trusted estimates)",
-                                  check=positive)
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

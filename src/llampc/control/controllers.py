@@ -235,7 +235,9 @@ class LLAController(MPCController):
     uses the estimate of the samples before its own. Until its estimate is first trusted (with the
     refiner's ``start_model = "nominal"``: on ``start_samples`` consecutive steps) the planner gets,
     with ``start_model = "nominal"``, the estimator's ``mu0`` and the NMPC ``nominal`` (as the paper's
-    first W samples), else the bank's estimate and model.
+    first W samples), else the bank's estimate and model. After the start, a step whose refined
+    estimate is not trusted keeps the last trusted model and the estimator's ``mu`` (the refiner's
+    ``untrusted = "hold"``; its drop test still runs) or takes the bank's (``"bank"``).
 
     Preparation phase (:meth:`prepare_next`): when ``lookback.prepare_ahead`` (by default with the C
     kernel), ``lookback.prepare(x_k, u_applied)`` (only when the observation ``x_k`` was accepted;
