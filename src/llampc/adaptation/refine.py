@@ -74,6 +74,12 @@ class RefineSettings:
                                      "this many consecutive samples (a fit trusted on launch data alone can be "
                                      "far off: see benchmarks/README.md, 'The start after the adaptive RTI')",
                                  check=integer(1, 100_000))
+    untrusted: str = setting("hold", "fit: once the start is over, what the controller uses on a step whose fit is not "
+                                     "trusted (mu_std above trust): 'hold' (the last trusted model and the "
+                                     "estimator's mu: under a wide prior the "
+                                     "bank's top-K estimate is biased high, see benchmarks/README.md, 'The fit "
+                                     "under noise'), or 'bank' (the bank's top-K estimate and model, as before "
+                                     "2026-12-17)", check=one_of("hold", "bank"))
     peak_drop: str = setting("always", "fit: the peak-force drop test of the refined estimate (PeakDropTest on "
                                        "WindowFit.peak_scale, the look-back's drop_noise_* settings: the estimate "
                                        "drops at once when a scaling of the fit's peak forces predicts the last "
