@@ -43,10 +43,12 @@ def test_update_from_lookback_mean_of_k_best():
 
     look.kernel = Fixed()
     est1, est2 = FrictionEstimator(gamma=1.0, K=1), FrictionEstimator(gamma=1.0, K=2)
+    plain = FrictionEstimator(gamma=1.0, K=2, mean="arithmetic")
     assert est1.update_from(look) == 1.0  # not ready: mu0
     look.update(np.zeros(6), np.zeros(2), np.zeros(6))
     assert est1.update_from(look) == pytest.approx(0.6 * ORCA.mu)
-    assert est2.update_from(look) == pytest.approx(0.7 * ORCA.mu)
+    assert est2.update_from(look) == pytest.approx(np.sqrt(0.6 * 0.8) * ORCA.mu)  # default: geometric
+    assert plain.update_from(look) == pytest.approx(0.7 * ORCA.mu)
 
 
 def _ridge_bank(n=41):
@@ -102,13 +104,13 @@ def test_rejects_bad_settings(kw):
 
 @pytest.mark.parametrize("K", [1, 2, 7, 8, 100, 129, 1000])
 def test_update_from_gives_np_mean_bit_for_bit(K):
-    """The estimate is the mean mu of the K best models, computed as np.mean computes it."""
+    """The arithmetic estimate is the mean mu of the K best models, computed as np.mean computes it."""
     from llampc.adaptation import sample_bank
 
     bank = sample_bank(3000, None, np.random.default_rng(K))
     look = LookBack(bank, window=2)
     rng = np.random.default_rng(0)
-    est = FrictionEstimator(gamma=1.0, K=K)  # no smoothing: mu is mu_bar
+    est = FrictionEstimator(gamma=1.0, K=K, mean="arithmetic")  # no smoothing: mu is mu_bar
     for _ in range(6):
         x = np.r_[0, 0, rng.uniform(-3, 3), rng.uniform(0.5, 3), rng.normal(0, 0.2, 2)]
         u = np.r_[rng.uniform(-0.1, 1), rng.uniform(-0.3, 0.3)]

@@ -99,7 +99,7 @@ class FrictionEstimator:
         mu = lookback.bank.mu.take(idx)
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
-        how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", "arithmetic")
+        how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", "geometric")
         return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how))
 
 
@@ -207,7 +207,7 @@ class DropDetector(_HeldDetection):
         mn = int(getattr(s, "drop_noise_samples", 0))
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
                    getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
-                   getattr(s, "mu_mean", "arithmetic"))
+                   getattr(s, "mu_mean", "geometric"))
 
     def reset(self) -> None:
         """No detection seen."""

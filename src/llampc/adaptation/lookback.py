@@ -123,10 +123,12 @@ model mean)")."""
 MU_MEANS = MODEL_MEANS
 """How the friction estimate averages the ``K`` best models' friction (``[lookback] mu_mean``)."""
 
-DEFAULT_MU_MEAN = "arithmetic"
-"""The friction estimate's average of the best models: their ``mu`` plainly (the paper's eq. (9) with ``K``
-models). ``"geometric"`` averages the peaks ``Df, Dr`` in log as :data:`DEFAULT_MODEL_MEAN` does, so the
-estimate is the friction of the MPC's model (see :func:`~llampc.adaptation.friction.top_k_mu`)."""
+DEFAULT_MU_MEAN = "geometric"
+"""The friction estimate's average of the best models: the peaks ``Df, Dr`` in log, as
+:data:`DEFAULT_MODEL_MEAN` does, so the estimate is the friction of the MPC's model (see
+:func:`~llampc.adaptation.friction.top_k_mu`); the plain mean of their ``mu`` (``"arithmetic"``, the
+paper's eq. (9) with ``K`` models) reads high by half the top-K's relative variance (benchmarks/README.md,
+"The friction estimate's bias at constant low grip")."""
 
 _LOG_MEAN = np.array([True] * 6 + [False] * 2)
 """Columns of ``theta`` averaged in log by the geometric mean: ``Bf, Br, Cf, Cr, Df, Dr`` (> 0 in every
@@ -197,10 +199,10 @@ class LookBackSettings:
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
                               check=one_of(*MODEL_MEANS))
     mu_mean: str = setting(DEFAULT_MU_MEAN, "how the friction estimate (and the drop detector) averages the K best "
-                           "models (LLA-MPC mu_top_k > 1): 'arithmetic' (their mu = (Df + Dr) / (m g) plainly) or "
-                           "'geometric' (their Df, Dr averaged in log, as model_mean does: the friction of the "
-                           "MPC's model; the plain mean of peaks that only a product with B, C pins down reads "
-                           "high)", check=one_of(*MU_MEANS))
+                           "models (LLA-MPC mu_top_k > 1): 'geometric' (their Df, Dr averaged in log, as model_mean "
+                           "does: the friction of the MPC's model) or 'arithmetic' (their mu = (Df + Dr) / (m g) "
+                           "plainly, the paper's; the plain mean of peaks that only a product with B, C pins "
+                           "down reads high)", check=one_of(*MU_MEANS))
     mu_family: str = setting("off", "friction estimate of LLA-MPC: 'off' (the bank's best models) or a model "
                              "structure whose one-parameter friction family (the nominal car, peaks Df, Dr x g) "
                              "is fitted to the gated samples (FamilyFrictionEstimator; the MPC gets the "
