@@ -20,11 +20,14 @@ from llampc.control.mpc import NMPC
 from llampc.experiments.runner import RaceSettings, run_race
 
 FAST = RaceSettings(track="oval", laps=1, bank_size=500, scenario="constant", max_time=2.0)
+# LLA-MPC races here use a bank that holds the track at the limit: with 500 models the clean race
+# itself touches the oval's border in some versions (0.06 s), banks of 1261 and more never do (sweep-n)
+LLA_FAST = dataclasses.replace(FAST, controller="lla", bank_size=2000)
 
 
 @pytest.fixture(scope="module")
 def clean_lla():
-    return run_race(dataclasses.replace(FAST, controller="lla"))
+    return run_race(LLA_FAST)
 
 
 def test_injected_solver_failures_fall_back_and_are_counted(monkeypatch):
@@ -71,7 +74,7 @@ def test_nan_observations_are_rejected_held_and_never_reach_the_nmpc(clean_lla):
         seen.append(x.copy())
         return x
 
-    res = run_race(dataclasses.replace(FAST, controller="lla"), observe=corrupt)
+    res = run_race(LLA_FAST, observe=corrupt)
     s, tr = res.summary, res.trace
     assert s["rejected_samples"] == len(bad) and s["substituted_observations"] == len(bad)
     assert s["solver_failures"] == 0                          # the NMPC was never fed NaN
