@@ -165,6 +165,10 @@ class MPCSettings:
                                    "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
                                    "model p at stages 1..H (none for Cr <= 1: no peak), through the boundary slack "
                                    "like yaw_ratio_max. 0 = off (the default); needs a vehicle-structure model", check=non_negative)
+    stability_from_stage: int = setting(1, "yaw_ratio_max, rear_slip_max: the first stage k the bounds hold at "
+                                        "(stages k..H; 1 = every predicted stage): a later one bounds only where "
+                                        "the plan ends, a recoverable end of the plan rather than a bound on "
+                                        "the drift now", check=positive)
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
@@ -286,8 +290,9 @@ class _StabilityRows:
         self.lr, self.m = float(model.consts[1]), float(model.consts[2])
         self.yaw, self.slip, self.L = s.yaw_ratio_max, s.rear_slip_max, s.stability_scale
         self.n = 2 * (int(self.yaw > 0) + int(self.slip > 0))
+        self.first = s.stability_from_stage
 
-    def __call__(self, x, p, sk):
+    def __call__(self, x, p, sk, stage: int = 1):
         import casadi as ca
 
         ratios = []
@@ -300,9 +305,10 @@ class _StabilityRows:
             ratios.append((alpha_r * per_peak, self.slip))
         g, lb, ub = [], [], []
         for r, k in ratios:
+            bound = self.L * k if stage >= self.first else ca.inf  # a stage before the first: a free row
             g += [self.L * r - sk, self.L * r + sk]
-            lb += [-ca.inf, -self.L * k]
-            ub += [self.L * k, ca.inf]
+            lb += [-ca.inf, -bound]
+            ub += [bound, ca.inf]
         return ca.vertcat(*g), ca.vertcat(*lb), ca.vertcat(*ub)
 
 
@@ -351,7 +357,7 @@ def _constraints(model: PredictionModel, Ts: float, Z, V, P, yaw_rows=None):
         lbg.append(ca.vertcat(lo[k], -ca.inf))
         ubg.append(ca.vertcat(ca.inf, hi[k]))
         if yaw_rows is not None:
-            for lst, row in zip((g, lbg, ubg), yaw_rows(xnext, p, sk), strict=True):
+            for lst, row in zip((g, lbg, ubg), yaw_rows(xnext, p, sk, k + 1), strict=True):
                 lst.append(row)
     return ca.vertcat(*g), ca.vertcat(*lbg), ca.vertcat(*ubg)
 
