@@ -108,13 +108,16 @@ def test_noisy_races_get_the_nmpc_rear_slip_bound_unless_the_mpc_table_sets_one(
     from llampc.control.estimation import noisy_mpc_tables
 
     s = dataclasses.replace(FAST, state_noise=NOISE, max_time=1.0)
-    auto, explicit = run_race(s), run_race(s, {"mpc": {"rear_slip_max": EstimatorSettings().rear_slip_max}})
+    est = EstimatorSettings()
+    auto = run_race(s)
+    explicit = run_race(s, {"mpc": {"rear_slip_max": est.rear_slip_max, "stability_from_stage": est.rear_slip_from_stage}})
     none, mpc_off = run_race(s, {"estimator": {"rear_slip_max": 0}}), run_race(s, {"mpc": {"rear_slip_max": 0}})
     for c in COLS + ("d", "delta"):
         np.testing.assert_array_equal(auto.trace[c], explicit.trace[c])
         np.testing.assert_array_equal(none.trace[c], mpc_off.trace[c])
-    est = EstimatorSettings()
-    assert noisy_mpc_tables({}, est, "lla") == {"mpc": {"rear_slip_max": 0.75}}
+    assert noisy_mpc_tables({}, est, "lla") == {"mpc": {"rear_slip_max": 0.75, "stability_from_stage": 12}}
+    assert noisy_mpc_tables({"mpc": {"stability_from_stage": 3}}, est, "lla") == {
+        "mpc": {"rear_slip_max": 0.75, "stability_from_stage": 3}}     # the table's first stage stays
     tables = {"mpc": {"rear_slip_max": 0.5, "horizon": 20}}
     assert noisy_mpc_tables(tables, est, "oracle") is tables                 # the user's value stays
     assert noisy_mpc_tables({}, est, "apacrace") == {}                       # no tyre model to bound
@@ -142,6 +145,7 @@ def test_no_noise_no_estimator():
     ({"process_std": [0.1] * 5}, "process_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}, "measurement_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),
+    ({"rear_slip_from_stage": 0}, "rear_slip_from_stage = 0: must be an integer >= 1"),
     ({"gain": 1.0}, "unknown key 'gain'"),
 ])
 def test_bad_settings_are_refused(table, phrase):

@@ -19,9 +19,9 @@ def circle_ref():
     return np.column_stack([R * np.cos(ph), R * np.sin(ph)])
 
 
-def ratios(r, theta):
-    """Largest |alpha_r| over the rear peak slip and |omega vx| m / (Df + Dr) of a plan's stages 1..H."""
-    X = r.x[1:]
+def ratios(r, theta, first=1):
+    """Largest |alpha_r| over the rear peak slip and |omega vx| m / (Df + Dr) of a plan's stages first..H."""
+    X = r.x[first:]
     alpha_r = np.arctan2(X[:, 5] * LR - X[:, 4], np.maximum(X[:, 3], 0.1))
     peak = np.tan(np.pi / (2 * theta[3])) / theta[1]
     return (float(np.max(np.abs(alpha_r)) / peak),
@@ -67,6 +67,20 @@ def test_yaw_bound_scales_with_the_friction_of_the_predicted_model(theta):
     assert omega_vx == pytest.approx((theta[4] + theta[5]) / M, rel=0.02)
 
 
+def test_a_later_first_stage_bounds_only_the_end_of_the_plan():
+    _, everywhere = plan(rear_slip_max=0.2, stability_scale=1.0)
+    late, r = plan(rear_slip_max=0.2, stability_scale=1.0, stability_from_stage=15)
+    assert late.ng == H * 12                                     # the same layout: stages 1..14 get free rows
+    assert ratios(r, ORCA.theta, 15)[0] <= 0.2 + np.max(r.slack[14:]) + 1e-6
+    assert ratios(r, ORCA.theta, 15)[0] == pytest.approx(0.2, abs=0.02)
+    assert ratios(r, ORCA.theta)[0] > 0.3 > ratios(everywhere, ORCA.theta)[0]   # the drift before is free
+    _, first = plan(rear_slip_max=0.2, stability_scale=1.0, stability_from_stage=1)
+    np.testing.assert_array_equal(first.u, everywhere.u)          # 1 = every stage, the default
+    _, past = plan(rear_slip_max=0.2, stability_scale=1.0, stability_from_stage=99)
+    _, last = plan(rear_slip_max=0.2, stability_scale=1.0, stability_from_stage=H)
+    np.testing.assert_array_equal(past.u, last.u)                 # past the horizon: its last stage
+
+
 def test_a_rear_tyre_without_a_peak_is_not_bound():
     no_peak = ORCA.theta.copy()
     no_peak[3] = 0.9                                             # Cr <= 1: the force never peaks
@@ -83,7 +97,8 @@ def test_default_scale_is_soft_but_still_pulls_the_slip_down():
 
 
 def test_bad_bounds_and_models_without_constants_are_clear_errors():
-    for bad in ({"yaw_ratio_max": -1.0}, {"rear_slip_max": -0.1}, {"stability_scale": 0.0}):
+    for bad in ({"yaw_ratio_max": -1.0}, {"rear_slip_max": -0.1}, {"stability_scale": 0.0},
+                {"stability_from_stage": 0}, {"stability_from_stage": 2.5}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             MPCSettings(**bad)
     own = PredictionModel.from_casadi("own", lambda x, u, p: x * p[0], 1, p_nominal=[1.0])

@@ -98,6 +98,12 @@ class EstimatorSettings:
                                          "spins noise causes (benchmarks/README.md, 'The flick of ETHZMobil under "
                                          "noise'); 0 = none. Not for APACRace (no tyre model)",
                                    check=non_negative)
+    rear_slip_from_stage: int = setting(12, "with rear_slip_max: the first predicted stage the bound holds at ([mpc] "
+                                            "stability_from_stage) unless the [mpc] table sets one: 12 of the 20 "
+                                            "bounds only the plan's end, so the car may drift at the tyre's peak "
+                                            "now but not plan a spin (benchmarks/README.md, 'Measurement noise on "
+                                            "ETHZMobil: a bound on the plan's end'); 1 = every stage",
+                                        check=integer(1))
 
     def __post_init__(self):
         validate(self)
@@ -261,13 +267,15 @@ def for_noisy_race(controller, settings: EstimatorSettings) -> None:
 
 
 def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str) -> dict:
-    """The settings tables of a race with the estimator running: ``[mpc] rear_slip_max`` from
-    ``settings`` where the ``[mpc]`` table does not set it, for the controllers whose model has a rear
+    """The settings tables of a race with the estimator running: ``[mpc] rear_slip_max`` (and
+    ``stability_from_stage``, unless the table sets it) from ``settings`` where the ``[mpc]`` table
+    does not set ``rear_slip_max``, for the controllers whose model has a rear
     tyre (not APACRace's network). Noise-free races never come here: they are unchanged."""
     mpc = dict(tables.get("mpc", {}))
     if controller == "apacrace" or "rear_slip_max" in mpc or settings.rear_slip_max <= 0:
         return tables
     mpc["rear_slip_max"] = settings.rear_slip_max
+    mpc.setdefault("stability_from_stage", settings.rear_slip_from_stage)
     return dict(tables, mpc=mpc)
 
 

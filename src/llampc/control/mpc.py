@@ -56,7 +56,7 @@ import numpy as np
 
 from ..errors import LlampcInputError
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
-from ..settings import non_negative, one_of, positive, setting, validate
+from ..settings import integer, non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
 from .jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from .models import PredictionModel
@@ -168,7 +168,7 @@ class MPCSettings:
     stability_from_stage: int = setting(1, "yaw_ratio_max, rear_slip_max: the first stage k the bounds hold at "
                                         "(stages k..H; 1 = every predicted stage): a later one bounds only where "
                                         "the plan ends, a recoverable end of the plan rather than a bound on "
-                                        "the drift now", check=positive)
+                                        "the drift now; above the horizon H: stage H", check=integer(1))
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
@@ -290,7 +290,7 @@ class _StabilityRows:
         self.lr, self.m = float(model.consts[1]), float(model.consts[2])
         self.yaw, self.slip, self.L = s.yaw_ratio_max, s.rear_slip_max, s.stability_scale
         self.n = 2 * (int(self.yaw > 0) + int(self.slip > 0))
-        self.first = s.stability_from_stage
+        self.first = min(s.stability_from_stage, s.horizon)
 
     def __call__(self, x, p, sk, stage: int = 1):
         import casadi as ca
