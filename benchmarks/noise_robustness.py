@@ -34,6 +34,10 @@ Usage::
         --tables '{"mpc": {"rear_slip_max": 0.75}}'
         # the NMPC's soft rear-slip bound in the noisy races (benchmarks/README.md, "The flick of ETHZMobil
         # under noise")
+    python benchmarks/noise_robustness.py --level orca --tracks ethzmobil --variants "oracle clean" "oracle ekf" \
+        "lla ekf" --tables '{"estimator": {"rear_slip_from_stage": 1}}'
+        # ETHZMobil only, the bound on every predicted stage (before the default 12: benchmarks/README.md,
+        # "Measurement noise on ETHZMobil: a bound on the plan's end")
 """
 
 from __future__ import annotations
