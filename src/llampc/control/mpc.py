@@ -279,7 +279,8 @@ def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -
 class _StabilityRows:
     """The soft bounds of :attr:`MPCSettings.yaw_ratio_max` and :attr:`MPCSettings.rear_slip_max`
     on one stage's state ``x``: ``rows(x, p, sk) -> (g, lb, ub)``, for each bound ``L r - s <= L k``
-    and ``L r + s >= -L k`` (``r`` the bounded ratio, ``L`` = :attr:`MPCSettings.stability_scale`).
+    and ``L r + s >= -L k`` (``r`` the bounded ratio, ``L`` = :attr:`MPCSettings.stability_scale`),
+    at the stages from :attr:`MPCSettings.stability_from_stage` on (earlier stages: the same rows, unbounded).
     They bound the yaw overshoot and rear slide of a flick at the limit (the spins under
     observation noise: benchmarks/README.md, "The flick of ETHZMobil under noise")."""
 
