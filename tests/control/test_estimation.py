@@ -115,7 +115,7 @@ def test_noisy_races_get_the_nmpc_rear_slip_bound_unless_the_mpc_table_sets_one(
     for c in COLS + ("d", "delta"):
         np.testing.assert_array_equal(auto.trace[c], explicit.trace[c])
         np.testing.assert_array_equal(none.trace[c], mpc_off.trace[c])
-    assert noisy_mpc_tables({}, est, "lla") == {"mpc": {"rear_slip_max": 0.75, "stability_from_stage": 12}}
+    assert noisy_mpc_tables({}, est, "lla") == {"mpc": {"rear_slip_max": 0.75, "stability_from_stage": 10}}
     assert noisy_mpc_tables({"mpc": {"stability_from_stage": 3}}, est, "lla") == {
         "mpc": {"rear_slip_max": 0.75, "stability_from_stage": 3}}     # the table's first stage stays
     tables = {"mpc": {"rear_slip_max": 0.5, "horizon": 20}}

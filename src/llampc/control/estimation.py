@@ -98,8 +98,8 @@ class EstimatorSettings:
                                          "spins noise causes (benchmarks/README.md, 'The flick of ETHZMobil under "
                                          "noise'); 0 = none. Not for APACRace (no tyre model)",
                                    check=non_negative)
-    rear_slip_from_stage: int = setting(12, "with rear_slip_max: the first predicted stage the bound holds at ([mpc] "
-                                            "stability_from_stage) unless the [mpc] table sets one: 12 of the 20 "
+    rear_slip_from_stage: int = setting(10, "with rear_slip_max: the first predicted stage the bound holds at ([mpc] "
+                                            "stability_from_stage) unless the [mpc] table sets one: 10 of the 20 "
                                             "bounds only the plan's end, so the car may drift at the tyre's peak "
                                             "now but not plan a spin (benchmarks/README.md, 'Measurement noise on "
                                             "ETHZMobil: a bound on the plan's end'); 1 = every stage",
