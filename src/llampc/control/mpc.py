@@ -56,7 +56,7 @@ import numpy as np
 
 from ..errors import LlampcInputError
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
-from ..settings import non_negative, one_of, positive, setting, validate
+from ..settings import integer, non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
 from .jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from .models import PredictionModel
@@ -165,6 +165,10 @@ class MPCSettings:
                                    "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
                                    "model p at stages 1..H (none for Cr <= 1: no peak), through the boundary slack "
                                    "like yaw_ratio_max. 0 = off (the default); needs a vehicle-structure model", check=non_negative)
+    stability_from_stage: int = setting(1, "yaw_ratio_max, rear_slip_max: the first stage k the bounds hold at "
+                                        "(stages k..H; 1 = every predicted stage): a later one bounds only where "
+                                        "the plan ends, a recoverable end of the plan rather than a bound on "
+                                        "the drift now; above the horizon H: stage H", check=integer(1))
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
@@ -275,7 +279,8 @@ def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -
 class _StabilityRows:
     """The soft bounds of :attr:`MPCSettings.yaw_ratio_max` and :attr:`MPCSettings.rear_slip_max`
     on one stage's state ``x``: ``rows(x, p, sk) -> (g, lb, ub)``, for each bound ``L r - s <= L k``
-    and ``L r + s >= -L k`` (``r`` the bounded ratio, ``L`` = :attr:`MPCSettings.stability_scale`).
+    and ``L r + s >= -L k`` (``r`` the bounded ratio, ``L`` = :attr:`MPCSettings.stability_scale`),
+    at the stages from :attr:`MPCSettings.stability_from_stage` on (earlier stages: the same rows, unbounded).
     They bound the yaw overshoot and rear slide of a flick at the limit (the spins under
     observation noise: benchmarks/README.md, "The flick of ETHZMobil under noise")."""
 
@@ -286,8 +291,9 @@ class _StabilityRows:
         self.lr, self.m = float(model.consts[1]), float(model.consts[2])
         self.yaw, self.slip, self.L = s.yaw_ratio_max, s.rear_slip_max, s.stability_scale
         self.n = 2 * (int(self.yaw > 0) + int(self.slip > 0))
+        self.first = min(s.stability_from_stage, s.horizon)
 
-    def __call__(self, x, p, sk):
+    def __call__(self, x, p, sk, stage: int = 1):
         import casadi as ca
 
         ratios = []
@@ -300,9 +306,10 @@ class _StabilityRows:
             ratios.append((alpha_r * per_peak, self.slip))
         g, lb, ub = [], [], []
         for r, k in ratios:
+            bound = self.L * k if stage >= self.first else ca.inf  # a stage before the first: a free row
             g += [self.L * r - sk, self.L * r + sk]
-            lb += [-ca.inf, -self.L * k]
-            ub += [self.L * k, ca.inf]
+            lb += [-ca.inf, -bound]
+            ub += [bound, ca.inf]
         return ca.vertcat(*g), ca.vertcat(*lb), ca.vertcat(*ub)
 
 
@@ -351,7 +358,7 @@ def _constraints(model: PredictionModel, Ts: float, Z, V, P, yaw_rows=None):
         lbg.append(ca.vertcat(lo[k], -ca.inf))
         ubg.append(ca.vertcat(ca.inf, hi[k]))
         if yaw_rows is not None:
-            for lst, row in zip((g, lbg, ubg), yaw_rows(xnext, p, sk), strict=True):
+            for lst, row in zip((g, lbg, ubg), yaw_rows(xnext, p, sk, k + 1), strict=True):
                 lst.append(row)
     return ca.vertcat(*g), ca.vertcat(*lbg), ca.vertcat(*ubg)
 
