@@ -653,3 +653,43 @@ def test_prepared_qp_buffer_gives_the_same_plans(rti_max_iter):
         np.testing.assert_array_equal(p.u, q.u)
         np.testing.assert_array_equal(p.x, q.x)
         assert p.cost == q.cost
+
+
+# -- friction-following steering-increment weight (r_delta_friction) -----------------------------
+def _low_grip_circle(nmpc, theta, steps=15):
+    """A closed loop on a circle at the friction of ``theta`` (plant and prediction alike)."""
+    x = np.array([0.83, 0.0, np.pi / 2, 1.2, 0.0, 0.0])
+    return closed_loop(nmpc, x, circle_ref(0.8, 1.2), steps, theta=theta)
+
+
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_r_delta_friction_is_the_plain_weight_scaled_by_the_friction_ratio(solver):
+    """At friction ratio f of the parameters the weight is r_delta f^e: the same closed loop as an
+    NMPC built with that weight; at the nominal friction the same as without the option."""
+    from llampc.simulation.commonroad import oracle_theta
+
+    model = dataclasses.replace(PredictionModel.from_structure("dynamic"), p_nominal=ORCA.theta.copy())
+    low = oracle_theta(ORCA, 0.6)
+    follow = NMPC(MPCSettings(solver=solver, r_delta_friction=2.0, jit=False), model, ORCA_LIMITS)
+    plain = NMPC(MPCSettings(solver=solver, r_delta=0.6 ** 2, jit=False), model, ORCA_LIMITS)
+    default = NMPC(MPCSettings(solver=solver, jit=False), model, ORCA_LIMITS)
+    xs_f, res_f = _low_grip_circle(follow, low)
+    xs_p, res_p = _low_grip_circle(plain, low)
+    np.testing.assert_allclose(xs_f, xs_p, atol=1e-8)
+    np.testing.assert_allclose([r.u for r in res_f], [r.u for r in res_p], atol=1e-8)
+    xs_d, _ = _low_grip_circle(default, low)
+    assert np.max(np.abs(xs_d - xs_f)) > 1e-4          # the weight does change the low-grip loop
+    xs_n, _ = _low_grip_circle(follow, ORCA.theta)     # back at nominal grip: exactly the default
+    xs_dn, _ = _low_grip_circle(default, ORCA.theta)
+    np.testing.assert_array_equal(xs_n, xs_dn)
+
+
+def test_r_delta_friction_needs_a_gauss_newton_solver_and_a_nominal_model():
+    with pytest.raises(ConfigError, match="r_delta_friction"):
+        MPCSettings(r_delta_friction=-1.0)
+    with pytest.raises(ConfigError, match="r_delta_friction.*ipopt"):
+        MPCSettings(solver="ipopt", r_delta_friction=2.0)
+    no_nominal = dataclasses.replace(PredictionModel.from_structure("dynamic"), p_nominal=None)
+    with pytest.raises(LlampcInputError, match="r_delta_friction"):
+        NMPC(MPCSettings(r_delta_friction=2.0, jit=False), no_nominal, ORCA_LIMITS)
+    assert MPCSettings().r_delta_friction == 0.0

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import LlampcInputError
+from ..errors import ConfigError, LlampcInputError
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from ..settings import non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
@@ -165,6 +165,13 @@ class MPCSettings:
                                    "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
                                    "model p at stages 1..H (none for Cr <= 1: no peak), through the boundary slack "
                                    "like yaw_ratio_max. 0 = off (the default); needs a vehicle-structure model", check=non_negative)
+    r_delta_friction: float = setting(0.0, "exponent e of a friction-following steering-increment weight: r_delta "
+                                      "x f^e with f = (Df + Dr) / (Df + Dr)_nominal of the model p predicted with, "
+                                      "so the weight keeps its balance with the position error in the slow corners "
+                                      "of a low-grip lap (a steering error's position cost falls like v^4 ~ f^2 "
+                                      "there; see benchmarks/README.md). 'rti'/'sqp' only (it scales the QP's "
+                                      "constant Hessian); needs a model with 8 parameters and a p_nominal. 0 = off "
+                                      "(the default)", check=non_negative)
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
@@ -180,6 +187,9 @@ class MPCSettings:
 
     def __post_init__(self):
         validate(self)
+        if self.r_delta_friction > 0 and self.solver == "ipopt":
+            raise ConfigError("[mpc] r_delta_friction works on the Gauss-Newton QP's Hessian: use solver 'rti' "
+                              "or 'sqp', not 'ipopt'")
 
 
 @dataclass(frozen=True)
@@ -248,6 +258,20 @@ def stage_slices(H: int) -> tuple[list[slice], list[slice]]:
     n = NZ + NV
     return ([slice(k * n, k * n + NZ) for k in range(H + 1)],
             [slice(k * n + NZ, (k + 1) * n) for k in range(H)])
+
+
+def _steer_increment_hessian(Hs, H: int, r_delta: float) -> np.ndarray:
+    """The steering increments' part ``2 r_delta`` of the objective's Hessian ``Hs`` (a DM), as an
+    array of ``Hs``'s nonzeros (``[mpc] r_delta_friction`` scales it)."""
+    import casadi as ca
+
+    part = ca.DM(Hs.sparsity(), 0.0)
+    for sl in stage_slices(H)[1]:
+        j = sl.start + 1                      # v_k = [dd, ddelta, slack]: the steering increment
+        part[j, j] = 2.0 * r_delta
+    if part.nnz() != Hs.nnz():                # the entry was no structural nonzero (r_delta = lm_reg = 0)
+        raise LlampcInputError("[mpc] r_delta_friction needs r_delta > 0 or lm_reg > 0")
+    return np.asarray(part.nonzeros(), float)
 
 
 def build_problem(model: PredictionModel, s: MPCSettings, limits: InputLimits) -> Problem:
@@ -427,6 +451,8 @@ class NMPC:
         self._prev_w = None                       # last accepted solution (warm start)
         self._plan: tuple[np.ndarray, np.ndarray] | None = None  # (u, x) of the last success
         self._plan_offset = 0                    # how many steps the plan has been shifted by
+        if s.r_delta_friction > 0 and (self.n_p != 8 or self.model.p_nominal is None):
+            raise LlampcInputError("[mpc] r_delta_friction needs a model with 8 parameters theta and a p_nominal")
         pb = build_problem(self.model, s, limits)
         self.nw, self.ng = pb.nw, int(pb.g.shape[0])
         self._f_J = ca.Function("J", [pb.w, pb.P], [pb.J])
@@ -470,6 +496,11 @@ class NMPC:
         viol = ca.sum1(ca.fmax(pb.lbg - pb.g, 0) + ca.fmax(pb.g - pb.ubg, 0))
         self._merit = ca.Function("merit", [w, P], [pb.J + s.sqp_merit_mu * viol])
         self._H = Hdm + eps * ca.DM.eye(self.nw)
+        self._h0 = np.asarray(self._H.nonzeros(), float)
+        self._h_steer = None if s.r_delta_friction <= 0 else _steer_increment_hessian(self._H, s.horizon, s.r_delta)
+        self._h_buf = None      # the warm RTI step's Hessian array (bound by _bind_rti_buffers)
+        self._h_factor = 1.0    # r_delta_friction: the weight factor the Hessian holds now
+        self._steer_idx = np.array([sl.start + 1 for sl in stage_slices(s.horizon)[1]])   # the ddelta_k in w
         qp = {"h": self._H.sparsity(), "a": A.sparsity()}
         self._conic = self._make_conic("qp", qp, pb.ng_stage, robust=False)
         # same QP, HPIPM's robust mode: retried once when the fast solve fails
@@ -602,6 +633,8 @@ class NMPC:
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u_prev)) and np.all(np.isfinite(P))):
             return self._fail("non-finite input (x0, u_prev, ref, boundary or p)", x0, u_prev, t0)
         xu = np.concatenate([x0, u_prev])
+        if self.settings.r_delta_friction > 0:
+            self._steer_weight(p)
         step = {"rti": self._solve_rti, "sqp": self._solve_sqp, "ipopt": self._solve_ipopt}[self.settings.solver]
         try:
             w, ok, status, iters, cost = step(xu, P)
@@ -616,6 +649,35 @@ class NMPC:
         U, X, slack = self._unpack(w)
         self._plan, self._plan_offset = (U, X), 0
         return MPCResult(True, status, cost, U, X, iters, time.perf_counter() - t0, "none", slack=slack)
+
+    def _steer_weight(self, p) -> None:
+        """``[mpc] r_delta_friction``: the QP's Hessian with the steering-increment weight ``r_delta x f^e``
+        for the friction ratio ``f`` of ``p`` (in place in the bound Hessian array, and the DM of the
+        cold paths), only when the factor changes."""
+        import casadi as ca
+
+        nominal = self.model.p_nominal
+        f = max(float((p[4] + p[5]) / (nominal[4] + nominal[5])), 1e-3)
+        c = f ** self.settings.r_delta_friction
+        if c == self._h_factor:
+            return
+        self._h_factor = c
+        h = self._h0 + (c - 1.0) * self._h_steer
+        self._H = ca.DM(self._H.sparsity(), h)
+        if self._h_buf is not None:
+            np.copyto(self._h_buf, h)
+
+    def _cost(self, f, w, P) -> float:
+        """``f(w, P)`` (the objective or the merit, CasADi functions built with ``r_delta``) plus what
+        ``[mpc] r_delta_friction`` adds now, ``(factor - 1) r_delta sum ddelta_k^2``."""
+        value = float(f.call([w, P])[0])
+        return value + self._cost_extra(w) if self.settings.r_delta_friction > 0 else value
+
+    def _cost_extra(self, w) -> float:
+        """``(factor - 1) r_delta sum ddelta_k^2`` of ``w``: the objective's part the Hessian's
+        ``r_delta_friction`` factor adds to the one built with ``r_delta``."""
+        w = np.asarray(w.full() if hasattr(w, "full") else w, float).reshape(-1)
+        return (self._h_factor - 1.0) * self.settings.r_delta * float(np.sum(w[self._steer_idx] ** 2))
 
     def _unpack(self, w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Planned inputs ``(H, 2)``, predicted states ``(H+1, 6)`` and slacks ``(H,)`` of ``w``."""
@@ -752,6 +814,8 @@ class NMPC:
         np.copyto(self._J_io[0], x)
         np.copyto(self._J_io[1], P)
         self._run_J()
+        if self.settings.r_delta_friction > 0:
+            return float(self._J_io[2][0]) + self._cost_extra(x)
         return float(self._J_io[2][0])
 
     def _qp_iter_fn(self):
@@ -786,7 +850,8 @@ class NMPC:
             self._fb_ws.set_arg(i, memoryview(a))
         self._fb_ws.set_res(0, memoryview(self._out_shift[0]))
         w, g, A, lba, uba, lbx, ubx = self._out_shift
-        given = {"h": np.asarray(self._H.nonzeros(), float), "g": g, "a": A, "lba": lba, "uba": uba,
+        self._h_buf = np.asarray(self._H.nonzeros(), float)
+        given = {"h": self._h_buf, "g": g, "a": A, "lba": lba, "uba": uba,
                  "lbx": lbx, "ubx": ubx, "x0": w}
         self._in_qp = [memoryview(given.get(name, np.zeros(c.nnz_in(i)))) for i, name in enumerate(c.name_in())]
         self._out_qp = [np.zeros(c.nnz_out(i)) for i in range(c.n_out())]         # x, cost, lam_a, lam_x
@@ -862,16 +927,16 @@ class NMPC:
                 break
             w = self._line_search(w, dw, P)
             g, A, lba, uba, lbx, ubx = self._qp_iter.call([w, xu, P])
-        return w, True, status, it, float(self._f_J.call([w, P])[0])
+        return w, True, status, it, self._cost(self._f_J, w, P)
 
     def _line_search(self, w, dw, P):
         """Backtracking on the L1 merit function: the full step if it decreases the merit, else
         halved up to 7 times (the last candidate is taken in any case)."""
-        phi0 = float(self._merit.call([w, P])[0])
+        phi0 = self._cost(self._merit, w, P)
         alpha = 1.0
         for _ in range(8):
             cand = w + alpha * dw
-            if float(self._merit.call([cand, P])[0]) < phi0:
+            if self._cost(self._merit, cand, P) < phi0:
                 break
             alpha *= 0.5
         return cand
