@@ -99,6 +99,13 @@ class MPCSettings:
     r_d: float = setting(5e-3, "weight of the duty-cycle increment (d_k - d_{k-1})^2 [-]", check=non_negative)
     r_delta: float = setting(1.0, "weight of the steering increment (delta_k - delta_{k-1})^2 [1/rad^2]",
                              check=non_negative)
+    r_delta_friction: float = setting(0.0, "exponent e of a friction-following steering-increment weight: r_delta "
+                                      "x f^e with f = (Df + Dr) / (Df + Dr)_nominal of the model p predicted with, "
+                                      "so the weight keeps its balance with the position error in the slow corners "
+                                      "of a low-grip lap (a steering error's position cost falls like v^4 ~ f^2 "
+                                      "there; see benchmarks/README.md). 'rti'/'sqp' only (it scales the QP's "
+                                      "constant Hessian); needs a model with 8 parameters and a p_nominal. 0 = off "
+                                      "(the default)", check=non_negative)
     w_slack2: float = setting(1e5, "quadratic penalty on the boundary slack s_k^2 [1/m^2]", check=positive)
     w_slack1: float = setting(1e3, "linear penalty on the boundary slack s_k [1/m]", check=non_negative)
     solver: str = setting("rti", "'rti' (one Gauss-Newton SQP step, HPIPM), 'sqp' (iterated to "
@@ -165,13 +172,6 @@ class MPCSettings:
                                    "rear_slip_max x the rear tyre's peak slip tan(pi / (2 Cr)) / Br of the "
                                    "model p at stages 1..H (none for Cr <= 1: no peak), through the boundary slack "
                                    "like yaw_ratio_max. 0 = off (the default); needs a vehicle-structure model", check=non_negative)
-    r_delta_friction: float = setting(0.0, "exponent e of a friction-following steering-increment weight: r_delta "
-                                      "x f^e with f = (Df + Dr) / (Df + Dr)_nominal of the model p predicted with, "
-                                      "so the weight keeps its balance with the position error in the slow corners "
-                                      "of a low-grip lap (a steering error's position cost falls like v^4 ~ f^2 "
-                                      "there; see benchmarks/README.md). 'rti'/'sqp' only (it scales the QP's "
-                                      "constant Hessian); needs a model with 8 parameters and a p_nominal. 0 = off "
-                                      "(the default)", check=non_negative)
     stability_scale: float = setting(0.05, "yaw_ratio_max, rear_slip_max: metres of boundary slack per unit "
                                      "of excess of the ratio |omega vx| m / (Df + Dr), or of |alpha_r| over "
                                      "the peak slip, over its bound (how soft the bounds are against "
