@@ -74,9 +74,11 @@ class WindowFit:
         self._lam = float(self.settings.damping)
         self._hold = 0
         self._since = 0  # samples since the last LM step
-        self.changes = 0
         self._was_trusted = False  # no change detection before: no shape learned yet to hold
+        self.changes = 0
         """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
+        self.last_peak_scale: float | None = None
+        """The factor :meth:`peak_scale` found last (None before)."""
         self.posterior: Posterior | None = None
 
     def add(self, x_prev, u_prev, x_obs) -> None:
@@ -124,7 +126,22 @@ class WindowFit:
         th = np.repeat(self.log_theta[None], len(factors), axis=0)
         th[:, 4:6] += np.log(np.asarray(factors, np.float64))[:, None]
         r = self._residuals(th, idx)
-        return float(factors[int(np.argmin(np.einsum("kni,kni->k", r, r)))])
+        self.last_peak_scale = float(factors[int(np.argmin(np.einsum("kni,kni->k", r, r)))])
+        return self.last_peak_scale
+
+    def rescale_peaks(self, c: float) -> None:
+        """A friction drop caught outside the fit (a drop test's factor ``c`` on ``Df, Dr``, ``0 < c < 1``):
+        the estimate's ``Df, Dr`` times ``c`` at once, then ``Df, Dr`` alone fitted for ``memory`` steps
+        with the short time constant, as after the fit's own change test but on the whole buffer (``[refine]
+        peak_refit``: a restart on a few noisy samples lets the full fit wander off afterwards)."""
+        if self.log_theta is None or not 0.0 < c < 1.0:
+            return
+        self.log_theta = np.clip(self.log_theta + math.log(c) * _PEAK, self.lo, self.hi)
+        self._hold = int(self.settings.memory)
+        p, theta = self.posterior, np.exp(self.log_theta)
+        if p is not None:
+            mu = float(friction_coefficient(theta[4], theta[5], self.consts[2]))
+            self.posterior = Posterior(mu, p.mu_std, theta)
 
     def observe(self, look, x_prev, u_prev, x_obs) -> Posterior | None:
         """Add the sample the look-back ``look`` has just taken and step from its selection."""
@@ -199,13 +216,18 @@ class WindowFit:
         new, old = e[age < k].mean(), e[age >= k].mean()
         if not new > s.change * old:
             return False
+        self._restart(k)
+        self.changes += 1
+        return True
+
+    def _restart(self, k: int) -> None:
+        """Keep only the newest ``k`` samples and fit ``Df, Dr`` alone for ``memory`` steps."""
+        m = self._x.shape[0]
         keep = (self._pos - k + np.arange(k)) % m
         for a in (self._x, self._u, self._d):
             a[:k] = a[keep].copy()
         self._n, self._pos = k, k % m
-        self._hold = int(s.memory)
-        self.changes += 1
-        return True
+        self._hold = int(self.settings.memory)
 
     def _estimate(self, JtJ: np.ndarray, cost: float, nres: int) -> Posterior:
         theta = np.exp(self.log_theta)

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..adaptation.friction import DropDetector, PeakDropTest
 from ..settings import check_value, integer
-from ..vehicle import ORCA, VehicleParams
+from ..vehicle import ORCA, VehicleParams, friction_coefficient
 
 
 @dataclass(frozen=True)
@@ -260,6 +260,8 @@ class LLAController(MPCController):
         self._start_samples = int(getattr(rs, "start_samples", 1)) if self._start_nominal else 1
         self._hold_untrusted = getattr(rs, "untrusted", "bank") == "hold"
         self._theta_trusted = None  # the refiner's last trusted model ([refine] untrusted = "hold")
+        self._peak_refit = getattr(rs, "peak_refit", "never") == "always"  # "noisy": set in expect_noise
+        self._peak_model = getattr(rs, "peak_model", "never") == "always"
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -312,6 +314,9 @@ class LLAController(MPCController):
         if self.drop is not None:
             self.drop.expect_noise()
         self._add_peak_drop()
+        rs = getattr(self.refiner, "settings", None)
+        self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
+        self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
     def _add_peak_drop(self) -> None:
         """The refined estimate's :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's
@@ -404,11 +409,28 @@ class LLAController(MPCController):
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok and not held else None)
         if ok and self.peak_drop is not None:  # also while held: a drop is still caught
+            seen = self.peak_drop.detections
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
+            c = self.refiner.last_peak_scale
+            if self._peak_refit and self.peak_drop.detections > seen and c is not None and c < 1.0:
+                self.refiner.rescale_peaks(c)  # the fit (and the model) drop too
+                post, held = self.refiner.posterior, False
         diag.mu_std = post.mu_std if ok else float("nan")
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         if ok and not held:
             self._theta_trusted = post.theta
         theta = self._theta_trusted if held else (post.theta if ok else self.nominal_theta)
+        if self._peak_model and self.peak_drop is not None and self.peak_drop.active:
+            theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
+
+    def _scaled_to(self, theta, mu: float):
+        """``theta`` with ``Df, Dr`` scaled down so that its friction is ``mu`` (``[refine] peak_model``:
+        while a drop detection holds the planner's mu, the NMPC's model drops with it)."""
+        mu_theta = float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
+        if not mu < mu_theta:
+            return theta
+        theta = np.array(theta, float)
+        theta[[4, 5]] *= mu / mu_theta
+        return theta

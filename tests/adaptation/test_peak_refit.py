@@ -1,0 +1,187 @@
+"""The drop response of the fit under noise (issue 15): while a detection of the peak-force drop test
+is held the NMPC's model drops with the planner's mu (``[refine] peak_model``); optionally the fit's own
+``Df, Dr`` drop by the test's factor, the shape held (``[refine] peak_refit``)."""
+
+import numpy as np
+import pytest
+
+from llampc.adaptation import BankBounds
+from llampc.adaptation.fit import WindowFit
+from llampc.adaptation.refine import Posterior, RefineSettings
+from llampc.control.controllers import LLAController, Observation
+from llampc.control.factory import build_controller
+from llampc.errors import ConfigError
+from llampc.experiments.runner import RaceSettings
+from llampc.planning import plan_track
+from llampc.settings import from_mapping
+from llampc.simulation import Simulator, start_state
+from llampc.tracks import load_track
+from llampc.vehicle import ORCA, ORCA_LIMITS, get_model, rk4
+
+F = get_model("dynamic").numpy
+SHAPE = [0, 1, 2, 3, 6, 7]
+
+
+def samples(steps, true, switch=None):
+    """Closed-loop-like samples (x_prev, u, x_obs) of a plant ``true`` (from ``switch[0]`` on ``switch[1]``)."""
+    x = np.array([0.0, 0.0, 0.3, 1.5, 0.0, 0.0])
+    out = []
+    for k in range(steps):
+        if switch is not None and k == switch[0]:
+            true = switch[1]
+        u = np.array([0.5 + 0.3 * np.sin(0.15 * k), 0.3 * np.sin(0.25 * k + 0.1 * np.sin(0.7 * k))])
+        xn = rk4(F, x, u, true, ORCA.fixed, 0.02, 10)
+        out.append((x, u, xn))
+        x = xn
+    return out
+
+
+def fitted(data, true):
+    fit = WindowFit(RefineSettings(enabled=True), BankBounds(prior="paper").box(), ORCA.fixed, np.ones(6), 0.02)
+    for x, u, xo in data:
+        fit.add(x, u, xo)
+        fit.step(true)
+    return fit
+
+
+def test_rescale_peaks_scales_df_dr_and_then_fits_them_alone():
+    a, b = ORCA.scaled(Df=0.8, Dr=0.8), ORCA.scaled(Df=0.5, Dr=0.5)
+    data = samples(230, a.theta, switch=(200, b.theta))
+    fit = fitted(data[:200], a.theta)
+    before = fit.posterior
+    assert abs(before.mu - a.mu) < 0.01
+    fit.rescale_peaks(0.6)
+    post = fit.posterior
+    assert post.mu == pytest.approx(0.6 * before.mu, rel=1e-12)
+    np.testing.assert_allclose(post.theta[[4, 5]], 0.6 * before.theta[[4, 5]], rtol=1e-12)
+    np.testing.assert_array_equal(post.theta[SHAPE], before.theta[SHAPE])
+    for x, u, xo in data[200:]:  # the drop to 0.5: Df, Dr alone move, from 0.48 towards 0.5
+        fit.add(x, u, xo)
+        post = fit.step(None)
+        np.testing.assert_array_equal(post.theta[SHAPE], before.theta[SHAPE])
+    assert abs(post.mu - b.mu) < 0.02
+
+
+@pytest.mark.parametrize("c", [1.0, 1.2, 0.0])
+def test_rescale_peaks_ignores_factors_outside_0_1(c):
+    a = ORCA.scaled(Df=0.8, Dr=0.8)
+    fit = fitted(samples(80, a.theta), a.theta)
+    before = fit.posterior
+    fit.rescale_peaks(c)
+    assert fit.posterior is before
+
+
+def test_peak_scale_is_remembered():
+    a = ORCA.scaled(Df=0.8, Dr=0.8)
+    fit = fitted(samples(80, a.theta), a.theta)
+    assert fit.last_peak_scale is None
+    c = fit.peak_scale(5, np.array([0.5, 1.0, 1.2]))
+    assert c == fit.last_peak_scale == 1.0  # the fit's own peaks predict the plant that made the samples
+
+
+class ScriptedFit:
+    """A refiner with the fit's interface whose trust and peak-drop factor the test sets."""
+
+    def __init__(self, settings):
+        self.settings = settings
+        self.scale, self.rescaled = 1.0, []
+        self.reset()
+
+    def reset(self):
+        self.ready, self.posterior, self.last_peak_scale = True, TRUSTED, None
+
+    def observe(self, look, x_prev, u_prev, x_obs):
+        pass
+
+    def peak_scale(self, m, factors):
+        self.last_peak_scale = self.scale
+        return self.scale
+
+    def rescale_peaks(self, c):
+        self.rescaled.append(c)
+        theta = self.posterior.theta.copy()
+        theta[[4, 5]] *= c
+        self.posterior = Posterior(self.posterior.mu * c, self.posterior.mu_std, theta)
+
+
+TRUSTED = Posterior(0.7, 0.01, ORCA.scaled(Df=0.77, Dr=0.77).theta)
+MODEL_MU = ORCA.scaled(Df=0.77, Dr=0.77).mu
+"""The friction of the trusted model's peaks (0.7 to 4 digits)."""
+
+
+@pytest.fixture(scope="module")
+def planned():
+    track = load_track("oval")
+    return (track,) + tuple(plan_track(track))
+
+
+def drive(planned, refine, noisy, scale, steps=140):
+    """Closed loop on the oval with the scripted fit (``[refine]`` table ``refine``), its peak test
+    finding ``scale(k, rescaled)`` x its peaks at step ``k``; per step the NMPC's model and the planner's
+    mu, and the factors the controller rescaled the fit by."""
+    track, rl, lib = planned
+    tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, **refine}}
+    built = build_controller(RaceSettings(controller="lla", bank_size=2000, seed=1), tables, track, rl, lib)
+    fake = ScriptedFit(from_mapping(RefineSettings, tables["refine"]))
+    ctrl = LLAController(built.nmpc, built.planner, built.lookback, built.estimator, refiner=fake)
+    if noisy:
+        ctrl.expect_noise()
+    sim = Simulator(ORCA, ORCA_LIMITS, track=track, dt=0.02)
+    x0 = start_state(track)
+    x, u_prev = sim.reset(x0), np.zeros(2)
+    ctrl.reset(x0)
+    models, mus = [], []
+    for k in range(steps):
+        fake.scale = scale(k, fake.rescaled)
+        u = ctrl.step(Observation(t=sim.t, x=x.copy(), u_prev=u_prev))
+        models.append(ctrl.model_theta.copy())
+        mus.append(ctrl.diagnostics.mu_est)
+        ctrl.prepare_next()
+        res = sim.step(u)
+        x, u_prev = res.x, res.u_applied
+    return models, mus, fake.rescaled
+
+
+def drop_once(k, rescaled):
+    return 0.5 if k >= 100 and not rescaled else 1.0
+
+
+@pytest.mark.parametrize("mode, noisy, refit", [("always", False, True), ("noisy", True, True),
+                                                ("noisy", False, False), ("never", True, False)])
+def test_a_detection_drops_the_fit_and_the_nmpc_model(planned, mode, noisy, refit):
+    models, _, rescaled = drive(planned, {"peak_refit": mode, "peak_model": "never"}, noisy, drop_once)
+    np.testing.assert_array_equal(models[99], TRUSTED.theta)
+    if refit:
+        assert rescaled == [0.5]
+        np.testing.assert_allclose(models[-1][[4, 5]], 0.5 * TRUSTED.theta[[4, 5]])
+        np.testing.assert_array_equal(models[-1][SHAPE], TRUSTED.theta[SHAPE])
+    else:  # only the planner's mu is held: the model stays the fit's
+        assert rescaled == []
+        np.testing.assert_array_equal(models[-1], TRUSTED.theta)
+
+
+@pytest.mark.parametrize("mode, noisy, scaled", [("always", False, True), ("noisy", True, True),
+                                                 ("noisy", False, False), ("never", True, False)])
+def test_while_a_detection_is_held_the_nmpc_model_has_the_held_friction(planned, mode, noisy, scaled):
+    def drop_for_20(k, rescaled):
+        return 0.5 if 100 <= k < 120 else 1.0
+
+    models, mus, _ = drive(planned, {"peak_model": mode}, noisy, drop_for_20, steps=170)
+    np.testing.assert_array_equal(models[99], TRUSTED.theta)
+    k = 110
+    assert mus[k] < 0.45  # held near 0.5 x 0.7 + the RMS of the gaps
+    if scaled:
+        np.testing.assert_allclose(models[k][[4, 5]], TRUSTED.theta[[4, 5]] * mus[k] / MODEL_MU, rtol=1e-9)
+        np.testing.assert_array_equal(models[k][SHAPE], TRUSTED.theta[SHAPE])
+    else:
+        np.testing.assert_array_equal(models[k], TRUSTED.theta)
+    assert mus[-1] == pytest.approx(TRUSTED.mu, abs=1e-3)  # the detection is over: the fit's model again
+    np.testing.assert_array_equal(models[-1], TRUSTED.theta)
+
+
+def test_peak_refit_is_checked():
+    with pytest.raises(ConfigError):
+        from_mapping(RefineSettings, {"peak_refit": "sometimes"})
+    with pytest.raises(ConfigError):
+        from_mapping(RefineSettings, {"peak_model": "sometimes"})
+    assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "noisy"
