@@ -184,4 +184,4 @@ def test_peak_refit_is_checked():
         from_mapping(RefineSettings, {"peak_refit": "sometimes"})
     with pytest.raises(ConfigError):
         from_mapping(RefineSettings, {"peak_model": "sometimes"})
-    assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "noisy"
+    assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "never"

@@ -85,11 +85,11 @@ class RefineSettings:
                                        "drops at once when a scaling of the fit's peak forces predicts the last "
                                        "samples better): 'always', or 'noisy' (only in races with observation "
                                        "noise, as before 2026-12-17)", check=one_of("always", "noisy"))
-    peak_model: str = setting("noisy", "fit: while a detection of the peak-force drop test holds the planner's mu, "
+    peak_model: str = setting("never", "fit: while a detection of the peak-force drop test holds the planner's mu, "
                                        "the NMPC's model gets its Df, Dr scaled down to that mu (else it keeps the "
-                                       "fit's, possibly high, peaks): 'noisy' (only in races with observation noise: "
-                                       "see benchmarks/README.md, 'The drop response under noise'), 'always', or "
-                                       "'never' (as before 2026-12-17)", check=one_of("noisy", "always", "never"))
+                                       "fit's, possibly high, peaks): 'never' (measured no better under noise: see "
+                                       "benchmarks/README.md, 'The drop response under noise'), 'noisy' (only in "
+                                       "races with observation noise) or 'always'", check=one_of("noisy", "always", "never"))
     peak_refit: str = setting("never", "fit: on a detection of the peak-force drop test, scale the fit's own Df, Dr by "
                                        "its factor at once and fit Df, Dr alone for 'memory' steps, the shape held "
                                        "(WindowFit.rescale_peaks; the NMPC's model drops too): 'never' (measured worse "
