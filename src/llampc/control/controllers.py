@@ -411,7 +411,7 @@ class LLAController(MPCController):
         if ok and self.peak_drop is not None:  # also while held: a drop is still caught
             seen = self.peak_drop.detections
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
-            c = self.refiner.last_peak_scale
+            c = getattr(self.refiner, "last_peak_scale", None)
             if self._peak_refit and self.peak_drop.detections > seen and c is not None and c < 1.0:
                 self.refiner.rescale_peaks(c)  # the fit (and the model) drop too
                 post, held = self.refiner.posterior, False
