@@ -21,7 +21,8 @@ from llampc.experiments.runner import RaceSettings, run_race
 
 FAST = RaceSettings(track="oval", laps=1, bank_size=500, scenario="constant", max_time=2.0)
 # LLA-MPC races here use a bank that holds the track at the limit: with 500 models the clean race
-# itself touches the oval's border in some versions (0.06 s), banks of 1261 and more never do (sweep-n)
+# itself touches the oval's border in some versions (0.06 s); in the paper sweep banks of 2516 and more
+# never touch, and 2000 models hold this race with either top-K average (measured)
 LLA_FAST = dataclasses.replace(FAST, controller="lla", bank_size=2000)
 
 
