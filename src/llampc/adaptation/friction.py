@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import check_value, integer, one_of
 from ..vehicle import friction_coefficient
+from .lookback import DEFAULT_MU_MEAN
 
 DEFAULT_GAMMA = 0.3
 """Smoothing factor chosen by ``benchmarks/study_lookback.py`` (a time constant of about 3 steps):
@@ -99,7 +100,7 @@ class FrictionEstimator:
         mu = lookback.bank.mu.take(idx)
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
-        how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", "geometric")
+        how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", DEFAULT_MU_MEAN)
         return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how))
 
 
@@ -158,7 +159,8 @@ class DropDetector(_HeldDetection):
     K : best models averaged for the short window's mu (the estimator's ``K``).
     noise_window, noise_k, noise_h : the noise test's short window (0 or >= ``W``: off), CUSUM
         allowance and level (:class:`NoiseCusum`).
-    mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's).
+    mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's:
+        :meth:`from_lookback` passes the look-back's ``mu_mean``, the plain mean is only this default).
     """
 
     RMS_RATE = 0.02
@@ -207,7 +209,7 @@ class DropDetector(_HeldDetection):
         mn = int(getattr(s, "drop_noise_samples", 0))
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
                    getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
-                   getattr(s, "mu_mean", "geometric"))
+                   getattr(s, "mu_mean", DEFAULT_MU_MEAN))
 
     def reset(self) -> None:
         """No detection seen."""
