@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import check_value, integer, one_of
 from ..vehicle import friction_coefficient
-from .lookback import DEFAULT_MU_MEAN
+from .lookback import DEFAULT_MU_MEAN, MU_MEANS
 
 DEFAULT_GAMMA = 0.3
 """Smoothing factor chosen by ``benchmarks/study_lookback.py`` (a time constant of about 3 steps):
@@ -59,7 +59,7 @@ class FrictionEstimator:
             raise LlampcInputError(f"FrictionEstimator mu0 must be finite and > 0, got {mu0!r}")
         check_value("FrictionEstimator K", K, integer(1))
         if mean is not None:
-            check_value("FrictionEstimator mean", mean, one_of("arithmetic", "geometric"))
+            check_value("FrictionEstimator mean", mean, one_of(*MU_MEANS))
         self.mean = mean
         self.gamma = float(gamma)
         self.mu0 = float(mu0)
@@ -175,7 +175,7 @@ class DropDetector(_HeldDetection):
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
                  noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic"):
         check_value("DropDetector window", window, integer(0))
-        check_value("DropDetector mean", mean, one_of("arithmetic", "geometric"))
+        check_value("DropDetector mean", mean, one_of(*MU_MEANS))
         self.mean = mean
         check_value("DropDetector hold", hold, integer(1))
         check_value("DropDetector K", K, integer(1))
