@@ -122,9 +122,12 @@ def fixed_problem(h=H):
     return x0, u_prev, ref, bnd
 
 
-def test_sqp_converged_matches_ipopt(sqp):
-    ipopt = NMPC(MPCSettings(solver="ipopt"), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
-    accurate = NMPC(MPCSettings(solver="sqp", hpipm_mode="balance"))
+def test_sqp_converged_matches_ipopt():
+    # a fixed problem, r_delta = 1 (the weight the 1e-5 agreement was measured with; the lighter default
+    # 0.3 leaves the late states less determined, and IPOPT's own tolerance then shows at ~1e-5)
+    ipopt = NMPC(MPCSettings(solver="ipopt", r_delta=1.0), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+    sqp = NMPC(MPCSettings(solver="sqp", r_delta=1.0), PredictionModel.from_structure("dynamic"), ORCA_LIMITS)
+    accurate = NMPC(MPCSettings(solver="sqp", hpipm_mode="balance", r_delta=1.0))
     x0, u_prev, ref, bnd = fixed_problem()
     b = ipopt.solve(x0, u_prev, ref, bnd, ORCA.theta)
     assert b.success and b.iterations > 3
@@ -670,9 +673,10 @@ def test_r_delta_friction_is_the_plain_weight_scaled_by_the_friction_ratio(solve
 
     model = dataclasses.replace(PredictionModel.from_structure("dynamic"), p_nominal=ORCA.theta.copy())
     low = oracle_theta(ORCA, 0.6)
-    follow = NMPC(MPCSettings(solver=solver, r_delta_friction=2.0, jit=False), model, ORCA_LIMITS)
+    # r_delta = 1 (not the default 0.3): at the lighter weights sqp's stopping tolerance shows at 2e-5
+    follow = NMPC(MPCSettings(solver=solver, r_delta=1.0, r_delta_friction=2.0, jit=False), model, ORCA_LIMITS)
     plain = NMPC(MPCSettings(solver=solver, r_delta=0.6 ** 2, jit=False), model, ORCA_LIMITS)
-    default = NMPC(MPCSettings(solver=solver, jit=False), model, ORCA_LIMITS)
+    default = NMPC(MPCSettings(solver=solver, r_delta=1.0, jit=False), model, ORCA_LIMITS)
     xs_f, res_f = _low_grip_circle(follow, low)
     xs_p, res_p = _low_grip_circle(plain, low)
     np.testing.assert_allclose(xs_f, xs_p, atol=1e-8)

@@ -239,7 +239,7 @@ def test_held_path_never_moves_under_the_car_and_reaches_the_new_lap_ahead():
 
     track = load_track("oval")
     lib = synthetic_library(track)
-    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0))
     node = 20
     x = np.array([*(lib.centre[node] + 0.01 * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])  # on the mu = 1 lap
     before = pl.reference(x, 1.0)
@@ -352,7 +352,7 @@ def test_held_line_is_driven_at_most_at_its_speeds_time_scaled_to_the_new_fricti
     K = len(base.s)
     lib = MinTimeLibrary(s=base.s, centre=base.centre, normal=base.normal, length=base.length, mus=[0.5, 1.0],
                          n=base.n, v=np.stack([np.full(K, 1.6), np.full(K, 2.0)]), lap_times=[6.0, 5.0])
-    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0))
     node = 20
     x = np.array([*(lib.centre[node] + 0.01 * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])
     pl.reference(x, 1.0)
@@ -373,7 +373,7 @@ def test_estimate_jitter_below_the_hysteresis_moves_the_speeds_not_the_path():
     track = load_track("oval")
     lib = synthetic_library(track)
     pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02,
-                 settings=PlannerSettings(path_lock=0.4, path_hysteresis=0.05))
+                 settings=PlannerSettings(path_lock=0.4, path_hysteresis=0.05, path_start_hold=0.0))
     x = np.array([*lib.centre[20], 0.0, 1.0, 0.0, 0.0])
     pl.reference(x, 1.0)
     xy = pl.xy.copy()
@@ -399,7 +399,7 @@ def test_held_line_meets_the_new_one_where_they_cross():
     wave = 0.01 * np.sin(2 * np.pi * base.s / base.length)   # crosses the centre at nodes 0 and K / 2
     lib = MinTimeLibrary(s=base.s, centre=base.centre, normal=base.normal, length=base.length, mus=[0.5, 1.0],
                          n=np.stack([np.zeros(K), wave]), v=base.v, lap_times=base.lap_times)
-    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0))
     node = 20
     x = np.array([*(lib.centre[node] + wave[node] * lib.normal[node]), 0.0, 1.0, 0.0, 0.0])
     pl.reference(x, 1.0)
@@ -438,7 +438,7 @@ def test_start_hold_keeps_the_first_path_at_its_own_time_scaled_speeds():
         ref = pl.reference(x, 0.5)
     assert np.min(track.project(pl.xy)[1]) < 2e-4  # moved (held near the car, the new lap further on)
     np.testing.assert_allclose(ref.v, np.minimum(1.8, 2.0 * np.sqrt(0.5)), rtol=1e-9)  # the held part
-    free = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4))
+    free = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02, settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0))
     free.reference(x, 1.0)
     free.reference(x, 0.5)
     assert np.min(track.project(free.xy)[1]) < 2e-4  # without the hold it moves at once

@@ -97,7 +97,7 @@ class MPCSettings:
     q_terminal: float = setting(2000.0, "extra weight on the last position error ||p_H - ref_H||^2 "
                                 "[1/m^2]", check=non_negative)
     r_d: float = setting(5e-3, "weight of the duty-cycle increment (d_k - d_{k-1})^2 [-]", check=non_negative)
-    r_delta: float = setting(1.0, "weight of the steering increment (delta_k - delta_{k-1})^2 [1/rad^2]",
+    r_delta: float = setting(0.3, "weight of the steering increment (delta_k - delta_{k-1})^2 [1/rad^2]",
                              check=non_negative)
     r_delta_friction: float = setting(0.0, "exponent e of a friction-following steering-increment weight: r_delta "
                                       "x f^e with f = (Df + Dr) / (Df + Dr)_nominal of the model p predicted with, "

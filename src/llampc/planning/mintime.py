@@ -265,8 +265,10 @@ def _lap(track, s, zs, ws, dt, success, status, iters) -> MinTimeLap:
 # ---------------------------------------------------------------------------------------------
 # a library of laps over a friction grid
 # ---------------------------------------------------------------------------------------------
-MU_FACTORS = (1.0, 0.85, 0.7, 0.55, 0.4)
-"""Default friction grid of :func:`build_min_time_library`, as factors on the nominal ``Df, Dr``.
+MU_FACTORS = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4)
+"""Default friction grid of :func:`build_min_time_library`, as factors on the nominal ``Df, Dr``
+(steps of 0.1: on the 0.15-step grid 1.0 .. 0.4 the per-mu Oracle's constant x 0.6 laps were 8.784-8.788 s on
+ETHZ against 8.763-8.769 s with a lap at 0.6 itself, the cost of interpolating two laps' lines).
 Above the nominal friction the library holds the nominal lap (the trajectory is clamped at the
 grid's ends): along the nominal lap's path IPOPT reported the lap at x1.2 infeasible after 300-400
 iterations (a local failure: more grip cannot make a path infeasible), and racing an estimate

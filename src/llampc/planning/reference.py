@@ -58,7 +58,7 @@ class PlannerSettings:
     launch_accel: float = setting(0.0, "cap the reference speed ahead of the car by sqrt(vx^2 + 2 a ds), the "
                                   "speed reachable from the car's own with acceleration a [m/s^2] (a standing "
                                   "start, a slow car after a spin); 0: off", check=non_negative)
-    path: str = setting("fixed", "min-time: 'fixed' (one path, the nominal friction's lap; the other laps are the "
+    path: str = setting("per-mu", "min-time: 'fixed' (one path, the nominal friction's lap; the other laps are the "
                         "fastest along it) or 'per-mu' (each friction's own lap, interpolated)",
                         check=one_of("fixed", "per-mu"))
     mu_factors: tuple[float, ...] = setting(MU_FACTORS, "min-time: the friction grid, factors "
@@ -74,7 +74,7 @@ class PlannerSettings:
                                      "friction (the nominal one) from the path's; the speeds follow every "
                                      "change; with path_lock > 0",
                                      check=in_range(0.0, 1.0))
-    path_start_hold: float = setting(0.0, "per-mu min-time path: the path stays the first one for this time [s] "
+    path_start_hold: float = setting(1.0, "per-mu min-time path: the path stays the first one for this time [s] "
                                      "from the start (a friction estimate's start-up transient does not move "
                                      "it), driven at most at its own lap's speeds time-scaled to the estimate, "
                                      "x sqrt(mu / mu_path); 0: off; with path_lock > 0", check=non_negative)
