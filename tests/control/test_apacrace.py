@@ -143,3 +143,17 @@ def test_settings_tables():
     assert ctrl.learner.n_p == 26 and ctrl.nmpc_elm.n_p == 26
     assert ctrl.learner.settings.seed == 3 and ctrl.learner.settings.window == 100
     assert ctrl.collect_mu == 0.6  # default
+
+
+def test_steering_increment_weight_is_the_baselines_own_unless_asked():
+    """Both NMPCs race with ``[apacrace] r_delta`` (1, the weight the baseline was measured with),
+    not ``[mpc] r_delta``, unless it is -1; other values below 0 are rejected."""
+    s = SimpleNamespace(seed=0, dt=DT)
+    mpc = MPCSettings(horizon=5, r_delta=0.3)
+    own = build_apacrace(s, {}, CirclePlanner(), mpc)
+    assert own.nmpc_kinematic.settings.r_delta == own.nmpc_elm.settings.r_delta == 1.0
+    shared = build_apacrace(s, {"apacrace": {"r_delta": -1}}, CirclePlanner(), mpc)
+    assert shared.nmpc_kinematic.settings.r_delta == shared.nmpc_elm.settings.r_delta == 0.3
+    assert shared.nmpc_elm.settings.horizon == 5
+    with pytest.raises(ConfigError, match="r_delta"):
+        build_apacrace(s, {"apacrace": {"r_delta": -0.5}}, CirclePlanner(), mpc)

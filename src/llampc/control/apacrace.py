@@ -45,6 +45,11 @@ Where this baseline differs from the APACRace paper / reference code, and why
    ``mu = 1`` are near the limit). We use 0.6, chosen by a study of the collection ``mu`` on
    ETHZ (see benchmarks/README.md, "APACRace"); ``collect_mu`` (the reported ``mu_est`` is what
    the planner gets); ``collect_mu = 1`` restores the paper's setting.
+9. *Steering-increment weight*: the baseline's two NMPCs keep the weight it was measured with,
+   ``[apacrace] r_delta = 1`` (the other controllers race with ``[mpc] r_delta = 0.3``, tuned for
+   the dynamic model in slow low-grip hairpins; with it this baseline spun on ETHZ exp. 1, see
+   benchmarks/README.md, "Per-mu paths and r_delta 0.3 as the defaults"); ``r_delta = -1`` takes
+   ``[mpc] r_delta``.
 
 Diagnostics: ``model_index`` is -1 in the collection phase and 0 with the ELM model; timings
 ``bank`` = ELM update, ``window`` = parameter vector and mu estimate.
@@ -52,6 +57,7 @@ Diagnostics: ``model_index`` is -1 in the collection phase and 0 with the ELM mo
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -76,6 +82,9 @@ class APACRaceSettings:
                             "controllers' NMPC)", check=positive)
     collect_mu: float = setting(0.6, "mu given to the planner during the collection phase (paper: "
                                 "1.0; see the module docstring)", check=in_range(0.0, 5.0, lo_open=True))
+    r_delta: float = setting(1.0, "steering-increment weight of both NMPCs [1/rad^2], in place of [mpc] "
+                             "r_delta (-1: [mpc]'s; see the module docstring, difference 9)",
+                             check=lambda v: None if v >= 0 or v == -1 else "must be >= 0 or -1")
 
     def __post_init__(self):
         validate(self)
@@ -166,6 +175,8 @@ def build_apacrace(settings, tables, planner, mpc_settings, params: VehicleParam
     table["elm"] = elm_table
     a = from_mapping(APACRaceSettings, table, where="[apacrace]")
     learner = OnlineELM(a.elm, params)
+    if a.r_delta >= 0:
+        mpc_settings = dataclasses.replace(mpc_settings, r_delta=a.r_delta)
     kin = NMPC(mpc_settings, PredictionModel.from_structure("kinematic", params.fixed, a.substeps), limits)
     elm = NMPC(mpc_settings, elm_prediction_model(learner, a.substeps), limits)
     return APACRaceController(kin, elm, planner, learner, params.theta, a.collect_mu)
