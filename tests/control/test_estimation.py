@@ -124,6 +124,27 @@ def test_noisy_races_get_the_nmpc_rear_slip_bound_unless_the_mpc_table_sets_one(
     assert noisy_mpc_tables({}, EstimatorSettings(rear_slip_max=0.0), "lla") == {}
 
 
+def test_noisy_races_race_the_fixed_path_unless_the_planner_table_sets_one():
+    from llampc.control.estimation import noisy_planner_tables
+
+    est = EstimatorSettings()
+    assert noisy_planner_tables({}, est) == {"planner": {"path": "fixed"}}
+    assert noisy_planner_tables({"planner": {"allowance": 0.02}}, est) == {
+        "planner": {"allowance": 0.02, "path": "fixed"}}
+    tables = {"planner": {"path": "per-mu"}}
+    assert noisy_planner_tables(tables, est) is tables                      # the user's value stays
+    assert noisy_planner_tables({}, EstimatorSettings(path="per-mu")) == {"planner": {"path": "per-mu"}}
+    with pytest.raises(ConfigError, match="path"):
+        EstimatorSettings(path="fast")
+    # at constant low grip the two paths differ: the noisy race drives the fixed one
+    s = dataclasses.replace(FAST, state_noise=NOISE, max_time=2.0)
+    low = {"scenario": {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03}}
+    auto = run_race(s, low)
+    fixed, per_mu = (run_race(s, {**low, "planner": {"path": p}}) for p in ("fixed", "per-mu"))
+    np.testing.assert_array_equal(auto.trace["x"], fixed.trace["x"])
+    assert np.max(np.abs(auto.trace["x"] - per_mu.trace["x"])) > 1e-3
+
+
 def test_no_noise_no_estimator():
     s = dataclasses.replace(FAST, max_time=0.6)
     a, b = run_race(s), run_race(s, {"estimator": {"mode": "off", "model": "kinematic"}})

@@ -104,6 +104,11 @@ class EstimatorSettings:
                                             "now but not plan a spin (benchmarks/README.md, 'Measurement noise on "
                                             "ETHZMobil: a bound on the plan's end'); 1 = every stage",
                                         check=integer(1))
+    path: str = setting("fixed", "with the estimator running: the min-time reference's [planner] path unless "
+                        "the [planner] table sets one; 'fixed' (the nominal lap's path at every friction) because "
+                        "under noise the per-mu paths' low-grip lines cost the filtered Oracle more than the "
+                        "noise does (benchmarks/README.md, 'Per-mu paths and r_delta 0.3 as the defaults'); "
+                        "'per-mu': the noise-free default", check=one_of("fixed", "per-mu"))
 
     def __post_init__(self):
         validate(self)
@@ -277,6 +282,16 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
     mpc["rear_slip_max"] = settings.rear_slip_max
     mpc.setdefault("stability_from_stage", settings.rear_slip_from_stage)
     return dict(tables, mpc=mpc)
+
+
+def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
+    """The settings tables of a race with the estimator running: ``[planner] path`` from ``settings``
+    unless the ``[planner]`` table sets it. Noise-free races never come here: they are unchanged."""
+    planner = dict(tables.get("planner", {}))
+    if "path" in planner:
+        return tables
+    planner["path"] = settings.path
+    return dict(tables, planner=planner)
 
 
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:

@@ -546,6 +546,7 @@ def _build_race(settings: RaceSettings, tables: dict, track, progress: bool = Fa
                                                         where="[estimator]"), settings.state_noise, settings.dt)
     if estimator is not None:  # noisy races only
         tables = estimation.noisy_mpc_tables(tables, estimator.settings, settings.controller)
+        tables = estimation.noisy_planner_tables(tables, estimator.settings)
     psettings = planner_settings(settings, tables)
     raceline, library = _plan(settings, tables, track, vehicle, progress)
     controller = build_controller(settings, tables, track, raceline, library, vehicle=vehicle)
