@@ -39,17 +39,21 @@ LOW_GRIP = {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03, 
 """Constant Df, Dr x 0.6 from the second step on (as ``mintime_grid.LOW_GRIP``)."""
 
 
-def race(track: str, scenario: str, controller: str, seed: int, planner: dict, extra: dict | None = None) -> dict:
-    """One 3-lap race; its summary with the wall time and the friction estimate's error."""
+def race(track: str, scenario: str, controller: str, seed: int, planner: dict, extra: dict | None = None,
+         fields: dict | None = None, trace_to: str | None = None) -> dict:
+    """One 3-lap race; its summary with the wall time and the friction estimate's error. ``fields``:
+    further :class:`RaceSettings` fields (e.g. ``gamma``); ``trace_to``: save the trace there (``.npz``)."""
     path = str(shared_dir() / "tracks" / f"{track}.csv") if track in ("ethz", "ethzmobil") else track
     kw = {} if scenario == "default" else {"scenario": "constant" if scenario == "grip-0.6" else scenario}
-    s = RaceSettings(track=path, controller=controller, laps=3, seed=seed, **kw)
+    s = RaceSettings(track=path, controller=controller, laps=3, seed=seed, **kw, **(fields or {}))
     tables = {**(extra or {}), "planner": dict(planner)}
     if scenario == "grip-0.6":
         tables["scenario"] = LOW_GRIP
     t0 = time.perf_counter()
     result = run_race(s, tables)
     summary, tr = result.summary, result.trace
+    if trace_to:
+        np.savez_compressed(trace_to, **{k: np.asarray(v) for k, v in tr.items()})
     late = np.asarray(tr["t"]) >= 2.0
     err = (np.asarray(tr["mu_est"]) - np.asarray(tr["mu_true"]))[late]
     return {"wall_s": time.perf_counter() - t0, **{k: summary[k] for k in
@@ -69,14 +73,19 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", nargs="+", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--tables", default="{}", help="JSON: further tables of every race (not [planner])")
+    ap.add_argument("--settings", default="{}", help="JSON: further RaceSettings fields (e.g. gamma, model_top_k)")
+    ap.add_argument("--traces", default="", help="folder: save each race's trace there as an .npz")
     args = ap.parse_args(argv)
     planner = CONFIGS[args.cfg] if args.cfg in CONFIGS else json.loads(args.cfg)
     extra = json.loads(args.tables)
+    fields = json.loads(args.settings)
     for cell in args.cells:
         track, scenario, controller, seeds = cell.split(":")
         for seed in _seeds(seeds):
-            row = {"cfg": args.cfg, "tables": extra, "track": track, "scenario": scenario, "controller": controller,
-                   "seed": seed, **race(track, scenario, controller, seed, planner, extra)}
+            trace_to = (f"{args.traces}/{track}-{scenario}-{controller}-s{seed}.npz" if args.traces else None)
+            row = {"cfg": args.cfg, "tables": extra, "settings": fields, "track": track, "scenario": scenario,
+                   "controller": controller, "seed": seed,
+                   **race(track, scenario, controller, seed, planner, extra, fields, trace_to)}
             print(json.dumps(row), flush=True)
             with open(args.out, "a") as f:
                 f.write(json.dumps(row) + "\n")

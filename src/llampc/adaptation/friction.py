@@ -50,9 +50,13 @@ class FrictionEstimator:
     K : number of best models averaged for ``mu_bar`` (used by :meth:`update_from`).
     mean : how they are averaged (:func:`top_k_mu`): ``"arithmetic"``, ``"geometric"``, or None (the
         default): the look-back's ``settings.mu_mean``.
+    warmup : smooth the ``n``-th raw estimate with ``max(gamma, 1 / n)`` (the plain mean of the first
+        ones, then the exponential smoothing), so that a slow ``gamma`` does not hold ``mu0`` for long
+        (``[lookback] mu_warmup``); False: ``gamma`` from the first one on (the paper's).
     """
 
-    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1, mean: str | None = None):
+    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1, mean: str | None = None,
+                 warmup: bool = False):
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise LlampcInputError(f"FrictionEstimator gamma must be in (0, 1], got {gamma!r}")
         if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
@@ -60,7 +64,10 @@ class FrictionEstimator:
         check_value("FrictionEstimator K", K, integer(1))
         if mean is not None:
             check_value("FrictionEstimator mean", mean, one_of(*MU_MEANS))
+        if not isinstance(warmup, (bool, np.bool_)):
+            raise LlampcInputError(f"FrictionEstimator warmup must be true or false, got {warmup!r}")
         self.mean = mean
+        self.warmup = bool(warmup)
         self.gamma = float(gamma)
         self.mu0 = float(mu0)
         self.K = int(K)
@@ -75,13 +82,17 @@ class FrictionEstimator:
         self.mu_std = float("nan")
         """Standard deviation of ``mu`` over the ``K`` best models at the last :meth:`update_from` (0 for
         ``K = 1``; NaN before the first selection)."""
+        self.n_updates = 0
+        """Raw estimates smoothed in since the last reset."""
 
     def update(self, mu_bar: float | None) -> float:
         """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``)."""
         if mu_bar is None or not math.isfinite(mu_bar):
             return self.mu
         self.mu_bar = float(mu_bar)
-        self.mu = self.gamma * self.mu_bar + (1.0 - self.gamma) * self.mu
+        self.n_updates += 1
+        g = max(self.gamma, 1.0 / self.n_updates) if self.warmup else self.gamma
+        self.mu = g * self.mu_bar + (1.0 - g) * self.mu
         return self.mu
 
     def update_from(self, lookback) -> float:

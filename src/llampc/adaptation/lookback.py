@@ -123,6 +123,9 @@ model mean)")."""
 MU_MEANS = MODEL_MEANS
 """How the friction estimate averages the ``K`` best models' friction (``[lookback] mu_mean``)."""
 
+MODEL_FRICTIONS = ("window", "estimate")
+"""Where the friction of LLA-MPC's MPC model comes from (``[lookback] model_friction``)."""
+
 DEFAULT_MU_MEAN = "geometric"
 """The friction estimate's average of the best models: the peaks ``Df, Dr`` in log, as
 :data:`DEFAULT_MODEL_MEAN` does, so the estimate is the friction of the MPC's model (see
@@ -149,6 +152,10 @@ def _mu_gate(v):
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         return "must be three finite numbers [turn, brake, throttle]"
     return None if a[0] >= 0 and a[1] < a[2] else "needs turn >= 0 and brake < throttle"
+
+
+def _boolean(v):
+    return None if isinstance(v, (bool, np.bool_)) else "must be true or false"
 
 
 def _bool_or_auto(v):
@@ -212,6 +219,13 @@ class LookBackSettings:
     mu_gate: tuple[float, ...] = setting(DEFAULT_MU_GATE, "family friction estimate: the samples it uses, "
                                          "[turn, brake, throttle]: |vx omega| above turn x mu g and the window's "
                                          "drive commands all in (brake, throttle)", check=_mu_gate)
+    mu_warmup: bool = setting(False, "friction estimate of LLA-MPC: smooth with max(gamma, 1/n) on its n-th raw "
+                              "estimate (the plain mean of the first ones) instead of gamma from the first on, so "
+                              "that a slow gamma does not hold the initial mu0 for long", check=_boolean)
+    model_friction: str = setting("window", "the MPC's model of LLA-MPC: 'window' (the best models' mean theta as "
+                                  "it is) or 'estimate' (its Df, Dr scaled so that its friction is the friction "
+                                  "estimate the planner gets: smoothed, after the drop detector)",
+                                  check=one_of(*MODEL_FRICTIONS))
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
@@ -232,7 +246,7 @@ class LookBack:
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
     drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
-    mu_memory, mu_gate : the fields of
+    mu_memory, mu_gate, mu_warmup, model_friction : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -242,7 +256,8 @@ class LookBack:
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
         :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`,
         ``mu_mean`` the one of the friction estimate and the drop detector (read by them).
-        The ``mu_*`` settings are read by the controller's factory
+        ``mu_warmup`` and ``model_friction`` are read by the controller and its factory. The other
+        ``mu_*`` settings are read by the controller's factory
         (:class:`~llampc.adaptation.friction.FamilyFrictionEstimator`; :attr:`last_sample`).
     """
 
@@ -254,7 +269,8 @@ class LookBack:
                  drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
                  drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
                  drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
-                 mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate):
+                 mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate,
+                 mu_warmup: bool = _DEFAULTS.mu_warmup, model_friction: str = _DEFAULTS.model_friction):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
@@ -262,7 +278,8 @@ class LookBack:
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
                              drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
                              drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
-                             mu_memory=mu_memory, mu_gate=mu_gate)
+                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup,
+                             model_friction=model_friction)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank

@@ -274,6 +274,7 @@ class LLAController(MPCController):
         if getattr(rs, "peak_drop", "noisy") == "always":
             self._add_peak_drop()
         self.nominal_theta = nominal.theta
+        self._model_estimate = getattr(getattr(lookback, "settings", None), "model_friction", "window") == "estimate"
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -383,6 +384,8 @@ class LLAController(MPCController):
         family = getattr(self.estimator, "model_theta", None)  # FamilyFrictionEstimator: its model
         if family is not None and best is not None:
             theta = family
+        elif best is not None and self._model_estimate and self._trusted_or_bank():
+            theta = self._with_friction(theta, mu)
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
@@ -424,6 +427,20 @@ class LLAController(MPCController):
         if self._peak_model and self.peak_drop is not None and self.peak_drop.active:
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
+
+    def _trusted_or_bank(self) -> bool:
+        """Whether the MPC's model is the bank's (not the refiner's nominal start model)."""
+        return self.refiner is None or not self._start_nominal or self._trusted
+
+    def _with_friction(self, theta, mu: float):
+        """``theta`` with ``Df, Dr`` scaled so that its friction is ``mu`` (``[lookback] model_friction =
+        "estimate"``: the MPC predicts with the friction the planner plans with)."""
+        mu_theta = float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
+        if not (math.isfinite(mu) and mu > 0 and mu_theta > 0):
+            return theta
+        theta = np.array(theta, float)
+        theta[[4, 5]] *= mu / mu_theta
+        return theta
 
     def _scaled_to(self, theta, mu: float):
         """``theta`` with ``Df, Dr`` scaled down so that its friction is ``mu`` (``[refine] peak_model``:

@@ -91,7 +91,8 @@ def friction_estimator(settings, lookback, nominal):
 
     if lookback.settings.mu_family != "off":
         return FamilyFrictionEstimator.from_lookback(lookback, nominal)
-    return FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size))
+    return FrictionEstimator(gamma=settings.gamma, mu0=1.0, K=min(settings.mu_top_k, settings.bank_size),
+                             warmup=lookback.settings.mu_warmup)
 
 
 def build_controller(settings, tables, track, raceline, library, vehicle=None):
