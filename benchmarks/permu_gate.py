@@ -8,7 +8,8 @@ A cell is ``track:scenario:controller:seeds`` (seeds ``a-b`` or ``a``); the trac
 one of the paper's (ethz, ethzmobil, read from the shared folder); ``grip-0.6`` is constant Df, Dr x 0.6
 as in ``mintime_grid.py``; ``default`` is the track's default scenario. ``--tables``: further tables of
 the races (e.g. ``[lookback]``). Each row also has the friction estimate's mean error and mean absolute
-error from 2 s on (``mu_bias``, ``mu_abs_err``; LLA-MPC).
+error from 2 s on (``mu_bias``, ``mu_abs_err``; LLA-MPC) and, after a friction change, the mean absolute
+error from 0.5 s after its end on (``mu_abs_err_drop``, the drop response; :func:`change_end`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import time
 
 import numpy as np
 
+from llampc.experiments.metrics import change_end
 from llampc.experiments.runner import RaceSettings, run_race
 from llampc.tracks import shared_dir
 
@@ -54,12 +56,16 @@ def race(track: str, scenario: str, controller: str, seed: int, planner: dict, e
     summary, tr = result.summary, result.trace
     if trace_to:
         np.savez_compressed(trace_to, **{k: np.asarray(v) for k, v in tr.items()})
-    late = np.asarray(tr["t"]) >= 2.0
-    err = (np.asarray(tr["mu_est"]) - np.asarray(tr["mu_true"]))[late]
+    t, mu_true = np.asarray(tr["t"]), np.asarray(tr["mu_true"])
+    late = t >= 2.0
+    err = (np.asarray(tr["mu_est"]) - mu_true)[late]
+    end = change_end(t, mu_true) if t.size > 1 else None
+    after = (t >= end + 0.5)[late] if end is not None and end > 0.1 else None  # not grip-0.6's step at t = 0
     return {"wall_s": time.perf_counter() - t0, **{k: summary[k] for k in
             ("lap_times_s", "violation_time_s", "end_reason", "scenario")},
             "mu_bias": float(err.mean()) if err.size else None,
-            "mu_abs_err": float(np.abs(err).mean()) if err.size else None}
+            "mu_abs_err": float(np.abs(err).mean()) if err.size else None,
+            "mu_abs_err_drop": float(np.abs(err[after]).mean()) if after is not None and after.any() else None}
 
 
 def _seeds(text: str) -> list[int]:

@@ -85,26 +85,29 @@ class FrictionEstimator:
         self.n_updates = 0
         """Raw estimates smoothed in since the last reset."""
 
-    def update(self, mu_bar: float | None) -> float:
-        """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``)."""
+    def update(self, mu_bar: float | None, gamma: float | None = None) -> float:
+        """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``);
+        ``gamma``: this step's smoothing factor instead of :attr:`gamma` (None: :attr:`gamma`)."""
         if mu_bar is None or not math.isfinite(mu_bar):
             return self.mu
         self.mu_bar = float(mu_bar)
         self.n_updates += 1
-        g = max(self.gamma, 1.0 / self.n_updates) if self.warmup else self.gamma
+        g = self.gamma if gamma is None else float(gamma)
+        g = max(g, 1.0 / self.n_updates) if self.warmup else g
         self.mu = g * self.mu_bar + (1.0 - g) * self.mu
         return self.mu
 
-    def update_from(self, lookback) -> float:
+    def update_from(self, lookback, gamma: float | None = None) -> float:
         """One step from a :class:`~llampc.adaptation.LookBack`: the friction of its ``K`` best models
-        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean)."""
+        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean), smoothed with
+        ``gamma`` (None: :attr:`gamma`)."""
         self.mu_std = float("nan")
         if not lookback.ready:
             return self.update(None)
         if self.K == 1:  # the mean of one value is that value
             best = lookback.best
             self.mu_std = float("nan") if best is None else 0.0
-            return self.update(None if best is None else float(lookback.bank.mu[best]))
+            return self.update(None if best is None else float(lookback.bank.mu[best]), gamma)
         idx = lookback.best_k(self.K)
         if idx.size == 0:
             return self.update(None)
@@ -112,13 +115,13 @@ class FrictionEstimator:
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
         how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", DEFAULT_MU_MEAN)
-        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how))
+        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how), gamma)
 
 
 class _HeldDetection:
     """What a drop test does on a detection: hold the estimate at the lowest conservative value seen,
     for ``hold`` steps after the last detection (the fields ``hold``, ``detections``, ``active``,
-    ``_left`` and ``_mu_hold`` are the test's)."""
+    ``_left``, ``_mu_hold``, ``since_detection`` and ``_counted`` are the test's)."""
 
     def _detect(self, mu_hold: float) -> None:
         """A detection with the conservative estimate ``mu_hold``."""
@@ -130,6 +133,10 @@ class _HeldDetection:
 
     def _held(self, estimator: FrictionEstimator) -> float:
         """While a detection is held, ``estimator.mu`` at the held estimate; returns ``estimator.mu``."""
+        if self.detections != self._counted:
+            self._counted, self.since_detection = self.detections, 0
+        else:
+            self.since_detection += 1
         self.active = self._left > 0
         if self.active:
             self._left -= 1
@@ -232,6 +239,9 @@ class DropDetector(_HeldDetection):
         """The short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._left = 0
         self._mu_hold = math.inf
+        self.since_detection = math.inf
+        """Updates since the last one with a detection (inf: none since the reset)."""
+        self._counted = 0
         self._ms: float | None = None  # running mean square of the gap
         self._seen = 0  # gaps seen
         self.noisy = False
@@ -369,6 +379,7 @@ class PeakDropTest(_HeldDetection):
         self.active = False
         """Whether a detection is being held."""
         self._left, self._mu_hold = 0, math.inf
+        self.since_detection, self._counted = math.inf, 0
 
     def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
         """One step after ``estimator.update(mu_fit)``: test the fit's last samples, and while a

@@ -274,7 +274,10 @@ class LLAController(MPCController):
         if getattr(rs, "peak_drop", "noisy") == "always":
             self._add_peak_drop()
         self.nominal_theta = nominal.theta
-        self._model_estimate = getattr(getattr(lookback, "settings", None), "model_friction", "window") == "estimate"
+        ls = getattr(lookback, "settings", None)
+        self._model_estimate = getattr(ls, "model_friction", "window") == "estimate"
+        self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
+        self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -369,7 +372,9 @@ class LLAController(MPCController):
         if self.refiner is not None and self._start_nominal and not self._trusted:
             mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
-            mu = self.estimator.update_from(self.lookback)
+            fast = self._drop_gamma()
+            mu = (self.estimator.update_from(self.lookback) if fast is None
+                  else self.estimator.update_from(self.lookback, fast))
             diag.mu_std = self.estimator.mu_std
             if self.drop is not None:
                 mu = self.drop.update(self.lookback, self.estimator)
@@ -427,6 +432,13 @@ class LLAController(MPCController):
         if self._peak_model and self.peak_drop is not None and self.peak_drop.active:
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
+
+    def _drop_gamma(self) -> float | None:
+        """This step's smoothing factor of the estimate when it follows a detected drop (``[lookback]
+        mu_gamma_drop``, for ``drop_hold + W`` steps after the detector's last detection), else None."""
+        if not self._gamma_drop or self.drop is None or not self.drop.since_detection < self._fast_steps:
+            return None
+        return self._gamma_drop
 
     def _trusted_or_bank(self) -> bool:
         """Whether the MPC's model is the bank's (not the refiner's nominal start model)."""
