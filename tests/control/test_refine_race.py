@@ -89,3 +89,18 @@ def test_the_fit_peak_drop_test_follows_a_noise_free_drop_sooner():
         err[mode], est[mode] = np.abs(me - mt)[k0:k0 + 20].mean(), me[:k0]
     np.testing.assert_array_equal(est["always"], est["noisy"])
     assert err["always"] < 0.85 * err["noisy"]
+
+
+def test_the_banks_drop_detector_on_the_fit_follows_a_sudden_drop_sooner():
+    """``[refine] bank_drop = true``: the look-back's drop detector also holds the refined estimate, so
+    a sudden drop moves it sooner than the fit's own tests; before the drop nothing changes."""
+    s = RaceSettings(track="oval", controller="lla", scenario="sudden", laps=2, bank_size=20000, seed=0)
+    err, est = {}, {}
+    for on in (True, False):
+        tr = run_race(s, {"refine": {"enabled": True, "start_model": "bank", "bank_drop": on}}).trace
+        mt, me = np.asarray(tr["mu_true"]), np.asarray(tr["mu_est"])
+        k0 = int(np.argmax(mt < mt[0] - 1e-9))  # the drop starts
+        assert k0 > 100
+        err[on], est[on] = np.abs(me - mt)[k0:k0 + 20].mean(), me[:k0]
+    np.testing.assert_array_equal(est[True], est[False])
+    assert err[True] < 0.85 * err[False]

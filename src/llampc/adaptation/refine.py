@@ -96,6 +96,10 @@ class RefineSettings:
                                        "under noise: benchmarks/README.md, 'The drop response under noise'), "
                                        "'noisy' (only in races with observation noise) or 'always'",
                             check=one_of("noisy", "always", "never"))
+    bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
+                                     "of the bank) also runs on the refined estimate: a detection holds the planner's "
+                                     "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",
+                              check=lambda v: None if isinstance(v, bool) else "must be true or false")
     lm_every: int = setting(3, "fit: while the estimate is trusted, take the Levenberg-Marquardt step on every "
                                "this many samples only (the others only check for a friction change and for the "
                                "bank's selection, no Jacobian); 1: every sample", check=integer(1, 1000))

@@ -262,6 +262,7 @@ class LLAController(MPCController):
         self._theta_trusted = None  # the refiner's last trusted model ([refine] untrusted = "hold")
         self._peak_refit = getattr(rs, "peak_refit", "never") == "always"  # "noisy": set in expect_noise
         self._peak_model = getattr(rs, "peak_model", "never") == "always"
+        self._bank_drop = bool(getattr(rs, "bank_drop", False))
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -416,6 +417,9 @@ class LLAController(MPCController):
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok and not held else None)
+        bank_drop = self._bank_drop and self.drop is not None
+        if bank_drop:  # the bank's short window catches a sudden drop before the fit does
+            mu = self.drop.update(self.lookback, self.estimator)
         if ok and self.peak_drop is not None:  # also while held: a drop is still caught
             seen = self.peak_drop.detections
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
@@ -429,7 +433,8 @@ class LLAController(MPCController):
         if ok and not held:
             self._theta_trusted = post.theta
         theta = self._theta_trusted if held else (post.theta if ok else self.nominal_theta)
-        if self._peak_model and self.peak_drop is not None and self.peak_drop.active:
+        if ((self._peak_model and self.peak_drop is not None and self.peak_drop.active)
+                or (bank_drop and self.drop.active)):
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
 
