@@ -121,3 +121,12 @@ def test_model_friction_estimate_gives_the_mpc_the_planners_friction():
         np.testing.assert_allclose(th[4] / th_w[4], th[5] / th_w[5], rtol=1e-12)  # both peaks, one factor
         np.testing.assert_array_equal(np.delete(th, [4, 5]), np.delete(th_w, [4, 5]))  # the shape stays
     assert any(abs(thetas[k][4] - thetas_w[k][4]) > 1e-6 for k in ready)  # smoothed: not the window's own
+
+
+def test_mu_gamma_sets_the_banks_smoothing_not_the_estimators():
+    _, mus, _, ctrl = _controller_race(lambda t: 0.7, 30, 0.05, mu_gamma=1.0)  # the race's gamma 0.05
+    assert ctrl.estimator.gamma == 0.05 and ctrl.estimator.mu == ctrl.estimator.mu_bar  # the raw estimate
+    _, same, _, _ = _controller_race(lambda t: 0.7, 30, 1.0)  # the race's gamma 1.0, no mu_gamma
+    np.testing.assert_array_equal(mus, same)
+    _, slow, _, _ = _controller_race(lambda t: 0.7, 30, 0.05)
+    assert np.max(np.abs(slow[15:] - mus[15:])) > 1e-3

@@ -222,6 +222,9 @@ class LookBackSettings:
     mu_warmup: bool = setting(False, "friction estimate of LLA-MPC: smooth with max(gamma, 1/n) on its n-th raw "
                               "estimate (the plain mean of the first ones) instead of gamma from the first on, so "
                               "that a slow gamma does not hold the initial mu0 for long", check=_boolean)
+    mu_gamma: float = setting(0.0, "friction estimate of LLA-MPC from the bank's best models (not the fit's of "
+                              "[refine]): its smoothing factor (0: the race's gamma, as the fit's)",
+                              check=in_range(0.0, 1.0))
     mu_gamma_drop: float = setting(0.0, "friction estimate of LLA-MPC: its smoothing factor from a detection of the "
                                    "friction-drop detector to drop_hold + window steps after the last one (0: the "
                                    "race's gamma throughout): a slow gamma still follows a detected drop fast",
@@ -250,7 +253,7 @@ class LookBack:
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
     drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
-    mu_memory, mu_gate, mu_warmup, mu_gamma_drop, model_friction : the fields of
+    mu_memory, mu_gate, mu_warmup, mu_gamma, mu_gamma_drop, model_friction : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -260,7 +263,8 @@ class LookBack:
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
         :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`,
         ``mu_mean`` the one of the friction estimate and the drop detector (read by them).
-        ``mu_warmup``, ``mu_gamma_drop`` and ``model_friction`` are read by the controller and its factory. The other
+        ``mu_warmup``, ``mu_gamma``, ``mu_gamma_drop`` and ``model_friction`` are read by the controller
+        and its factory. The other
         ``mu_*`` settings are read by the controller's factory
         (:class:`~llampc.adaptation.friction.FamilyFrictionEstimator`; :attr:`last_sample`).
     """
@@ -274,7 +278,7 @@ class LookBack:
                  drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
                  drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
                  mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate,
-                 mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction):
+                 mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma: float = _DEFAULTS.mu_gamma, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
@@ -282,7 +286,7 @@ class LookBack:
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
                              drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
                              drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
-                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction)
+                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma=mu_gamma, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank

@@ -278,6 +278,7 @@ class LLAController(MPCController):
         ls = getattr(lookback, "settings", None)
         self._model_estimate = getattr(ls, "model_friction", "window") == "estimate"
         self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
+        self._gamma_bank = float(getattr(ls, "mu_gamma", 0.0)) or None  # [lookback] mu_gamma; None: the estimator's
         self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
@@ -373,9 +374,9 @@ class LLAController(MPCController):
         if self.refiner is not None and self._start_nominal and not self._trusted:
             mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
-            fast = self._drop_gamma()
-            mu = (self.estimator.update_from(self.lookback) if fast is None
-                  else self.estimator.update_from(self.lookback, fast))
+            g = self._drop_gamma()
+            g = self._gamma_bank if g is None else g
+            mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
             diag.mu_std = self.estimator.mu_std
             if self.drop is not None:
                 mu = self.drop.update(self.lookback, self.estimator)
