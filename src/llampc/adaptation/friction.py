@@ -50,9 +50,13 @@ class FrictionEstimator:
     K : number of best models averaged for ``mu_bar`` (used by :meth:`update_from`).
     mean : how they are averaged (:func:`top_k_mu`): ``"arithmetic"``, ``"geometric"``, or None (the
         default): the look-back's ``settings.mu_mean``.
+    warmup : smooth the ``n``-th raw estimate with ``max(gamma, 1 / n)`` (the plain mean of the first
+        ones, then the exponential smoothing), so that a slow ``gamma`` does not hold ``mu0`` for long
+        (``[lookback] mu_warmup``); False: ``gamma`` from the first one on (the paper's).
     """
 
-    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1, mean: str | None = None):
+    def __init__(self, gamma: float = DEFAULT_GAMMA, mu0: float = 1.0, K: int = 1, mean: str | None = None,
+                 warmup: bool = False):
         if not (isinstance(gamma, (int, float)) and 0.0 < gamma <= 1.0):
             raise LlampcInputError(f"FrictionEstimator gamma must be in (0, 1], got {gamma!r}")
         if not (isinstance(mu0, (int, float)) and math.isfinite(mu0) and mu0 > 0):
@@ -60,7 +64,10 @@ class FrictionEstimator:
         check_value("FrictionEstimator K", K, integer(1))
         if mean is not None:
             check_value("FrictionEstimator mean", mean, one_of(*MU_MEANS))
+        if not isinstance(warmup, (bool, np.bool_)):
+            raise LlampcInputError(f"FrictionEstimator warmup must be true or false, got {warmup!r}")
         self.mean = mean
+        self.warmup = bool(warmup)
         self.gamma = float(gamma)
         self.mu0 = float(mu0)
         self.K = int(K)
@@ -75,25 +82,32 @@ class FrictionEstimator:
         self.mu_std = float("nan")
         """Standard deviation of ``mu`` over the ``K`` best models at the last :meth:`update_from` (0 for
         ``K = 1``; NaN before the first selection)."""
+        self.n_updates = 0
+        """Raw estimates smoothed in since the last reset."""
 
-    def update(self, mu_bar: float | None) -> float:
-        """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``)."""
+    def update(self, mu_bar: float | None, gamma: float | None = None) -> float:
+        """One smoothing step with the raw estimate ``mu_bar`` (None, NaN: no selection, keep ``mu``);
+        ``gamma``: this step's smoothing factor instead of :attr:`gamma` (None: :attr:`gamma`)."""
         if mu_bar is None or not math.isfinite(mu_bar):
             return self.mu
         self.mu_bar = float(mu_bar)
-        self.mu = self.gamma * self.mu_bar + (1.0 - self.gamma) * self.mu
+        self.n_updates += 1
+        g = self.gamma if gamma is None else float(gamma)
+        g = max(g, 1.0 / self.n_updates) if self.warmup else g
+        self.mu = g * self.mu_bar + (1.0 - g) * self.mu
         return self.mu
 
-    def update_from(self, lookback) -> float:
+    def update_from(self, lookback, gamma: float | None = None) -> float:
         """One step from a :class:`~llampc.adaptation.LookBack`: the friction of its ``K`` best models
-        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean)."""
+        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean), smoothed with
+        ``gamma`` (None: :attr:`gamma`)."""
         self.mu_std = float("nan")
         if not lookback.ready:
             return self.update(None)
         if self.K == 1:  # the mean of one value is that value
             best = lookback.best
             self.mu_std = float("nan") if best is None else 0.0
-            return self.update(None if best is None else float(lookback.bank.mu[best]))
+            return self.update(None if best is None else float(lookback.bank.mu[best]), gamma)
         idx = lookback.best_k(self.K)
         if idx.size == 0:
             return self.update(None)
@@ -101,13 +115,13 @@ class FrictionEstimator:
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
         how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", DEFAULT_MU_MEAN)
-        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how))
+        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how), gamma)
 
 
 class _HeldDetection:
     """What a drop test does on a detection: hold the estimate at the lowest conservative value seen,
     for ``hold`` steps after the last detection (the fields ``hold``, ``detections``, ``active``,
-    ``_left`` and ``_mu_hold`` are the test's)."""
+    ``_left``, ``_mu_hold``, ``since_detection`` and ``_counted`` are the test's)."""
 
     def _detect(self, mu_hold: float) -> None:
         """A detection with the conservative estimate ``mu_hold``."""
@@ -119,6 +133,10 @@ class _HeldDetection:
 
     def _held(self, estimator: FrictionEstimator) -> float:
         """While a detection is held, ``estimator.mu`` at the held estimate; returns ``estimator.mu``."""
+        if self.detections != self._counted:
+            self._counted, self.since_detection = self.detections, 0
+        else:
+            self.since_detection += 1
         self.active = self._left > 0
         if self.active:
             self._left -= 1
@@ -221,6 +239,9 @@ class DropDetector(_HeldDetection):
         """The short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._left = 0
         self._mu_hold = math.inf
+        self.since_detection = math.inf
+        """Updates since the last one with a detection (inf: none since the reset)."""
+        self._counted = 0
         self._ms: float | None = None  # running mean square of the gap
         self._seen = 0  # gaps seen
         self.noisy = False
@@ -358,6 +379,7 @@ class PeakDropTest(_HeldDetection):
         self.active = False
         """Whether a detection is being held."""
         self._left, self._mu_hold = 0, math.inf
+        self.since_detection, self._counted = math.inf, 0
 
     def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
         """One step after ``estimator.update(mu_fit)``: test the fit's last samples, and while a

@@ -262,6 +262,7 @@ class LLAController(MPCController):
         self._theta_trusted = None  # the refiner's last trusted model ([refine] untrusted = "hold")
         self._peak_refit = getattr(rs, "peak_refit", "never") == "always"  # "noisy": set in expect_noise
         self._peak_model = getattr(rs, "peak_model", "never") == "always"
+        self._bank_drop = bool(getattr(rs, "bank_drop", False))
         check_value("LLAController: model_top_k", model_top_k, integer(1))
         self.model_top_k = int(model_top_k)
         self.lookback = lookback
@@ -274,6 +275,11 @@ class LLAController(MPCController):
         if getattr(rs, "peak_drop", "noisy") == "always":
             self._add_peak_drop()
         self.nominal_theta = nominal.theta
+        ls = getattr(lookback, "settings", None)
+        self._model_estimate = getattr(ls, "model_friction", "window") == "estimate"
+        self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
+        self._gamma_bank = float(getattr(ls, "mu_gamma", 0.0)) or None  # [lookback] mu_gamma; None: the estimator's
+        self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -368,7 +374,9 @@ class LLAController(MPCController):
         if self.refiner is not None and self._start_nominal and not self._trusted:
             mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
-            mu = self.estimator.update_from(self.lookback)
+            g = self._drop_gamma()
+            g = self._gamma_bank if g is None else g
+            mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
             diag.mu_std = self.estimator.mu_std
             if self.drop is not None:
                 mu = self.drop.update(self.lookback, self.estimator)
@@ -383,6 +391,8 @@ class LLAController(MPCController):
         family = getattr(self.estimator, "model_theta", None)  # FamilyFrictionEstimator: its model
         if family is not None and best is not None:
             theta = family
+        elif best is not None and self._model_estimate and self._trusted_or_bank():
+            theta = self._with_friction(theta, mu)
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
@@ -408,6 +418,9 @@ class LLAController(MPCController):
         post = self.refiner.posterior
         ok = post is not None and bool(np.isfinite(post.mu) and np.all(np.isfinite(post.theta)))
         mu = self.estimator.update(post.mu if ok and not held else None)
+        bank_drop = self._bank_drop and self.drop is not None
+        if bank_drop:  # the bank's short window catches a sudden drop before the fit does
+            mu = self.drop.update(self.lookback, self.estimator)
         if ok and self.peak_drop is not None:  # also while held: a drop is still caught
             seen = self.peak_drop.detections
             mu = self.peak_drop.update(self.refiner, post.mu, self.estimator)
@@ -421,9 +434,31 @@ class LLAController(MPCController):
         if ok and not held:
             self._theta_trusted = post.theta
         theta = self._theta_trusted if held else (post.theta if ok else self.nominal_theta)
-        if self._peak_model and self.peak_drop is not None and self.peak_drop.active:
+        if ((self._peak_model and self.peak_drop is not None and self.peak_drop.active)
+                or (bank_drop and self.drop.active)):
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
+
+    def _drop_gamma(self) -> float | None:
+        """This step's smoothing factor of the estimate when it follows a detected drop (``[lookback]
+        mu_gamma_drop``, for ``drop_hold + W`` steps after the detector's last detection), else None."""
+        if not self._gamma_drop or self.drop is None or not self.drop.since_detection < self._fast_steps:
+            return None
+        return self._gamma_drop
+
+    def _trusted_or_bank(self) -> bool:
+        """Whether the MPC's model is the bank's (not the refiner's nominal start model)."""
+        return self.refiner is None or not self._start_nominal or self._trusted
+
+    def _with_friction(self, theta, mu: float):
+        """``theta`` with ``Df, Dr`` scaled so that its friction is ``mu`` (``[lookback] model_friction =
+        "estimate"``: the MPC predicts with the friction the planner plans with)."""
+        mu_theta = float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
+        if not (math.isfinite(mu) and mu > 0 and mu_theta > 0):
+            return theta
+        theta = np.array(theta, float)
+        theta[[4, 5]] *= mu / mu_theta
+        return theta
 
     def _scaled_to(self, theta, mu: float):
         """``theta`` with ``Df, Dr`` scaled down so that its friction is ``mu`` (``[refine] peak_model``:
