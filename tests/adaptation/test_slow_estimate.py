@@ -77,10 +77,15 @@ def _sudden(t):  # grip 1.0 for 2 s, then x (1 - 1/22) per step for 10 steps, th
     return 1.0 if t < 2.0 else (1.0 - 1.0 / 22.0) ** min(10, int(round((t - 2.0) / 0.02)) + 1)
 
 
+OFF = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
+"""The four options off (the defaults are on since 2026-12-17): each test turns on the ones it checks."""
+
+
 def _controller_race(grip, steps, gamma, model_top_k=100, **lookback):
     """Open-loop racing inputs on the true plant with friction ``grip(t)`` through
-    :meth:`LLAController.adapt`: the friction error, estimate and MPC model per step."""
-    look = LookBack(sample_bank(20000, None, np.random.default_rng(0)), drop_noise_samples=0, **lookback)
+    :meth:`LLAController.adapt`: the friction error, estimate and MPC model per step (the options of
+    ``lookback`` on, the others off)."""
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(0)), drop_noise_samples=0, **{**OFF, **lookback})
     ctrl = LLAController(None, None, look, FrictionEstimator(gamma=gamma, K=100, warmup=look.settings.mu_warmup),
                          model_top_k=model_top_k)
     F = get_model("dynamic").numpy

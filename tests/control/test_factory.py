@@ -34,7 +34,9 @@ def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, mean, drive_reco
     import numpy as np
 
     track, rl, lib = planned
-    tables = {} if mean is None else {"lookback": {"model_mean": mean}}
+    tables = {"lookback": {"model_friction": "window"}}  # the window's own mean, not scaled to the estimate
+    if mean is not None:
+        tables["lookback"]["model_mean"] = mean
     ctrl = build_controller(RaceSettings(controller="lla", bank_size=300, model_top_k=k, window=5), tables,
                             track, rl, lib)
     used = drive_recording_nmpc(ctrl, track)

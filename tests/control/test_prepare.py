@@ -40,7 +40,10 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     settings = RaceSettings(controller="lla", bank_size=3000, scenario="sudden", window=5)
     # the classic one-step RTI: its inputs sit at the limits within the QP's tolerance, so the plant
     # clips some, and the clipped-input path of the preparation is exercised
-    tables = {"lookback": {"prepare_ahead": prepare_ahead}, "mpc": {"rti_max_iter": 1}}
+    # (the estimate as before 2026-12-17: with the slow one and its friction-scaled model this short
+    # drive clips no input)
+    tables = {"lookback": {"prepare_ahead": prepare_ahead, "model_friction": "window", "mu_warmup": False,
+                           "mu_gamma": 0.0, "mu_gamma_drop": 0.0}, "mpc": {"rti_max_iter": 1}}
     ctrl = build_controller(settings, tables, track, rl, lib)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
                     dt=settings.dt, substeps=settings.plant_substeps)

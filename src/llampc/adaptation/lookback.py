@@ -219,17 +219,17 @@ class LookBackSettings:
     mu_gate: tuple[float, ...] = setting(DEFAULT_MU_GATE, "family friction estimate: the samples it uses, "
                                          "[turn, brake, throttle]: |vx omega| above turn x mu g and the window's "
                                          "drive commands all in (brake, throttle)", check=_mu_gate)
-    mu_warmup: bool = setting(False, "friction estimate of LLA-MPC: smooth with max(gamma, 1/n) on its n-th raw "
+    mu_warmup: bool = setting(True, "friction estimate of LLA-MPC: smooth with max(gamma, 1/n) on its n-th raw "
                               "estimate (the plain mean of the first ones) instead of gamma from the first on, so "
                               "that a slow gamma does not hold the initial mu0 for long", check=_boolean)
-    mu_gamma: float = setting(0.0, "friction estimate of LLA-MPC from the bank's best models (not the fit's of "
+    mu_gamma: float = setting(0.1, "friction estimate of LLA-MPC from the bank's best models (not the fit's of "
                               "[refine]): its smoothing factor (0: the race's gamma, as the fit's)",
                               check=in_range(0.0, 1.0))
-    mu_gamma_drop: float = setting(0.0, "friction estimate of LLA-MPC: its smoothing factor from a detection of the "
+    mu_gamma_drop: float = setting(0.6, "friction estimate of LLA-MPC: its smoothing factor from a detection of the "
                                    "friction-drop detector to drop_hold + window steps after the last one (0: the "
                                    "race's gamma throughout): a slow gamma still follows a detected drop fast",
                                    check=in_range(0.0, 1.0))
-    model_friction: str = setting("window", "the MPC's model of LLA-MPC: 'window' (the best models' mean theta as "
+    model_friction: str = setting("estimate", "the MPC's model of LLA-MPC: 'window' (the best models' mean theta as "
                                   "it is) or 'estimate' (its Df, Dr scaled so that its friction is the friction "
                                   "estimate the planner gets: smoothed, after the drop detector)",
                                   check=one_of(*MODEL_FRICTIONS))

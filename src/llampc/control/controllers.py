@@ -275,7 +275,8 @@ class LLAController(MPCController):
         if getattr(rs, "peak_drop", "noisy") == "always":
             self._add_peak_drop()
         self.nominal_theta = nominal.theta
-        ls = getattr(lookback, "settings", None)
+        # the slow estimate and the friction-scaled model are the bank estimate's: not with mu_family
+        ls = getattr(lookback, "settings", None) if hasattr(estimator, "K") else None
         self._model_estimate = getattr(ls, "model_friction", "window") == "estimate"
         self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
         self._gamma_bank = float(getattr(ls, "mu_gamma", 0.0)) or None  # [lookback] mu_gamma; None: the estimator's

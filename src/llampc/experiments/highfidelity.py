@@ -32,6 +32,11 @@ MU_FAMILY = "stiffness"
 one-parameter friction family fitted on part-throttle and coasting turns only
 (:class:`~llampc.adaptation.FamilyFrictionEstimator`); the bank's own estimate is compressed towards its
 prior's middle on this plant (benchmarks/README.md, "Gated family friction estimate")."""
+HIFI_LOOKBACK = {"mu_family": MU_FAMILY, "mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0,
+                 "model_friction": "window"}
+"""The full-size LLA-MPC's ``[lookback]`` defaults: :data:`MU_FAMILY`, and the bank estimate's smoothing
+and the MPC's model as they were measured on this plant (the 1:43 car's slow estimate and its
+friction-scaled model, the package's defaults since 2026-12-17, were not)."""
 LLA_BANK_SIZE = 5000
 """Models in the LLA bank of a high-fidelity race: the friction-ellipse structure runs on the numpy
 kernel (not the compiled one), so a bank of this size keeps the step within the period."""
@@ -87,7 +92,8 @@ def vehicle_tables(tables: dict, vehicle, speed_scale: float | None = None) -> d
         mpc.setdefault(key, value)
     mpc.setdefault("friction_scaled", True)
     lookback = dict(tables.get("lookback", {}))
-    lookback.setdefault("mu_family", MU_FAMILY)
+    for key, value in HIFI_LOOKBACK.items():
+        lookback.setdefault(key, value)
     return dict(tables, planner=planner, mpc=mpc, lookback=lookback)
 
 
