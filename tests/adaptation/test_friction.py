@@ -189,25 +189,10 @@ def test_drop_detector_threshold_grows_with_observation_noise():
     assert noisy.detections == 0  # the bar is far above its floor: the noise-free test stands down
 
 
-class _Look:
-    """A look-back stand-in whose short window says ``mu_recent``; the detector reads only this."""
-
-    window, ready = 10, True
-
-    def __init__(self):
-        self.mu_recent = 1.0
-        self.bank = type("B", (), {})()
-        self.bank.mu = np.array([1.0])
-
-    def recent_best_k(self, k, m):
-        self.bank.mu = np.array([self.mu_recent])
-        return np.zeros(1, np.int64)
-
-
-def test_drop_detector_holds_the_lowest_estimate_then_releases():
+def test_drop_detector_holds_the_lowest_estimate_then_releases(short_look):
     from llampc.adaptation.friction import DropDetector
 
-    look, est = _Look(), FrictionEstimator(gamma=0.5, mu0=1.0)
+    look, est = short_look, FrictionEstimator(gamma=0.5, mu0=1.0)
     drop = DropDetector(window=2, threshold=0.05, hold=3, z=0.0)  # z = 0: the bar is the floor
     for _ in range(DropDetector.WARMUP + 1):  # steady grip while the bar settles; no detection
         est.update(1.0)
@@ -290,10 +275,10 @@ def test_noise_test_runs_only_under_noise():
     np.testing.assert_array_equal(on[:100], off[:100])  # latched after ~50 gaps, then a warm-up of 50
 
 
-def test_noise_test_detects_a_persistent_gap_and_holds_the_short_window():
+def test_noise_test_detects_a_persistent_gap_and_holds_the_short_window(short_look):
     from llampc.adaptation.friction import DropDetector, NoiseCusum
 
-    look, est = _Look(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    look, est = short_look, FrictionEstimator(gamma=1.0, mu0=0.9)
     drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5)
     drop.expect_noise()
     rng = np.random.default_rng(1)

@@ -38,23 +38,8 @@ def test_lookback_table_checks_the_new_options():
             validate_tables({"lookback": {key: bad}})
 
 
-class _Look:
-    """A look-back stand-in whose short window says ``mu_recent`` (what the detector reads)."""
-
-    window, ready = 10, True
-
-    def __init__(self):
-        self.mu_recent = 1.0
-        self.bank = type("B", (), {})()
-        self.bank.mu = np.array([1.0])
-
-    def recent_best_k(self, k, m):
-        self.bank.mu = np.array([self.mu_recent])
-        return np.zeros(1, np.int64)
-
-
-def test_detector_counts_the_steps_since_its_last_detection():
-    look, est = _Look(), FrictionEstimator(gamma=0.5, mu0=1.0)
+def test_detector_counts_the_steps_since_its_last_detection(short_look):
+    look, est = short_look, FrictionEstimator(gamma=0.5, mu0=1.0)
     drop = DropDetector(window=2, threshold=0.05, hold=3, z=0.0)
     for _ in range(DropDetector.WARMUP + 1):
         est.update(1.0)
