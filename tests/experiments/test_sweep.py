@@ -67,6 +67,7 @@ def test_paper_method_columns_carry_their_settings_over_the_grids():
     assert mc.tables["planner"] == {"speed_scale": 0.9, "reference": "min-curvature"}  # merged per table
     assert mc.tables["mpc"] == {"horizon": 20} and mc.settings["max_time"] == 5.0
     assert mc.settings["model_top_k"] == 1 and mc.settings["gamma"] == 0.3
+    assert mc.tables["lookback"] == sw.PAPER_METHOD_LOOKBACK and "lookback" not in by["oracle-mc"].tables
     assert lla.tables == {"planner": {"speed_scale": 0.9}, "mpc": {"horizon": 20}}  # the others untouched
     assert "model_top_k" not in lla.settings and by["oracle-mc"].tables["planner"]["reference"] == "min-curvature"
     assert len({s.run_id for s in grid}) == len(grid)

@@ -81,8 +81,11 @@ def lla_key(n: int) -> str:
 
 PAPER_METHOD_TABLES = {"planner": {"reference": "min-curvature"}}
 PAPER_METHOD_SETTINGS = {"model_top_k": 1, "gamma": 0.3}
+PAPER_METHOD_LOOKBACK = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
 """The paper's method, our defaults before the min-time reference: the minimum-curvature line with its
-speed profile, the MPC on the window's argmin model, the friction estimate smoothed with gamma 0.3."""
+speed profile, the MPC on the window's argmin model as it is (:data:`PAPER_METHOD_LOOKBACK`: not the
+slow estimate and friction-scaled model of today's defaults), the friction estimate smoothed with
+gamma 0.3."""
 
 
 HONEST_PRIOR_TABLES = {"bank": {"prior": "paper"}, "refine": {"enabled": True}}
@@ -109,7 +112,7 @@ def paper_controllers(bank_sizes: Sequence[int] = (20000, 10000), min_curvature:
         out += [ControllerSpec("oracle-mc", "oracle", None, "Oracle (min-curvature)", tables=PAPER_METHOD_TABLES),
                 ControllerSpec(lla_key(bank_sizes[0]) + "-mc", "lla", int(bank_sizes[0]),
                                f"LLA-MPC N={bank_sizes[0]} (min-curvature)", settings=PAPER_METHOD_SETTINGS,
-                               tables=PAPER_METHOD_TABLES)]
+                               tables={**PAPER_METHOD_TABLES, "lookback": PAPER_METHOD_LOOKBACK})]
     keys = [c.key for c in out]
     if len(set(keys)) != len(keys):
         raise SweepError(f"bank sizes {list(bank_sizes)} give duplicate controller columns")
