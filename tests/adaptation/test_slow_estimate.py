@@ -8,6 +8,7 @@ import pytest
 
 from llampc.adaptation import FrictionEstimator, LookBack, sample_bank
 from llampc.adaptation.friction import DropDetector
+from llampc.adaptation.lookback import PLAIN_ESTIMATE
 from llampc.control.controllers import LLAController, Observation, StepDiagnostics
 from llampc.errors import ConfigError, LlampcInputError
 from llampc.experiments.runner import validate_tables
@@ -62,7 +63,7 @@ def _sudden(t):  # grip 1.0 for 2 s, then x (1 - 1/22) per step for 10 steps, th
     return 1.0 if t < 2.0 else (1.0 - 1.0 / 22.0) ** min(10, int(round((t - 2.0) / 0.02)) + 1)
 
 
-OFF = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
+OFF = PLAIN_ESTIMATE
 """The four options off (the defaults are on since 2026-12-17): each test turns on the ones it checks."""
 
 

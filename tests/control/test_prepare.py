@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from llampc.adaptation import c_available
+from llampc.adaptation.lookback import PLAIN_ESTIMATE
 from llampc.control.controllers import Observation
 from llampc.control.factory import build_controller
 from llampc.experiments.runner import RaceSettings
@@ -42,8 +43,7 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
     # clips some, and the clipped-input path of the preparation is exercised
     # (the estimate as before 2026-12-17: with the slow one and its friction-scaled model this short
     # drive clips no input)
-    tables = {"lookback": {"prepare_ahead": prepare_ahead, "model_friction": "window", "mu_warmup": False,
-                           "mu_gamma": 0.0, "mu_gamma_drop": 0.0}, "mpc": {"rti_max_iter": 1}}
+    tables = {"lookback": {"prepare_ahead": prepare_ahead, **PLAIN_ESTIMATE}, "mpc": {"rti_max_iter": 1}}
     ctrl = build_controller(settings, tables, track, rl, lib)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
                     dt=settings.dt, substeps=settings.plant_substeps)

@@ -124,6 +124,11 @@ MU_MEANS = MODEL_MEANS
 """How the friction estimate averages the ``K`` best models' friction (``[lookback] mu_mean``)."""
 
 MODEL_FRICTIONS = ("window", "estimate")
+
+PLAIN_ESTIMATE = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
+"""``[lookback]`` keys of the friction estimate before 2026-12-17: the race's ``gamma`` from the first
+sample and the window's own model for the MPC (today's defaults: the slow estimate, ``mu_gamma``,
+``mu_warmup``, ``mu_gamma_drop``, and the model on its friction, ``model_friction = "estimate"``)."""
 """Where the friction of LLA-MPC's MPC model comes from (``[lookback] model_friction``)."""
 
 DEFAULT_MU_MEAN = "geometric"

@@ -8,6 +8,8 @@ half-width plus :data:`LINE_ALLOWANCE` from each border; speed profiles on a fri
 
 from __future__ import annotations
 
+from ..adaptation.lookback import PLAIN_ESTIMATE
+
 LINE_ALLOWANCE = 0.6
 """Clearance [m] of the race line beyond the car's half-width (TUM's lines keep about 0.6 m)."""
 CORRIDOR_MARGIN = 0.2
@@ -15,9 +17,9 @@ CORRIDOR_MARGIN = 0.2
 MPC_WEIGHTS = {"q": 1.0, "q_terminal": 5.0, "r_delta": 3000.0}
 """The full-size car's MPC weights: position errors [1/m^2] about the ORCA weights (2000) scaled by the
 square of the ratio of the cars' sizes (about 1/40 in length); a steering-increment weight [1/rad^2]
-3000 x ORCA's, since a front-wheel angle turns a car at 40 m/s far harder than the 1:43 car at 3 m/s
-(with ORCA's weights, 50 or 500, the closed loop weaves and spins on the straights; see
-benchmarks/README.md)."""
+3000 x the ORCA car's former 1 (its default is 0.3 since 2026-12-17), since a front-wheel angle turns a
+car at 40 m/s far harder than the 1:43 car at 3 m/s (with ORCA's weights, 50 or 500, the closed loop
+weaves and spins on the straights; see benchmarks/README.md)."""
 SPEED_SCALE = 0.85
 """The full-size car's factor on the planned speed profile when the race keeps the default (the
 bicycle's braking and the plant's ABS braking in a turn differ: see benchmarks/README.md)."""
@@ -32,8 +34,7 @@ MU_FAMILY = "stiffness"
 one-parameter friction family fitted on part-throttle and coasting turns only
 (:class:`~llampc.adaptation.FamilyFrictionEstimator`); the bank's own estimate is compressed towards its
 prior's middle on this plant (benchmarks/README.md, "Gated family friction estimate")."""
-HIFI_LOOKBACK = {"mu_family": MU_FAMILY, "mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0,
-                 "model_friction": "window"}
+HIFI_LOOKBACK = {"mu_family": MU_FAMILY, **PLAIN_ESTIMATE}
 """The full-size LLA-MPC's ``[lookback]`` defaults: :data:`MU_FAMILY`, and the bank estimate's smoothing
 and the MPC's model as they were measured on this plant (the 1:43 car's slow estimate and its
 friction-scaled model, the package's defaults since 2026-12-17, were not)."""

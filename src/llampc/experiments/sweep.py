@@ -33,6 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from ..adaptation.lookback import PLAIN_ESTIMATE
 from ..errors import LlampcInputError
 from ..progress import progress as progress_reporter
 from ..settings import suggest
@@ -81,7 +82,7 @@ def lla_key(n: int) -> str:
 
 PAPER_METHOD_TABLES = {"planner": {"reference": "min-curvature"}}
 PAPER_METHOD_SETTINGS = {"model_top_k": 1, "gamma": 0.3}
-PAPER_METHOD_LOOKBACK = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
+PAPER_METHOD_LOOKBACK = dict(PLAIN_ESTIMATE)
 """The paper's method, our defaults before the min-time reference: the minimum-curvature line with its
 speed profile, the MPC on the window's argmin model as it is (:data:`PAPER_METHOD_LOOKBACK`: not the
 slow estimate and friction-scaled model of today's defaults), the friction estimate smoothed with
