@@ -145,6 +145,30 @@ def test_noisy_races_race_the_fixed_path_unless_the_planner_table_sets_one():
     assert np.max(np.abs(auto.trace["x"] - per_mu.trace["x"])) > 1e-3
 
 
+def test_noisy_races_plan_on_the_estimators_slip_bound_unless_the_planner_table_sets_one():
+    from llampc.control.estimation import noisy_planner_tables
+
+    est = EstimatorSettings(path="per-mu", max_slip=0.45)
+    assert noisy_planner_tables({}, est) == {"planner": {"path": "per-mu", "max_slip": 0.45}}
+    tables = {"planner": {"path": "fixed", "max_slip": 0.3}}
+    assert noisy_planner_tables(tables, est) is tables                      # the user's values stay
+    assert noisy_planner_tables({"planner": {"max_slip": 0.3}}, est) == {
+        "planner": {"max_slip": 0.3, "path": "per-mu"}}
+    assert noisy_planner_tables({}, EstimatorSettings()) == {"planner": {"path": "fixed"}}  # 0: the planner's own
+    for bad in (0.01, 2.0, -0.1):
+        with pytest.raises(ConfigError, match="max_slip"):
+            EstimatorSettings(max_slip=bad)
+    # the noisy race plans its laps with the bound: the same as the [planner] table's, not the unbounded
+    s = dataclasses.replace(FAST, state_noise=NOISE, max_time=1.0)
+    low = {"scenario": {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03}}
+    grid = {"mu_factors": [1.0, 0.6]}  # two laps to plan, not the default grid's seven
+    ours = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu", "max_slip": 0.2}})
+    table = run_race(s, {**low, "planner": {**grid, "path": "per-mu", "max_slip": 0.2}})
+    free = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu"}})
+    np.testing.assert_array_equal(ours.trace["x"], table.trace["x"])
+    assert np.max(np.abs(ours.trace["x"] - free.trace["x"])) > 1e-3
+
+
 def test_no_noise_no_estimator():
     s = dataclasses.replace(FAST, max_time=0.6)
     a, b = run_race(s), run_race(s, {"estimator": {"mode": "off", "model": "kinematic"}})
@@ -167,6 +191,7 @@ def test_no_noise_no_estimator():
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}, "measurement_std"),
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),
     ({"rear_slip_from_stage": 0}, "rear_slip_from_stage = 0: must be an integer >= 1"),
+    ({"max_slip": 3.0}, "max_slip = 3.0: must be 0 (off) or in [0.05, pi / 2]"),
     ({"gain": 1.0}, "unknown key 'gain'"),
 ])
 def test_bad_settings_are_refused(table, phrase):

@@ -54,6 +54,10 @@ def _fraction(v):
     return None if 0 < v < 1 else "must be in (0, 1)"
 
 
+def _zero_or_slip(v):
+    return None if v == 0 or 0.05 <= v <= math.pi / 2 else "must be 0 (off) or in [0.05, pi / 2]"
+
+
 def _zero_or_at_least_one(v):
     return None if v == 0 or v >= 1 else "must be 0 (off) or >= 1"
 
@@ -109,6 +113,12 @@ class EstimatorSettings:
                         "under noise the per-mu paths' low-grip lines cost the filtered Oracle more than the "
                         "noise does (benchmarks/README.md, 'Per-mu paths and r_delta 0.3 as the defaults'); "
                         "'per-mu': the noise-free default", check=one_of("fixed", "per-mu"))
+    max_slip: float = setting(0.0, "with the estimator running: the min-time reference's [planner] max_slip (bound "
+                              "on the planned laps' body slip [rad]) unless the [planner] table sets one; a line "
+                              "the noisy races' rear-slip bound lets the MPC follow: the per-mu low-grip laps "
+                              "drift past the rear tyre's peak in the hairpins (benchmarks/README.md, 'The "
+                              "per-mu paths under noise'); 0 = the planner's own",
+                              check=_zero_or_slip)
 
     def __post_init__(self):
         validate(self)
@@ -285,13 +295,17 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
 
 
 def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
-    """The settings tables of a race with the estimator running: ``[planner] path`` from ``settings``
-    unless the ``[planner]`` table sets it. Noise-free races never come here: they are unchanged."""
+    """The settings tables of a race with the estimator running: ``[planner] path`` and (where set)
+    ``max_slip`` from ``settings``, each unless the ``[planner]`` table sets it. Noise-free races never
+    come here: they are unchanged."""
     planner = dict(tables.get("planner", {}))
-    if "path" in planner:
+    ours = {"path": settings.path}
+    if settings.max_slip > 0:
+        ours["max_slip"] = settings.max_slip
+    ours = {k: v for k, v in ours.items() if k not in planner}
+    if not ours:
         return tables
-    planner["path"] = settings.path
-    return dict(tables, planner=planner)
+    return dict(tables, planner={**planner, **ours})
 
 
 def build_estimator(settings: EstimatorSettings, state_noise, dt: float) -> StateEstimator | None:
