@@ -155,6 +155,10 @@ def test_noisy_races_plan_on_the_estimators_slip_bound_unless_the_planner_table_
     assert noisy_planner_tables({"planner": {"max_slip": 0.3}}, est) == {
         "planner": {"max_slip": 0.3, "path": "per-mu"}}
     assert noisy_planner_tables({}, EstimatorSettings()) == {"planner": {"path": "fixed"}}  # 0: the planner's own
+    assert noisy_planner_tables({"planner": {"path_hysteresis": 0.1}}, EstimatorSettings(path_hysteresis=0.2)) == {
+        "planner": {"path_hysteresis": 0.1, "path": "fixed"}}
+    assert noisy_planner_tables({}, EstimatorSettings(path_hysteresis=0.2)) == {
+        "planner": {"path": "fixed", "path_hysteresis": 0.2}}
     for bad in (0.01, 2.0, -0.1):
         with pytest.raises(ConfigError, match="max_slip"):
             EstimatorSettings(max_slip=bad)
@@ -162,8 +166,9 @@ def test_noisy_races_plan_on_the_estimators_slip_bound_unless_the_planner_table_
     s = dataclasses.replace(FAST, state_noise=NOISE, max_time=1.0)
     low = {"scenario": {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03}}
     grid = {"mu_factors": [1.0, 0.6]}  # two laps to plan, not the default grid's seven
-    ours = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu", "max_slip": 0.2}})
-    table = run_race(s, {**low, "planner": {**grid, "path": "per-mu", "max_slip": 0.2}})
+    ours = run_race(s, {**low, "planner": grid,
+                        "estimator": {"path": "per-mu", "max_slip": 0.2, "path_hysteresis": 0.2}})
+    table = run_race(s, {**low, "planner": {**grid, "path": "per-mu", "max_slip": 0.2, "path_hysteresis": 0.2}})
     free = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu"}})
     np.testing.assert_array_equal(ours.trace["x"], table.trace["x"])
     assert np.max(np.abs(ours.trace["x"] - free.trace["x"])) > 1e-3
@@ -192,6 +197,7 @@ def test_no_noise_no_estimator():
     ({"measurement_std": [0.1, 0.1, 0.1, 0.1, 0.1, float("nan")]}, "measurement_std"),
     ({"rear_slip_from_stage": 0}, "rear_slip_from_stage = 0: must be an integer >= 1"),
     ({"max_slip": 3.0}, "max_slip = 3.0: must be 0 (off) or in [0.05, pi / 2]"),
+    ({"path_hysteresis": -0.1}, "path_hysteresis = -0.1"),
     ({"gain": 1.0}, "unknown key 'gain'"),
 ])
 def test_bad_settings_are_refused(table, phrase):

@@ -119,6 +119,11 @@ class EstimatorSettings:
                               "drift past the rear tyre's peak in the hairpins (benchmarks/README.md, 'The "
                               "per-mu paths under noise'); 0 = the planner's own",
                               check=_zero_or_slip)
+    path_hysteresis: float = setting(0.0, "with the estimator running: the min-time reference's [planner] "
+                                     "path_hysteresis (the friction change that moves a per-mu path) unless the "
+                                     "[planner] table sets one: a noisy friction estimate otherwise moves the "
+                                     "path at nominal grip (benchmarks/README.md, 'The per-mu paths under "
+                                     "noise'); 0 = the planner's own", check=non_negative)
 
     def __post_init__(self):
         validate(self)
@@ -295,14 +300,12 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
 
 
 def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
-    """The settings tables of a race with the estimator running: ``[planner] path`` and (where set)
-    ``max_slip`` from ``settings``, each unless the ``[planner]`` table sets it. Noise-free races never
-    come here: they are unchanged."""
+    """The settings tables of a race with the estimator running: ``[planner] path`` and (where set, > 0)
+    ``max_slip`` and ``path_hysteresis`` from ``settings``, each unless the ``[planner]`` table sets it.
+    Noise-free races never come here: they are unchanged."""
     planner = dict(tables.get("planner", {}))
-    ours = {"path": settings.path}
-    if settings.max_slip > 0:
-        ours["max_slip"] = settings.max_slip
-    ours = {k: v for k, v in ours.items() if k not in planner}
+    ours = {"path": settings.path, "max_slip": settings.max_slip, "path_hysteresis": settings.path_hysteresis}
+    ours = {k: v for k, v in ours.items() if k not in planner and (k == "path" or v > 0)}
     if not ours:
         return tables
     return dict(tables, planner={**planner, **ours})
