@@ -38,6 +38,10 @@ Usage::
         "lla ekf" --tables '{"estimator": {"rear_slip_from_stage": 1}}'
         # ETHZMobil only, the bound on every predicted stage (before the default 12: benchmarks/README.md,
         # "Measurement noise on ETHZMobil: a bound on the plan's end")
+    python benchmarks/noise_robustness.py --level orca --seeds 0 1 2 --variants "oracle clean" "oracle ekf" \
+        "lla ekf" --tables '{"estimator": {"path": "per-mu", "max_slip": 0.45, "path_hysteresis": 0.2}}'
+        # the per-mu paths in the noisy races, planned with a body-slip bound (benchmarks/README.md,
+        # "The per-mu paths under noise")
 """
 
 from __future__ import annotations
