@@ -375,8 +375,7 @@ class LLAController(MPCController):
         if self.refiner is not None and self._start_nominal and not self._trusted:
             mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
-            g = self._drop_gamma()
-            g = self._gamma_bank if g is None else g
+            g = self._step_gamma()
             mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
             diag.mu_std = self.estimator.mu_std
             if self.drop is not None:
@@ -440,21 +439,27 @@ class LLAController(MPCController):
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
 
-    def _drop_gamma(self) -> float | None:
-        """This step's smoothing factor of the estimate when it follows a detected drop (``[lookback]
-        mu_gamma_drop``, for ``drop_hold + W`` steps after the detector's last detection), else None."""
-        if not self._gamma_drop or self.drop is None or not self.drop.since_detection < self._fast_steps:
-            return None
-        return self._gamma_drop
+    def _step_gamma(self) -> float | None:
+        """This step's smoothing factor of the bank's estimate: ``[lookback] mu_gamma_drop`` for
+        ``drop_hold + W`` steps after the detector's last detection, else ``mu_gamma``; None: the
+        estimator's own ``gamma`` (both off, or the family estimate)."""
+        if self._gamma_drop and self.drop is not None and self.drop.since_detection < self._fast_steps:
+            return self._gamma_drop
+        return self._gamma_bank
 
     def _trusted_or_bank(self) -> bool:
         """Whether the MPC's model is the bank's (not the refiner's nominal start model)."""
         return self.refiner is None or not self._start_nominal or self._trusted
 
-    def _with_friction(self, theta, mu: float):
+    def _model_mu(self, theta) -> float:
+        """The friction of the model ``theta`` (its peaks ``Df, Dr`` over the weight)."""
+        return float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
+
+    def _with_friction(self, theta, mu: float, mu_theta: float | None = None):
         """``theta`` with ``Df, Dr`` scaled so that its friction is ``mu`` (``[lookback] model_friction =
-        "estimate"``: the MPC predicts with the friction the planner plans with)."""
-        mu_theta = float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
+        "estimate"``: the MPC predicts with the friction the planner plans with); ``mu_theta``: its own
+        friction, if known."""
+        mu_theta = self._model_mu(theta) if mu_theta is None else mu_theta
         if not (math.isfinite(mu) and mu > 0 and mu_theta > 0):
             return theta
         theta = np.array(theta, float)
@@ -464,9 +469,5 @@ class LLAController(MPCController):
     def _scaled_to(self, theta, mu: float):
         """``theta`` with ``Df, Dr`` scaled down so that its friction is ``mu`` (``[refine] peak_model``:
         while a drop detection holds the planner's mu, the NMPC's model drops with it)."""
-        mu_theta = float(friction_coefficient(theta[4], theta[5], self.lookback.bank.consts[2]))
-        if not mu < mu_theta:
-            return theta
-        theta = np.array(theta, float)
-        theta[[4, 5]] *= mu / mu_theta
-        return theta
+        mu_theta = self._model_mu(theta)
+        return self._with_friction(theta, mu, mu_theta) if mu < mu_theta else theta
