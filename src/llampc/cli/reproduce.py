@@ -56,6 +56,12 @@ def register(sub) -> None:
     p.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="local process pool (default) or Ray (pip install 'llampc[ray]')")
     p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start Ray locally)")
+    _add_grid_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _add_grid_arguments(p) -> None:
+    """The options of ``reproduce`` that add sweeps, choose tracks, laps and settings, and control output."""
     p.add_argument("--sweep-n", action="store_true", help="add the sweep of MPC cost vs bank size N (10..20000)")
     p.add_argument("--sweep-w", action="store_true", help="add the sweep of MPC cost vs look-back window W (1..100)")
     p.add_argument("--sweep-prior", action="store_true",
@@ -84,7 +90,6 @@ def register(sub) -> None:
     p.add_argument("--rerun", action="store_true", help="rerun finished runs too")
     p.add_argument("--list", action="store_true", help="print the grid with each run's status and exit")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs, run nothing")
-    p.set_defaults(func=run)
 
 
 def tracks_dir_candidates(tracks_dir: Path | None) -> list[Path]:

@@ -228,16 +228,8 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     lbg = np.concatenate([np.zeros(6 * K), lb_path])
     ubg = np.concatenate([np.zeros(6 * K), ub_path])
 
-    big, steer = np.inf, limits.delta_max * (1.0 - settings.steer_margin)
-    zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -steer])
-    zhi = np.array([big, settings.max_heading_error, big, big, big, steer])
-    wlo = np.array([limits.d_min, -limits.delta_rate_max])
-    whi = np.array([limits.d_max, limits.delta_rate_max])
     x = ca.vertcat(ca.vec(Z), ca.vec(W))
-    lbx = np.concatenate([np.tile(zlo, K), np.tile(wlo, K)])
-    ubx = np.concatenate([np.tile(zhi, K), np.tile(whi, K)])
-    if path_n is not None:
-        lbx[0:6 * K:6] = ubx[0:6 * K:6] = np.asarray(path_n, float)
+    lbx, ubx = _variable_bounds(settings, limits, K, path_n)
     z0, w0 = (warm.z, warm.w) if warm is not None else _initial_guess(kap[:, 0], 1.0)
     x0 = np.concatenate([z0.reshape(-1), w0.reshape(-1)])
 
@@ -252,6 +244,22 @@ def min_time_lap(track, params: VehicleParams = ORCA, limits: InputLimits = ORCA
     dt = np.asarray(ca.Function("dts", [x], [dts])(xv)).reshape(-1)
     return _lap(track, s, zs, ws, dt, bool(stats["success"]), str(stats["return_status"]),
                 int(stats.get("iter_count", -1)))
+
+
+def _variable_bounds(settings: MinTimeSettings, limits: InputLimits, K: int, path_n) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``(lbx, ubx)`` of the decision vector ``[vec(Z), vec(W)]``: heading error, minimum speed and
+    steering margin on the states, the drive and steering-rate limits on the inputs, and the lateral offsets
+    fixed to ``path_n`` when given."""
+    big, steer = np.inf, limits.delta_max * (1.0 - settings.steer_margin)
+    zlo = np.array([-big, -settings.max_heading_error, settings.v_min, -big, -big, -steer])
+    zhi = np.array([big, settings.max_heading_error, big, big, big, steer])
+    wlo = np.array([limits.d_min, -limits.delta_rate_max])
+    whi = np.array([limits.d_max, limits.delta_rate_max])
+    lbx = np.concatenate([np.tile(zlo, K), np.tile(wlo, K)])
+    ubx = np.concatenate([np.tile(zhi, K), np.tile(whi, K)])
+    if path_n is not None:
+        lbx[0:6 * K:6] = ubx[0:6 * K:6] = np.asarray(path_n, float)
+    return lbx, ubx
 
 
 def _lap(track, s, zs, ws, dt, success, status, iters) -> MinTimeLap:
