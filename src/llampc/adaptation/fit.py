@@ -22,14 +22,32 @@ import math
 
 import numpy as np
 
+from ..errors import LlampcInputError
 from ..vehicle import MODELS, friction_coefficient
 from ..vehicle.dynamics import NUMPY_OPS
+from .lookback import MU_CORRECTIONS
 from .refine import Posterior
 
 _FD = 1e-4
 """Finite-difference step in ``log theta`` of the Jacobian."""
 _PEAK = np.array([0, 0, 0, 0, 1, 1, 0, 0], float)
 """The columns of ``Df, Dr`` in ``theta``."""
+
+
+def one_step(rhs, thetas: np.ndarray, x0: np.ndarray, u: np.ndarray, consts: np.ndarray, dt: float,
+             substeps: int) -> np.ndarray:
+    """RK4 one-step increments ``(k, n, 6)`` of the parameter sets ``thetas (k, 8)`` from ``x0 (1, n, 6)``
+    with inputs ``u (1, n, 2)`` (``substeps`` sub-steps of ``dt / substeps``, as the bank predicts)."""
+    th = thetas[:, None, :]
+    h = dt / substeps
+    x = np.broadcast_to(x0, (th.shape[0],) + x0.shape[1:])
+    for _ in range(substeps):
+        k1 = rhs(x, u, th, consts, NUMPY_OPS)
+        k2 = rhs(x + 0.5 * h * k1, u, th, consts, NUMPY_OPS)
+        k3 = rhs(x + 0.5 * h * k2, u, th, consts, NUMPY_OPS)
+        k4 = rhs(x + h * k3, u, th, consts, NUMPY_OPS)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x - x0
 
 
 class WindowFit:
@@ -105,16 +123,7 @@ class WindowFit:
 
     def _one_step(self, log_thetas: np.ndarray, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One-step increments ``(k, n, 6)`` of the parameter sets from ``x0 (1, n, 6)``."""
-        th = np.exp(log_thetas)[:, None, :]
-        h = self.dt / self.substeps
-        x = np.broadcast_to(x0, (th.shape[0],) + x0.shape[1:])
-        for _ in range(self.substeps):
-            k1 = self._rhs(x, u, th, self.consts, NUMPY_OPS)
-            k2 = self._rhs(x + 0.5 * h * k1, u, th, self.consts, NUMPY_OPS)
-            k3 = self._rhs(x + 0.5 * h * k2, u, th, self.consts, NUMPY_OPS)
-            k4 = self._rhs(x + h * k3, u, th, self.consts, NUMPY_OPS)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x - x0
+        return one_step(self._rhs, np.exp(log_thetas), x0, u, self.consts, self.dt, self.substeps)
 
     def peak_scale(self, m: int, factors: np.ndarray) -> float | None:
         """The factor of ``factors`` on the estimate's ``Df, Dr`` whose model predicts the last ``m``
@@ -240,3 +249,115 @@ class WindowFit:
         except np.linalg.LinAlgError:
             var = float("nan")
         return Posterior(float(mu), math.sqrt(max(var, 0.0)), theta)
+
+
+_PEAK_COLS = [4, 5]
+_STIFF_COLS = [0, 1]
+
+
+class PeakCorrection:
+    """A stateless local correction of the look-back's model: a few Gauss-Newton steps on a common
+    log-factor ``a`` of ``Df, Dr`` (``"peak"``; ``"peak-stiffness"``: also a common log-factor ``b`` of
+    ``Bf, Br``) over the last ``samples`` samples, each step from the model it is given.
+
+    Why: at constant grip the same best models stay best all race, so the sampling error of their mean
+    ``Df, Dr`` is a per-seed bias of the friction estimate that no smoothing removes (benchmarks/README.md,
+    "A local peak correction of the look-back's model"). Only the samples are kept between steps, so
+    after a friction change the correction follows as fast as its samples do. In the samples below the
+    tyres' peak only ``B C D`` is identified, hence the variant with ``B``: a Levenberg-Marquardt
+    damping ``damping x diag`` leaves a direction the samples do not pin down at the bank's value.
+
+    Parameters
+    ----------
+    mode : ``"peak"`` or ``"peak-stiffness"``; samples : the buffer (>= 2); consts, weights, dt, substeps :
+        the bank's constants, error weights, period and RK4 sub-steps; iters : Gauss-Newton steps;
+        max_step : the largest change of a log-factor per step; damping : the LM factor.
+    """
+
+    def __init__(self, mode: str, samples: int, consts, weights, dt: float, substeps: int = 1, iters: int = 1,
+                 max_step: float = 0.1, damping: float = 1e-3):
+        if mode not in MU_CORRECTIONS[1:]:
+            raise LlampcInputError(f"PeakCorrection mode must be one of {MU_CORRECTIONS[1:]}, got {mode!r}")
+        if int(samples) < 2 or int(iters) < 1:
+            raise LlampcInputError(f"PeakCorrection needs samples >= 2 and iters >= 1, got {samples}, {iters}")
+        self.mode, self.iters = mode, int(iters)
+        self.max_step, self.damping = float(max_step), float(damping)
+        self.consts = np.asarray(consts, np.float64)
+        self.sw = np.sqrt(np.asarray(weights, np.float64))
+        self.dt, self.substeps = float(dt), int(substeps)
+        self._p = 1 if mode == "peak" else 2
+        self._x = np.zeros((int(samples), 6))
+        self._u = np.zeros((int(samples), 2))
+        self._d = np.zeros((int(samples), 6))
+        self._rhs = MODELS["dynamic"].rhs
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the samples."""
+        self._n = 0
+        self._pos = 0
+        self.factors = np.zeros(self._p)
+        """The log-factors ``a`` (and ``b``) of the last :meth:`correct` (zeros before one)."""
+
+    def add(self, x_prev, u_prev, x_obs) -> None:
+        """Store an accepted sample (finite, (6,), (2,), (6,))."""
+        i = self._pos
+        self._x[i], self._u[i] = x_prev, u_prev
+        d = np.asarray(x_obs, np.float64) - x_prev
+        d[2] = math.remainder(d[2], 2 * math.pi)
+        self._d[i] = d
+        self._pos = (i + 1) % self._x.shape[0]
+        self._n = min(self._n + 1, self._x.shape[0])
+
+    def _thetas(self, theta: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``theta`` at the log-factors ``v (k, p)``: ``(k, 8)``."""
+        th = np.repeat(theta[None], v.shape[0], axis=0)
+        th[:, _PEAK_COLS] *= np.exp(v[:, :1])
+        if self._p == 2:
+            th[:, _STIFF_COLS] *= np.exp(v[:, 1:2])
+        return th
+
+    def _residuals(self, theta: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Weighted one-step residuals ``(k, n 6)`` of ``theta`` at the log-factors ``v (k, p)``."""
+        n = self._n
+        r = one_step(self._rhs, self._thetas(theta, v), self._x[:n][None], self._u[:n][None], self.consts,
+                     self.dt, self.substeps) - self._d[:n][None]
+        return (r * self.sw).reshape(v.shape[0], -1)
+
+    def correct(self, theta) -> np.ndarray:
+        """``theta (8,)`` corrected on the stored samples (itself with fewer than 2); the log-factors in
+        :attr:`factors`. A step that does not lower the squared error is not taken."""
+        theta = np.asarray(theta, np.float64)
+        v = np.zeros(self._p)
+        self.factors = v
+        if self._n < 2:
+            return theta.copy()
+        eye = _FD * np.eye(self._p)
+        best_cost, best_v = math.inf, v
+        for it in range(self.iters + 1):
+            pts = v[None] if it == self.iters else np.vstack([v, v + eye])
+            r = self._residuals(theta, pts)
+            cost = float(r[0] @ r[0])
+            if not cost < best_cost:
+                break
+            best_cost, best_v = cost, v
+            if it == self.iters:
+                break
+            J = (r[1:] - r[0]).T / _FD
+            A = J.T @ J
+            A = A + self.damping * np.diag(np.diag(A)) + 1e-12 * np.eye(self._p)
+            step = -np.linalg.solve(A, J.T @ r[0])
+            v = v + np.clip(step, -self.max_step, self.max_step)
+        self.factors = best_v
+        return self._thetas(theta, best_v[None])[0]
+
+    @classmethod
+    def from_lookback(cls, lookback) -> "PeakCorrection | None":
+        """The correction of ``lookback.settings`` (``mu_correct``, ``mu_correct_samples`` (0: the window),
+        ``mu_correct_iters``) over its bank, or None when ``mu_correct`` is ``"off"``."""
+        s = getattr(lookback, "settings", None)
+        mode = getattr(s, "mu_correct", "off")
+        if mode == "off":
+            return None
+        m = int(s.mu_correct_samples) or int(lookback.window)
+        return cls(mode, max(m, 2), lookback.bank.consts, lookback.weights, s.dt, s.substeps, s.mu_correct_iters)

@@ -79,6 +79,9 @@ class FrictionEstimator:
         """The current estimate ``mu_k``."""
         self.mu_bar: float | None = None
         """The last raw estimate ``mu_bar_k`` (None before the first selection)."""
+        self.mu_bar_bank: float | None = None
+        """The last raw estimate before a correction's ``scale`` (:meth:`update_from`; else ``mu_bar``):
+        the drop detector's reference."""
         self.mu_std = float("nan")
         """Standard deviation of ``mu`` over the ``K`` best models at the last :meth:`update_from` (0 for
         ``K = 1``; NaN before the first selection)."""
@@ -90,32 +93,42 @@ class FrictionEstimator:
         ``gamma``: this step's smoothing factor instead of :attr:`gamma` (None: :attr:`gamma`)."""
         if mu_bar is None or not math.isfinite(mu_bar):
             return self.mu
-        self.mu_bar = float(mu_bar)
+        self.mu_bar = self.mu_bar_bank = float(mu_bar)
         self.n_updates += 1
         g = self.gamma if gamma is None else float(gamma)
         g = max(g, 1.0 / self.n_updates) if self.warmup else g
         self.mu = g * self.mu_bar + (1.0 - g) * self.mu
         return self.mu
 
-    def update_from(self, lookback, gamma: float | None = None) -> float:
+    def update_from(self, lookback, gamma: float | None = None, scale: float | None = None) -> float:
         """One step from a :class:`~llampc.adaptation.LookBack`: the friction of its ``K`` best models
-        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean), smoothed with
-        ``gamma`` (None: :attr:`gamma`)."""
+        (:func:`top_k_mu`; ``mu_std``: the spread of their ``mu`` about its plain mean), times ``scale``
+        when given (a local correction, ``[lookback] mu_correct``; :attr:`mu_bar_bank` keeps the
+        uncorrected one), smoothed with ``gamma`` (None: :attr:`gamma`)."""
+        raw = self._raw_from(lookback)
+        if raw is None or scale is None:
+            return self.update(raw, gamma)
+        mu = self.update(raw * scale, gamma)
+        self.mu_bar_bank = raw
+        return mu
+
+    def _raw_from(self, lookback) -> float | None:
+        """The raw estimate of the look-back's ``K`` best models (None: none selected); sets :attr:`mu_std`."""
         self.mu_std = float("nan")
         if not lookback.ready:
-            return self.update(None)
+            return None
         if self.K == 1:  # the mean of one value is that value
             best = lookback.best
             self.mu_std = float("nan") if best is None else 0.0
-            return self.update(None if best is None else float(lookback.bank.mu[best]), gamma)
+            return None if best is None else float(lookback.bank.mu[best])
         idx = lookback.best_k(self.K)
         if idx.size == 0:
-            return self.update(None)
+            return None
         mu = lookback.bank.mu.take(idx)
         mean = float(np.add.reduce(mu) / mu.size)  # np.mean's arithmetic: pairwise sum, one division
         self.mu_std = float(np.sqrt(np.add.reduce((mu - mean) ** 2) / mu.size))
         how = self.mean if self.mean is not None else getattr(lookback.settings, "mu_mean", DEFAULT_MU_MEAN)
-        return self.update(mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how), gamma)
+        return mean if how == "arithmetic" else top_k_mu(lookback.bank, idx, how)
 
 
 class _HeldDetection:
@@ -151,7 +164,7 @@ class DropDetector(_HeldDetection):
     The full window (``W`` samples) follows a drop only once about half of it holds samples after the
     drop; a short window of the last ``m`` samples follows within a step or two, but scatters more.
     A drop is *detected* when the mean mu of the ``K`` best models of the short window is below the
-    full window's (``estimator.mu_bar``) by more than the bar ``max(threshold, z * rms)``; ``rms`` is
+    full window's (``estimator.mu_bar_bank``, before a local correction) by more than the bar ``max(threshold, z * rms)``; ``rms`` is
     the running root mean square of that gap (time constant ``1 / RMS_RATE`` steps; each gap clipped
     to its step's bar, so that a drop barely raises it). With observation noise the short window
     scatters, the gaps reach the bar often and the bar rises with them.
@@ -266,13 +279,14 @@ class DropDetector(_HeldDetection):
         idx = lookback.recent_best_k(self.K, self.window)
         if idx.size:
             self.mu_recent = top_k_mu(lookback.bank, idx, self.mean)
-            gap = estimator.mu_bar - self.mu_recent
+            mu_bank = getattr(estimator, "mu_bar_bank", estimator.mu_bar)  # not a local correction's
+            gap = mu_bank - self.mu_recent
             bar = self.gap_threshold
             self._seen += 1
             # acts only once the bar has settled, and while it is near its floor (see the class docstring)
             if gap > bar and self._seen > self.WARMUP and bar <= self.NOISE_LIMIT * self.threshold:
                 taken = gap - (bar - self.threshold)  # the gap, less the noise's share of the bar
-                self._detect(estimator.mu_bar - taken)
+                self._detect(mu_bank - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
             self._ms = g2 if self._ms is None else self._ms + self.RMS_RATE * (g2 - self._ms)
             if self.noise_expected and not self.noisy:
@@ -296,7 +310,7 @@ class DropDetector(_HeldDetection):
             return
         self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
-        if self._cusum.update(estimator.mu_bar - self.mu_noise):
+        if self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise):
             self._detect(self.mu_noise + rms)  # less the short window's scatter
 
 

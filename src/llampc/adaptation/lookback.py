@@ -124,12 +124,16 @@ MU_MEANS = MODEL_MEANS
 """How the friction estimate averages the ``K`` best models' friction (``[lookback] mu_mean``)."""
 
 MODEL_FRICTIONS = ("window", "estimate")
+"""Where the friction of LLA-MPC's MPC model comes from (``[lookback] model_friction``)."""
+
+MU_CORRECTIONS = ("off", "peak", "peak-stiffness")
+"""Local corrections of LLA-MPC's model and raw friction estimate (``[lookback] mu_correct``,
+:class:`~llampc.adaptation.fit.PeakCorrection`)."""
 
 PLAIN_ESTIMATE = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
 """``[lookback]`` keys of the friction estimate before 2026-12-17: the race's ``gamma`` from the first
 sample and the window's own model for the MPC (today's defaults: the slow estimate, ``mu_gamma``,
 ``mu_warmup``, ``mu_gamma_drop``, and the model on its friction, ``model_friction = "estimate"``)."""
-"""Where the friction of LLA-MPC's MPC model comes from (``[lookback] model_friction``)."""
 
 DEFAULT_MU_MEAN = "geometric"
 """The friction estimate's average of the best models: the peaks ``Df, Dr`` in log, as
@@ -239,6 +243,15 @@ class LookBackSettings:
                                   "estimate the planner gets: smoothed, after the drop detector)",
                                   check=one_of(*MODEL_FRICTIONS))
 
+    mu_correct: str = setting("off", "LLA-MPC without [refine]: each step, Gauss-Newton steps from the best models' "
+                              "mean theta on a common log-factor of Df, Dr ('peak'; 'peak-stiffness': also of Bf, "
+                              "Br) over the last samples; the corrected model's friction is the raw estimate that "
+                              "is smoothed, the drop detector stays on the bank ('off': none)",
+                              check=one_of(*MU_CORRECTIONS))
+    mu_correct_samples: int = setting(0, "mu_correct: samples it fits (0: the window W)", check=integer(0, 100_000))
+    mu_correct_iters: int = setting(1, "mu_correct: Gauss-Newton steps per step (each from the last one; a step that "
+                                    "does not lower the error is not taken)", check=integer(1, 20))
+
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
             object.__setattr__(self, "weights", tuple(float(w) for w in np.asarray(self.weights, np.float64)))
@@ -258,7 +271,8 @@ class LookBack:
     bank : the :class:`~llampc.adaptation.ModelBank`.
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
     drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
-    mu_memory, mu_gate, mu_warmup, mu_gamma, mu_gamma_drop, model_friction : the fields of
+    mu_memory, mu_gate, mu_warmup, mu_gamma, mu_gamma_drop, model_friction, mu_correct, mu_correct_samples,
+    mu_correct_iters : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -268,8 +282,8 @@ class LookBack:
         :class:`~llampc.adaptation.friction.DropDetector` (the look-back itself gives
         :meth:`recent_best_k`, whatever they are). ``model_mean`` is the average of :meth:`mean_model`,
         ``mu_mean`` the one of the friction estimate and the drop detector (read by them).
-        ``mu_warmup``, ``mu_gamma``, ``mu_gamma_drop`` and ``model_friction`` are read by the controller
-        and its factory. The other
+        ``mu_warmup``, ``mu_gamma``, ``mu_gamma_drop``, ``model_friction`` and ``mu_correct*`` are read by
+        the controller and its factory. The other
         ``mu_*`` settings are read by the controller's factory
         (:class:`~llampc.adaptation.friction.FamilyFrictionEstimator`; :attr:`last_sample`).
     """
@@ -283,7 +297,9 @@ class LookBack:
                  drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
                  drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
                  mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate,
-                 mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma: float = _DEFAULTS.mu_gamma, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction):
+                 mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma: float = _DEFAULTS.mu_gamma, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction,
+                 mu_correct: str = _DEFAULTS.mu_correct, mu_correct_samples: int = _DEFAULTS.mu_correct_samples,
+                 mu_correct_iters: int = _DEFAULTS.mu_correct_iters):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
@@ -291,7 +307,9 @@ class LookBack:
                              drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
                              drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
                              drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
-                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma=mu_gamma, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction)
+                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma=mu_gamma, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction,
+                             mu_correct=mu_correct, mu_correct_samples=mu_correct_samples,
+                             mu_correct_iters=mu_correct_iters)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..adaptation.fit import PeakCorrection
 from ..adaptation.friction import DropDetector, PeakDropTest
 from ..settings import check_value, integer
 from ..vehicle import ORCA, VehicleParams, friction_coefficient
@@ -281,6 +282,8 @@ class LLAController(MPCController):
         self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
         self._gamma_bank = float(getattr(ls, "mu_gamma", 0.0)) or None  # [lookback] mu_gamma; None: the estimator's
         self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
+        self.correction = PeakCorrection.from_lookback(lookback) if ls is not None and refiner is None else None
+        """The local correction of the bank's model and raw estimate (``[lookback] mu_correct``; None: off)."""
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -343,6 +346,8 @@ class LLAController(MPCController):
             self.peak_drop.reset()
         if self.refiner is not None:
             self.refiner.reset()
+        if self.correction is not None:
+            self.correction.reset()
         self._pending = None
         self._trusted = False
         self._ready_run = 0
@@ -372,11 +377,16 @@ class LLAController(MPCController):
             out = self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
             if out is not None:
                 return out
+        corrected = None
         if self.refiner is not None and self._start_nominal and not self._trusted:
             mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
             g = self._step_gamma()
-            mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
+            corrected, scale = self._corrected(sample if sampled and not diag.sample_rejected else None, best)
+            if scale is not None:
+                mu = self.estimator.update_from(self.lookback, g, scale)
+            else:
+                mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
             diag.mu_std = self.estimator.mu_std
             if self.drop is not None:
                 mu = self.drop.update(self.lookback, self.estimator)
@@ -384,6 +394,8 @@ class LLAController(MPCController):
             theta, index = self.nominal_theta, -1
         elif self.refiner is not None and self._start_nominal and not self._trusted:
             theta, index = self.nominal_theta, int(best)  # the refiner's start: see the class docstring
+        elif corrected is not None:
+            theta, index = corrected, int(best)
         elif self.model_top_k > 1:
             theta, index = self.lookback.mean_model(self.model_top_k), int(best)
         else:
@@ -438,6 +450,20 @@ class LLAController(MPCController):
                 or (bank_drop and self.drop.active)):
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
+
+    def _corrected(self, sample, best):
+        """``(theta, scale)``: the bank's model (the mean of the ``model_top_k`` best) after the local
+        correction on the samples up to this step's ``sample`` (stored first; None: rejected), and the
+        factor it puts on the raw friction estimate; ``(None, None)`` when off or before a selection."""
+        if self.correction is None:
+            return None, None
+        if sample is not None:
+            self.correction.add(*sample)
+        if best is None:
+            return None, None
+        base = self.lookback.mean_model(self.model_top_k) if self.model_top_k > 1 else self.lookback.bank.theta[best]
+        theta = self.correction.correct(base)
+        return theta, math.exp(float(self.correction.factors[0]))
 
     def _step_gamma(self) -> float | None:
         """This step's smoothing factor of the bank's estimate: ``[lookback] mu_gamma_drop`` for

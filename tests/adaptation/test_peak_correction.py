@@ -1,0 +1,149 @@
+"""The local correction of the look-back's model (``[lookback] mu_correct``, :class:`PeakCorrection`;
+benchmarks/README.md, "A local peak correction of the look-back's model")."""
+
+import math
+
+import numpy as np
+import pytest
+
+from llampc.adaptation import FrictionEstimator, LookBack, LookBackSettings, sample_bank
+from llampc.adaptation.fit import PeakCorrection
+from llampc.adaptation.lookback import PLAIN_ESTIMATE
+from llampc.control.controllers import LLAController, Observation, StepDiagnostics
+from llampc.errors import ConfigError, LlampcInputError
+from llampc.experiments.runner import validate_tables
+from llampc.vehicle import ORCA, friction_coefficient, get_model, rk4
+
+F = get_model("dynamic").numpy
+
+
+def _samples(theta, n=30, seed=0):
+    """``n`` one-step samples of the plant ``theta`` from states with front and rear slip up to and
+    beyond the tyres' peaks (random inputs)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        x = np.array([0.0, 0.0, 0.3, rng.uniform(1.0, 2.5), rng.uniform(-0.3, 0.3), rng.uniform(-4.0, 4.0)])
+        u = np.array([rng.uniform(-0.2, 0.8), rng.uniform(-0.35, 0.35)])
+        out.append((x, u, rk4(F, x, u, theta, ORCA.fixed, 0.02, 1)))
+    return out
+
+
+def _correction(mode, samples, iters=3):
+    c = PeakCorrection(mode, len(samples), ORCA.fixed, np.ones(6), 0.02, 1, iters)
+    for s in samples:
+        c.add(*s)
+    return c
+
+
+def test_peak_recovers_a_common_factor_of_the_peaks():
+    truth = ORCA.scaled(Df=0.6, Dr=0.6).theta
+    c = _correction("peak", _samples(truth))
+    start = np.array(truth, float)
+    start[[4, 5]] *= 0.95  # the bank's mean 5 % low
+    got = c.correct(start)
+    np.testing.assert_allclose(got[[4, 5]], truth[[4, 5]], rtol=2e-3)
+    np.testing.assert_array_equal(np.delete(got, [4, 5]), np.delete(start, [4, 5]))  # only the peaks move
+    assert c.factors.shape == (1,) and c.factors[0] == pytest.approx(-math.log(0.95), rel=0.05)
+
+
+def test_peak_stiffness_moves_the_stiffness_too():
+    truth = ORCA.scaled(Df=0.6, Dr=0.6).theta
+    start = np.array(truth, float)
+    start[[4, 5]] *= 0.96
+    start[[0, 1]] *= 1.04
+    got = _correction("peak-stiffness", _samples(truth), iters=4).correct(start)
+    np.testing.assert_allclose(got[[0, 1, 4, 5]], truth[[0, 1, 4, 5]], rtol=5e-3)
+    err_peak = np.abs(_correction("peak", _samples(truth)).correct(start)[4] / truth[4] - 1.0)
+    assert abs(got[4] / truth[4] - 1.0) < 0.5 * err_peak  # the peak alone absorbs the stiffness's error
+
+
+def test_the_true_model_stays_and_too_few_samples_change_nothing():
+    truth = ORCA.scaled(Df=0.8, Dr=0.8).theta
+    c = _correction("peak-stiffness", _samples(truth))
+    np.testing.assert_allclose(c.correct(truth), truth, rtol=1e-6)
+    one = PeakCorrection("peak", 10, ORCA.fixed, np.ones(6), 0.02)
+    one.add(*_samples(truth, n=1)[0])  # one sample in a buffer of ten
+    start = np.array(truth) * 0.9
+    np.testing.assert_array_equal(one.correct(start), start)
+    assert one.factors[0] == 0.0
+    one.reset()
+    assert one.factors[0] == 0.0
+
+
+def test_the_step_is_bounded_and_never_raises_the_error():
+    truth = ORCA.scaled(Df=0.5, Dr=0.5).theta
+    samples = _samples(truth)
+    start = np.array(truth, float)
+    start[[4, 5]] *= 1.5
+    c = _correction("peak", samples, iters=1)
+    got = c.correct(start)
+    assert c.factors[0] == pytest.approx(-0.1)  # max_step per step
+    r = [np.sum((np.array([rk4(F, x, u, th, ORCA.fixed, 0.02, 1) for x, u, _ in samples])
+                 - np.array([o for _, _, o in samples])) ** 2) for th in (start, got)]
+    assert r[1] < r[0]
+
+
+def test_settings_are_checked():
+    validate_tables({"lookback": {"mu_correct": "peak-stiffness", "mu_correct_samples": 20, "mu_correct_iters": 2}})
+    for key, bad in (("mu_correct", "fit"), ("mu_correct_samples", -1), ("mu_correct_iters", 0),
+                     ("mu_correct_iters", 1.5)):
+        with pytest.raises(ConfigError, match=key):
+            validate_tables({"lookback": {key: bad}})
+    with pytest.raises(ConfigError, match="mu_corect"):
+        validate_tables({"lookback": {"mu_corect": "peak"}})
+    assert LookBackSettings().mu_correct == "off"
+    with pytest.raises(LlampcInputError, match="mode"):
+        PeakCorrection("off", 10, ORCA.fixed, np.ones(6), 0.02)
+    with pytest.raises(LlampcInputError, match="samples >= 2"):
+        PeakCorrection("peak", 1, ORCA.fixed, np.ones(6), 0.02)
+
+
+def _race(grip, steps, **lookback):
+    """Open-loop racing inputs on the plant with friction ``grip`` x ORCA's through
+    :meth:`LLAController.adapt` (N = 20000, K = 100, the race's gamma 0.6, the plain estimate):
+    the raw estimate's error, the smoothed one's and the MPC model per step, and the controller."""
+    look = LookBack(sample_bank(20000, None, np.random.default_rng(3)), drop_noise_samples=0,
+                    **{**PLAIN_ESTIMATE, **lookback})
+    ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=100), model_top_k=100)
+    x, u = np.array([0, 0, 0, 1.0, 0, 0]), np.zeros(2)
+    raw, est, thetas = [], [], []
+    for k in range(steps):
+        t = 0.02 * k
+        theta, mu, _ = ctrl.adapt(Observation(t, x, u), StepDiagnostics())
+        mu_bar = ctrl.estimator.mu_bar
+        raw.append(np.nan if mu_bar is None else mu_bar - ORCA.mu * grip)
+        est.append(mu - ORCA.mu * grip)
+        thetas.append(np.array(theta, float))
+        u = np.array([0.6 + 0.3 * np.sin(2 * np.pi * 0.3 * t + 1.0),
+                      (0.25 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.9 * t)])
+        x = rk4(F, x, u, ORCA.scaled(Df=grip, Dr=grip).theta, ORCA.fixed, 0.02, 10)
+    return np.array(raw), np.array(est), thetas, ctrl
+
+
+def test_the_controller_corrects_the_model_and_the_raw_estimate_not_the_drop_reference():
+    raw_off, _, _, c_off = _race(0.6, 200)
+    raw_on, _, th_on, c_on = _race(0.6, 200, mu_correct="peak-stiffness")
+    assert c_off.correction is None and c_on.correction is not None
+    late = slice(50, 200)
+    assert np.mean(np.abs(raw_on[late])) < np.mean(np.abs(raw_off[late]))  # (open loop: a weak test)
+    est, (a, b) = c_on.estimator, c_on.correction.factors
+    assert a != 0.0 and b != 0.0
+    assert est.mu_bar_bank != est.mu_bar  # the drop detector's reference is the bank's own
+    assert est.mu_bar == pytest.approx(est.mu_bar_bank * math.exp(a), rel=1e-12)
+    g = c_on.lookback.bank.consts[2]
+    th, mean = th_on[-1], c_on.lookback.mean_model(100)
+    # model_friction "window": the corrected mean model, whose friction is the raw estimate
+    assert float(friction_coefficient(th[4], th[5], g)) == pytest.approx(est.mu_bar, rel=1e-9)
+    np.testing.assert_allclose(th[[0, 1]], mean[[0, 1]] * math.exp(b), rtol=1e-12)
+    np.testing.assert_array_equal(th[[2, 3, 6, 7]], mean[[2, 3, 6, 7]])
+
+
+def test_off_and_with_a_refiner_nothing_changes():
+    raw_off, est_off, th_off, _ = _race(0.6, 40)
+    raw, est, th, ctrl = _race(0.6, 40, mu_correct="off")
+    np.testing.assert_array_equal(est, est_off)
+    np.testing.assert_array_equal(np.array(th), np.array(th_off))
+    look = LookBack(sample_bank(200, None, np.random.default_rng(3)), mu_correct="peak")
+    ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10, refiner=object())
+    assert ctrl.correction is None  # the fit refines the model itself
