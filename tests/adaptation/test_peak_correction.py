@@ -71,7 +71,7 @@ def test_the_true_model_stays_and_too_few_samples_change_nothing():
     assert one.factors[0] == 0.0
 
 
-def test_the_step_is_bounded_and_never_raises_the_error():
+def test_the_step_is_bounded_and_lowers_the_error():
     truth = ORCA.scaled(Df=0.5, Dr=0.5).theta
     samples = _samples(truth)
     start = np.array(truth, float)
@@ -100,30 +100,41 @@ def test_settings_are_checked():
 
 
 def _race(grip, steps, **lookback):
-    """Open-loop racing inputs on the plant with friction ``grip`` x ORCA's through
+    """Open-loop racing inputs on the plant with friction ``grip(t)`` x ORCA's through
     :meth:`LLAController.adapt` (N = 20000, K = 100, the race's gamma 0.6, the plain estimate):
-    the raw estimate's error, the smoothed one's and the MPC model per step, and the controller."""
+    the raw estimate's error, the smoothed one's, the MPC model and whether the raw estimate was
+    corrected, per step, and the controller."""
     look = LookBack(sample_bank(20000, None, np.random.default_rng(3)), drop_noise_samples=0,
                     **{**PLAIN_ESTIMATE, **lookback})
     ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=100), model_top_k=100)
     x, u = np.array([0, 0, 0, 1.0, 0, 0]), np.zeros(2)
-    raw, est, thetas = [], [], []
+    raw, est, thetas, corrected = [], [], [], []
     for k in range(steps):
         t = 0.02 * k
         theta, mu, _ = ctrl.adapt(Observation(t, x, u), StepDiagnostics())
-        mu_bar = ctrl.estimator.mu_bar
-        raw.append(np.nan if mu_bar is None else mu_bar - ORCA.mu * grip)
-        est.append(mu - ORCA.mu * grip)
+        e = ctrl.estimator
+        raw.append(np.nan if e.mu_bar is None else e.mu_bar - ORCA.mu * grip(t))
+        est.append(mu - ORCA.mu * grip(t))
         thetas.append(np.array(theta, float))
+        corrected.append(e.mu_bar is not None and e.mu_bar != e.mu_bar_bank)
         u = np.array([0.6 + 0.3 * np.sin(2 * np.pi * 0.3 * t + 1.0),
                       (0.25 + 0.1 * np.sin(2 * np.pi * 0.13 * t)) * np.sin(2 * np.pi * 0.9 * t)])
-        x = rk4(F, x, u, ORCA.scaled(Df=grip, Dr=grip).theta, ORCA.fixed, 0.02, 10)
-    return np.array(raw), np.array(est), thetas, ctrl
+        x = rk4(F, x, u, ORCA.scaled(Df=grip(t), Dr=grip(t)).theta, ORCA.fixed, 0.02, 10)
+    return np.array(raw), np.array(est), thetas, np.array(corrected), ctrl
+
+
+def _constant(t):
+    return 0.6
+
+
+def _sudden(t):  # grip 1.0 for 2 s, then x (1 - 1/22) per step for 10 steps, then held
+    return 1.0 if t < 2.0 else (1.0 - 1.0 / 22.0) ** min(10, int(round((t - 2.0) / 0.02)) + 1)
 
 
 def test_the_controller_corrects_the_model_and_the_raw_estimate_not_the_drop_reference():
-    raw_off, _, _, c_off = _race(0.6, 200)
-    raw_on, _, th_on, c_on = _race(0.6, 200, mu_correct="peak-stiffness")
+    raw_off, _, _, _, c_off = _race(_constant, 200)
+    raw_on, _, th_on, corrected, c_on = _race(_constant, 200, mu_correct="peak-stiffness")
+    assert corrected[10:].all()  # every step once the window is full (no drop detected here)
     assert c_off.correction is None and c_on.correction is not None
     late = slice(50, 200)
     assert np.mean(np.abs(raw_on[late])) < np.mean(np.abs(raw_off[late]))  # (open loop: a weak test)
@@ -140,10 +151,38 @@ def test_the_controller_corrects_the_model_and_the_raw_estimate_not_the_drop_ref
 
 
 def test_off_and_with_a_refiner_nothing_changes():
-    raw_off, est_off, th_off, _ = _race(0.6, 40)
-    raw, est, th, ctrl = _race(0.6, 40, mu_correct="off")
+    _, est_off, th_off, _, _ = _race(_constant, 40)
+    _, est, th, corrected, _ = _race(_constant, 40, mu_correct="off")
+    assert not corrected.any()
     np.testing.assert_array_equal(est, est_off)
     np.testing.assert_array_equal(np.array(th), np.array(th_off))
     look = LookBack(sample_bank(200, None, np.random.default_rng(3)), mu_correct="peak")
     ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10, refiner=object())
     assert ctrl.correction is None  # the fit refines the model itself
+
+
+def test_after_a_detected_drop_the_banks_own_estimate_and_model():
+    _, _, _, corrected, ctrl = _race(_sudden, 160, mu_correct="peak")
+    assert ctrl.drop.detections > 0
+    fast = 10 + 10  # drop_hold + W steps after the last detection: not corrected
+    _, _, _, corrected2, ctrl2 = _race(_sudden, 160, mu_correct="peak", drop_samples=0)
+    assert ctrl2.drop is None and corrected2[10:].all()  # without the detector: corrected throughout
+    k0 = 100  # the drop starts at step 100; the detector needs a step or two
+    gaps = np.nonzero(~corrected[k0:])[0]
+    assert gaps.size >= fast and gaps[0] <= 4
+    assert corrected[k0 + gaps[-1] + 1:].all() and gaps[-1] < 60  # then corrected again
+    assert corrected[10:k0].all()
+
+
+def test_noisy_races_stop_the_correction_unless_asked():
+    look = LookBack(sample_bank(200, None, np.random.default_rng(3)), mu_correct="peak")
+    ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10)
+    assert ctrl.correction is not None
+    ctrl.expect_noise()
+    assert ctrl.correction is None
+    look = LookBack(sample_bank(200, None, np.random.default_rng(3)), mu_correct="peak", mu_correct_noisy=True)
+    ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10)
+    ctrl.expect_noise()
+    assert ctrl.correction is not None
+    with pytest.raises(ConfigError, match="mu_correct_noisy"):
+        validate_tables({"lookback": {"mu_correct_noisy": "yes"}})

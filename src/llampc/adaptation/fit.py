@@ -326,30 +326,28 @@ class PeakCorrection:
 
     def correct(self, theta) -> np.ndarray:
         """``theta (8,)`` corrected on the stored samples (itself with fewer than 2); the log-factors in
-        :attr:`factors`. A step that does not lower the squared error is not taken."""
+        :attr:`factors`. Each Gauss-Newton step after the first is taken only if the one before lowered
+        the squared error (the last one is not checked: one evaluation less; see benchmarks/README.md)."""
         theta = np.asarray(theta, np.float64)
         v = np.zeros(self._p)
         self.factors = v
         if self._n < 2:
             return theta.copy()
         eye = _FD * np.eye(self._p)
-        best_cost, best_v = math.inf, v
-        for it in range(self.iters + 1):
-            pts = v[None] if it == self.iters else np.vstack([v, v + eye])
-            r = self._residuals(theta, pts)
+        last_cost, last_v = math.inf, v
+        for _ in range(self.iters):
+            r = self._residuals(theta, np.vstack([v, v + eye]))
             cost = float(r[0] @ r[0])
-            if not cost < best_cost:
+            if not cost < last_cost:  # the last step raised the error: back to where it started
+                v = last_v
                 break
-            best_cost, best_v = cost, v
-            if it == self.iters:
-                break
+            last_cost, last_v = cost, v
             J = (r[1:] - r[0]).T / _FD
             A = J.T @ J
             A = A + self.damping * np.diag(np.diag(A)) + 1e-12 * np.eye(self._p)
-            step = -np.linalg.solve(A, J.T @ r[0])
-            v = v + np.clip(step, -self.max_step, self.max_step)
-        self.factors = best_v
-        return self._thetas(theta, best_v[None])[0]
+            v = v + np.clip(-np.linalg.solve(A, J.T @ r[0]), -self.max_step, self.max_step)
+        self.factors = v
+        return self._thetas(theta, v[None])[0]
 
     @classmethod
     def from_lookback(cls, lookback) -> "PeakCorrection | None":

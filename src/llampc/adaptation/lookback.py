@@ -251,6 +251,8 @@ class LookBackSettings:
     mu_correct_samples: int = setting(0, "mu_correct: samples it fits (0: the window W)", check=integer(0, 100_000))
     mu_correct_iters: int = setting(1, "mu_correct: Gauss-Newton steps per step (each from the last one; a step that "
                                     "does not lower the error is not taken)", check=integer(1, 20))
+    mu_correct_noisy: bool = setting(False, "mu_correct also in races with observation noise (the state estimator "
+                                     "running; false: off there, where it raised the friction error)", check=_boolean)
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats
@@ -272,7 +274,7 @@ class LookBack:
     window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
     drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
     mu_memory, mu_gate, mu_warmup, mu_gamma, mu_gamma_drop, model_friction, mu_correct, mu_correct_samples,
-    mu_correct_iters : the fields of
+    mu_correct_iters, mu_correct_noisy : the fields of
         :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
@@ -299,7 +301,7 @@ class LookBack:
                  mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate,
                  mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma: float = _DEFAULTS.mu_gamma, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction,
                  mu_correct: str = _DEFAULTS.mu_correct, mu_correct_samples: int = _DEFAULTS.mu_correct_samples,
-                 mu_correct_iters: int = _DEFAULTS.mu_correct_iters):
+                 mu_correct_iters: int = _DEFAULTS.mu_correct_iters, mu_correct_noisy: bool = _DEFAULTS.mu_correct_noisy):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
         s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
@@ -309,7 +311,7 @@ class LookBack:
                              drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
                              mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma=mu_gamma, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction,
                              mu_correct=mu_correct, mu_correct_samples=mu_correct_samples,
-                             mu_correct_iters=mu_correct_iters)
+                             mu_correct_iters=mu_correct_iters, mu_correct_noisy=mu_correct_noisy)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank

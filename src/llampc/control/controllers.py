@@ -320,9 +320,12 @@ class LLAController(MPCController):
         refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
         drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
         "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
-        ``drop_noise_samples`` is 0). Noise-free races never call this."""
+        ``drop_noise_samples`` is 0). The local correction (``[lookback] mu_correct``) stops unless
+        ``mu_correct_noisy``. Noise-free races never call this."""
         if self.drop is not None:
             self.drop.expect_noise()
+        if not getattr(getattr(self.lookback, "settings", None), "mu_correct_noisy", False):
+            self.correction = None
         self._add_peak_drop()
         rs = getattr(self.refiner, "settings", None)
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
@@ -373,23 +376,15 @@ class LLAController(MPCController):
         # a rejected observation breaks the chain: the next sample starts from the next good one
         # (pairing the older state with one step's input would be a wrong two-step sample)
         self._x_prev = None if diag.sample_rejected else x
+        good = sample if sampled and not diag.sample_rejected else None
         if self.refiner is not None:
-            out = self._adapt_refined(sample if sampled and not diag.sample_rejected else None, best, diag, t0, t1)
+            out = self._adapt_refined(good, best, diag, t0, t1)
             if out is not None:
                 return out
-        corrected = None
         if self.refiner is not None and self._start_nominal and not self._trusted:
-            mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
+            mu, corrected = self.estimator.mu, None  # the start: the nominal friction too (mu0 until trusted)
         else:
-            g = self._step_gamma()
-            corrected, scale = self._corrected(sample if sampled and not diag.sample_rejected else None, best)
-            if scale is not None:
-                mu = self.estimator.update_from(self.lookback, g, scale)
-            else:
-                mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
-            diag.mu_std = self.estimator.mu_std
-            if self.drop is not None:
-                mu = self.drop.update(self.lookback, self.estimator)
+            mu, corrected = self._bank_mu(good, best, diag)
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.refiner is not None and self._start_nominal and not self._trusted:
@@ -451,16 +446,32 @@ class LLAController(MPCController):
             theta = self._scaled_to(theta, mu)
         return theta, mu, (-1 if best is None else int(best))
 
+    def _bank_mu(self, sample, best, diag):
+        """``(mu, theta)``: this step's friction estimate from the bank (smoothed, with the local correction's
+        factor, after the drop detector) and the corrected model (None without the correction)."""
+        g = self._step_gamma()
+        corrected, scale = self._corrected(sample, best)
+        if scale is not None:
+            mu = self.estimator.update_from(self.lookback, g, scale)
+        else:
+            mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
+        diag.mu_std = self.estimator.mu_std
+        if self.drop is not None:
+            mu = self.drop.update(self.lookback, self.estimator)
+        return mu, corrected
+
     def _corrected(self, sample, best):
         """``(theta, scale)``: the bank's model (the mean of the ``model_top_k`` best) after the local
         correction on the samples up to this step's ``sample`` (stored first; None: rejected), and the
-        factor it puts on the raw friction estimate; ``(None, None)`` when off or before a selection."""
+        factor it puts on the raw friction estimate; ``(None, None)`` when off, before a selection and for
+        ``drop_hold + W`` steps after a detected drop (a window across a drop is fitted by a higher peak on a
+        flatter tyre curve: the estimate would fall more slowly than the bank's)."""
         if self.correction is None:
             return None, None
         if sample is not None:
             self.correction.add(*sample)
-        if best is None:
-            return None, None
+        if best is None or self._after_drop():
+            return None, None  # after a detected drop the window mixes two frictions: the bank's own
         base = self.lookback.mean_model(self.model_top_k) if self.model_top_k > 1 else self.lookback.bank.theta[best]
         theta = self.correction.correct(base)
         return theta, math.exp(float(self.correction.factors[0]))
@@ -469,9 +480,13 @@ class LLAController(MPCController):
         """This step's smoothing factor of the bank's estimate: ``[lookback] mu_gamma_drop`` for
         ``drop_hold + W`` steps after the detector's last detection, else ``mu_gamma``; None: the
         estimator's own ``gamma`` (both off, or the family estimate)."""
-        if self._gamma_drop and self.drop is not None and self.drop.since_detection < self._fast_steps:
+        if self._gamma_drop and self._after_drop():
             return self._gamma_drop
         return self._gamma_bank
+
+    def _after_drop(self) -> bool:
+        """Whether the drop detector's last detection is less than ``drop_hold + W`` steps ago."""
+        return self.drop is not None and self.drop.since_detection < self._fast_steps
 
     def _trusted_or_bank(self) -> bool:
         """Whether the MPC's model is the bank's (not the refiner's nominal start model)."""
