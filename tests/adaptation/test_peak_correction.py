@@ -92,7 +92,7 @@ def test_settings_are_checked():
             validate_tables({"lookback": {key: bad}})
     with pytest.raises(ConfigError, match="mu_corect"):
         validate_tables({"lookback": {"mu_corect": "peak"}})
-    assert LookBackSettings().mu_correct == "off"
+    assert LookBackSettings().mu_correct == "peak-stiffness"  # the default since helper peakfit's measurements
     with pytest.raises(LlampcInputError, match="mode"):
         PeakCorrection("off", 10, ORCA.fixed, np.ones(6), 0.02)
     with pytest.raises(LlampcInputError, match="samples >= 2"):

@@ -34,7 +34,8 @@ def test_mpc_model_is_the_mean_of_the_k_best_models(planned, k, mean, drive_reco
     import numpy as np
 
     track, rl, lib = planned
-    tables = {"lookback": {"model_friction": "window"}}  # the window's own mean, not scaled to the estimate
+    # the window's own mean: not scaled to the estimate, not corrected locally ([lookback] mu_correct)
+    tables = {"lookback": {"model_friction": "window", "mu_correct": "off"}}
     if mean is not None:
         tables["lookback"]["model_mean"] = mean
     ctrl = build_controller(RaceSettings(controller="lla", bank_size=300, model_top_k=k, window=5), tables,

@@ -130,10 +130,12 @@ MU_CORRECTIONS = ("off", "peak", "peak-stiffness")
 """Local corrections of LLA-MPC's model and raw friction estimate (``[lookback] mu_correct``,
 :class:`~llampc.adaptation.fit.PeakCorrection`)."""
 
-PLAIN_ESTIMATE = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window"}
+PLAIN_ESTIMATE = {"mu_warmup": False, "mu_gamma": 0.0, "mu_gamma_drop": 0.0, "model_friction": "window",
+                  "mu_correct": "off"}
 """``[lookback]`` keys of the friction estimate before 2026-12-17: the race's ``gamma`` from the first
-sample and the window's own model for the MPC (today's defaults: the slow estimate, ``mu_gamma``,
-``mu_warmup``, ``mu_gamma_drop``, and the model on its friction, ``model_friction = "estimate"``)."""
+sample and the window's own model for the MPC, uncorrected (today's defaults: the slow estimate, ``mu_gamma``,
+``mu_warmup``, ``mu_gamma_drop``, the model on its friction, ``model_friction = "estimate"``, and the local
+correction ``mu_correct = "peak-stiffness"``)."""
 
 DEFAULT_MU_MEAN = "geometric"
 """The friction estimate's average of the best models: the peaks ``Df, Dr`` in log, as
@@ -243,7 +245,7 @@ class LookBackSettings:
                                   "estimate the planner gets: smoothed, after the drop detector)",
                                   check=one_of(*MODEL_FRICTIONS))
 
-    mu_correct: str = setting("off", "LLA-MPC without [refine]: each step, Gauss-Newton steps from the best models' "
+    mu_correct: str = setting("peak-stiffness", "LLA-MPC without [refine]: each step, Gauss-Newton steps from the best models' "
                               "mean theta on a common log-factor of Df, Dr ('peak'; 'peak-stiffness': also of Bf, "
                               "Br) over the last samples; the corrected model's friction is the raw estimate that "
                               "is smoothed, the drop detector stays on the bank ('off': none)",
