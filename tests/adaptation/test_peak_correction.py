@@ -186,3 +186,38 @@ def test_noisy_races_stop_the_correction_unless_asked():
     assert ctrl.correction is not None
     with pytest.raises(ConfigError, match="mu_correct_noisy"):
         validate_tables({"lookback": {"mu_correct_noisy": "yes"}})
+
+
+def test_the_normal_equations_match_a_numpy_finite_difference():
+    """The compiled Gauss-Newton terms against numpy's RK4 (rk4 of the package) and a central difference."""
+    truth = ORCA.scaled(Df=0.7, Dr=0.7).theta
+    samples = _samples(truth, n=7, seed=1)  # fewer than the buffer's 10: the masked columns count nothing
+    start = np.array(truth, float)
+    start[[4, 5]] *= 0.93
+    start[[0, 1]] *= 1.05
+    c = PeakCorrection("peak-stiffness", 10, ORCA.fixed, np.ones(6), 0.02, 1, 1, damping=0.0, max_step=1.0)
+    for s in samples:
+        c.add(*s)
+
+    def residuals(v):
+        th = start.copy()
+        th[[4, 5]] *= math.exp(v[0])
+        th[[0, 1]] *= math.exp(v[1])
+        return np.concatenate([rk4(F, x, u, th, ORCA.fixed, 0.02, 1) - x1 for x, u, x1 in samples])
+
+    h = 1e-6
+    r = residuals(np.zeros(2))
+    J = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(2)], axis=1)
+    got = c.correct(start)
+    step = -np.linalg.solve(J.T @ J, J.T @ r)  # the undamped Gauss-Newton step
+    np.testing.assert_allclose(c.factors, step, rtol=1e-5)
+    assert np.all(np.abs(np.log(got[[4, 0]] / start[[4, 0]]) - c.factors) < 1e-12)
+
+
+def test_a_bank_of_another_structure_is_not_corrected():
+    from llampc.adaptation import BankBounds
+
+    bank = sample_bank(200, BankBounds(structures={"dynamic": 0.5, "kinematic": 0.5}), np.random.default_rng(3))
+    look = LookBack(bank, mu_correct="peak")
+    ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10)
+    assert ctrl.correction is None

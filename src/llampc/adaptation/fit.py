@@ -107,6 +107,7 @@ class WindowFit:
         d = np.asarray(x_obs, np.float64) - x_prev
         d[2] = math.remainder(d[2], 2 * math.pi)
         self._d[i] = d
+        self._mask[i] = 1.0
         self._pos = (i + 1) % self._x.shape[0]
         self._n = min(self._n + 1, self._x.shape[0])
 
@@ -289,13 +290,52 @@ class PeakCorrection:
         self._x = np.zeros((int(samples), 6))
         self._u = np.zeros((int(samples), 2))
         self._d = np.zeros((int(samples), 6))
-        self._rhs = MODELS["dynamic"].rhs
+        self._theta, self._v, self._mask = np.zeros(8), np.zeros(self._p), np.zeros(int(samples))
+        self._out = [np.zeros(1), np.zeros(self._p), np.zeros(self._p * self._p)]
+        # bound once: CasADi reads the (m, 6) C-order buffers as its column-major (6, m) inputs
+        self._fb, self._run = self._normal_equations(int(samples)).buffer()
+        for i, a in enumerate((self._theta, self._v, self._x, self._u, self._d, self._mask)):
+            self._fb.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._fb.set_res(i, memoryview(a))
         self.reset()
+
+    def _normal_equations(self, m: int):
+        """A CasADi function ``(theta (8,), v (p,), X (6, m), U (2, m), D (6, m), mask (1, m)) -> (cost,
+        J' r (p,), J' J (p, p))`` of the weighted one-step residuals ``r`` of ``theta`` at the log-factors
+        ``v`` (``J = dr/dv`` by algorithmic differentiation; ``mask`` 0 leaves out a buffer column not yet
+        filled). One call per Gauss-Newton step instead of a numpy RK4 over the buffer per evaluation:
+        the correction runs in the controller's feedback phase (see benchmarks/README.md)."""
+        import casadi as ca
+
+        p = self._p
+        th, v = ca.SX.sym("theta", 8), ca.SX.sym("v", p)
+        X, U, D, mask = ca.SX.sym("X", 6, m), ca.SX.sym("U", 2, m), ca.SX.sym("D", 6, m), ca.SX.sym("mask", 1, m)
+        peak = ca.exp(v[0])
+        stiff = ca.exp(v[1]) if p == 2 else 1.0
+        tv = ca.vertcat(th[0] * stiff, th[1] * stiff, th[2], th[3], th[4] * peak, th[5] * peak, th[6], th[7])
+        f = MODELS["dynamic"].casadi_function(self.consts, "peak_rhs")
+        h = self.dt / self.substeps
+        x = X
+        fm = f.map(m)
+        for _ in range(self.substeps):
+            k1 = fm(x, U, tv)
+            k2 = fm(x + 0.5 * h * k1, U, tv)
+            k3 = fm(x + 0.5 * h * k2, U, tv)
+            k4 = fm(x + h * k3, U, tv)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        r = ca.vec(((x - X - D) * ca.DM(self.sw)) * ca.repmat(mask, 6, 1))
+        J = ca.jacobian(r, v)
+        return ca.Function("peak_gn", [th, v, X, U, D, mask], [ca.dot(r, r), J.T @ r, J.T @ J])
 
     def reset(self) -> None:
         """Forget the samples."""
         self._n = 0
         self._pos = 0
+        self._mask[:] = 0.0
+        self._x[:] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0)  # empty columns: finite dynamics, masked out
+        self._u[:] = 0.0
+        self._d[:] = 0.0
         self.factors = np.zeros(self._p)
         """The log-factors ``a`` (and ``b``) of the last :meth:`correct` (zeros before one)."""
 
@@ -306,6 +346,7 @@ class PeakCorrection:
         d = np.asarray(x_obs, np.float64) - x_prev
         d[2] = math.remainder(d[2], 2 * math.pi)
         self._d[i] = d
+        self._mask[i] = 1.0
         self._pos = (i + 1) % self._x.shape[0]
         self._n = min(self._n + 1, self._x.shape[0])
 
@@ -317,13 +358,6 @@ class PeakCorrection:
             th[:, _STIFF_COLS] *= np.exp(v[:, 1:2])
         return th
 
-    def _residuals(self, theta: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Weighted one-step residuals ``(k, n 6)`` of ``theta`` at the log-factors ``v (k, p)``."""
-        n = self._n
-        r = one_step(self._rhs, self._thetas(theta, v), self._x[:n][None], self._u[:n][None], self.consts,
-                     self.dt, self.substeps) - self._d[:n][None]
-        return (r * self.sw).reshape(v.shape[0], -1)
-
     def correct(self, theta) -> np.ndarray:
         """``theta (8,)`` corrected on the stored samples (itself with fewer than 2); the log-factors in
         :attr:`factors`. Each Gauss-Newton step after the first is taken only if the one before lowered
@@ -333,29 +367,31 @@ class PeakCorrection:
         self.factors = v
         if self._n < 2:
             return theta.copy()
-        eye = _FD * np.eye(self._p)
+        np.copyto(self._theta, theta)
         last_cost, last_v = math.inf, v
         for _ in range(self.iters):
-            r = self._residuals(theta, np.vstack([v, v + eye]))
-            cost = float(r[0] @ r[0])
+            np.copyto(self._v, v)
+            self._run()
+            cost, g, A = float(self._out[0][0]), self._out[1], self._out[2]
             if not cost < last_cost:  # the last step raised the error: back to where it started
                 v = last_v
                 break
             last_cost, last_v = cost, v
-            J = (r[1:] - r[0]).T / _FD
-            A = J.T @ J
+            A = A.reshape(self._p, self._p)
             A = A + self.damping * np.diag(np.diag(A)) + 1e-12 * np.eye(self._p)
-            v = v + np.clip(-np.linalg.solve(A, J.T @ r[0]), -self.max_step, self.max_step)
+            step = -np.linalg.solve(A, g)
+            v = v + np.clip(step, -self.max_step, self.max_step)
         self.factors = v
         return self._thetas(theta, v[None])[0]
 
     @classmethod
     def from_lookback(cls, lookback) -> "PeakCorrection | None":
         """The correction of ``lookback.settings`` (``mu_correct``, ``mu_correct_samples`` (0: the window),
-        ``mu_correct_iters``) over its bank, or None when ``mu_correct`` is ``"off"``."""
+        ``mu_correct_iters``) over its bank, or None when ``mu_correct`` is ``"off"`` or the bank holds
+        another structure than ``"dynamic"`` (the correction's model; remark 2's mixed banks go uncorrected)."""
         s = getattr(lookback, "settings", None)
         mode = getattr(s, "mu_correct", "off")
-        if mode == "off":
+        if mode == "off" or tuple(lookback.bank.structures) != ("dynamic",):
             return None
         m = int(s.mu_correct_samples) or int(lookback.window)
         return cls(mode, max(m, 2), lookback.bank.consts, lookback.weights, s.dt, s.substeps, s.mu_correct_iters)
