@@ -381,6 +381,7 @@ def test_prior_sweep_grid_pairs_fixed_bank_and_fit_with_few_seeds_at_large_n():
         fixed = s.controller_key.endswith("-prior-fixed")
         assert fixed != bool(s.tables.get("refine", {}).get("enabled"))
         assert (s.settings.get("mu_top_k"), s.settings.get("model_top_k")) == ((1, 1) if fixed else (None, None))
+        assert (s.tables.get("lookback", {}).get("mu_correct") == "off") == fixed  # the bank alone, uncorrected
     seeds = {}
     for s in n:
         seeds.setdefault((s.bank_size, s.controller_key.endswith("-fixed")), set()).add(s.seed)

@@ -255,6 +255,9 @@ PRIOR_SWEEP_SCENARIO = "paper-exp2"
 """The honest-prior sweeps race the sudden drop: the fit must find mu from the start and again after it."""
 PRIOR_FIXED_SETTINGS = {"mu_top_k": 1, "model_top_k": 1}
 """The paper's estimator on the fixed bank: mu and the MPC's model from the window's argmin (K = 1)."""
+PRIOR_FIXED_TABLES = {"bank": {"prior": "paper"}, "lookback": {"mu_correct": "off"}}
+"""The fixed bank's tables: the honest prior, and the argmin model as it is (no local correction,
+``[lookback] mu_correct``: the column shows what the bank alone gives)."""
 
 
 def prior_controllers(bank_size: int) -> tuple[ControllerSpec, ControllerSpec]:
@@ -263,7 +266,7 @@ def prior_controllers(bank_size: int) -> tuple[ControllerSpec, ControllerSpec]:
     ``lla20k-prior``, the same runs as the paper grid's column of that name)."""
     key = lla_key(bank_size) + "-prior"
     return (ControllerSpec(key + "-fixed", "lla", int(bank_size), f"LLA-MPC N={bank_size} (prior paper, fixed bank)",
-                           settings=PRIOR_FIXED_SETTINGS, tables={"bank": {"prior": "paper"}}),
+                           settings=PRIOR_FIXED_SETTINGS, tables=PRIOR_FIXED_TABLES),
             ControllerSpec(key, "lla", int(bank_size), f"LLA-MPC N={bank_size} (prior paper, fit)",
                            tables=HONEST_PRIOR_TABLES))
 
