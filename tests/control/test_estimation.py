@@ -215,3 +215,69 @@ def test_config_file_table(tmp_path):
     est = build_estimator(from_mapping(EstimatorSettings, tables["estimator"]), settings.state_noise, settings.dt)
     assert est is not None and est.settings.model == "kinematic"
     assert build_estimator(EstimatorSettings(), None, 0.02) is None
+
+
+def _two_lap_planner(**settings):
+    """A planner on the oval over two laps: mu 0.5 on the centre line, mu 1.0 10 mm left of it."""
+    from llampc.planning.mintime import MinTimeLibrary, raceline_of
+    from llampc.planning.reference import Planner, PlannerSettings
+    from llampc.tracks import load_track
+
+    track = load_track("oval")
+    K = 200
+    s = np.arange(K) * track.length / K
+    centre = track.interpolate(s)[0]
+    lib = MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length, mus=[0.5, 1.0],
+                         n=np.stack([np.zeros(K), np.full(K, 0.01)]), v=np.stack([np.full(K, 1.0), np.full(K, 2.0)]),
+                         lap_times=[10.0, 5.0])
+    pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02,
+                 settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0, **settings))
+    return pl, track, np.array([*lib.centre[20], 0.0, 1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("window", [0, 5])
+def test_path_window_moves_a_path_left_at_a_plunges_bottom_to_the_settled_estimate(window):
+    """With a large path_hysteresis a path that moved at the bottom of a plunge of the estimate stays
+    there (the estimate comes back by less than the hysteresis); path_window moves it to the median of
+    the estimates since that move once there are path_window of them."""
+    pl, track, x = _two_lap_planner(path_hysteresis=0.3, path_window=window)
+    pl.reference(x, 1.0)
+    pl.reference(x, 0.6)                                  # the plunge: past the hysteresis, the path moves
+    low = pl.xy.copy()
+    for k in range(1, 8):
+        ref = pl.reference(x, 0.85 + 0.01 * (k % 2))      # back near 0.85: within the hysteresis of 0.6
+        if k < window or window == 0:                     # the path stays, the speeds are the estimate's
+            np.testing.assert_array_equal(pl.xy, low)
+            np.testing.assert_allclose(ref.v, 2.0 * (0.85 + 0.01 * (k % 2)), rtol=1e-9)
+        else:                                             # the 5th: their median (0.86) moves it
+            assert not np.array_equal(pl.xy, low)
+    if window:
+        for k in range(60):                               # drive on: the held stretch is handed over
+            pl.reference(np.array([*pl.library.centre[(20 + 5 * k) % 200], 0.0, 1.0, 0.0, 0.0]), 0.85)
+        n = track.project(pl.xy)[1]
+        np.testing.assert_allclose(n, 0.01 * (0.86 - 0.5) / 0.5, atol=2e-4)  # the 0.86 lap's line
+    else:
+        np.testing.assert_array_equal(pl.xy, low)
+    with pytest.raises(Exception, match="path_window"):
+        from llampc.planning.reference import PlannerSettings
+        PlannerSettings(path_window=-1)
+
+
+def test_noisy_races_take_the_estimators_path_window_and_model_detection():
+    from llampc.control.estimation import for_noisy_race, noisy_planner_tables
+
+    assert noisy_planner_tables({}, EstimatorSettings(path_window=50)) == {
+        "planner": {"path": "fixed", "path_window": 50}}
+    assert noisy_planner_tables({"planner": {"path_window": 10}}, EstimatorSettings(path_window=50)) == {
+        "planner": {"path_window": 10, "path": "fixed"}}
+    with pytest.raises(ConfigError, match="model_detection"):
+        EstimatorSettings(model_detection="fast")
+
+    class Lla:
+        model_holds_detection = True
+
+    c = Lla()
+    for_noisy_race(c, EstimatorSettings())
+    assert c.model_holds_detection
+    for_noisy_race(c, EstimatorSettings(model_detection="smoothed"))
+    assert not c.model_holds_detection

@@ -281,6 +281,9 @@ class LLAController(MPCController):
         self._gamma_drop = float(getattr(ls, "mu_gamma_drop", 0.0))
         self._gamma_bank = float(getattr(ls, "mu_gamma", 0.0)) or None  # [lookback] mu_gamma; None: the estimator's
         self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
+        self.model_holds_detection = True
+        """Whether the MPC's model friction (``model_friction = "estimate"``) is the drop detector's held
+        estimate during a detection, or the smoothed one (``[estimator] model_detection``, noisy races)."""
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -373,13 +376,14 @@ class LLAController(MPCController):
             if out is not None:
                 return out
         if self.refiner is not None and self._start_nominal and not self._trusted:
-            mu = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
+            mu = mu_model = self.estimator.mu  # the start: the nominal friction too (mu0 until the fit is trusted)
         else:
             g = self._step_gamma()
             mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
-            diag.mu_std = self.estimator.mu_std
+            diag.mu_std, mu_model = self.estimator.mu_std, mu
             if self.drop is not None:
                 mu = self.drop.update(self.lookback, self.estimator)
+                mu_model = mu if self.model_holds_detection else mu_model
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.refiner is not None and self._start_nominal and not self._trusted:
@@ -392,7 +396,7 @@ class LLAController(MPCController):
         if family is not None and best is not None:
             theta = family
         elif best is not None and self._model_estimate and self._trusted_or_bank():
-            theta = self._with_friction(theta, mu)
+            theta = self._with_friction(theta, mu_model)
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index

@@ -124,6 +124,19 @@ class EstimatorSettings:
                                      "[planner] table sets one: a noisy friction estimate otherwise moves the "
                                      "path at nominal grip (benchmarks/README.md, 'The per-mu paths under "
                                      "noise'); 0 = the planner's own", check=non_negative)
+    path_window: int = setting(0, "with the estimator running: the min-time reference's [planner] path_window "
+                               "(the per-mu path follows the running median of the friction estimate over "
+                               "this many steps) unless the [planner] table sets one: a false drop detection "
+                               "under noise plunges the estimate for a few steps, and the path followed it "
+                               "(benchmarks/README.md, 'LLA-MPC on the per-mu paths under noise'); 0 = the "
+                               "planner's own", check=integer(0))
+
+    model_detection: str = setting("held", "with the estimator running, LLA-MPC's model friction ([lookback] "
+                                   "model_friction = 'estimate') during a drop detection: 'held' (the detector's "
+                                   "held estimate, as the planner's) | 'smoothed' (the estimate before the hold: "
+                                   "under noise most detections are false, and the planner's speeds alone take "
+                                   "the true ones; benchmarks/README.md, 'LLA-MPC on the per-mu paths under "
+                                   "noise')", check=one_of("held", "smoothed"))
 
     def __post_init__(self):
         validate(self)
@@ -278,9 +291,12 @@ def with_fall_margin(controller, settings: EstimatorSettings) -> None:
 
 def for_noisy_race(controller, settings: EstimatorSettings) -> None:
     """What a race with the estimator running (observation noise) changes in its controller: the
-    friction-fall margin of ``settings`` (:func:`with_fall_margin`) and the controller's noise-only
-    drop tests (its ``expect_noise()``, where it has one). Noise-free races are unchanged."""
+    friction-fall margin of ``settings`` (:func:`with_fall_margin`), the model friction during a drop
+    detection (``model_detection``) and the controller's noise-only drop tests (its ``expect_noise()``,
+    where it has one). Noise-free races are unchanged."""
     with_fall_margin(controller, settings)
+    if settings.model_detection == "smoothed" and hasattr(controller, "model_holds_detection"):
+        controller.model_holds_detection = False
     expect = getattr(controller, "expect_noise", None)
     if expect is not None:
         expect()
@@ -301,10 +317,11 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
 
 def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
     """The settings tables of a race with the estimator running: ``[planner] path`` and (where set, > 0)
-    ``max_slip`` and ``path_hysteresis`` from ``settings``, each unless the ``[planner]`` table sets it.
+    ``max_slip``, ``path_hysteresis`` and ``path_window`` from ``settings``, each unless the ``[planner]`` table sets it.
     Noise-free races never come here: they are unchanged."""
     planner = dict(tables.get("planner", {}))
-    ours = {"path": settings.path, "max_slip": settings.max_slip, "path_hysteresis": settings.path_hysteresis}
+    ours = {"path": settings.path, "max_slip": settings.max_slip, "path_hysteresis": settings.path_hysteresis,
+            "path_window": settings.path_window}
     ours = {k: v for k, v in ours.items() if k not in planner and (k == "path" or v > 0)}
     if not ours:
         return tables

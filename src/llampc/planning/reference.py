@@ -16,13 +16,22 @@ comes from the track point the race-line point projects to (precomputed once).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from statistics import NormalDist
 
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import in_range, non_negative, one_of, positive, setting, validate
+from ..settings import (
+    in_range,
+    integer,
+    non_negative,
+    one_of,
+    positive,
+    setting,
+    validate,
+)
 from ..tracks.geometry import ClosedPolyline
 from .mintime import MU_FACTORS
 
@@ -78,6 +87,14 @@ class PlannerSettings:
                                      "from the start (a friction estimate's start-up transient does not move "
                                      "it), driven at most at its own lap's speeds time-scaled to the estimate, "
                                      "x sqrt(mu / mu_path); 0: off; with path_lock > 0", check=non_negative)
+    path_window: int = setting(0, "per-mu min-time path: besides path_hysteresis, the path also moves to the "
+                               "median of the friction estimates since its last move once there are this many "
+                               "of them, if it differs from the path's by more than path_window_hysteresis (a "
+                               "move at the bottom of a brief plunge of the estimate is corrected once the "
+                               "plunge is over); 0: off; with path_lock > 0", check=integer(0))
+    path_window_hysteresis: float = setting(0.04, "per-mu min-time path with path_window: the change of the "
+                                            "median (a fraction of the library's top friction) that moves the "
+                                            "path", check=in_range(0.0, 1.0))
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
@@ -188,8 +205,10 @@ class Planner:
         self._mu_p = self._mu_v = self._target_mu = None
         self._steps = 0
         """Calls of :meth:`_blend_to` since the start (``path_start_hold``)."""
+        self._path_recent = deque(maxlen=settings.path_window) if settings.path_window > 0 else None  # since a move
         self._hyst = settings.path_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
         """Friction change [-] that moves a per-mu path (``path_hysteresis`` of the library's top friction)."""
+        self._hyst_window = settings.path_window_hysteresis * float(np.max(getattr(library, "mus", [1.0])))
         self._window = 48
         """Race-line segments of the first look-ahead slice (doubled while too short)."""
         # corridor of each race-line point, from the track point it projects to (a moving path's
@@ -243,7 +262,8 @@ class Planner:
 
         The target is the lap at the path friction ``mu_p``, which follows ``mu`` (clamped to the grid)
         only when it moves by more than ``path_hysteresis`` (the estimate's jitter does not move the
-        path) and not in the first ``path_start_hold`` seconds; its speeds are the laps' at ``mu``. When the path moves, the current line is held from
+        path) and not in the first ``path_start_hold`` seconds, or to a settled median (:meth:`_next_path_mu`);
+        its speeds are the laps' at ``mu``. When the path moves, the current line is held from
         ``L = path_lock * vx`` behind the car's node ``i`` to where it meets the target's line first at
         least ``L`` ahead (the first crossing of the two, else their closest node), and joined to it
         there; the held nodes behind the car are handed over once they are ``L`` behind it. A held
@@ -257,9 +277,10 @@ class Planner:
         mu_c = min(max(mu, float(lib.mus[0])), float(lib.mus[-1]))  # the laps are clamped at the grid's ends
         self._steps = 0 if first else self._steps + 1
         hold = self._steps * self.dt < self.settings.path_start_hold
-        if first or (not hold and abs(mu_c - self._mu_p) > self._hyst):
-            self._mu_p = mu_c
-            n_t = self._target_path(mu_c)
+        target = self._next_path_mu(mu_c, first, hold)
+        if target is not None:
+            self._mu_p = target
+            n_t = self._target_path(target)
             if first:
                 self._n_cur, self._held = n_t, None
             else:
@@ -289,6 +310,31 @@ class Planner:
             self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
+
+    def _next_path_mu(self, mu: float, first: bool, hold: bool) -> float | None:
+        """The path friction the path moves to at this step's (clamped) estimate ``mu``, None to stay:
+        ``mu`` at the first call and past ``path_hysteresis``, else the settled median (:meth:`_settled`);
+        nothing during ``path_start_hold``."""
+        if first or (not hold and abs(mu - self._mu_p) > self._hyst):
+            target = mu
+        else:
+            target = None if hold else self._settled(mu)
+        if target is not None and self._path_recent is not None:
+            self._path_recent.clear()  # the median counts the estimates since the move
+        return target
+
+    def _settled(self, mu: float) -> float | None:
+        """``path_window``: the median of the estimates since the path's last move (``mu`` the latest), once
+        there are ``path_window`` of them and it differs from the path's friction by more than
+        ``path_window_hysteresis``; else None (also when off)."""
+        recent = self._path_recent
+        if recent is None:
+            return None
+        recent.append(mu)
+        if len(recent) < recent.maxlen:
+            return None
+        m = float(np.median(recent))
+        return m if abs(m - self._mu_p) > self._hyst_window else None
 
     def _target_speeds(self, mu: float, hold: bool) -> np.ndarray:
         """The laps' speeds at ``mu``; during ``path_start_hold`` (``hold``) at most the start path's
@@ -390,6 +436,8 @@ class Planner:
         self._idx = None
         self._n_cur = self._held = None
         self._path_mu = self._mu_p = self._mu_v = None
+        if self._path_recent is not None:
+            self._path_recent.clear()
 
     # -- the reference ----------------------------------------------------------------------
     def reference(self, x, mu: float, mu_std: float = float("nan")) -> Reference:
