@@ -217,8 +217,9 @@ def test_config_file_table(tmp_path):
     assert build_estimator(EstimatorSettings(), None, 0.02) is None
 
 
-def _two_lap_planner(**settings):
-    """A planner on the oval over two laps: mu 0.5 on the centre line, mu 1.0 10 mm left of it."""
+def _two_lap_planner(v_low=1.0, **settings):
+    """A planner on the oval over two laps: mu 0.5 on the centre line (speeds ``v_low``), mu 1.0 10 mm left
+    of it (2 m/s)."""
     from llampc.planning.mintime import MinTimeLibrary, raceline_of
     from llampc.planning.reference import Planner, PlannerSettings
     from llampc.tracks import load_track
@@ -228,7 +229,7 @@ def _two_lap_planner(**settings):
     s = np.arange(K) * track.length / K
     centre = track.interpolate(s)[0]
     lib = MinTimeLibrary(s=s, centre=centre, normal=track.normal(s), length=track.length, mus=[0.5, 1.0],
-                         n=np.stack([np.zeros(K), np.full(K, 0.01)]), v=np.stack([np.full(K, 1.0), np.full(K, 2.0)]),
+                         n=np.stack([np.zeros(K), np.full(K, 0.01)]), v=np.stack([np.broadcast_to(v_low, K), np.full(K, 2.0)]),
                          lap_times=[10.0, 5.0])
     pl = Planner(raceline_of(lib, 1.0), lib, track, horizon=10, dt=0.02,
                  settings=PlannerSettings(path_lock=0.4, path_start_hold=0.0, **settings))
@@ -281,3 +282,20 @@ def test_noisy_races_take_the_estimators_path_window_and_model_detection():
     assert c.model_holds_detection
     for_noisy_race(c, EstimatorSettings(model_detection="smoothed"))
     assert not c.model_holds_detection
+
+
+@pytest.mark.parametrize("scaled", [False, True])
+def test_path_scaled_speeds_drive_a_path_that_stayed_at_its_own_laps_speeds_time_scaled(scaled):
+    """Within the hysteresis the path stays the 1.0 lap's; its speeds are the lap's at the estimate (here
+    faster on some nodes: the low lap takes another line there) or, with path_scaled_speeds, at most the
+    1.0 lap's time-scaled, 2 sqrt(0.8), where that is lower."""
+    v_low = np.where((np.arange(200) >= 20) & (np.arange(200) < 60), 1.9, 1.0)
+    pl, track, x = _two_lap_planner(v_low, path_hysteresis=0.3, path_scaled_speeds=scaled)
+    pl.reference(x, 1.0)
+    xy = pl.xy.copy()
+    ref = pl.reference(x, 0.8)
+    np.testing.assert_array_equal(pl.xy, xy)                      # the path stays
+    at_mu = 0.4 * 1.9 + 0.6 * 2.0                                 # the laps' speed at 0.8 on nodes 20-59
+    np.testing.assert_allclose(ref.v, min(at_mu, 2.0 * np.sqrt(0.8)) if scaled else at_mu, rtol=1e-9)
+    ref = pl.reference(x, 1.0)                                    # at the path's friction: its own lap
+    np.testing.assert_allclose(ref.v, 2.0, rtol=1e-12)

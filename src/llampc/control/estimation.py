@@ -131,6 +131,12 @@ class EstimatorSettings:
                                "(benchmarks/README.md, 'LLA-MPC on the per-mu paths under noise'); 0 = the "
                                "planner's own", check=integer(0))
 
+    path_scaled_speeds: bool = setting(False, "with the estimator running: the min-time reference's [planner] "
+                                       "path_scaled_speeds (the speeds on a per-mu path that did not follow the "
+                                       "estimate down: at most its own lap's time-scaled) unless the [planner] "
+                                       "table sets it: the noisy races' large path_hysteresis otherwise drives "
+                                       "the lap's speeds at the estimate on a line of up to 0.2 more friction "
+                                       "(benchmarks/README.md, 'LLA-MPC on the per-mu paths under noise')")
     model_detection: str = setting("held", "with the estimator running, LLA-MPC's model friction ([lookback] "
                                    "model_friction = 'estimate') during a drop detection: 'held' (the detector's "
                                    "held estimate, as the planner's) | 'smoothed' (the estimate before the hold: "
@@ -317,11 +323,11 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
 
 def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
     """The settings tables of a race with the estimator running: ``[planner] path`` and (where set, > 0)
-    ``max_slip``, ``path_hysteresis`` and ``path_window`` from ``settings``, each unless the ``[planner]`` table sets it.
+    ``max_slip``, ``path_hysteresis``, ``path_window`` and ``path_scaled_speeds`` from ``settings``, each unless the ``[planner]`` table sets it.
     Noise-free races never come here: they are unchanged."""
     planner = dict(tables.get("planner", {}))
     ours = {"path": settings.path, "max_slip": settings.max_slip, "path_hysteresis": settings.path_hysteresis,
-            "path_window": settings.path_window}
+            "path_window": settings.path_window, "path_scaled_speeds": settings.path_scaled_speeds}
     ours = {k: v for k, v in ours.items() if k not in planner and (k == "path" or v > 0)}
     if not ours:
         return tables

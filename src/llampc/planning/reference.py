@@ -95,6 +95,11 @@ class PlannerSettings:
     path_window_hysteresis: float = setting(0.04, "per-mu min-time path with path_window: the change of the "
                                             "median (a fraction of the library's top friction) that moves the "
                                             "path", check=in_range(0.0, 1.0))
+    path_scaled_speeds: bool = setting(False, "per-mu min-time path: while the estimate is below the path's "
+                                       "friction (a change within path_hysteresis), its speeds are at most the "
+                                       "path's own lap's time-scaled to the estimate, x sqrt(mu / mu_path) "
+                                       "(feasible on that line), not only the lap's at the estimate (on its own "
+                                       "line); with path_lock > 0")
     mu_quantile: float = setting(0.5, "plan on this quantile of the friction estimate, mu + z(q) x mu_std for a "
                                  "normal spread mu_std (0.5: the estimate itself; 0.1: 1.28 standard deviations "
                                  "lower, conservative); a controller without a spread plans on its mu",
@@ -337,12 +342,12 @@ class Planner:
         return m if abs(m - self._mu_p) > self._hyst_window else None
 
     def _target_speeds(self, mu: float, hold: bool) -> np.ndarray:
-        """The laps' speeds at ``mu``; during ``path_start_hold`` (``hold``) at most the start path's
-        own lap's, time-scaled to ``mu`` (feasible on that path)."""
+        """The laps' speeds at ``mu``; during ``path_start_hold`` (``hold``), and with ``path_scaled_speeds``
+        always, at most the path's own lap's, time-scaled to ``mu`` (feasible on that path)."""
         lib = self.library
         a, b, f = lib.interpolation(mu)
         v_t = self._scaled((1 - f) * lib.v[a] + f * lib.v[b])
-        if hold and mu < self._mu_p:
+        if (hold or self.settings.path_scaled_speeds) and mu < self._mu_p:
             v_t = np.minimum(v_t, self._scaled(lib.speed(self._mu_p)) * np.sqrt(mu / self._mu_p))
         return v_t
 
