@@ -42,6 +42,10 @@ Usage::
         "lla ekf" --tables '{"estimator": {"path": "per-mu", "max_slip": 0.45, "path_hysteresis": 0.2}}'
         # the per-mu paths in the noisy races, planned with a body-slip bound (benchmarks/README.md,
         # "The per-mu paths under noise")
+    python benchmarks/noise_robustness.py --level orca --seeds 0 1 2 --variants "oracle ekf" "lla ekf" --prior paper \
+        --tables '{"estimator": {"path": "per-mu", "max_slip": 0.45, "path_hysteresis": 0.2, "path_scaled_speeds": true}}'
+        # on those paths, speeds feasible on the path driven (benchmarks/README.md, "LLA-MPC on the per-mu
+        # paths under noise"; also path_window, model_detection)
 """
 
 from __future__ import annotations

@@ -264,13 +264,15 @@ def test_path_window_moves_a_path_left_at_a_plunges_bottom_to_the_settled_estima
         PlannerSettings(path_window=-1)
 
 
-def test_noisy_races_take_the_estimators_path_window_and_model_detection():
+def test_noisy_races_take_the_estimators_path_window_scaled_speeds_and_model_detection():
     from llampc.control.estimation import for_noisy_race, noisy_planner_tables
 
     assert noisy_planner_tables({}, EstimatorSettings(path_window=50)) == {
         "planner": {"path": "fixed", "path_window": 50}}
     assert noisy_planner_tables({"planner": {"path_window": 10}}, EstimatorSettings(path_window=50)) == {
         "planner": {"path_window": 10, "path": "fixed"}}
+    assert noisy_planner_tables({}, EstimatorSettings(path_scaled_speeds=True)) == {
+        "planner": {"path": "fixed", "path_scaled_speeds": True}}
     with pytest.raises(ConfigError, match="model_detection"):
         EstimatorSettings(model_detection="fast")
 

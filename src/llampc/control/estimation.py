@@ -125,12 +125,11 @@ class EstimatorSettings:
                                      "path at nominal grip (benchmarks/README.md, 'The per-mu paths under "
                                      "noise'); 0 = the planner's own", check=non_negative)
     path_window: int = setting(0, "with the estimator running: the min-time reference's [planner] path_window "
-                               "(the per-mu path follows the running median of the friction estimate over "
-                               "this many steps) unless the [planner] table sets one: a false drop detection "
-                               "under noise plunges the estimate for a few steps, and the path followed it "
-                               "(benchmarks/README.md, 'LLA-MPC on the per-mu paths under noise'); 0 = the "
-                               "planner's own", check=integer(0))
-
+                               "(the per-mu path also settles to the median of the estimates since its last "
+                               "move) unless the [planner] table sets one: under noise a false drop detection "
+                               "plunges the estimate for a few steps, the path follows it and, with the large "
+                               "path_hysteresis, stays on that lap's line (benchmarks/README.md, 'LLA-MPC on "
+                               "the per-mu paths under noise'); 0 = the planner's own", check=integer(0))
     path_scaled_speeds: bool = setting(False, "with the estimator running: the min-time reference's [planner] "
                                        "path_scaled_speeds (the speeds on a per-mu path that did not follow the "
                                        "estimate down: at most its own lap's time-scaled) unless the [planner] "
@@ -323,8 +322,8 @@ def noisy_mpc_tables(tables: dict, settings: EstimatorSettings, controller: str)
 
 def noisy_planner_tables(tables: dict, settings: EstimatorSettings) -> dict:
     """The settings tables of a race with the estimator running: ``[planner] path`` and (where set, > 0)
-    ``max_slip``, ``path_hysteresis``, ``path_window`` and ``path_scaled_speeds`` from ``settings``, each unless the ``[planner]`` table sets it.
-    Noise-free races never come here: they are unchanged."""
+    ``max_slip``, ``path_hysteresis``, ``path_window`` and ``path_scaled_speeds`` from ``settings``, each
+    unless the ``[planner]`` table sets it. Noise-free races never come here: they are unchanged."""
     planner = dict(tables.get("planner", {}))
     ours = {"path": settings.path, "max_slip": settings.max_slip, "path_hysteresis": settings.path_hysteresis,
             "path_window": settings.path_window, "path_scaled_speeds": settings.path_scaled_speeds}
