@@ -284,6 +284,9 @@ class LLAController(MPCController):
         self._fast_steps = int(getattr(ls, "drop_hold", 0)) + int(getattr(lookback, "window", 0))
         self.correction = PeakCorrection.from_lookback(lookback) if ls is not None and refiner is None else None
         """The local correction of the bank's model and raw estimate (``[lookback] mu_correct``; None: off)."""
+        self.model_holds_detection = True
+        """Whether the MPC's model friction (``model_friction = "estimate"``) is the drop detector's held
+        estimate during a detection, or the smoothed one (``[estimator] model_detection``, noisy races)."""
         self._x_prev = None
         self._u_last = None        # the input of the last step, until prepare_next uses it
         self._u_prev_obs = None    # that step's observed previous input (the rate limit's reference)
@@ -382,9 +385,10 @@ class LLAController(MPCController):
             if out is not None:
                 return out
         if self.refiner is not None and self._start_nominal and not self._trusted:
-            mu, corrected = self.estimator.mu, None  # the start: the nominal friction too (mu0 until trusted)
+            mu = mu_model = self.estimator.mu  # the start: the nominal friction too (mu0 until trusted)
+            corrected = None
         else:
-            mu, corrected = self._bank_mu(good, best, diag)
+            mu, mu_model, corrected = self._bank_mu(good, best, diag)
         if best is None:
             theta, index = self.nominal_theta, -1
         elif self.refiner is not None and self._start_nominal and not self._trusted:
@@ -399,7 +403,7 @@ class LLAController(MPCController):
         if family is not None and best is not None:
             theta = family
         elif best is not None and self._model_estimate and self._trusted_or_bank():
-            theta = self._with_friction(theta, mu)
+            theta = self._with_friction(theta, mu_model)
         diag.timings["bank"] = t1 - t0
         diag.timings["window"] = time.perf_counter() - t1
         return theta, mu, index
@@ -447,18 +451,21 @@ class LLAController(MPCController):
         return theta, mu, (-1 if best is None else int(best))
 
     def _bank_mu(self, sample, best, diag):
-        """``(mu, theta)``: this step's friction estimate from the bank (smoothed, with the local correction's
-        factor, after the drop detector) and the corrected model (None without the correction)."""
+        """``(mu, mu_model, theta)``: this step's friction estimate from the bank (smoothed, with the local
+        correction's factor, after the drop detector), the MPC model's friction (the same, or the smoothed
+        one during a detection: :attr:`model_holds_detection`) and the corrected model (None without the
+        correction)."""
         g = self._step_gamma()
         corrected, scale = self._corrected(sample, best)
         if scale is not None:
             mu = self.estimator.update_from(self.lookback, g, scale)
         else:
             mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
-        diag.mu_std = self.estimator.mu_std
+        diag.mu_std, mu_model = self.estimator.mu_std, mu
         if self.drop is not None:
             mu = self.drop.update(self.lookback, self.estimator)
-        return mu, corrected
+            mu_model = mu if self.model_holds_detection else mu_model
+        return mu, mu_model, corrected
 
     def _corrected(self, sample, best):
         """``(theta, scale)``: the bank's model (the mean of the ``model_top_k`` best) after the local
