@@ -107,7 +107,6 @@ class WindowFit:
         d = np.asarray(x_obs, np.float64) - x_prev
         d[2] = math.remainder(d[2], 2 * math.pi)
         self._d[i] = d
-        self._mask[i] = 1.0
         self._pos = (i + 1) % self._x.shape[0]
         self._n = min(self._n + 1, self._x.shape[0])
 
