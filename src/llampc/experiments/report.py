@@ -356,8 +356,12 @@ def headline_rows(tables: Sequence[Table]) -> list[tuple[str, list[str]]]:
 def _range_cell(cells: Sequence[Cell]) -> str:
     ours = [c.mean for c in cells if c.mean is not None]
     paper = [c.paper for c in cells if c.paper is not None]
-    fmt = lambda v: "×" if not v else (f"{min(v):.2f}" if min(v) == max(v) else f"{min(v):.2f}-{max(v):.2f}")
-    return f"{fmt(ours)} (paper {fmt(paper) if paper else '–'})"
+    return f"{_span(ours)} (paper {_span(paper) if paper else '–'})"
+
+
+def _span(v: Sequence[float]) -> str:
+    """``"a"`` or ``"a-b"`` for the values ``v`` (2 decimals); ``"×"`` for none."""
+    return "×" if not v else (f"{min(v):.2f}" if min(v) == max(v) else f"{min(v):.2f}-{max(v):.2f}")
 
 
 def _ms_cell(cell: Cell) -> str:
@@ -398,7 +402,8 @@ def tables_columns(tables: Sequence[Table]) -> dict[str, list]:
                 cell = cells.get(c)
                 vals = (None,) * 7 if cell is None else (cell.mean, cell.std, cell.n, cell.n_runs, cell.paper,
                                                          cell.ratio, cell.paper_ratio)
-                for suffix, v in zip(("mean", "std", "n", "runs", "paper", "ratio_oracle", "paper_ratio_oracle"), vals):
+                for suffix, v in zip(("mean", "std", "n", "runs", "paper", "ratio_oracle", "paper_ratio_oracle"), vals,
+                                    strict=True):
                     cols[f"{c}_{suffix}"].append("" if v is None else v)
     return {k: np.array(v, dtype=object) for k, v in cols.items()}
 
@@ -475,7 +480,7 @@ def fig_mu(records, fig_dir, track: str) -> Path | None:
     plt = _plt()
     fig, axes = plt.subplots(len(panels), 1, figsize=(7.5, 2.6 * len(panels)), squeeze=False)
     colors = {"oracle": "goldenrod", "apacrace": "tab:red"}
-    for ax, (e, runs) in zip(axes[:, 0], panels):
+    for ax, (e, runs) in zip(axes[:, 0], panels, strict=True):
         truth_done = False
         for k, r in runs:
             tr = r.trace()
@@ -518,7 +523,7 @@ def fig_trajectories(records, fig_dir, track: str, experiment: int) -> Path | No
                              squeeze=False, constrained_layout=True)
     vmax = max(float(np.nanmax(np.hypot(tr["vx"], tr["vy"]))) for _, tr in runs)
     lc = None
-    for ax, (r, tr) in zip(axes.ravel(), runs):
+    for ax, (r, tr) in zip(axes.ravel(), runs, strict=False):  # a grid may hold more axes than runs
         track_obj, line = _track_and_line(r.spec)
         laps = ", ".join(f"{v:.2f}" for v in (r.summary.get("lap_times_s") or []))
         lc = trajectory_plot(ax, track_obj, line, tr, f"{r.spec.controller_key} (seed {r.spec.seed}) laps [{laps}] s")
