@@ -356,3 +356,9 @@ def test_mean_model_of_one_model_is_the_best_and_k_is_checked():
     np.testing.assert_allclose(theta[:6], np.exp(np.log(best[:, :6]).mean(axis=0)), rtol=1e-14)
     with pytest.raises(LlampcInputError, match=r"^LookBack.mean_model: k = 0: must be an integer >= 1$"):
         look.mean_model(0)
+
+
+def test_an_unknown_lookback_option_is_named():
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    with pytest.raises(LlampcInputError, match="unknown option\\(s\\) 'mu_gama'; known: .*mu_gamma, "):
+        LookBack(bank, mu_gama=0.1)

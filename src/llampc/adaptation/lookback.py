@@ -265,6 +265,8 @@ class LookBackSettings:
 
 
 _DEFAULTS = LookBackSettings()
+_OPTION_NAMES = frozenset(f.name for f in dataclasses.fields(LookBackSettings)) - {"window", "weights", "backend"}
+"""The keyword options of :class:`LookBack` besides ``window``, ``weights`` and ``backend``."""
 
 
 class LookBack:
@@ -273,11 +275,9 @@ class LookBack:
     Parameters
     ----------
     bank : the :class:`~llampc.adaptation.ModelBank`.
-    window, weights, backend, dt, substeps, threads, resync_every, prepare_ahead, drop_samples, drop_threshold,
-    drop_z, drop_hold, model_mean, drop_noise_samples, drop_noise_k, drop_noise_h, mu_mean, mu_family,
-    mu_memory, mu_gate, mu_warmup, mu_gamma, mu_gamma_drop, model_friction, mu_correct, mu_correct_samples,
-    mu_correct_iters, mu_correct_noisy : the fields of
-        :class:`LookBackSettings` (the defaults are its defaults); :attr:`settings` holds them.
+    window, weights, backend, **options : the fields of :class:`LookBackSettings` by name (the defaults are
+        its defaults; an unknown name raises :class:`~llampc.errors.LlampcInputError`); :attr:`settings`
+        holds them.
         ``backend`` names the kernel (:mod:`llampc.adaptation.kernels`), :attr:`backend_name` says
         which one runs. ``prepare_ahead`` says whether a controller should call :meth:`prepare` in its
         preparation phase (read by :class:`~llampc.control.LLAController`): True, False (the fused path
@@ -293,27 +293,14 @@ class LookBack:
     """
 
     def __init__(self, bank: ModelBank, window: int = _DEFAULTS.window, weights=_DEFAULTS.weights,
-                 backend: str = _DEFAULTS.backend, dt: float = _DEFAULTS.dt, substeps: int = _DEFAULTS.substeps,
-                 threads: int = _DEFAULTS.threads, resync_every: int = _DEFAULTS.resync_every,
-                 prepare_ahead: bool | str = _DEFAULTS.prepare_ahead, drop_samples: int = _DEFAULTS.drop_samples,
-                 drop_threshold: float = _DEFAULTS.drop_threshold, drop_z: float = _DEFAULTS.drop_z,
-                 drop_hold: int = _DEFAULTS.drop_hold, model_mean: str = _DEFAULTS.model_mean,
-                 drop_noise_samples: int = _DEFAULTS.drop_noise_samples, drop_noise_k: float = _DEFAULTS.drop_noise_k,
-                 drop_noise_h: float = _DEFAULTS.drop_noise_h, mu_mean: str = _DEFAULTS.mu_mean,
-                 mu_family: str = _DEFAULTS.mu_family, mu_memory: float = _DEFAULTS.mu_memory, mu_gate=_DEFAULTS.mu_gate,
-                 mu_warmup: bool = _DEFAULTS.mu_warmup, mu_gamma: float = _DEFAULTS.mu_gamma, mu_gamma_drop: float = _DEFAULTS.mu_gamma_drop, model_friction: str = _DEFAULTS.model_friction,
-                 mu_correct: str = _DEFAULTS.mu_correct, mu_correct_samples: int = _DEFAULTS.mu_correct_samples,
-                 mu_correct_iters: int = _DEFAULTS.mu_correct_iters, mu_correct_noisy: bool = _DEFAULTS.mu_correct_noisy):
+                 backend: str = _DEFAULTS.backend, **options):
         if not isinstance(bank, ModelBank):
             raise LlampcInputError(f"LookBack needs a ModelBank, got {type(bank).__name__}")
-        s = LookBackSettings(window=window, weights=weights, backend=backend, dt=dt, substeps=substeps,
-                             threads=threads, resync_every=resync_every, prepare_ahead=prepare_ahead,
-                             drop_samples=drop_samples, drop_threshold=drop_threshold, drop_z=drop_z,
-                             drop_hold=drop_hold, model_mean=model_mean, drop_noise_samples=drop_noise_samples,
-                             drop_noise_k=drop_noise_k, drop_noise_h=drop_noise_h, mu_mean=mu_mean, mu_family=mu_family,
-                             mu_memory=mu_memory, mu_gate=mu_gate, mu_warmup=mu_warmup, mu_gamma=mu_gamma, mu_gamma_drop=mu_gamma_drop, model_friction=model_friction,
-                             mu_correct=mu_correct, mu_correct_samples=mu_correct_samples,
-                             mu_correct_iters=mu_correct_iters, mu_correct_noisy=mu_correct_noisy)
+        unknown = sorted(set(options) - _OPTION_NAMES)
+        if unknown:
+            raise LlampcInputError(f"LookBack: unknown option(s) {', '.join(map(repr, unknown))}; known: "
+                                   f"{', '.join(sorted(_OPTION_NAMES))}")
+        s = LookBackSettings(window=window, weights=weights, backend=backend, **options)
         self.settings = s
         """The validated options (:class:`LookBackSettings`)."""
         self.bank = bank

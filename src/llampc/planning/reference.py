@@ -297,24 +297,32 @@ class Planner:
                 return
             v = v_t
         else:
-            K = len(lib.s)
-            tail, end, nb = self._held
-            iu = tail + (i - tail) % K  # the car's node on the held stretch's unwrapped indices
-            tail = max(tail, iu - nb) if iu <= end else end + 1
-            idx = np.arange(tail, end + 1) % K
-            held = np.zeros(K, bool)
-            held[idx] = True
-            keep = np.maximum(self._v_hold * np.sqrt(min(1.0, mu / self._mu_hold)), self.settings.min_speed)
-            v = np.where(held, np.minimum(keep, v_t), v_t)
-            n = np.where(held, self._n_cur, n_t)
-            moved = moved or not np.array_equal(n, self._n_cur)
-            self._n_cur = n
-            self._held = (tail, end, nb) if tail <= end else None
+            v, path_moved = self._advance_held(mu, i, n_t, v_t)
+            moved = moved or path_moved
         self._v_cur, self._mu_v = v, mu
         if moved:
             self._set_path_xy(lib.centre + self._n_cur[:, None] * lib.normal)
         self._v3 = np.concatenate([v, v, v, v[:1]])
         self._inv3 = 1.0 / self._v3
+
+    def _advance_held(self, mu: float, i: int, n_t: np.ndarray, v_t: np.ndarray) -> tuple[np.ndarray, bool]:
+        """One step of a path transition (:meth:`_blend_to`): hand over the held nodes ``nb`` behind the car's
+        node ``i`` to the target path ``n_t``; the held ones drive the lower of the target's speeds ``v_t`` and
+        their own time-scaled to ``mu``. Returns the speeds and whether the offsets changed."""
+        K = len(self.library.s)
+        tail, end, nb = self._held
+        iu = tail + (i - tail) % K  # the car's node on the held stretch's unwrapped indices
+        tail = max(tail, iu - nb) if iu <= end else end + 1
+        idx = np.arange(tail, end + 1) % K
+        held = np.zeros(K, bool)
+        held[idx] = True
+        keep = np.maximum(self._v_hold * np.sqrt(min(1.0, mu / self._mu_hold)), self.settings.min_speed)
+        v = np.where(held, np.minimum(keep, v_t), v_t)
+        n = np.where(held, self._n_cur, n_t)
+        moved = not np.array_equal(n, self._n_cur)
+        self._n_cur = n
+        self._held = (tail, end, nb) if tail <= end else None
+        return v, moved
 
     def _next_path_mu(self, mu: float, first: bool, hold: bool) -> float | None:
         """The path friction the path moves to at this step's (clamped) estimate ``mu``, None to stay:
