@@ -131,12 +131,11 @@ def parse_config(name: str) -> BenchConfig:
 
 
 def _lookback_keys() -> tuple:
-    """Keyword settings of :class:`~llampc.adaptation.LookBack` a ``[lookback]`` table may set."""
-    import inspect
+    """Settings of :class:`~llampc.adaptation.LookBackSettings` a ``[lookback]`` table may set (not those a race
+    sets at its top level: ``window``, ``backend``, ``dt``)."""
+    from ..adaptation import LookBackSettings
 
-    from ..adaptation import LookBack
-
-    return tuple(k for k in inspect.signature(LookBack).parameters if k not in ("bank", "window", "backend", "dt"))
+    return tuple(f.name for f in dataclasses.fields(LookBackSettings) if f.name not in ("window", "backend", "dt"))
 
 
 def _parse_base(name: str) -> BenchConfig:
