@@ -457,10 +457,10 @@ class LLAController(MPCController):
         correction)."""
         g = self._step_gamma()
         corrected, scale = self._corrected(sample, best)
-        if scale is not None:
-            mu = self.estimator.update_from(self.lookback, g, scale)
+        if g is None and scale is None:  # (the family estimator's update_from takes the look-back only)
+            mu = self.estimator.update_from(self.lookback)
         else:
-            mu = self.estimator.update_from(self.lookback) if g is None else self.estimator.update_from(self.lookback, g)
+            mu = self.estimator.update_from(self.lookback, g, scale)
         diag.mu_std, mu_model = self.estimator.mu_std, mu
         if self.drop is not None:
             mu = self.drop.update(self.lookback, self.estimator)
