@@ -221,3 +221,13 @@ def test_a_bank_of_another_structure_is_not_corrected():
     look = LookBack(bank, mu_correct="peak")
     ctrl = LLAController(None, None, look, FrictionEstimator(gamma=0.6, K=10), model_top_k=10)
     assert ctrl.correction is None
+
+
+def test_a_non_finite_buffer_leaves_the_model_as_it_is():
+    truth = ORCA.scaled(Df=0.6, Dr=0.6).theta
+    c = _correction("peak-stiffness", _samples(truth, n=5))
+    x, u, x1 = _samples(truth, n=1, seed=4)[0]
+    c.add(x, u, np.full(6, np.nan))  # the controller stores accepted samples only: a guard, not a path
+    start = np.array(truth, float) * 1.02
+    np.testing.assert_array_equal(c.correct(start), start)
+    assert np.all(c.factors == 0.0)

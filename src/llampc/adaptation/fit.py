@@ -379,6 +379,8 @@ class PeakCorrection:
             A = A.reshape(self._p, self._p)
             A = A + self.damping * np.diag(np.diag(A)) + 1e-12 * np.eye(self._p)
             step = -np.linalg.solve(A, g)
+            if not np.all(np.isfinite(step)):  # (a non-finite sample cannot get here; keep the model as it is)
+                break
             v = v + np.clip(step, -self.max_step, self.max_step)
         self.factors = v
         return self._thetas(theta, v[None])[0]
