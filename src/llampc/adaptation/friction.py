@@ -190,6 +190,9 @@ class DropDetector(_HeldDetection):
     K : best models averaged for the short window's mu (the estimator's ``K``).
     noise_window, noise_k, noise_h : the noise test's short window (0 or >= ``W``: off), CUSUM
         allowance and level (:class:`NoiseCusum`).
+    release : the noise test's early release (0: off): a detection's hold ends once the test's short
+        window is back within its gap's RMS of the estimate before the detection for ``release``
+        samples in a row, and that estimate is restored (:meth:`_release_check`).
     mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's:
         :meth:`from_lookback` passes the look-back's ``mu_mean``, the plain mean is only this default).
     """
@@ -204,8 +207,11 @@ class DropDetector(_HeldDetection):
     """The detector acts only while its bar is at most this many times its floor."""
 
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
-                 noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic"):
+                 noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic",
+                 release: int = 0):
         check_value("DropDetector window", window, integer(0))
+        check_value("DropDetector release", release, integer(0))
+        self.release = int(release)
         check_value("DropDetector mean", mean, one_of(*MU_MEANS))
         self.mean = mean
         check_value("DropDetector hold", hold, integer(1))
@@ -240,7 +246,7 @@ class DropDetector(_HeldDetection):
         mn = int(getattr(s, "drop_noise_samples", 0))
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
                    getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
-                   getattr(s, "mu_mean", DEFAULT_MU_MEAN))
+                   getattr(s, "mu_mean", DEFAULT_MU_MEAN), int(getattr(s, "drop_release", 0)))
 
     def reset(self) -> None:
         """No detection seen."""
@@ -263,6 +269,10 @@ class DropDetector(_HeldDetection):
         self.mu_noise = float("nan")
         """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._cusum = NoiseCusum(self.noise_k, self.noise_h)
+        self.releases = 0
+        """Holds of the noise test released early (``release``) since the last reset."""
+        self._mu_ref = float("nan")  # the estimate before the noise test's held detection (NaN: none)
+        self._back = 0  # samples in a row with the test's short window back at that estimate
 
     @property
     def gap_threshold(self) -> float:
@@ -285,6 +295,7 @@ class DropDetector(_HeldDetection):
             self._seen += 1
             # acts only once the bar has settled, and while it is near its floor (see the class docstring)
             if gap > bar and self._seen > self.WARMUP and bar <= self.NOISE_LIMIT * self.threshold:
+                self._mu_ref = float("nan")  # not the noise test's: no early release
                 taken = gap - (bar - self.threshold)  # the gap, less the noise's share of the bar
                 self._detect(mu_bank - taken)
             g2 = min(gap * gap, bar * bar)  # winsorised: a drop's gaps barely raise the bar
@@ -311,7 +322,24 @@ class DropDetector(_HeldDetection):
         self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
         if self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise):
+            if self._left == 0:  # a new detection: the estimate it replaces
+                self._mu_ref, self._back = estimator.mu, 0
             self._detect(self.mu_noise + rms)  # less the short window's scatter
+        elif self.release and self._left > 0 and math.isfinite(self._mu_ref):
+            self._release_check(estimator, rms)
+
+    def _release_check(self, estimator: FrictionEstimator, rms: float) -> None:
+        """During a held detection of the noise test without a detection this step: end the hold when
+        its short window has been back within ``rms`` of the estimate before the detection for
+        ``release`` samples in a row, and restore that estimate (a drop keeps the short window low;
+        the scatter behind a false alarm comes back within a few samples)."""
+        self._back = self._back + 1 if self.mu_noise >= self._mu_ref - rms else 0
+        if self._back < self.release:
+            return
+        estimator.mu = max(estimator.mu, self._mu_ref)
+        self._left, self._mu_hold, self._mu_ref = 0, math.inf, float("nan")
+        self.since_detection = math.inf  # undone: not a drop (the controller's after-drop smoothing stops)
+        self.releases += 1
 
 
 class NoiseCusum:
