@@ -393,3 +393,105 @@ def test_controller_turns_the_noise_tests_on_only_when_told_of_noise():
     off = controller(refine=True, drop_noise_samples=0)
     off.expect_noise()
     assert not off.drop.noise_expected and off.peak_drop is None  # drop_noise_samples = 0: both off
+
+
+def _noisy_detector(look, release, seed=1):
+    """A noise test (``release``) past its warm-ups on a short window scattering +-0.08 about the
+    estimate 0.9, then settled (no detection held, CUSUM at 0)."""
+    from llampc.adaptation.friction import DropDetector, NoiseCusum
+
+    est = FrictionEstimator(gamma=1.0, mu0=0.9)
+    drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5, release=release)
+    drop.expect_noise()
+    rng = np.random.default_rng(seed)
+    for _ in range(DropDetector.WARMUP + NoiseCusum.WARMUP + 60):
+        look.mu_recent = 0.9 + 0.08 * rng.standard_normal()
+        est.update(0.9)
+        drop.update(look, est)
+    while drop.active or drop.cusum > 0:
+        look.mu_recent = 0.95
+        est.update(0.9)
+        drop.update(look, est)
+    assert drop.noisy
+    return drop, est
+
+
+def _run(drop, est, look, short_window):
+    """The estimates after each step with the short window's mu ``short_window[i]`` (the full window 0.9)."""
+    outs = []
+    for mu in short_window:
+        look.mu_recent = mu
+        est.update(0.9)
+        outs.append(drop.update(look, est))
+    return np.array(outs)
+
+
+def test_noise_test_release_ends_a_false_alarm_early_and_restores_the_estimate(short_look):
+    look = short_look
+    blip = [0.7] * 4 + [0.9] * 12  # a false alarm: the short window low for 4 samples, then back
+    held = _run(*_noisy_detector(look, release=0), look, blip)
+    drop, est = _noisy_detector(look, release=2)
+    freed = _run(drop, est, look, blip)
+    assert held.min() < 0.85 and freed.min() == pytest.approx(held.min())  # the same detection and hold value
+    first_back = 4  # index of the first sample back at 0.9
+    # without release the held value stays for the hold (10 steps after the last detection)
+    assert np.all(held[first_back:first_back + 6] == held.min())
+    # with release 2: the hold ends once the CUSUM no longer detects and 2 samples in a row are back,
+    # and the estimate is the one before the detection again
+    assert drop.releases == 1 and not drop.active and drop.since_detection == float("inf")
+    assert freed[-1] == 0.9 and np.count_nonzero(freed < 0.9) < np.count_nonzero(held < 0.9) - 3
+
+
+def test_noise_test_release_keeps_a_true_drop_held(short_look):
+    look = short_look
+    drop, est = _noisy_detector(look, release=2)
+    outs = _run(drop, est, look, [0.7] * 14)  # a drop: the short window stays low
+    assert drop.detections > 0 and drop.releases == 0 and drop.active
+    assert outs[-1] < 0.8  # held near the short window: the release never fired
+    drop.reset()
+    assert drop.releases == 0
+
+
+def test_noise_test_release_setting():
+    from llampc.adaptation import LookBackSettings
+    from llampc.adaptation.friction import DropDetector
+
+    bank = sample_bank(5, None, np.random.default_rng(0))
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4)).release == 0  # off by default
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_release=3)).release == 3
+    for bad in (-1, 1.5, True):
+        with pytest.raises(LlampcInputError):
+            LookBackSettings(drop_release=bad)
+    with pytest.raises(LlampcInputError):
+        DropDetector(window=2, threshold=0.04, hold=10, release=-1)
+
+
+def test_peak_drop_test_release_ends_a_false_alarm_early():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    def race(release):
+        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, release=release)
+        rng = np.random.default_rng(0)
+        for _ in range(NoiseCusum.WARMUP + 20):
+            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        outs = []
+        for c in [0.7] * 3 + [1.0] * 10:  # the peak factor low for 3 samples, then back: a false alarm
+            fit.c = c
+            est.update(0.9)
+            outs.append(test.update(fit, 0.9, est))
+        return np.array(outs), test
+
+    held, _ = race(0)
+    freed, test = race(2)
+    assert held.min() < 0.7 and freed.min() == held.min()
+    assert held[-1] == held.min() and freed[-1] == 0.9  # the full hold, against released and restored
+    assert test.releases == 1 and not test.active

@@ -134,7 +134,35 @@ class FrictionEstimator:
 class _HeldDetection:
     """What a drop test does on a detection: hold the estimate at the lowest conservative value seen,
     for ``hold`` steps after the last detection (the fields ``hold``, ``detections``, ``active``,
-    ``_left``, ``_mu_hold``, ``since_detection`` and ``_counted`` are the test's)."""
+    ``_left``, ``_mu_hold``, ``since_detection`` and ``_counted`` are the test's), or until an early
+    release (:meth:`_release_check`; fields ``release``, ``releases``, ``_mu_ref``, ``_back``)."""
+
+    def _reset_release(self) -> None:
+        self.releases = 0
+        """Holds released early (``release``) since the last reset."""
+        self._mu_ref = float("nan")  # the estimate before the held detection (NaN: no release)
+        self._back = 0  # samples in a row with the test's short-window estimate back at that estimate
+
+    def _detect_released(self, mu_hold: float, estimator: FrictionEstimator) -> None:
+        """A detection that an early release may end: a new one notes the estimate it replaces."""
+        if self._left == 0:
+            self._mu_ref, self._back = estimator.mu, 0
+        self._detect(mu_hold)
+
+    def _release_check(self, estimator: FrictionEstimator, mu_short: float, rms: float) -> None:
+        """A step without a detection: while a detection is held, end the hold when the test's
+        short-window estimate ``mu_short`` has been back within ``rms`` of the estimate before the
+        detection for ``release`` samples in a row, and restore that estimate (a drop keeps the short
+        window low; the scatter behind a false alarm comes back within a few samples)."""
+        if not (self.release and self._left > 0 and math.isfinite(self._mu_ref)):
+            return
+        self._back = self._back + 1 if mu_short >= self._mu_ref - rms else 0
+        if self._back < self.release:
+            return
+        estimator.mu = max(estimator.mu, self._mu_ref)
+        self._left, self._mu_hold, self._mu_ref = 0, math.inf, float("nan")
+        self.since_detection = math.inf  # undone: not a drop (the controller's after-drop smoothing stops)
+        self.releases += 1
 
     def _detect(self, mu_hold: float) -> None:
         """A detection with the conservative estimate ``mu_hold``."""
@@ -192,7 +220,7 @@ class DropDetector(_HeldDetection):
         allowance and level (:class:`NoiseCusum`).
     release : the noise test's early release (0: off): a detection's hold ends once the test's short
         window is back within its gap's RMS of the estimate before the detection for ``release``
-        samples in a row, and that estimate is restored (:meth:`_release_check`).
+        samples in a row, and that estimate is restored (``_release_check``).
     mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's:
         :meth:`from_lookback` passes the look-back's ``mu_mean``, the plain mean is only this default).
     """
@@ -269,10 +297,7 @@ class DropDetector(_HeldDetection):
         self.mu_noise = float("nan")
         """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._cusum = NoiseCusum(self.noise_k, self.noise_h)
-        self.releases = 0
-        """Holds of the noise test released early (``release``) since the last reset."""
-        self._mu_ref = float("nan")  # the estimate before the noise test's held detection (NaN: none)
-        self._back = 0  # samples in a row with the test's short window back at that estimate
+        self._reset_release()
 
     @property
     def gap_threshold(self) -> float:
@@ -322,24 +347,9 @@ class DropDetector(_HeldDetection):
         self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
         if self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise):
-            if self._left == 0:  # a new detection: the estimate it replaces
-                self._mu_ref, self._back = estimator.mu, 0
-            self._detect(self.mu_noise + rms)  # less the short window's scatter
-        elif self.release and self._left > 0 and math.isfinite(self._mu_ref):
-            self._release_check(estimator, rms)
-
-    def _release_check(self, estimator: FrictionEstimator, rms: float) -> None:
-        """During a held detection of the noise test without a detection this step: end the hold when
-        its short window has been back within ``rms`` of the estimate before the detection for
-        ``release`` samples in a row, and restore that estimate (a drop keeps the short window low;
-        the scatter behind a false alarm comes back within a few samples)."""
-        self._back = self._back + 1 if self.mu_noise >= self._mu_ref - rms else 0
-        if self._back < self.release:
-            return
-        estimator.mu = max(estimator.mu, self._mu_ref)
-        self._left, self._mu_hold, self._mu_ref = 0, math.inf, float("nan")
-        self.since_detection = math.inf  # undone: not a drop (the controller's after-drop smoothing stops)
-        self.releases += 1
+            self._detect_released(self.mu_noise + rms, estimator)  # less the short window's scatter
+        else:
+            self._release_check(estimator, self.mu_noise, rms)
 
 
 class NoiseCusum:
@@ -400,16 +410,18 @@ class PeakDropTest(_HeldDetection):
     :class:`NoiseCusum`, and a detection holds the estimate at ``c mu`` plus the gap's RMS for
     ``hold`` steps after the last one (the fit's own change test, a ratio of errors, cannot see a
     drop under the noise floor, and lags one without noise). Used by the controller in every race
-    with the fit (``[refine] peak_drop``).
+    with the fit (``[refine] peak_drop``). ``release`` (0: off) ends a held detection early as the
+    look-back's noise test does (``[lookback] drop_release``), the short-window estimate being ``c mu``.
     """
 
     RMS_FLOOR = 0.01
     """Least RMS of the gap (its resolution is ``mu`` times the factors' step: most gaps are 0)."""
 
-    def __init__(self, samples: int, hold: int, k: float, h: float):
+    def __init__(self, samples: int, hold: int, k: float, h: float, release: int = 0):
         check_value("PeakDropTest samples", samples, integer(1))
         check_value("PeakDropTest hold", hold, integer(1))
-        self.samples, self.hold = int(samples), int(hold)
+        check_value("PeakDropTest release", release, integer(0))
+        self.samples, self.hold, self.release = int(samples), int(hold), int(release)
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
         self.reset()
 
@@ -422,6 +434,7 @@ class PeakDropTest(_HeldDetection):
         """Whether a detection is being held."""
         self._left, self._mu_hold = 0, math.inf
         self.since_detection, self._counted = math.inf, 0
+        self._reset_release()
 
     def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
         """One step after ``estimator.update(mu_fit)``: test the fit's last samples, and while a
@@ -430,7 +443,9 @@ class PeakDropTest(_HeldDetection):
         if c is not None:
             rms = self._cusum.rms
             if self._cusum.update(mu_fit * (1.0 - c)):
-                self._detect(c * mu_fit + rms)
+                self._detect_released(c * mu_fit + rms, estimator)
+            else:
+                self._release_check(estimator, c * mu_fit, rms)
         return self._held(estimator)
 
 

@@ -212,8 +212,9 @@ class LookBackSettings:
                                   check=in_range(0.0, 100.0))
     drop_noise_h: float = setting(DEFAULT_DROP_NOISE_H, "friction-drop detector under noise: a drop is detected when "
                                   "the CUSUM exceeds this", check=in_range(0.0, 1000.0, lo_open=True))
-    drop_release: int = setting(0, "friction-drop detector under noise: release a detection's hold early once the "
-                                "test's short window is back within its gap's RMS of the estimate before the "
+    drop_release: int = setting(0, "friction-drop tests under noise (the noise test above, the [refine] fit's peak "
+                                "test): release a detection's hold early once the test's short-window estimate is "
+                                "back within its gap's RMS of the estimate before the "
                                 "detection for this many samples in a row, and restore that estimate (a false "
                                 "alarm then costs a few steps, not the hold); 0: off, the full hold",
                                 check=integer(0, 1000))

@@ -340,7 +340,7 @@ class LLAController(MPCController):
         s = getattr(self.lookback, "settings", None)
         m = int(getattr(s, "drop_noise_samples", 0))
         if m > 0 and hasattr(self.refiner, "peak_scale") and self.peak_drop is None:
-            self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h)
+            self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h, getattr(s, "drop_release", 0))
 
     def reset(self, x0):
         super().reset(x0)
