@@ -216,7 +216,8 @@ class LookBackSettings:
                                 "test): release a detection's hold early once the test's short-window estimate is "
                                 "back within its gap's RMS of the estimate before the "
                                 "detection for this many samples in a row, and restore that estimate (a false "
-                                "alarm then costs a few steps, not the hold); 0: off, the full hold",
+                                "alarm then costs a few steps, not the hold; benchmarks/README.md, 'A drop test under noise whose false "
+                                "alarms cost a few steps'); 0: off, the full hold",
                                 check=integer(0, 1000))
     model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
