@@ -23,8 +23,7 @@ import math
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..vehicle import MODELS, friction_coefficient
-from ..vehicle.dynamics import NUMPY_OPS
+from ..vehicle import MODELS, friction_coefficient, rk4
 from .lookback import MU_CORRECTIONS
 from .refine import Posterior
 
@@ -32,22 +31,6 @@ _FD = 1e-4
 """Finite-difference step in ``log theta`` of the Jacobian."""
 _PEAK = np.array([0, 0, 0, 0, 1, 1, 0, 0], float)
 """The columns of ``Df, Dr`` in ``theta``."""
-
-
-def one_step(rhs, thetas: np.ndarray, x0: np.ndarray, u: np.ndarray, consts: np.ndarray, dt: float,
-             substeps: int) -> np.ndarray:
-    """RK4 one-step increments ``(k, n, 6)`` of the parameter sets ``thetas (k, 8)`` from ``x0 (1, n, 6)``
-    with inputs ``u (1, n, 2)`` (``substeps`` sub-steps of ``dt / substeps``, as the bank predicts)."""
-    th = thetas[:, None, :]
-    h = dt / substeps
-    x = np.broadcast_to(x0, (th.shape[0],) + x0.shape[1:])
-    for _ in range(substeps):
-        k1 = rhs(x, u, th, consts, NUMPY_OPS)
-        k2 = rhs(x + 0.5 * h * k1, u, th, consts, NUMPY_OPS)
-        k3 = rhs(x + 0.5 * h * k2, u, th, consts, NUMPY_OPS)
-        k4 = rhs(x + h * k3, u, th, consts, NUMPY_OPS)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x - x0
 
 
 class WindowFit:
@@ -70,7 +53,7 @@ class WindowFit:
         self._x = np.zeros((m, 6))
         self._u = np.zeros((m, 2))
         self._d = np.zeros((m, 6))
-        self._rhs = MODELS["dynamic"].rhs
+        self._f = MODELS["dynamic"].numpy  # batch-first: (1, n) samples x (k, 1) parameter sets
         self._g = np.zeros(8)
         self.reset()
 
@@ -123,7 +106,7 @@ class WindowFit:
 
     def _one_step(self, log_thetas: np.ndarray, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One-step increments ``(k, n, 6)`` of the parameter sets from ``x0 (1, n, 6)``."""
-        return one_step(self._rhs, np.exp(log_thetas), x0, u, self.consts, self.dt, self.substeps)
+        return rk4(self._f, x0, u, np.exp(log_thetas)[:, None, :], self.consts, self.dt, self.substeps) - x0
 
     def peak_scale(self, m: int, factors: np.ndarray) -> float | None:
         """The factor of ``factors`` on the estimate's ``Df, Dr`` whose model predicts the last ``m``

@@ -395,10 +395,8 @@ class LLAController(MPCController):
             theta, index = self.nominal_theta, int(best)  # the refiner's start: see the class docstring
         elif corrected is not None:
             theta, index = corrected, int(best)
-        elif self.model_top_k > 1:
-            theta, index = self.lookback.mean_model(self.model_top_k), int(best)
         else:
-            theta, index = self.lookback.bank.theta[best], int(best)
+            theta, index = self._bank_model(best), int(best)
         family = getattr(self.estimator, "model_theta", None)  # FamilyFrictionEstimator: its model
         if family is not None and best is not None:
             theta = family
@@ -479,9 +477,13 @@ class LLAController(MPCController):
             self.correction.add(*sample)
         if best is None or self._after_drop():
             return None, None  # after a detected drop the window mixes two frictions: the bank's own
-        base = self.lookback.mean_model(self.model_top_k) if self.model_top_k > 1 else self.lookback.bank.theta[best]
-        theta = self.correction.correct(base)
+        theta = self.correction.correct(self._bank_model(best))
         return theta, math.exp(float(self.correction.factors[0]))
+
+    def _bank_model(self, best: int) -> np.ndarray:
+        """The bank's model for the MPC: the mean of the ``model_top_k`` best (:meth:`LookBack.mean_model`),
+        or the selected model ``best`` itself for ``model_top_k = 1``."""
+        return self.lookback.mean_model(self.model_top_k) if self.model_top_k > 1 else self.lookback.bank.theta[best]
 
     def _step_gamma(self) -> float | None:
         """This step's smoothing factor of the bank's estimate: ``[lookback] mu_gamma_drop`` for
