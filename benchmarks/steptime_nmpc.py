@@ -49,7 +49,7 @@ def _record(steps: int):
 
 def _fused(settings):
     """An NMPC taking the path of the code before the split (see the module docstring)."""
-    from llampc.control.jit import jit_compile
+    from llampc.jit import jit_compile
     from llampc.control.mpc import NMPC
 
     nm = NMPC(settings)

@@ -248,7 +248,7 @@ def test_lookback_table_keys_and_errors():
                                           r"drop_hold, drop_noise_samples, drop_noise_k, drop_noise_h, drop_release, "
                                           r"model_mean, mu_mean, mu_family, mu_memory, mu_gate, "
                                           r"mu_warmup, mu_gamma, mu_gamma_drop, model_friction, mu_correct, "
-                                          r"mu_correct_samples, mu_correct_iters, mu_correct_noisy$"):
+                                          r"mu_correct_samples, mu_correct_iters, mu_correct_noisy, mu_correct_jit$"):
         validate_tables({"lookback": {"windw": 3}})
     for key, top in (("window", "window"), ("dt", "dt"), ("backend", "bank_backend")):
         with pytest.raises(ConfigError, match=f"set the top-level '{top}' instead"):

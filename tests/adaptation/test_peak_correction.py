@@ -231,3 +231,58 @@ def test_a_non_finite_buffer_leaves_the_model_as_it_is():
     start = np.array(truth, float) * 1.02
     np.testing.assert_array_equal(c.correct(start), start)
     assert np.all(c.factors == 0.0)
+
+
+def _random_window(c, rng, n):
+    """``n`` random samples (states and inputs beyond the tyres' peaks, noisy increments) into ``c``."""
+    for _ in range(n):
+        x = np.array([0.0, 0.0, rng.normal(), rng.uniform(0.3, 3.3), rng.normal(0.0, 0.5), rng.normal(0.0, 4.0)])
+        u = np.array([rng.uniform(-0.1, 1.0), rng.uniform(-0.35, 0.35)])
+        c.add(x, u, x + rng.normal(0.0, 0.05, 6))
+
+
+@pytest.mark.parametrize("mode", ["peak", "peak-stiffness"])
+def test_compiled_correction_gives_the_interpreted_results_bitwise(mode, tmp_path, monkeypatch):
+    """With ``jit`` the Gauss-Newton function is compiled to C (background thread, cached) and swapped
+    in; every correction, factor and model, is then bitwise the interpreted one's (the swap may
+    happen mid-race: it must not change a result). Random windows, models 0.3-2.5 x nominal."""
+    import shutil
+
+    if not (shutil.which("gcc") or shutil.which("cc")):
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("LLAMPC_CACHE_DIR", str(tmp_path))
+    a = PeakCorrection(mode, 10, ORCA.fixed, np.ones(6), 0.02, 1, 3)
+    b = PeakCorrection(mode, 10, ORCA.fixed, np.ones(6), 0.02, 1, 3, jit=True)
+    assert a.jit_status == "off" and b.jit_status == "compiling"
+    assert b.wait_jit(300) == "compiled"
+    assert PeakCorrection(mode, 10, ORCA.fixed, np.ones(6), 0.02, 1, 3, jit=True).wait_jit(60) == "cached"
+    rng = np.random.default_rng(5)
+    moved = 0
+    for trial in range(300):
+        if trial % 6 == 0:
+            a.reset()
+            b.reset()
+        state = rng.bit_generator.state
+        _random_window(a, rng, 2)
+        rng.bit_generator.state = state
+        _random_window(b, rng, 2)
+        theta = ORCA.theta * rng.uniform(0.3, 2.5, 8)
+        ta, tb = a.correct(theta), b.correct(theta)
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(a.factors, b.factors)
+        moved += bool(np.any(a.factors != 0.0))
+    assert moved > 200  # the corrections did something
+
+
+def test_correction_without_a_compiler_runs_interpreted(monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    c = PeakCorrection("peak", 10, ORCA.fixed, np.ones(6), 0.02, 1, 1, jit=True)
+    assert c.wait_jit(10) == "no C compiler"
+    _random_window(c, np.random.default_rng(0), 5)
+    assert np.all(np.isfinite(c.correct(ORCA.theta)))
+
+
+def test_the_look_backs_correction_compiles_unless_told_not_to():
+    bank = sample_bank(50, None, np.random.default_rng(0))
+    assert PeakCorrection.from_lookback(LookBack(bank, window=10)).jit_status != "off"
+    assert PeakCorrection.from_lookback(LookBack(bank, window=10, mu_correct_jit=False)).jit_status == "off"

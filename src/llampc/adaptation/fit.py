@@ -254,11 +254,13 @@ class PeakCorrection:
     ----------
     mode : ``"peak"`` or ``"peak-stiffness"``; samples : the buffer (>= 2); consts, weights, dt, substeps :
         the bank's constants, error weights, period and RK4 sub-steps; iters : Gauss-Newton steps;
-        max_step : the largest change of a log-factor per step; damping : the LM factor.
+        max_step : the largest change of a log-factor per step; damping : the LM factor; jit : compile the
+        normal equations' CasADi function to C on the JIT worker thread (:mod:`llampc.jit`) and swap it in
+        when done (bitwise the interpreted function's outputs: :attr:`jit_status`).
     """
 
     def __init__(self, mode: str, samples: int, consts, weights, dt: float, substeps: int = 1, iters: int = 1,
-                 max_step: float = 0.1, damping: float = 1e-3):
+                 max_step: float = 0.1, damping: float = 1e-3, jit: bool = False):
         if mode not in MU_CORRECTIONS[1:]:
             raise LlampcInputError(f"PeakCorrection mode must be one of {MU_CORRECTIONS[1:]}, got {mode!r}")
         if int(samples) < 2 or int(iters) < 1:
@@ -274,13 +276,51 @@ class PeakCorrection:
         self._d = np.zeros((int(samples), 6))
         self._theta, self._v, self._mask = np.zeros(8), np.zeros(self._p), np.zeros(int(samples))
         self._out = [np.zeros(1), np.zeros(self._p), np.zeros(self._p * self._p)]
-        # bound once: CasADi reads the (m, 6) C-order buffers as its column-major (6, m) inputs
-        self._fb, self._run = self._normal_equations(int(samples)).buffer()
+        self._f = self._normal_equations(int(samples))
+        self._bind(self._f)
+        self._jit = None
+        self.jit_status = "off"
+        """``"off"`` (interpreted), ``"compiling"``, ``"compiled"`` / ``"cached"`` (the compiled function
+        runs), or why it does not (:func:`llampc.jit.jit_compile`'s statuses)."""
+        if jit:
+            from ..jit import jit_compile
+
+            self._jit, self.jit_status = jit_compile(self._f, wait=False), "compiling"
+            self._poll_jit()
+        self.reset()
+
+    def _bind(self, f) -> None:
+        """Bind the buffers to ``f`` once: CasADi reads the (m, 6) C-order buffers as its column-major
+        (6, m) inputs."""
+        self._fb, self._run = f.buffer()
         for i, a in enumerate((self._theta, self._v, self._x, self._u, self._d, self._mask)):
             self._fb.set_arg(i, memoryview(a))
         for i, a in enumerate(self._out):
             self._fb.set_res(i, memoryview(a))
-        self.reset()
+
+    def _poll_jit(self) -> None:
+        """Swap in the compiled function once its compile is done and it gives the interpreted one's
+        outputs bitwise (:func:`llampc.jit.verified`; never blocks)."""
+        job = self._jit
+        if job is None or not job.done():
+            return
+        from ..jit import verified
+
+        self._jit = None
+        g, status = job.load()
+        if g is not None:
+            g, status = verified(self._f, g, status)
+        if g is not None:
+            self._bind(g)
+        self.jit_status = status
+
+    def wait_jit(self, timeout: float | None = None) -> str:
+        """Block until a background compile has finished (or ``timeout`` [s]) and swap it in; returns
+        :attr:`jit_status`."""
+        if self._jit is not None:
+            self._jit.wait(timeout)
+            self._poll_jit()
+        return self.jit_status
 
     def _normal_equations(self, m: int):
         """A CasADi function ``(theta (8,), v (p,), X (6, m), U (2, m), D (6, m), mask (1, m)) -> (cost,
@@ -332,50 +372,67 @@ class PeakCorrection:
         self._pos = (i + 1) % self._x.shape[0]
         self._n = min(self._n + 1, self._x.shape[0])
 
-    def _thetas(self, theta: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """``theta`` at the log-factors ``v (k, p)``: ``(k, 8)``."""
-        th = np.repeat(theta[None], v.shape[0], axis=0)
-        th[:, _PEAK_COLS] *= np.exp(v[:, :1])
-        if self._p == 2:
-            th[:, _STIFF_COLS] *= np.exp(v[:, 1:2])
-        return th
+    def _step(self) -> tuple | None:
+        """The damped Gauss-Newton step ``-(A + damping diag(A) + 1e-12 I)^-1 g`` from the last call's
+        outputs, each component clipped to ``max_step``; None when not finite. The damped matrix is made
+        entry by entry with the array expression's IEEE operations (``+ 0.0`` off the diagonal, which
+        turns a -0.0 into 0.0 as adding the zero entries does), so the step is bitwise the same; the
+        scalars save the array calls' overhead in the feedback phase."""
+        g, a, p, d = self._out[1], self._out[2], self._p, self.damping
+        rows = [[float(a[i * p + j]) + 0.0 for j in range(p)] for i in range(p)]
+        for i in range(p):
+            aii = float(a[i * p + i])
+            rows[i][i] = (aii + d * aii) + 1e-12
+        step = -np.linalg.solve(np.array(rows), g)
+        out = []
+        for s_ in step.tolist():
+            if not math.isfinite(s_):
+                return None
+            out.append(min(max(s_, -self.max_step), self.max_step))
+        return tuple(out)
 
     def correct(self, theta) -> np.ndarray:
         """``theta (8,)`` corrected on the stored samples (itself with fewer than 2); the log-factors in
         :attr:`factors`. Each Gauss-Newton step after the first is taken only if the one before lowered
         the squared error (the last one is not checked: one evaluation less; see benchmarks/README.md)."""
         theta = np.asarray(theta, np.float64)
-        v = np.zeros(self._p)
-        self.factors = v
+        v = [0.0] * self._p
+        self.factors = np.zeros(self._p)
         if self._n < 2:
             return theta.copy()
+        if self._jit is not None:
+            self._poll_jit()
         np.copyto(self._theta, theta)
         last_cost, last_v = math.inf, v
         for _ in range(self.iters):
-            np.copyto(self._v, v)
+            self._v[:] = v
             self._run()
-            cost, g, A = float(self._out[0][0]), self._out[1], self._out[2]
+            cost = float(self._out[0][0])
             if not cost < last_cost:  # the last step raised the error: back to where it started
                 v = last_v
                 break
             last_cost, last_v = cost, v
-            A = A.reshape(self._p, self._p)
-            A = A + self.damping * np.diag(np.diag(A)) + 1e-12 * np.eye(self._p)
-            step = -np.linalg.solve(A, g)
-            if not np.all(np.isfinite(step)):  # (a non-finite sample cannot get here; keep the model as it is)
+            step = self._step()
+            if step is None:  # (a non-finite sample cannot get here; keep the model as it is)
                 break
-            v = v + np.clip(step, -self.max_step, self.max_step)
-        self.factors = v
-        return self._thetas(theta, v[None])[0]
+            v = [vi + si for vi, si in zip(v, step, strict=True)]
+        self.factors = np.array(v)
+        e = np.exp(self.factors)
+        theta = theta.copy()
+        theta[_PEAK_COLS] *= e[0]
+        if self._p == 2:
+            theta[_STIFF_COLS] *= e[1]
+        return theta
 
     @classmethod
     def from_lookback(cls, lookback) -> "PeakCorrection | None":
         """The correction of ``lookback.settings`` (``mu_correct``, ``mu_correct_samples`` (0: the window),
-        ``mu_correct_iters``) over its bank, or None when ``mu_correct`` is ``"off"`` or the bank holds
+        ``mu_correct_iters``, ``mu_correct_jit``) over its bank, or None when ``mu_correct`` is ``"off"`` or the bank holds
         another structure than ``"dynamic"`` (the correction's model; remark 2's mixed banks go uncorrected)."""
         s = getattr(lookback, "settings", None)
         mode = getattr(s, "mu_correct", "off")
         if mode == "off" or tuple(lookback.bank.structures) != ("dynamic",):
             return None
         m = int(s.mu_correct_samples) or int(lookback.window)
-        return cls(mode, max(m, 2), lookback.bank.consts, lookback.weights, s.dt, s.substeps, s.mu_correct_iters)
+        return cls(mode, max(m, 2), lookback.bank.consts, lookback.weights, s.dt, s.substeps, s.mu_correct_iters,
+                   jit=bool(getattr(s, "mu_correct_jit", False)))

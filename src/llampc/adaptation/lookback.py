@@ -262,6 +262,10 @@ class LookBackSettings:
                                     "does not lower the error is not taken)", check=integer(1, 20))
     mu_correct_noisy: bool = setting(False, "mu_correct also in races with observation noise (the state estimator "
                                      "running; false: off there, where it raised the friction error)", check=_boolean)
+    mu_correct_jit: bool = setting(True, "mu_correct: compile its Gauss-Newton function to C (CasADi codegen + the "
+                                   "system C compiler, cached like the NMPC's QP builder) on the JIT thread and swap "
+                                   "it in when done, if it gives the interpreted function's outputs bitwise (about 5 "
+                                   "x faster; false: interpreted)", check=_boolean)
 
     def __post_init__(self):
         if check_weights(self.weights) is None:  # TOML gives a list, callers an array: store floats

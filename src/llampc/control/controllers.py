@@ -98,7 +98,8 @@ class Controller(ABC):
         """Diagnostics of the last step."""
 
     def wait_ready(self, timeout: float | None = None) -> None:  # noqa: B027 - an optional hook: a no-op by default
-        """Block until background set-up work (a JIT compile of the NMPC's QP builder) is done.
+        """Block until background set-up work (a JIT compile of the NMPC's QP builder or of LLA-MPC's local
+        correction) is done.
         Never needed for correct results (the interpreted builder gives the same ones); benchmarks
         call it so that every timed step runs compiled."""
 
@@ -341,6 +342,11 @@ class LLAController(MPCController):
         m = int(getattr(s, "drop_noise_samples", 0))
         if m > 0 and hasattr(self.refiner, "peak_scale") and self.peak_drop is None:
             self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h, getattr(s, "drop_release", 0))
+
+    def wait_ready(self, timeout: float | None = None) -> None:
+        super().wait_ready(timeout)
+        if self.correction is not None:
+            self.correction.wait_jit(timeout)
 
     def reset(self, x0):
         super().reset(x0)

@@ -55,10 +55,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, LlampcInputError
+from ..jit import JIT_CFLAGS, jit_compile, verified  # noqa: F401 (JIT_CFLAGS re-exported)
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from ..settings import integer, non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
-from .jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from .models import PredictionModel
 
 
@@ -572,24 +572,11 @@ class NMPC:
         self._jit_job = None
         g, status = job.load()
         if g is not None:
-            g, status = self._verified(self._qp_shift, g, status)
+            g, status = verified(self._qp_shift, g, status)
         if g is not None:
             self._qp_shift = g
             self._in_shift = None        # rebind the buffers to the compiled function
         self.jit_status = status
-
-    @staticmethod
-    def _verified(f, g, status):
-        """``(g, status)`` when ``g`` gives exactly ``f``'s outputs at a seeded random point, else
-        ``(None, reason)``."""
-        rng = np.random.default_rng(0)
-        args = [rng.uniform(-1.0, 1.0, f.size1_in(i)) for i in range(f.n_in())]
-        try:
-            same = all(np.array_equal(np.asarray(a.full()), np.asarray(b.full()), equal_nan=True)
-                       for a, b in zip(f.call(args), g.call(args), strict=True))
-        except Exception:  # noqa: BLE001
-            same = False
-        return (g, status) if same else (None, "compiled function differs from the interpreted one")
 
     # -- solve ---------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -832,7 +819,7 @@ class NMPC:
             self._jit_iter_job = None
             g, status = job.load()
             if g is not None:
-                g, status = self._verified(self._qp_iter, g, status)
+                g, status = verified(self._qp_iter, g, status)
             if g is not None:
                 self._qp_iter, self._fb_iter = g, None     # rebind the buffers to the compiled builder
             self.jit_status = status

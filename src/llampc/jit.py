@@ -1,5 +1,5 @@
-"""Compile CasADi functions to C and load them (the NMPC's QP builder), in the foreground or on a
-background thread.
+"""Compile CasADi functions to C and load them (the NMPC's QP builder, the look-back's local
+correction), in the foreground or on a background thread.
 
 ``jit_compile(f)`` generates ``f``'s C source with CasADi's code generator, hashes it (with the
 flags, the compiler and the CasADi version) and looks for ``cache_dir()/jit/<name>-<hash>.so``.
@@ -125,7 +125,7 @@ if hasattr(os, "register_at_fork"):
 
 def _build(cc: str, cflags, src_text: bytes, name: str, lib: Path, worker: _Worker | None = None) -> str:
     """Compile ``src_text`` into ``lib`` (atomically); ``"compiled"`` or why not."""
-    from ..fileio import atomic_write_bytes
+    from .fileio import atomic_write_bytes
 
     if lib.is_file():
         return "cached"
@@ -159,7 +159,7 @@ def jit_compile(f, cflags=JIT_CFLAGS, compiler: str | None = None, wait: bool = 
     Never raises: failures come back as the job's status."""
     import casadi as ca
 
-    from ..planning.cache import cache_dir
+    from .planning.cache import cache_dir
 
     name = f.name()
     cc = compiler or os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
@@ -187,3 +187,19 @@ def jit_compile(f, cflags=JIT_CFLAGS, compiler: str | None = None, wait: bool = 
             return JitJob(name, lib, _finished(f"{type(e).__name__}: {e}"))
     worker = _WORKER
     return JitJob(name, lib, worker.submit(lib, lambda w: _build(cc, tuple(cflags), src_text, name, lib, w)))
+
+
+def verified(f, g, status: str):
+    """``(g, status)`` when the compiled ``g`` gives exactly the outputs of the interpreted ``f`` (bitwise,
+    NaN equal to NaN) at a seeded random point in ``[-1, 1]``, else ``(None, reason)``: a compiled function
+    is swapped in only when it cannot change a result."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    args = [rng.uniform(-1.0, 1.0, f.size_in(i)) for i in range(f.n_in())]
+    try:
+        same = all(np.array_equal(np.asarray(a.full()), np.asarray(b.full()), equal_nan=True)
+                   for a, b in zip(f.call(args), g.call(args), strict=True))
+    except Exception:  # noqa: BLE001
+        same = False
+    return (g, status) if same else (None, "compiled function differs from the interpreted one")
