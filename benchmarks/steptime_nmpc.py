@@ -49,8 +49,8 @@ def _record(steps: int):
 
 def _fused(settings):
     """An NMPC taking the path of the code before the split (see the module docstring)."""
-    from llampc.jit import jit_compile
     from llampc.control.mpc import NMPC
+    from llampc.jit import jit_compile
 
     nm = NMPC(settings)
     nm.wait_jit()
