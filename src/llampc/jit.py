@@ -50,6 +50,12 @@ class JitJob:
         except Exception:  # noqa: BLE001 - reported by load()
             pass
 
+    def load_verified(self, f):
+        """:meth:`load`, then :func:`verified` against the interpreted function ``f``: ``(compiled, status)``
+        when it gives ``f``'s outputs bitwise, else ``(None, reason)``; blocks until done."""
+        g, status = self.load()
+        return verified(f, g, status) if g is not None else (None, status)
+
     def load(self):
         """``(casadi.Function, status)`` from the library, or ``(None, reason)``; blocks until done."""
         import casadi as ca

@@ -304,12 +304,8 @@ class PeakCorrection:
         job = self._jit
         if job is None or not job.done():
             return
-        from ..jit import verified
-
         self._jit = None
-        g, status = job.load()
-        if g is not None:
-            g, status = verified(self._f, g, status)
+        g, status = job.load_verified(self._f)
         if g is not None:
             self._bind(g)
         self.jit_status = status

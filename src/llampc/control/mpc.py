@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, LlampcInputError
-from ..jit import JIT_CFLAGS, jit_compile, verified  # noqa: F401 (JIT_CFLAGS re-exported)
+from ..jit import JIT_CFLAGS, jit_compile  # noqa: F401 (JIT_CFLAGS re-exported)
 from ..planning.reference import Boundary  # noqa: F401 (the corridor type, re-exported)
 from ..settings import integer, non_negative, one_of, positive, setting, validate
 from ..vehicle import NU, NX, ORCA_LIMITS, InputLimits
@@ -570,9 +570,7 @@ class NMPC:
         if job is None or not job.done():
             return
         self._jit_job = None
-        g, status = job.load()
-        if g is not None:
-            g, status = verified(self._qp_shift, g, status)
+        g, status = job.load_verified(self._qp_shift)
         if g is not None:
             self._qp_shift = g
             self._in_shift = None        # rebind the buffers to the compiled function
@@ -817,9 +815,7 @@ class NMPC:
         job = self._jit_iter_job
         if job is not None and job.done():
             self._jit_iter_job = None
-            g, status = job.load()
-            if g is not None:
-                g, status = verified(self._qp_iter, g, status)
+            g, status = job.load_verified(self._qp_iter)
             if g is not None:
                 self._qp_iter, self._fb_iter = g, None     # rebind the buffers to the compiled builder
             self.jit_status = status
