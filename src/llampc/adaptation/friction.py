@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import LlampcInputError
 from ..settings import check_value, integer, one_of
 from ..vehicle import friction_coefficient
+from ..vehicle.params import G
 from .lookback import DEFAULT_MU_MEAN, MU_MEANS
 
 DEFAULT_GAMMA = 0.3
@@ -223,6 +224,8 @@ class DropDetector(_HeldDetection):
         samples in a row, and that estimate is restored (``_release_check``).
     mean : how the short windows' best models are averaged (:func:`top_k_mu`; the estimator's:
         :meth:`from_lookback` passes the look-back's ``mu_mean``, the plain mean is only this default).
+    residual_h, residual_k, residual_load : the noise test's second test, :class:`ResidualCusum` (level, 0:
+        off; allowance; least load): a detection of either test is the noise test's.
     """
 
     RMS_RATE = 0.02
@@ -236,7 +239,7 @@ class DropDetector(_HeldDetection):
 
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
                  noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic",
-                 release: int = 0):
+                 release: int = 0, residual_h: float = 0.0, residual_k: float = 0.5, residual_load: float = 0.3):
         check_value("DropDetector window", window, integer(0))
         check_value("DropDetector release", release, integer(0))
         self.release = int(release)
@@ -246,13 +249,16 @@ class DropDetector(_HeldDetection):
         check_value("DropDetector K", K, integer(1))
         check_value("DropDetector noise_window", noise_window, integer(0))
         for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0"), ("noise_k", noise_k, ">= 0"),
-                               ("noise_h", noise_h, "> 0")):
+                               ("noise_h", noise_h, "> 0"), ("residual_h", residual_h, ">= 0"),
+                               ("residual_k", residual_k, ">= 0"), ("residual_load", residual_load, ">= 0")):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             if not (ok and (v > 0 or (v == 0 and least == ">= 0"))):
                 raise LlampcInputError(f"DropDetector {name} must be finite and {least}, got {v!r}")
         self.window, self.threshold, self.hold = int(window), float(threshold), int(hold)
         self.K, self.z = int(K), float(z)
         self.noise_window, self.noise_k, self.noise_h = int(noise_window), float(noise_k), float(noise_h)
+        self.residual = ResidualCusum(residual_k, residual_h, residual_load) if residual_h else None
+        """The noise test's residual test (:class:`ResidualCusum`; None: off, ``residual_h`` 0)."""
         self.noise_expected = False
         """Whether the observations are noisy (:meth:`expect_noise`): only then may the noise test run."""
         self.reset()
@@ -274,7 +280,9 @@ class DropDetector(_HeldDetection):
         mn = int(getattr(s, "drop_noise_samples", 0))
         return cls(m, s.drop_threshold, s.drop_hold, K, s.drop_z, mn if mn < lookback.window else 0,
                    getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
-                   getattr(s, "mu_mean", DEFAULT_MU_MEAN), int(getattr(s, "drop_release", 0)))
+                   getattr(s, "mu_mean", DEFAULT_MU_MEAN), int(getattr(s, "drop_release", 0)),
+                   getattr(s, "drop_residual_h", 0.0), getattr(s, "drop_residual_k", 0.5),
+                   getattr(s, "drop_residual_load", 0.3))
 
     def reset(self) -> None:
         """No detection seen."""
@@ -297,6 +305,8 @@ class DropDetector(_HeldDetection):
         self.mu_noise = float("nan")
         """The noise test's short window's mean mu of the last :meth:`update` (NaN when not computed)."""
         self._cusum = NoiseCusum(self.noise_k, self.noise_h)
+        if self.residual is not None:
+            self.residual.reset()
         self._reset_release()
 
     @property
@@ -340,13 +350,17 @@ class DropDetector(_HeldDetection):
         """The test under observation noise (once :attr:`noisy`): the :class:`NoiseCusum` of the gap
         between the full window's mean mu and that of the last ``noise_window`` samples; a detection
         is held as by the noise-free test, at the short window's estimate plus the gap's RMS. A longer
-        short window scatters less, and a drop's gaps persist over steps where the scatter's do not."""
+        short window scatters less, and a drop's gaps persist over steps where the scatter's do not.
+        With :attr:`residual`, a detection of its test (the selected model's residual) is one too."""
         idx = lookback.recent_best_k(self.K, self.noise_window)
         if not idx.size:
             return
         self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
-        if self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise):
+        hit = self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise)
+        if self.residual is not None and lookback.best is not None:  # (both tests learn every step)
+            hit = self.residual.update(lookback.residual(lookback.best), lookback.last_sample, estimator.mu) or hit
+        if hit:
             self._detect_released(self.mu_noise + rms, estimator)  # less the short window's scatter
         else:
             self._release_check(estimator, self.mu_noise, rms)
@@ -393,6 +407,60 @@ class NoiseCusum:
             g2 = min(g2, 9.0 * rms * rms)
         rate = max(self.RMS_RATE, 1.0 / self._seen)  # the plain mean during the warm-up, then forgetting
         self._ms = g2 if self._ms is None else self._ms + rate * (g2 - self._ms)
+        return detected
+
+
+class ResidualCusum:
+    """One-sided CUSUM of the selected model's one-step lateral residual, signed with the turn.
+
+    Under observation noise the state estimator's dynamic model has the controller's (pre-drop)
+    friction, so in its first steps after a drop the filtered samples still follow the old model
+    and the bank's short window lags; the filter's innovations, and with them the old model's
+    residual, turn at once. On a loaded sample (``|vx omega|`` above ``load`` times ``mu g``) a
+    lower friction makes the car turn less than the model predicts: ``z = -sign(omega) (e_vy /
+    rms_vy + e_omega / rms_omega) / sqrt(2)`` is positive; noise leaves it zero-mean. ``S = min(2 h,
+    max(0, S + z - k))`` (``z = 0`` on other samples); :meth:`update` says whether ``S > h``. The
+    RMS per component as :class:`NoiseCusum`'s (warm-up, forgetting, winsorised at 3 RMS).
+    Figures: benchmarks/README.md, "A residual test beside the gap".
+    """
+
+    COMPONENTS = (4, 5)
+    """The residual's components: ``vy``, ``omega``."""
+
+    RMS_RATE = DropDetector.RMS_RATE
+    WARMUP = DropDetector.WARMUP
+
+    def __init__(self, k: float, h: float, load: float, floor: float = 1e-9):
+        self.k, self.h, self.load, self.floor = float(k), float(h), float(load), float(floor)
+        self.reset()
+
+    def reset(self) -> None:
+        """No residual seen."""
+        self.value = 0.0
+        """The cumulative sum ``S``."""
+        self._ms: np.ndarray | None = None
+        self._seen = 0
+
+    def update(self, residual, sample, mu: float) -> bool:
+        """Add the ``residual (6,)`` of the ``sample`` ``(x_prev, u_prev, x_obs)`` at the friction estimate
+        ``mu``; whether a drop is detected (``S > h``, only after the warm-up). None or non-finite: skipped."""
+        if residual is None or sample is None:
+            return False
+        e = np.asarray(residual, np.float64)[list(self.COMPONENTS)]
+        x = sample[0]
+        if not (np.all(np.isfinite(e)) and math.isfinite(mu)):
+            return False
+        self._seen += 1
+        e2, detected = e * e, False
+        if self._seen > self.WARMUP:
+            rms = np.maximum(np.sqrt(self._ms), self.floor)
+            loaded = abs(x[3] * x[5]) > self.load * mu * G
+            z = -math.copysign(1.0, x[5]) * float(np.sum(e / rms)) / math.sqrt(e.size) if loaded else 0.0
+            self.value = min(2.0 * self.h, max(0.0, self.value + z - self.k))
+            detected = self.value > self.h
+            e2 = np.minimum(e2, 9.0 * rms * rms)
+        rate = max(self.RMS_RATE, 1.0 / self._seen)
+        self._ms = e2 if self._ms is None else self._ms + rate * (e2 - self._ms)
         return detected
 
 

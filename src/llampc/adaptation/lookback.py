@@ -219,6 +219,17 @@ class LookBackSettings:
                                 "alarm then costs a few steps, not the hold; benchmarks/README.md, 'A drop test under noise whose false "
                                 "alarms cost a few steps'); 0: off, the full hold",
                                 check=integer(0, 1000))
+    drop_residual_h: float = setting(0.0, "friction-drop detector under noise: a second test beside the CUSUM of "
+                                     "the gap, a CUSUM of the selected model's one-step lateral residual (vy, omega) "
+                                     "signed with the turn, in units of its RMS, on loaded samples only (a drop makes "
+                                     "the car turn less than the model predicts once its tyres are loaded); a drop is "
+                                     "detected when it exceeds this (0: off, the gap's CUSUM alone; benchmarks/README.md, "
+                                     "'A residual test beside the gap')", check=in_range(0.0, 1000.0))
+    drop_residual_k: float = setting(0.5, "friction-drop detector under noise, residual test: CUSUM allowance [RMS] "
+                                     "subtracted per step", check=in_range(0.0, 100.0))
+    drop_residual_load: float = setting(0.3, "friction-drop detector under noise, residual test: a sample counts when "
+                                        "its lateral acceleration |vx omega| is above this fraction of mu g (the "
+                                        "estimate's)", check=in_range(0.0, 10.0))
     model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
@@ -595,6 +606,19 @@ class LookBack:
         out = theta.mean(axis=0)
         out[_LOG_MEAN] = np.exp(np.log(theta[:, _LOG_MEAN]).mean(axis=0))
         return out
+
+    def residual(self, j: int) -> np.ndarray | None:
+        """The newest sample's one-step residual ``x_obs - f_j(x_prev, u_prev)`` of model ``j`` (float64
+        ``(6,)``; the bank kernel's integration in float64), or None without an accepted last sample. For
+        a test on the signs of the errors, which the window's squared errors do not keep."""
+        if self.last_sample is None:
+            return None
+        from ..vehicle import MODELS, rk4
+
+        x_prev, u_prev, x_obs = self.last_sample
+        j = int(j)
+        f = MODELS[self.bank.structure_name(j)].numpy
+        return x_obs - rk4(f, x_prev, u_prev, self.bank.theta[j], self.bank.consts, self.dt, self.settings.substeps)
 
     def recent_errors(self, m: int) -> np.ndarray:
         """Sum of the errors of the last ``min(m, W, count)`` accepted samples per model, ``(N,)`` float64
