@@ -97,10 +97,11 @@ def test_residual_settings_are_validated_and_off_by_default():
     bank = sample_bank(5, None, np.random.default_rng(0))
     assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4)).residual is None  # off by default
     d = DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_residual_h=4.0, drop_residual_k=0.7,
-                                            drop_residual_load=0.4))
+                                            drop_residual_load=0.4, drop_residual_step=0.1))
     assert isinstance(d.residual, ResidualCusum) and (d.residual.h, d.residual.k, d.residual.load) == (4.0, 0.7, 0.4)
+    assert d.residual_step == 0.1
     for kw in (dict(drop_residual_h=-1.0), dict(drop_residual_k=-0.1), dict(drop_residual_load=-0.5),
-               dict(drop_residual_h=float("nan"))):
+               dict(drop_residual_h=float("nan")), dict(drop_residual_step=-0.1), dict(drop_residual_step=1.5)):
         with pytest.raises(LlampcInputError):
             LookBackSettings(**kw)
     with pytest.raises(LlampcInputError):
@@ -129,11 +130,12 @@ class ResidualLook:
         return self.resid
 
 
-def _noisy(look, residual_h, rng):
+def _noisy(look, residual_h, rng, step=0.0):
     """A noise test past its warm-ups: the short window scatters +-0.08 about the estimate 0.9, the
     residuals at the orca scatter; then settled."""
     est = FrictionEstimator(gamma=1.0, mu0=0.9)
-    drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5, release=2, residual_h=residual_h)
+    drop = DropDetector(window=2, threshold=0.04, hold=10, noise_window=5, release=2, residual_h=residual_h,
+                        residual_step=step)
     drop.expect_noise()
     for _ in range(DropDetector.WARMUP + NoiseCusum.WARMUP + 60):
         look.mu_recent, look.resid = 0.9 + 0.08 * rng.standard_normal(), STD * rng.standard_normal(6)
@@ -152,19 +154,24 @@ def test_noise_test_detects_from_the_residual_before_the_gap_shows():
     deficit = np.zeros(6)
     deficit[[4, 5]] = -2.0 * STD[[4, 5]]  # the car turns less than the selected model predicts
     outs = {}
-    for h in (0.0, 4.0):  # off, on
+    for h, step in ((0.0, 0.0), (4.0, 0.0), (4.0, 0.15)):  # off, on, on with a step
         look = ResidualLook()
-        drop, est = _noisy(look, h, np.random.default_rng(3))
+        drop, est = _noisy(look, h, np.random.default_rng(3), step)
         before = drop.detections
         look.resid, look.mu_recent = deficit, 0.8  # the short window only starts to fall
-        outs[h] = []
+        out = outs[h, step] = []
         for _ in range(4):
             est.update(0.9)
-            outs[h].append(drop.update(look, est))
-        outs[h].append(drop.detections - before)
-    assert outs[0.0] == [0.9] * 4 + [0]  # the gap alone (0.1, about 1.25 RMS): nothing yet
+            out.append(drop.update(look, est))
+        out.append(drop.detections - before)
+    assert outs[0.0, 0.0] == [0.9] * 4 + [0]  # the gap alone (0.1, about 1.25 RMS): nothing yet
     # the residual test: detected, held at the short window plus the gap's RMS (about 0.08)
-    assert outs[4.0][-1] > 0 and 0.8 < outs[4.0][3] < 0.9
+    on = outs[4.0, 0.0]
+    assert on[-1] > 0 and 0.8 < on[3] < 0.9
+    # with residual_step: at most the estimate before the detection less the step
+    stepped = outs[4.0, 0.15]
+    assert stepped[-1] == on[-1] and stepped[3] == pytest.approx(0.9 - 0.15)
+    assert [a == 0.9 for a in stepped[:4]] == [a == 0.9 for a in on[:4]]  # detected at the same step
 
 
 def test_residual_detection_is_released_like_the_gaps():

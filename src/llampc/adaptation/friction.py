@@ -226,6 +226,8 @@ class DropDetector(_HeldDetection):
         :meth:`from_lookback` passes the look-back's ``mu_mean``, the plain mean is only this default).
     residual_h, residual_k, residual_load : the noise test's second test, :class:`ResidualCusum` (level, 0:
         off; allowance; least load): a detection of either test is the noise test's.
+    residual_step : a detection of the residual test holds at most the estimate before the detection less
+        this (the short window may not have fallen yet); 0: as the gap's, the short window's value.
     """
 
     RMS_RATE = 0.02
@@ -239,7 +241,8 @@ class DropDetector(_HeldDetection):
 
     def __init__(self, window: int, threshold: float, hold: int, K: int = 1, z: float = 3.0,
                  noise_window: int = 0, noise_k: float = 1.0, noise_h: float = 3.0, mean: str = "arithmetic",
-                 release: int = 0, residual_h: float = 0.0, residual_k: float = 0.5, residual_load: float = 0.3):
+                 release: int = 0, residual_h: float = 0.0, residual_k: float = 0.5, residual_load: float = 0.3,
+                 residual_step: float = 0.0):
         check_value("DropDetector window", window, integer(0))
         check_value("DropDetector release", release, integer(0))
         self.release = int(release)
@@ -250,7 +253,8 @@ class DropDetector(_HeldDetection):
         check_value("DropDetector noise_window", noise_window, integer(0))
         for name, v, least in (("threshold", threshold, "> 0"), ("z", z, ">= 0"), ("noise_k", noise_k, ">= 0"),
                                ("noise_h", noise_h, "> 0"), ("residual_h", residual_h, ">= 0"),
-                               ("residual_k", residual_k, ">= 0"), ("residual_load", residual_load, ">= 0")):
+                               ("residual_k", residual_k, ">= 0"), ("residual_load", residual_load, ">= 0"),
+                               ("residual_step", residual_step, ">= 0")):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             if not (ok and (v > 0 or (v == 0 and least == ">= 0"))):
                 raise LlampcInputError(f"DropDetector {name} must be finite and {least}, got {v!r}")
@@ -259,6 +263,7 @@ class DropDetector(_HeldDetection):
         self.noise_window, self.noise_k, self.noise_h = int(noise_window), float(noise_k), float(noise_h)
         self.residual = ResidualCusum(residual_k, residual_h, residual_load) if residual_h else None
         """The noise test's residual test (:class:`ResidualCusum`; None: off, ``residual_h`` 0)."""
+        self.residual_step = float(residual_step)
         self.noise_expected = False
         """Whether the observations are noisy (:meth:`expect_noise`): only then may the noise test run."""
         self.reset()
@@ -282,7 +287,7 @@ class DropDetector(_HeldDetection):
                    getattr(s, "drop_noise_k", 1.0), getattr(s, "drop_noise_h", 3.0),
                    getattr(s, "mu_mean", DEFAULT_MU_MEAN), int(getattr(s, "drop_release", 0)),
                    getattr(s, "drop_residual_h", 0.0), getattr(s, "drop_residual_k", 0.5),
-                   getattr(s, "drop_residual_load", 0.3))
+                   getattr(s, "drop_residual_load", 0.3), getattr(s, "drop_residual_step", 0.0))
 
     def reset(self) -> None:
         """No detection seen."""
@@ -358,10 +363,14 @@ class DropDetector(_HeldDetection):
         self.mu_noise = top_k_mu(lookback.bank, idx, self.mean)
         rms = self._cusum.rms
         hit = self._cusum.update(getattr(estimator, "mu_bar_bank", estimator.mu_bar) - self.mu_noise)
+        mu_hold = self.mu_noise + rms  # less the short window's scatter
         if self.residual is not None and lookback.best is not None:  # (both tests learn every step)
-            hit = self.residual.update(lookback.residual(lookback.best), lookback.last_sample, estimator.mu) or hit
+            if self.residual.update(lookback.residual(lookback.best), lookback.last_sample, estimator.mu):
+                ref = estimator.mu if self._left == 0 else self._mu_ref  # the estimate before the detection
+                mu_hold = min(mu_hold, ref - self.residual_step) if math.isfinite(ref) else mu_hold
+                hit = True
         if hit:
-            self._detect_released(self.mu_noise + rms, estimator)  # less the short window's scatter
+            self._detect_released(mu_hold, estimator)
         else:
             self._release_check(estimator, self.mu_noise, rms)
 
@@ -418,9 +427,11 @@ class ResidualCusum:
     and the bank's short window lags; the filter's innovations, and with them the old model's
     residual, turn at once. On a loaded sample (``|vx omega|`` above ``load`` times ``mu g``) a
     lower friction makes the car turn less than the model predicts: ``z = -sign(omega) (e_vy /
-    rms_vy + e_omega / rms_omega) / sqrt(2)`` is positive; noise leaves it zero-mean. ``S = min(2 h,
+    rms_vy + e_omega / rms_omega) / sqrt(2)`` is positive; noise leaves it zero-mean. ``S = min(h + 1,
     max(0, S + z - k))`` (``z = 0`` on other samples); :meth:`update` says whether ``S > h``. The
-    RMS per component as :class:`NoiseCusum`'s (warm-up, forgetting, winsorised at 3 RMS).
+    cap at ``h + 1`` ends a detection about ``1 / k`` steps after the residuals are gone (a false
+    alarm's hold is short); the RMS per component as :class:`NoiseCusum`'s (warm-up, forgetting,
+    winsorised at 3 RMS).
     Figures: benchmarks/README.md, "A residual test beside the gap".
     """
 
@@ -456,7 +467,7 @@ class ResidualCusum:
             rms = np.maximum(np.sqrt(self._ms), self.floor)
             loaded = abs(x[3] * x[5]) > self.load * mu * G
             z = -math.copysign(1.0, x[5]) * float(np.sum(e / rms)) / math.sqrt(e.size) if loaded else 0.0
-            self.value = min(2.0 * self.h, max(0.0, self.value + z - self.k))
+            self.value = min(self.h + 1.0, max(0.0, self.value + z - self.k))
             detected = self.value > self.h
             e2 = np.minimum(e2, 9.0 * rms * rms)
         rate = max(self.RMS_RATE, 1.0 / self._seen)

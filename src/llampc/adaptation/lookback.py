@@ -230,6 +230,11 @@ class LookBackSettings:
     drop_residual_load: float = setting(0.3, "friction-drop detector under noise, residual test: a sample counts when "
                                         "its lateral acceleration |vx omega| is above this fraction of mu g (the "
                                         "estimate's)", check=in_range(0.0, 10.0))
+    drop_residual_step: float = setting(0.0, "friction-drop detector under noise, residual test: a detection of it "
+                                        "holds the friction estimate at most this much below the estimate before "
+                                        "the detection (when the residual turns first the short window has not "
+                                        "fallen yet, and its value, the hold of the gap's test, changes nothing); "
+                                        "0: the short window's value only", check=in_range(0.0, 1.0))
     model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
