@@ -432,7 +432,7 @@ class ResidualCusum:
     cap at ``h + 1`` ends a detection about ``1 / k`` steps after the residuals are gone (a false
     alarm's hold is short); the RMS per component as :class:`NoiseCusum`'s (warm-up, forgetting,
     winsorised at 3 RMS).
-    Figures: benchmarks/README.md, "A residual test beside the gap".
+    Figures: benchmarks/README.md, "An earlier drop test with few false alarms under noise".
     """
 
     COMPONENTS = (4, 5)

@@ -224,7 +224,7 @@ class LookBackSettings:
                                      "signed with the turn, in units of its RMS, on loaded samples only (a drop makes "
                                      "the car turn less than the model predicts once its tyres are loaded); a drop is "
                                      "detected when it exceeds this (0: off, the gap's CUSUM alone; benchmarks/README.md, "
-                                     "'A residual test beside the gap')", check=in_range(0.0, 1000.0))
+                                     "'An earlier drop test with few false alarms under noise')", check=in_range(0.0, 1000.0))
     drop_residual_k: float = setting(0.5, "friction-drop detector under noise, residual test: CUSUM allowance [RMS] "
                                      "subtracted per step", check=in_range(0.0, 100.0))
     drop_residual_load: float = setting(0.3, "friction-drop detector under noise, residual test: a sample counts when "
