@@ -246,6 +246,7 @@ def test_lookback_table_keys_and_errors():
     with pytest.raises(ConfigError, match=r"unknown key 'windw'; known keys: weights, substeps, threads, "
                                           r"resync_every, prepare_ahead, drop_samples, drop_threshold, drop_z, "
                                           r"drop_hold, drop_noise_samples, drop_noise_k, drop_noise_h, drop_release, "
+                                          r"drop_residual_h, drop_residual_k, drop_residual_load, drop_residual_step, "
                                           r"model_mean, mu_mean, mu_family, mu_memory, mu_gate, "
                                           r"mu_warmup, mu_gamma, mu_gamma_drop, model_friction, mu_correct, "
                                           r"mu_correct_samples, mu_correct_iters, mu_correct_noisy$"):

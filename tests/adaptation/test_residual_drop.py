@@ -191,3 +191,25 @@ def test_residual_detection_is_released_like_the_gaps():
         if not drop.active:
             break
     assert drop.releases == 1 and mu == 0.9  # released (the residual CUSUM fell below h), estimate restored
+
+
+def test_lookback_residual_from_a_prepared_prediction_matches_the_integration():
+    bank = sample_bank(3000, None, np.random.default_rng(2))
+    prepared = LookBack(bank, backend="auto")
+    if not prepared.can_prepare:
+        pytest.skip("the C kernel is not built")
+    plain = LookBack(bank, backend="auto", prepare_ahead=False)  # the same kernel, never prepared
+    f = get_model("dynamic").numpy
+    x, u = np.array([0.3, -0.2, 3.1, 3.0, 0.1, 2.0]), np.array([0.6, 0.3])
+    x_obs = rk4(f, x, u, ORCA.scaled(Df=0.7, Dr=0.7).theta, ORCA.fixed, 0.02, 1) + [0, 0, 2 * np.pi, 0, 0, 0]
+    assert prepared.prepare(x, u)
+    prepared.update(x, u, x_obs)
+    plain.update(x, u, x_obs)
+    assert prepared.n_prepared == 1 and plain.n_prepared == 0
+    for j in (0, 1023, 1024, 2999):  # across the C layout's blocks of 1024 models
+        a, b = prepared.residual(j), plain.residual(j)
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-5)  # float32 increments against float64 rk4
+        assert not np.array_equal(a, b)  # (so the stored increment was used)
+        assert abs(a[2]) < 1.0  # the heading's residual wrapped (the observation is 2 pi further on)
+    assert prepared.prepare(x_obs, u)  # the next step's prediction: the stored one is no longer this sample's
+    np.testing.assert_array_equal(prepared.residual(5), plain.residual(5))  # both integrate now

@@ -367,6 +367,7 @@ class LookBack:
     def reset(self) -> None:
         """Forget all samples (the window starts empty) and a prepared prediction."""
         self._prep_key = None
+        self._pred_used = False  # whether the last update compared a prepared prediction (self._pred)
         self._ring[...] = 0
         self._row_bad[:] = False
         self._sum[:] = 0.0
@@ -422,6 +423,7 @@ class LookBack:
         if rows.shape != parents.shape:
             raise LlampcInputError("LookBack.replace_models: rows and parents must have the same shape")
         self.bank.replace_rows(rows, theta)
+        self._pred_used = False  # the stored prediction is of the old models
         self.kernel.set_rows(rows, self.bank.theta[rows])
         if self._fused is not None and not self._fused.fused_window:
             raise LlampcInputError("LookBack.replace_models: a parameter overflows the kernel's float32")
@@ -450,6 +452,7 @@ class LookBack:
         (see the module docstring). Returns whether a prediction was made (False without
         :attr:`can_prepare` or for non-finite inputs: nothing to prepare); an unused earlier one is dropped."""
         self._prep_key = None
+        self._pred_used = False  # the stored prediction is about to be another sample's
         if not self.can_prepare:
             return False
         x_prev = np.array(x_prev, np.float64)
@@ -534,6 +537,7 @@ class LookBack:
         ready_after = self.count + 1 >= self.window
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
         rc = self._recent_arg(slot)
+        self._pred_used = prepared  # (:meth:`residual` reads that prediction until the next update)
         if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
             r = self._predictor.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
@@ -614,16 +618,23 @@ class LookBack:
 
     def residual(self, j: int) -> np.ndarray | None:
         """The newest sample's one-step residual ``x_obs - f_j(x_prev, u_prev)`` of model ``j`` (float64
-        ``(6,)``; the bank kernel's integration in float64), or None without an accepted last sample. For
-        a test on the signs of the errors, which the window's squared errors do not keep."""
+        ``(6,)``, the heading's wrapped), or None without an accepted last sample. For a test on the signs
+        of the errors, which the window's squared errors do not keep. When that update used a prepared
+        prediction (:meth:`prepare`), its stored float32 increment (no integration); else the bank's
+        integration (``rk4``, ``substeps``) in float64 numpy."""
         if self.last_sample is None:
             return None
-        from ..vehicle import MODELS, rk4
-
         x_prev, u_prev, x_obs = self.last_sample
         j = int(j)
-        f = MODELS[self.bank.structure_name(j)].numpy
-        return x_obs - rk4(f, x_prev, u_prev, self.bank.theta[j], self.bank.consts, self.dt, self.settings.substeps)
+        if self._pred_used and self._pred is not None:
+            r = x_obs - x_prev - self._pred[j // 1024, :, j % 1024]  # the C layout (prediction_buffer)
+        else:
+            from ..vehicle import MODELS, rk4
+
+            f = MODELS[self.bank.structure_name(j)].numpy
+            r = x_obs - rk4(f, x_prev, u_prev, self.bank.theta[j], self.bank.consts, self.dt, self.settings.substeps)
+        r[2] = math.remainder(float(r[2]), 2.0 * math.pi)
+        return r
 
     def recent_errors(self, m: int) -> np.ndarray:
         """Sum of the errors of the last ``min(m, W, count)`` accepted samples per model, ``(N,)`` float64
