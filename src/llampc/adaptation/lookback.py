@@ -219,6 +219,22 @@ class LookBackSettings:
                                 "alarm then costs a few steps, not the hold; benchmarks/README.md, 'A drop test under noise whose false "
                                 "alarms cost a few steps'); 0: off, the full hold",
                                 check=integer(0, 1000))
+    drop_residual_h: float = setting(0.0, "friction-drop detector under noise: a second test beside the CUSUM of "
+                                     "the gap, a CUSUM of the selected model's one-step lateral residual (vy, omega) "
+                                     "signed with the turn, in units of its RMS, on loaded samples only (a drop makes "
+                                     "the car turn less than the model predicts once its tyres are loaded); a drop is "
+                                     "detected when it exceeds this (0: off, the gap's CUSUM alone; benchmarks/README.md, "
+                                     "'An earlier drop test with few false alarms under noise')", check=in_range(0.0, 1000.0))
+    drop_residual_k: float = setting(0.5, "friction-drop detector under noise, residual test: CUSUM allowance [RMS] "
+                                     "subtracted per step", check=in_range(0.0, 100.0))
+    drop_residual_load: float = setting(0.3, "friction-drop detector under noise, residual test: a sample counts when "
+                                        "its lateral acceleration |vx omega| is above this fraction of mu g (the "
+                                        "estimate's)", check=in_range(0.0, 10.0))
+    drop_residual_step: float = setting(0.0, "friction-drop detector under noise, residual test: a detection of it "
+                                        "holds the friction estimate at most this much below the estimate before "
+                                        "the detection (when the residual turns first the short window has not "
+                                        "fallen yet, and its value, the hold of the gap's test, changes nothing); "
+                                        "0: the short window's value only", check=in_range(0.0, 1.0))
     model_mean: str = setting(DEFAULT_MODEL_MEAN, "how the MPC's model averages the theta of the best models "
                               "(LLA-MPC model_top_k > 1): 'geometric' (the tyre factors B, C, D averaged in "
                               "log, the resistances Cr0, Cr2 plainly) or 'arithmetic' (every parameter plainly)",
@@ -355,6 +371,7 @@ class LookBack:
     def reset(self) -> None:
         """Forget all samples (the window starts empty) and a prepared prediction."""
         self._prep_key = None
+        self._pred_used = False  # whether the last update compared a prepared prediction (self._pred)
         self._ring[...] = 0
         self._row_bad[:] = False
         self._sum[:] = 0.0
@@ -410,6 +427,7 @@ class LookBack:
         if rows.shape != parents.shape:
             raise LlampcInputError("LookBack.replace_models: rows and parents must have the same shape")
         self.bank.replace_rows(rows, theta)
+        self._pred_used = False  # the stored prediction is of the old models
         self.kernel.set_rows(rows, self.bank.theta[rows])
         if self._fused is not None and not self._fused.fused_window:
             raise LlampcInputError("LookBack.replace_models: a parameter overflows the kernel's float32")
@@ -438,6 +456,7 @@ class LookBack:
         (see the module docstring). Returns whether a prediction was made (False without
         :attr:`can_prepare` or for non-finite inputs: nothing to prepare); an unused earlier one is dropped."""
         self._prep_key = None
+        self._pred_used = False  # the stored prediction is about to be another sample's
         if not self.can_prepare:
             return False
         x_prev = np.array(x_prev, np.float64)
@@ -522,6 +541,7 @@ class LookBack:
         ready_after = self.count + 1 >= self.window
         tk = self._topk_buf if self._k_hint is not None and ready_after else None
         rc = self._recent_arg(slot)
+        self._pred_used = prepared  # (:meth:`residual` reads that prediction until the next update)
         if prepared:  # the errors from the prediction prepare() stored (bit-identical to window_step)
             self.n_prepared += 1
             r = self._predictor.window_from_prediction(self._pred, x_prev, x_obs, row, self._sum, self._bad,
@@ -599,6 +619,26 @@ class LookBack:
         out = theta.mean(axis=0)
         out[_LOG_MEAN] = np.exp(np.log(theta[:, _LOG_MEAN]).mean(axis=0))
         return out
+
+    def residual(self, j: int) -> np.ndarray | None:
+        """The newest sample's one-step residual ``x_obs - f_j(x_prev, u_prev)`` of model ``j`` (float64
+        ``(6,)``, the heading's wrapped), or None without an accepted last sample. For a test on the signs
+        of the errors, which the window's squared errors do not keep. When that update used a prepared
+        prediction (:meth:`prepare`), its stored float32 increment (no integration); else the bank's
+        integration (``rk4``, ``substeps``) in float64 numpy."""
+        if self.last_sample is None:
+            return None
+        x_prev, u_prev, x_obs = self.last_sample
+        j = int(j)
+        if self._pred_used and self._pred is not None:
+            r = x_obs - x_prev - self._pred[j // 1024, :, j % 1024]  # the C layout (prediction_buffer)
+        else:
+            from ..vehicle import MODELS, rk4
+
+            f = MODELS[self.bank.structure_name(j)].numpy
+            r = x_obs - rk4(f, x_prev, u_prev, self.bank.theta[j], self.bank.consts, self.dt, self.settings.substeps)
+        r[2] = math.remainder(float(r[2]), 2.0 * math.pi)
+        return r
 
     def recent_errors(self, m: int) -> np.ndarray:
         """Sum of the errors of the last ``min(m, W, count)`` accepted samples per model, ``(N,)`` float64
