@@ -495,3 +495,40 @@ def test_peak_drop_test_release_ends_a_false_alarm_early():
     assert held.min() < 0.7 and freed.min() == held.min()
     assert held[-1] == held.min() and freed[-1] == 0.9  # the full hold, against released and restored
     assert test.releases == 1 and not test.active
+
+
+def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the_detection():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    def race(reference):
+        """The fit's mu rises 0.9 -> 1.2 across a drop while its factor c falls to 0.6 (the wide prior)."""
+        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference=reference)
+        rng = np.random.default_rng(0)
+        for _ in range(NoiseCusum.WARMUP + 20):
+            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        outs = []
+        for mu_fit, c in zip(np.linspace(0.95, 1.2, 6), np.linspace(0.9, 0.6, 6), strict=True):
+            fit.c = c
+            est.update(mu_fit)
+            outs.append(test.update(fit, mu_fit, est))
+        return np.array(outs), test
+
+    by_fit, t_fit = race("fit")
+    by_estimate, t_est = race("estimate")
+    assert t_fit.active and t_est.active and t_fit.detections == t_est.detections  # the same detections
+    assert by_fit[-1] > 0.6 * 1.2  # follows the fit's rise: c mu_fit + RMS
+    assert 0.6 * 0.9 <= by_estimate[-1] < 0.6 * 0.9 + 0.05  # c times the estimate before the drop + RMS
+    assert np.all(by_estimate <= by_fit)
+    t_est.reset()
+    assert not t_est.active and t_est.reference == "estimate"
+    with pytest.raises(LlampcInputError):
+        PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, reference="bank")

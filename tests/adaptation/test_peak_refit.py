@@ -115,10 +115,11 @@ def planned():
     return (track,) + tuple(plan_track(track))
 
 
-def drive(planned, refine, noisy, scale, steps=140):
+def drive(planned, refine, noisy, scale, steps=140, posterior=None):
     """Closed loop on the oval with the scripted fit (``[refine]`` table ``refine``), its peak test
-    finding ``scale(k, rescaled)`` x its peaks at step ``k``; per step the NMPC's model and the planner's
-    mu, and the factors the controller rescaled the fit by."""
+    finding ``scale(k, rescaled)`` x its peaks at step ``k`` (and its estimate ``posterior(k)``, else
+    the trusted one); per step the NMPC's model and the planner's mu, and the factors the controller
+    rescaled the fit by."""
     track, rl, lib = planned
     tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, **refine}}
     built = build_controller(RaceSettings(controller="lla", bank_size=2000, seed=1), tables, track, rl, lib)
@@ -133,6 +134,8 @@ def drive(planned, refine, noisy, scale, steps=140):
     models, mus = [], []
     for k in range(steps):
         fake.scale = scale(k, fake.rescaled)
+        if posterior is not None:
+            fake.posterior = posterior(k)
         u = ctrl.step(Observation(t=sim.t, x=x.copy(), u_prev=u_prev))
         models.append(ctrl.model_theta.copy())
         mus.append(ctrl.diagnostics.mu_est)
@@ -185,3 +188,27 @@ def test_peak_refit_is_checked():
     with pytest.raises(ConfigError):
         from_mapping(RefineSettings, {"peak_model": "sometimes"})
     assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "never"
+
+
+@pytest.mark.parametrize("hold, noisy, by_estimate", [("estimate", True, True), ("estimate", False, False),
+                                                       ("fit", True, False)])
+def test_peak_hold_estimate_scales_the_estimate_before_the_detection_in_noisy_races(planned, hold, noisy,
+                                                                                    by_estimate):
+    def drop_for_20(k, rescaled):
+        return 0.5 if 100 <= k < 120 else 1.0
+
+    def rising(k):  # the fit's mu rises across the drop (the wide prior's fit bends its shape)
+        return TRUSTED if k < 100 else Posterior(1.0, 0.01, TRUSTED.theta)
+
+    _, mus, _ = drive(planned, {"peak_hold": hold}, noisy, drop_for_20, steps=125, posterior=rising)
+    assert mus[99] == pytest.approx(TRUSTED.mu, abs=1e-3)
+    if by_estimate:  # 0.5 x the estimate before the detection (0.7) + the gaps' RMS
+        assert 0.35 <= mus[110] < 0.45
+    else:  # 0.5 x the fit's risen mu (1.0) + the RMS
+        assert mus[110] >= 0.5
+
+
+def test_peak_hold_is_checked():
+    with pytest.raises(ConfigError):
+        from_mapping(RefineSettings, {"peak_hold": "bank"})
+    assert RefineSettings().peak_hold == "fit"

@@ -399,6 +399,9 @@ class NoiseCusum:
 PEAK_FACTORS = np.round(np.arange(0.5, 1.2001, 0.025), 3)
 """Factors of ``Df, Dr`` that :class:`PeakDropTest` tries on the short window (steps of 0.025)."""
 
+PEAK_REFERENCES = ("fit", "estimate")
+"""What :class:`PeakDropTest`'s factor scales: the fit's current mu, or the estimate before the detection."""
+
 
 class PeakDropTest(_HeldDetection):
     """Drop test of the refined estimate (``[refine]`` fit, wide prior), with or without observation noise.
@@ -412,16 +415,24 @@ class PeakDropTest(_HeldDetection):
     drop under the noise floor, and lags one without noise). Used by the controller in every race
     with the fit (``[refine] peak_drop``). ``release`` (0: off) ends a held detection early as the
     look-back's noise test does (``[lookback] drop_release``), the short-window estimate being ``c mu``.
+    ``reference`` (:data:`PEAK_REFERENCES`; ``[refine] peak_hold``, noisy races) is the ``mu`` of that
+    short-window estimate and of the held one: the fit's current ``mu`` ("fit"), or the estimate of the
+    step before the detection, frozen while it is held ("estimate": under a wide prior the fit's ``mu``
+    can rise across a drop while its ``c`` falls, see benchmarks/README.md, 'The prior-paper fit's drop
+    response under noise').
     """
 
     RMS_FLOOR = 0.01
     """Least RMS of the gap (its resolution is ``mu`` times the factors' step: most gaps are 0)."""
 
-    def __init__(self, samples: int, hold: int, k: float, h: float, release: int = 0):
+    def __init__(self, samples: int, hold: int, k: float, h: float, release: int = 0, reference: str = "fit"):
         check_value("PeakDropTest samples", samples, integer(1))
         check_value("PeakDropTest hold", hold, integer(1))
         check_value("PeakDropTest release", release, integer(0))
+        check_value("PeakDropTest reference", reference, one_of(*PEAK_REFERENCES))
         self.samples, self.hold, self.release = int(samples), int(hold), int(release)
+        self.reference = reference
+        """The ``mu`` that the factor ``c`` scales (:data:`PEAK_REFERENCES`)."""
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
         self.reset()
 
@@ -434,6 +445,7 @@ class PeakDropTest(_HeldDetection):
         """Whether a detection is being held."""
         self._left, self._mu_hold = 0, math.inf
         self.since_detection, self._counted = math.inf, 0
+        self._mu_last = self._mu_base = float("nan")  # the last step's estimate; reference "estimate"'s mu
         self._reset_release()
 
     def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
@@ -441,12 +453,22 @@ class PeakDropTest(_HeldDetection):
         detection is held keep ``estimator.mu`` at the conservative estimate. Returns it."""
         c = fit.peak_scale(self.samples, PEAK_FACTORS)
         if c is not None:
-            rms = self._cusum.rms
+            rms, base = self._cusum.rms, self._base(mu_fit)
             if self._cusum.update(mu_fit * (1.0 - c)):
-                self._detect_released(c * mu_fit + rms, estimator)
+                self._detect_released(c * base + rms, estimator)
             else:
-                self._release_check(estimator, c * mu_fit, rms)
-        return self._held(estimator)
+                self._release_check(estimator, c * base, rms)
+        self._mu_last = self._held(estimator)
+        return self._mu_last
+
+    def _base(self, mu_fit: float) -> float:
+        """The ``mu`` that ``c`` scales: ``mu_fit``, or (reference "estimate") the last step's estimate
+        while no detection is held, frozen during a hold."""
+        if self.reference == "fit":
+            return mu_fit
+        if self._left == 0 or not math.isfinite(self._mu_base):
+            self._mu_base = self._mu_last if math.isfinite(self._mu_last) else mu_fit
+        return self._mu_base
 
 
 FAMILY_GRID = np.linspace(0.3, 1.3, 101)

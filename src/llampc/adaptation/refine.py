@@ -96,6 +96,12 @@ class RefineSettings:
                                        "under noise: benchmarks/README.md, 'The drop response under noise'), "
                                        "'noisy' (only in races with observation noise) or 'always'",
                             check=one_of("noisy", "always", "never"))
+    peak_hold: str = setting("fit", "fit, races with observation noise: the mu that the peak-force drop test's factor c "
+                                    "scales in its held estimate c mu + RMS (and in its release): 'fit' (the fit's "
+                                    "current mu) or 'estimate' (the estimate of the step before the detection, frozen "
+                                    "while held: under the wide prior the fit's mu rises across a drop while c falls; "
+                                    "benchmarks/README.md, 'The prior-paper fit's drop response under noise'); "
+                                    "noise-free races always 'fit'", check=one_of("fit", "estimate"))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
                                      "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",

@@ -323,14 +323,17 @@ class LLAController(MPCController):
         refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
         drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
         "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
-        ``drop_noise_samples`` is 0). The local correction (``[lookback] mu_correct``) stops unless
-        ``mu_correct_noisy``. Noise-free races never call this."""
+        ``drop_noise_samples`` is 0; the reference of its held value: ``[refine] peak_hold``). The local
+        correction (``[lookback] mu_correct``) stops unless ``mu_correct_noisy``. Noise-free races never
+        call this."""
         if self.drop is not None:
             self.drop.expect_noise()
         if not getattr(getattr(self.lookback, "settings", None), "mu_correct_noisy", False):
             self.correction = None
         self._add_peak_drop()
         rs = getattr(self.refiner, "settings", None)
+        if self.peak_drop is not None:
+            self.peak_drop.reference = getattr(rs, "peak_hold", "fit")  # [refine] peak_hold: noisy races only
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
         self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
