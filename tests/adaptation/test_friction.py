@@ -532,3 +532,35 @@ def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the
     assert not t_est.active and t_est.reference == "estimate"
     with pytest.raises(LlampcInputError):
         PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, reference="bank")
+
+
+def test_peak_drop_test_lead_holds_a_lower_factor_than_the_short_window_found():
+    from llampc.adaptation.friction import PEAK_FACTORS, NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    def race(lead, c_drop):
+        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference="estimate", lead=lead)
+        rng = np.random.default_rng(0)
+        for _ in range(NoiseCusum.WARMUP + 20):
+            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        fit.c = c_drop
+        for _ in range(4):
+            est.update(0.9)
+            out = test.update(fit, 0.9, est)
+        assert test.active
+        return out
+
+    plain, led = race(0.0, 0.8), race(0.5, 0.8)
+    assert 0.8 * 0.9 <= plain < 0.8 * 0.9 + 0.05
+    assert 0.7 * 0.9 <= led < 0.7 * 0.9 + 0.05  # c - 0.5 (1 - c) = 0.7
+    assert PEAK_FACTORS[0] * 0.9 <= race(4.0, 0.6) < PEAK_FACTORS[0] * 0.9 + 0.05  # at least the least factor
+    with pytest.raises(LlampcInputError):
+        PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, lead=-0.5)

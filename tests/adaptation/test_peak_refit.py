@@ -208,7 +208,19 @@ def test_peak_hold_estimate_scales_the_estimate_before_the_detection_in_noisy_ra
         assert mus[110] >= 0.5
 
 
-def test_peak_hold_is_checked():
+@pytest.mark.parametrize("lead, noisy, led", [(1.0, True, True), (1.0, False, False), (0.0, True, False)])
+def test_peak_lead_lowers_the_held_factor_in_noisy_races(planned, lead, noisy, led):
+    def drop_for_20(k, rescaled):
+        return 0.8 if 100 <= k < 120 else 1.0
+
+    _, mus, _ = drive(planned, {"peak_lead": lead}, noisy, drop_for_20, steps=125)
+    held = 0.8 - lead * 0.2 if led else 0.8  # the factor held: c - lead (1 - c)
+    assert held * TRUSTED.mu <= mus[110] < held * TRUSTED.mu + 0.05
+
+
+def test_peak_hold_and_lead_are_checked():
     with pytest.raises(ConfigError):
         from_mapping(RefineSettings, {"peak_hold": "bank"})
-    assert RefineSettings().peak_hold == "fit"
+    with pytest.raises(ConfigError):
+        from_mapping(RefineSettings, {"peak_lead": -1.0})
+    assert RefineSettings().peak_hold == "fit" and RefineSettings().peak_lead == 0.0

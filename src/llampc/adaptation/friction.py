@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ..errors import LlampcInputError
-from ..settings import check_value, integer, one_of
+from ..settings import check_value, in_range, integer, one_of
 from ..vehicle import friction_coefficient
 from .lookback import DEFAULT_MU_MEAN, MU_MEANS
 
@@ -419,20 +419,26 @@ class PeakDropTest(_HeldDetection):
     short-window estimate and of the held one: the fit's current ``mu`` ("fit"), or the estimate of the
     step before the detection, frozen while it is held ("estimate": under a wide prior the fit's ``mu``
     can rise across a drop while its ``c`` falls, see benchmarks/README.md, 'The prior-paper fit's drop
-    response under noise').
+    response under noise'). ``lead`` (0: none; ``[refine] peak_lead``, noisy races) holds the factor
+    ``c - lead (1 - c)`` instead of ``c``: the short window's factor lags a drop still going on (the
+    friction-fall margin's lead, ``[estimator] fall_window``, for the fit).
     """
 
     RMS_FLOOR = 0.01
     """Least RMS of the gap (its resolution is ``mu`` times the factors' step: most gaps are 0)."""
 
-    def __init__(self, samples: int, hold: int, k: float, h: float, release: int = 0, reference: str = "fit"):
+    def __init__(self, samples: int, hold: int, k: float, h: float, release: int = 0, reference: str = "fit",
+                 lead: float = 0.0):
         check_value("PeakDropTest samples", samples, integer(1))
         check_value("PeakDropTest hold", hold, integer(1))
         check_value("PeakDropTest release", release, integer(0))
         check_value("PeakDropTest reference", reference, one_of(*PEAK_REFERENCES))
+        check_value("PeakDropTest lead", lead, in_range(0.0, 4.0))
         self.samples, self.hold, self.release = int(samples), int(hold), int(release)
         self.reference = reference
         """The ``mu`` that the factor ``c`` scales (:data:`PEAK_REFERENCES`)."""
+        self.lead = float(lead)
+        """The held factor is ``c - lead (1 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
         self.reset()
 
@@ -455,7 +461,8 @@ class PeakDropTest(_HeldDetection):
         if c is not None:
             rms, base = self._cusum.rms, self._base(mu_fit)
             if self._cusum.update(mu_fit * (1.0 - c)):
-                self._detect_released(c * base + rms, estimator)
+                held = max(c - self.lead * (1.0 - c), PEAK_FACTORS[0]) if self.lead else c
+                self._detect_released(held * base + rms, estimator)
             else:
                 self._release_check(estimator, c * base, rms)
         self._mu_last = self._held(estimator)

@@ -323,7 +323,7 @@ class LLAController(MPCController):
         refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
         drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
         "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
-        ``drop_noise_samples`` is 0; the reference of its held value: ``[refine] peak_hold``). The local
+        ``drop_noise_samples`` is 0; its held value: ``[refine] peak_hold``, ``peak_lead``). The local
         correction (``[lookback] mu_correct``) stops unless ``mu_correct_noisy``. Noise-free races never
         call this."""
         if self.drop is not None:
@@ -333,7 +333,8 @@ class LLAController(MPCController):
         self._add_peak_drop()
         rs = getattr(self.refiner, "settings", None)
         if self.peak_drop is not None:
-            self.peak_drop.reference = getattr(rs, "peak_hold", "fit")  # [refine] peak_hold: noisy races only
+            self.peak_drop.reference = getattr(rs, "peak_hold", "fit")  # [refine] peak_hold, peak_lead: noisy
+            self.peak_drop.lead = float(getattr(rs, "peak_lead", 0.0))  # races only
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
         self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
