@@ -534,7 +534,7 @@ def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the
         PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, reference="bank")
 
 
-def test_peak_drop_test_lead_holds_a_lower_factor_than_the_short_window_found():
+def test_peak_drop_test_lead_leads_the_fall_of_the_factor_since_the_detection():
     from llampc.adaptation.friction import PEAK_FACTORS, NoiseCusum, PeakDropTest
 
     class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
@@ -543,7 +543,7 @@ def test_peak_drop_test_lead_holds_a_lower_factor_than_the_short_window_found():
         def peak_scale(self, m, factors):
             return self.c
 
-    def race(lead, c_drop):
+    def race(lead, factors):
         fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
         test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference="estimate", lead=lead)
         rng = np.random.default_rng(0)
@@ -551,16 +551,18 @@ def test_peak_drop_test_lead_holds_a_lower_factor_than_the_short_window_found():
             fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
             est.update(0.9)
             test.update(fit, 0.9, est)
-        fit.c = c_drop
-        for _ in range(4):
+        for c in factors:
+            fit.c = c
             est.update(0.9)
             out = test.update(fit, 0.9, est)
-        assert test.active
+            assert test.active  # detected from the first step on
         return out
 
-    plain, led = race(0.0, 0.8), race(0.5, 0.8)
-    assert 0.8 * 0.9 <= plain < 0.8 * 0.9 + 0.05
-    assert 0.7 * 0.9 <= led < 0.7 * 0.9 + 0.05  # c - 0.5 (1 - c) = 0.7
-    assert PEAK_FACTORS[0] * 0.9 <= race(4.0, 0.6) < PEAK_FACTORS[0] * 0.9 + 0.05  # at least the least factor
+    falling = [0.9, 0.9, 0.8, 0.7]  # a drop still going on: c falls after the detection
+    plain, led = race(0.0, falling), race(1.0, falling)
+    assert 0.7 * 0.9 <= plain < 0.7 * 0.9 + 0.05
+    assert 0.5 * 0.9 <= led < 0.5 * 0.9 + 0.05  # c - (0.9 - c) = 0.5
+    assert race(1.0, [0.8] * 4) == race(0.0, [0.8] * 4)  # a flat dip (a false alarm's): no lead
+    assert race(4.0, falling) >= PEAK_FACTORS[0] * 0.9  # at least the least factor
     with pytest.raises(LlampcInputError):
         PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, lead=-0.5)

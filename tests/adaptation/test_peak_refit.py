@@ -209,13 +209,18 @@ def test_peak_hold_estimate_scales_the_estimate_before_the_detection_in_noisy_ra
 
 
 @pytest.mark.parametrize("lead, noisy, led", [(1.0, True, True), (1.0, False, False), (0.0, True, False)])
-def test_peak_lead_lowers_the_held_factor_in_noisy_races(planned, lead, noisy, led):
-    def drop_for_20(k, rescaled):
-        return 0.8 if 100 <= k < 120 else 1.0
+def test_peak_lead_leads_the_factor_s_fall_in_noisy_races(planned, lead, noisy, led):
+    def falling(k, rescaled):  # detected at 0.9, then the factor falls on to 0.7
+        return 0.9 if 100 <= k < 105 else 0.7 if 105 <= k < 120 else 1.0
 
-    _, mus, _ = drive(planned, {"peak_lead": lead}, noisy, drop_for_20, steps=125)
-    held = 0.8 - lead * 0.2 if led else 0.8  # the factor held: c - lead (1 - c)
-    assert held * TRUSTED.mu <= mus[110] < held * TRUSTED.mu + 0.05
+    _, mus, _ = drive(planned, {"peak_lead": lead}, noisy, falling, steps=125)
+    _, plain, _ = drive(planned, {}, noisy, falling, steps=125)
+    held = 0.7 - lead * 0.2 if led else 0.7  # the factor held: c - lead (c0 - c)
+    assert held * TRUSTED.mu <= mus[110] <= plain[110]
+    if led:
+        assert mus[110] < plain[110] - 0.1
+    else:
+        assert mus[110] == plain[110]
 
 
 def test_peak_hold_and_lead_are_checked():

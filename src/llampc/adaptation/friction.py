@@ -420,8 +420,10 @@ class PeakDropTest(_HeldDetection):
     step before the detection, frozen while it is held ("estimate": under a wide prior the fit's ``mu``
     can rise across a drop while its ``c`` falls, see benchmarks/README.md, 'The prior-paper fit's drop
     response under noise'). ``lead`` (0: none; ``[refine] peak_lead``, noisy races) holds the factor
-    ``c - lead (1 - c)`` instead of ``c``: the short window's factor lags a drop still going on (the
-    friction-fall margin's lead, ``[estimator] fall_window``, for the fit).
+    ``c - lead (c0 - c)`` where ``c`` has fallen from ``c0``, its value at the held detection's first
+    step: the short window's factor lags a drop still going on (a lead on its fall, as the
+    friction-fall margin ``[estimator] fall_window`` leads the estimate's); a false alarm's flat dip
+    gets none.
     """
 
     RMS_FLOOR = 0.01
@@ -438,7 +440,7 @@ class PeakDropTest(_HeldDetection):
         self.reference = reference
         """The ``mu`` that the factor ``c`` scales (:data:`PEAK_REFERENCES`)."""
         self.lead = float(lead)
-        """The held factor is ``c - lead (1 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
+        """The held factor is ``c - lead (c0 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
         self.reset()
 
@@ -452,6 +454,7 @@ class PeakDropTest(_HeldDetection):
         self._left, self._mu_hold = 0, math.inf
         self.since_detection, self._counted = math.inf, 0
         self._mu_last = self._mu_base = float("nan")  # the last step's estimate; reference "estimate"'s mu
+        self._c0 = 1.0  # the factor at the held detection's first step
         self._reset_release()
 
     def update(self, fit, mu_fit: float, estimator: FrictionEstimator) -> float:
@@ -461,7 +464,8 @@ class PeakDropTest(_HeldDetection):
         if c is not None:
             rms, base = self._cusum.rms, self._base(mu_fit)
             if self._cusum.update(mu_fit * (1.0 - c)):
-                held = max(c - self.lead * (1.0 - c), PEAK_FACTORS[0]) if self.lead else c
+                self._c0 = c if self._left == 0 else self._c0
+                held = max(c - self.lead * max(self._c0 - c, 0.0), PEAK_FACTORS[0]) if self.lead else c
                 self._detect_released(held * base + rms, estimator)
             else:
                 self._release_check(estimator, c * base, rms)

@@ -103,9 +103,10 @@ class RefineSettings:
                                     "benchmarks/README.md, 'The prior-paper fit's drop response under noise'); "
                                     "noise-free races always 'fit'", check=one_of("fit", "estimate"))
     peak_lead: float = setting(0.0, "fit, races with observation noise: the peak-force drop test holds the factor "
-                                    "c - peak_lead (1 - c) instead of its c (at least 0.5): its short window's factor "
-                                    "lags a drop still going on (benchmarks/README.md, 'The prior-paper fit's drop "
-                                    "response under noise'); 0: none; noise-free races always 0",
+                                    "c - peak_lead (c0 - c) instead of its c (at least 0.5), c0 its factor at the held "
+                                    "detection's first step: its short window's factor lags a drop still going on "
+                                    "(benchmarks/README.md, 'The prior-paper fit's drop response under noise'); 0: "
+                                    "none; noise-free races always 0",
                                check=in_range(0.0, 4.0))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
