@@ -566,3 +566,28 @@ def test_peak_drop_test_lead_leads_the_fall_of_the_factor_since_the_detection():
     assert race(4.0, falling) >= PEAK_FACTORS[0] * 0.9  # at least the least factor
     with pytest.raises(LlampcInputError):
         PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, lead=-0.5)
+
+
+def test_peak_drop_test_reference_estimate_follows_a_fit_that_followed_the_drop():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, release=2, reference="estimate")
+    rng = np.random.default_rng(0)
+    for _ in range(NoiseCusum.WARMUP + 20):
+        fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+        est.update(0.9)
+        test.update(fit, 0.9, est)
+    outs = []
+    for mu_fit, c in [(0.9, 0.7)] * 3 + [(0.65, 1.0)] * 6:  # the fit follows the drop: c back at 1
+        fit.c = c
+        est.update(mu_fit)
+        outs.append(test.update(fit, mu_fit, est))
+    assert test.active and test.releases == 0  # c mu_fit stays low: not taken for a false alarm's return
+    assert max(outs[3:]) <= 0.65

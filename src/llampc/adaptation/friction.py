@@ -400,7 +400,7 @@ PEAK_FACTORS = np.round(np.arange(0.5, 1.2001, 0.025), 3)
 """Factors of ``Df, Dr`` that :class:`PeakDropTest` tries on the short window (steps of 0.025)."""
 
 PEAK_REFERENCES = ("fit", "estimate")
-"""What :class:`PeakDropTest`'s factor scales: the fit's current mu, or the estimate before the detection."""
+"""What :class:`PeakDropTest`'s factor scales: the fit's current mu, or at most the estimate before the detection."""
 
 
 class PeakDropTest(_HeldDetection):
@@ -416,10 +416,11 @@ class PeakDropTest(_HeldDetection):
     with the fit (``[refine] peak_drop``). ``release`` (0: off) ends a held detection early as the
     look-back's noise test does (``[lookback] drop_release``), the short-window estimate being ``c mu``.
     ``reference`` (:data:`PEAK_REFERENCES`; ``[refine] peak_hold``, noisy races) is the ``mu`` of that
-    short-window estimate and of the held one: the fit's current ``mu`` ("fit"), or the estimate of the
-    step before the detection, frozen while it is held ("estimate": under a wide prior the fit's ``mu``
-    can rise across a drop while its ``c`` falls, see benchmarks/README.md, 'The prior-paper fit's drop
-    response under noise'). ``lead`` (0: none; ``[refine] peak_lead``, noisy races) holds the factor
+    short-window estimate and of the held one: the fit's current ``mu`` ("fit"), or the lower of it and
+    the estimate of the step before the detection, frozen while it is held ("estimate": under a wide
+    prior the fit's ``mu`` can rise across a drop while its ``c`` falls, see benchmarks/README.md, 'The
+    prior-paper fit's drop response under noise'; once the fit follows the drop down, ``c`` is back
+    near 1 and scales the fit's ``mu``). ``lead`` (0: none; ``[refine] peak_lead``, noisy races) holds the factor
     ``c - lead (c0 - c)`` where ``c`` has fallen from ``c0``, its value at the held detection's first
     step: the short window's factor lags a drop still going on (a lead on its fall, as the
     friction-fall margin ``[estimator] fall_window`` leads the estimate's); a false alarm's flat dip
@@ -473,13 +474,13 @@ class PeakDropTest(_HeldDetection):
         return self._mu_last
 
     def _base(self, mu_fit: float) -> float:
-        """The ``mu`` that ``c`` scales: ``mu_fit``, or (reference "estimate") the last step's estimate
-        while no detection is held, frozen during a hold."""
+        """The ``mu`` that ``c`` scales: ``mu_fit``, or (reference "estimate") the lower of it and the
+        last step's estimate before the held detection (frozen during the hold)."""
         if self.reference == "fit":
             return mu_fit
         if self._left == 0 or not math.isfinite(self._mu_base):
             self._mu_base = self._mu_last if math.isfinite(self._mu_last) else mu_fit
-        return self._mu_base
+        return min(mu_fit, self._mu_base)
 
 
 FAMILY_GRID = np.linspace(0.3, 1.3, 101)

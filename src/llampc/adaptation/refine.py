@@ -98,8 +98,8 @@ class RefineSettings:
                             check=one_of("noisy", "always", "never"))
     peak_hold: str = setting("fit", "fit, races with observation noise: the mu that the peak-force drop test's factor c "
                                     "scales in its held estimate c mu + RMS (and in its release): 'fit' (the fit's "
-                                    "current mu) or 'estimate' (the estimate of the step before the detection, frozen "
-                                    "while held: under the wide prior the fit's mu rises across a drop while c falls; "
+                                    "current mu) or 'estimate' (at most the estimate of the step before the detection, "
+                                    "frozen while held: under the wide prior the fit's mu rises across a drop while c falls; "
                                     "benchmarks/README.md, 'The prior-paper fit's drop response under noise'); "
                                     "noise-free races always 'fit'", check=one_of("fit", "estimate"))
     peak_lead: float = setting(0.0, "fit, races with observation noise: the peak-force drop test holds the factor "
