@@ -495,3 +495,99 @@ def test_peak_drop_test_release_ends_a_false_alarm_early():
     assert held.min() < 0.7 and freed.min() == held.min()
     assert held[-1] == held.min() and freed[-1] == 0.9  # the full hold, against released and restored
     assert test.releases == 1 and not test.active
+
+
+def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the_detection():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    def race(reference):
+        """The fit's mu rises 0.9 -> 1.2 across a drop while its factor c falls to 0.6 (the wide prior)."""
+        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference=reference)
+        rng = np.random.default_rng(0)
+        for _ in range(NoiseCusum.WARMUP + 20):
+            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        outs = []
+        for mu_fit, c in zip(np.linspace(0.95, 1.2, 6), np.linspace(0.9, 0.6, 6), strict=True):
+            fit.c = c
+            est.update(mu_fit)
+            outs.append(test.update(fit, mu_fit, est))
+        return np.array(outs), test
+
+    by_fit, t_fit = race("fit")
+    by_estimate, t_est = race("estimate")
+    assert t_fit.active and t_est.active and t_fit.detections == t_est.detections  # the same detections
+    assert by_fit[-1] > 0.6 * 1.2  # follows the fit's rise: c mu_fit + RMS
+    assert 0.6 * 0.9 <= by_estimate[-1] < 0.6 * 0.9 + 0.05  # c times the estimate before the drop + RMS
+    assert np.all(by_estimate <= by_fit)
+    t_est.reset()
+    assert not t_est.active and t_est.reference == "estimate"
+    with pytest.raises(LlampcInputError):
+        PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, reference="bank")
+
+
+def test_peak_drop_test_lead_leads_the_fall_of_the_factor_since_the_detection():
+    from llampc.adaptation.friction import PEAK_FACTORS, NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    def race(lead, factors):
+        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference="estimate", lead=lead)
+        rng = np.random.default_rng(0)
+        for _ in range(NoiseCusum.WARMUP + 20):
+            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        for c in factors:
+            fit.c = c
+            est.update(0.9)
+            out = test.update(fit, 0.9, est)
+            assert test.active  # detected from the first step on
+        return out
+
+    falling = [0.9, 0.9, 0.8, 0.7]  # a drop still going on: c falls after the detection
+    plain, led = race(0.0, falling), race(1.0, falling)
+    assert 0.7 * 0.9 <= plain < 0.7 * 0.9 + 0.05
+    assert 0.5 * 0.9 <= led < 0.5 * 0.9 + 0.05  # c - (0.9 - c) = 0.5
+    assert race(1.0, [0.8] * 4) == race(0.0, [0.8] * 4)  # a flat dip (a false alarm's): no lead
+    assert race(4.0, falling) >= PEAK_FACTORS[0] * 0.9  # at least the least factor
+    with pytest.raises(LlampcInputError):
+        PeakDropTest(samples=5, hold=3, k=1.0, h=3.0, lead=-0.5)
+
+
+def test_peak_drop_test_reference_estimate_follows_a_fit_that_followed_the_drop():
+    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
+
+    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
+        c = 1.0
+
+        def peak_scale(self, m, factors):
+            return self.c
+
+    fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, release=2, reference="estimate")
+    rng = np.random.default_rng(0)
+    for _ in range(NoiseCusum.WARMUP + 20):
+        fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+        est.update(0.9)
+        test.update(fit, 0.9, est)
+    outs = []
+    for mu_fit, c in [(0.9, 0.7)] * 3 + [(0.65, 1.0)] * 6:  # the fit follows the drop: c back at 1
+        fit.c = c
+        est.update(mu_fit)
+        outs.append(test.update(fit, mu_fit, est))
+    assert test.active and test.releases == 0  # c mu_fit stays low: not taken for a false alarm's return
+    assert max(outs[3:]) <= 0.65

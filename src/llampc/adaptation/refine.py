@@ -96,6 +96,18 @@ class RefineSettings:
                                        "under noise: benchmarks/README.md, 'The drop response under noise'), "
                                        "'noisy' (only in races with observation noise) or 'always'",
                             check=one_of("noisy", "always", "never"))
+    peak_hold: str = setting("fit", "fit, races with observation noise: the mu that the peak-force drop test's factor c "
+                                    "scales in its held estimate c mu + RMS (and in its release): 'fit' (the fit's "
+                                    "current mu) or 'estimate' (at most the estimate of the step before the detection, "
+                                    "frozen while held: under the wide prior the fit's mu rises across a drop while c falls; "
+                                    "benchmarks/README.md, 'The prior-paper fit's drop response under noise'); "
+                                    "noise-free races always 'fit'", check=one_of("fit", "estimate"))
+    peak_lead: float = setting(0.0, "fit, races with observation noise: the peak-force drop test holds the factor "
+                                    "c - peak_lead (c0 - c) instead of its c (at least 0.5), c0 its factor at the held "
+                                    "detection's first step: its short window's factor lags a drop still going on "
+                                    "(benchmarks/README.md, 'The prior-paper fit's drop response under noise'); 0: "
+                                    "none; noise-free races always 0",
+                               check=in_range(0.0, 4.0))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
                                      "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",
