@@ -457,7 +457,8 @@ def test_noise_test_release_setting():
     from llampc.adaptation.friction import DropDetector
 
     bank = sample_bank(5, None, np.random.default_rng(0))
-    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4)).release == 0  # off by default
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4)).release == 2  # the noisy default
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_release=0)).release == 0  # off
     assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_release=3)).release == 3
     for bad in (-1, 1.5, True):
         with pytest.raises(LlampcInputError):

@@ -187,7 +187,7 @@ def test_peak_refit_is_checked():
         from_mapping(RefineSettings, {"peak_refit": "sometimes"})
     with pytest.raises(ConfigError):
         from_mapping(RefineSettings, {"peak_model": "sometimes"})
-    assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "never"
+    assert RefineSettings().peak_refit == "never" and RefineSettings().peak_model == "noisy"
 
 
 @pytest.mark.parametrize("hold, noisy, by_estimate", [("estimate", True, True), ("estimate", False, False),
@@ -213,8 +213,9 @@ def test_peak_lead_leads_the_factor_s_fall_in_noisy_races(planned, lead, noisy, 
     def falling(k, rescaled):  # detected at 0.9, then the factor falls on to 0.7
         return 0.9 if 100 <= k < 105 else 0.7 if 105 <= k < 120 else 1.0
 
-    _, mus, _ = drive(planned, {"peak_lead": lead}, noisy, falling, steps=125)
-    _, plain, _ = drive(planned, {}, noisy, falling, steps=125)
+    base = {"peak_hold": "fit", "peak_model": "never"}  # the lead alone (the noisy defaults set both)
+    _, mus, _ = drive(planned, {**base, "peak_lead": lead}, noisy, falling, steps=125)
+    _, plain, _ = drive(planned, {**base, "peak_lead": 0.0}, noisy, falling, steps=125)
     held = 0.7 - lead * 0.2 if led else 0.7  # the factor held: c - lead (c0 - c)
     assert held * TRUSTED.mu <= mus[110] <= plain[110]
     if led:
@@ -228,4 +229,8 @@ def test_peak_hold_and_lead_are_checked():
         from_mapping(RefineSettings, {"peak_hold": "bank"})
     with pytest.raises(ConfigError):
         from_mapping(RefineSettings, {"peak_lead": -1.0})
-    assert RefineSettings().peak_hold == "fit" and RefineSettings().peak_lead == 0.0
+    assert RefineSettings().peak_hold == "estimate" and RefineSettings().peak_lead == 1.0  # noisy races only
+    assert (RefineSettings().peak_noise_k, RefineSettings().peak_noise_h) == (0.5, 2.0)
+    for bad in ({"peak_noise_k": -0.1}, {"peak_noise_h": float("nan")}):
+        with pytest.raises(ConfigError):
+            from_mapping(RefineSettings, bad)

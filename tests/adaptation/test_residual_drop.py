@@ -93,9 +93,11 @@ def test_lookback_residual_is_the_models_signed_one_step_error():
     assert look.residual(0) is None
 
 
-def test_residual_settings_are_validated_and_off_by_default():
+def test_residual_settings_are_validated_and_on_in_noisy_races_by_default():
     bank = sample_bank(5, None, np.random.default_rng(0))
-    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4)).residual is None  # off by default
+    d = DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4))  # the noisy default: h 4, step 0.1
+    assert (d.residual.h, d.residual.k, d.residual.load, d.residual_step) == (4.0, 0.5, 0.3, 0.1)
+    assert DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_residual_h=0.0)).residual is None
     d = DropDetector.from_lookback(LookBack(bank, drop_noise_samples=4, drop_residual_h=4.0, drop_residual_k=0.7,
                                             drop_residual_load=0.4, drop_residual_step=0.1))
     assert isinstance(d.residual, ResidualCusum) and (d.residual.h, d.residual.k, d.residual.load) == (4.0, 0.7, 0.4)

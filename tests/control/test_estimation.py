@@ -124,23 +124,25 @@ def test_noisy_races_get_the_nmpc_rear_slip_bound_unless_the_mpc_table_sets_one(
     assert noisy_mpc_tables({}, EstimatorSettings(rear_slip_max=0.0), "lla") == {}
 
 
-def test_noisy_races_race_the_fixed_path_unless_the_planner_table_sets_one():
+def test_noisy_races_race_the_estimators_path_unless_the_planner_table_sets_one():
     from llampc.control.estimation import noisy_planner_tables
 
-    est = EstimatorSettings()
-    assert noisy_planner_tables({}, est) == {"planner": {"path": "fixed"}}
-    assert noisy_planner_tables({"planner": {"allowance": 0.02}}, est) == {
+    est = EstimatorSettings()  # the noisy default: the per-mu paths, planned with a slip bound, a wide hysteresis
+    assert noisy_planner_tables({}, est) == {"planner": {"path": "per-mu", "max_slip": 0.45, "path_hysteresis": 0.2}}
+    fixed = EstimatorSettings(path="fixed", max_slip=0.0, path_hysteresis=0.0)
+    assert noisy_planner_tables({}, fixed) == {"planner": {"path": "fixed"}}
+    assert noisy_planner_tables({"planner": {"allowance": 0.02}}, fixed) == {
         "planner": {"allowance": 0.02, "path": "fixed"}}
     tables = {"planner": {"path": "per-mu"}}
-    assert noisy_planner_tables(tables, est) is tables                      # the user's value stays
-    assert noisy_planner_tables({}, EstimatorSettings(path="per-mu")) == {"planner": {"path": "per-mu"}}
+    assert noisy_planner_tables(tables, fixed) is tables                    # the user's value stays
     with pytest.raises(ConfigError, match="path"):
         EstimatorSettings(path="fast")
-    # at constant low grip the two paths differ: the noisy race drives the fixed one
+    # at constant low grip the two paths differ: the noisy race drives the estimator's
     s = dataclasses.replace(FAST, state_noise=NOISE, max_time=2.0)
     low = {"scenario": {"kind": "sudden", "onset": "t>=0", "factor": 0.6, "duration": 0.03}}
-    auto = run_race(s, low)
-    fixed, per_mu = (run_race(s, {**low, "planner": {"path": p}}) for p in ("fixed", "per-mu"))
+    est_fixed = {"estimator": {"path": "fixed", "max_slip": 0.0, "path_hysteresis": 0.0}}
+    auto = run_race(s, {**low, **est_fixed})
+    fixed, per_mu = (run_race(s, {**low, **est_fixed, "planner": {"path": p}}) for p in ("fixed", "per-mu"))
     np.testing.assert_array_equal(auto.trace["x"], fixed.trace["x"])
     assert np.max(np.abs(auto.trace["x"] - per_mu.trace["x"])) > 1e-3
 
@@ -148,16 +150,18 @@ def test_noisy_races_race_the_fixed_path_unless_the_planner_table_sets_one():
 def test_noisy_races_plan_on_the_estimators_slip_bound_unless_the_planner_table_sets_one():
     from llampc.control.estimation import noisy_planner_tables
 
-    est = EstimatorSettings(path="per-mu", max_slip=0.45)
+    est = EstimatorSettings(path="per-mu", max_slip=0.45, path_hysteresis=0.0)
     assert noisy_planner_tables({}, est) == {"planner": {"path": "per-mu", "max_slip": 0.45}}
     tables = {"planner": {"path": "fixed", "max_slip": 0.3}}
     assert noisy_planner_tables(tables, est) is tables                      # the user's values stay
     assert noisy_planner_tables({"planner": {"max_slip": 0.3}}, est) == {
         "planner": {"max_slip": 0.3, "path": "per-mu"}}
-    assert noisy_planner_tables({}, EstimatorSettings()) == {"planner": {"path": "fixed"}}  # 0: the planner's own
-    assert noisy_planner_tables({"planner": {"path_hysteresis": 0.1}}, EstimatorSettings(path_hysteresis=0.2)) == {
+    fixed = dict(path="fixed", max_slip=0.0, path_hysteresis=0.0)
+    assert noisy_planner_tables({}, EstimatorSettings(**fixed)) == {"planner": {"path": "fixed"}}  # 0: the planner's
+    assert noisy_planner_tables({"planner": {"path_hysteresis": 0.1}},
+                                EstimatorSettings(**{**fixed, "path_hysteresis": 0.2})) == {
         "planner": {"path_hysteresis": 0.1, "path": "fixed"}}
-    assert noisy_planner_tables({}, EstimatorSettings(path_hysteresis=0.2)) == {
+    assert noisy_planner_tables({}, EstimatorSettings(**{**fixed, "path_hysteresis": 0.2})) == {
         "planner": {"path": "fixed", "path_hysteresis": 0.2}}
     for bad in (0.01, 2.0, -0.1):
         with pytest.raises(ConfigError, match="max_slip"):
@@ -169,7 +173,7 @@ def test_noisy_races_plan_on_the_estimators_slip_bound_unless_the_planner_table_
     ours = run_race(s, {**low, "planner": grid,
                         "estimator": {"path": "per-mu", "max_slip": 0.2, "path_hysteresis": 0.2}})
     table = run_race(s, {**low, "planner": {**grid, "path": "per-mu", "max_slip": 0.2, "path_hysteresis": 0.2}})
-    free = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu"}})
+    free = run_race(s, {**low, "planner": grid, "estimator": {"path": "per-mu", "max_slip": 0.0}})
     np.testing.assert_array_equal(ours.trace["x"], table.trace["x"])
     assert np.max(np.abs(ours.trace["x"] - free.trace["x"])) > 1e-3
 
@@ -267,11 +271,12 @@ def test_path_window_moves_a_path_left_at_a_plunges_bottom_to_the_settled_estima
 def test_noisy_races_take_the_estimators_path_window_scaled_speeds_and_model_detection():
     from llampc.control.estimation import for_noisy_race, noisy_planner_tables
 
-    assert noisy_planner_tables({}, EstimatorSettings(path_window=50)) == {
+    fixed = dict(path="fixed", max_slip=0.0, path_hysteresis=0.0)
+    assert noisy_planner_tables({}, EstimatorSettings(**fixed, path_window=50)) == {
         "planner": {"path": "fixed", "path_window": 50}}
-    assert noisy_planner_tables({"planner": {"path_window": 10}}, EstimatorSettings(path_window=50)) == {
+    assert noisy_planner_tables({"planner": {"path_window": 10}}, EstimatorSettings(**fixed, path_window=50)) == {
         "planner": {"path_window": 10, "path": "fixed"}}
-    assert noisy_planner_tables({}, EstimatorSettings(path_scaled_speeds=True)) == {
+    assert noisy_planner_tables({}, EstimatorSettings(**fixed, path_scaled_speeds=True)) == {
         "planner": {"path": "fixed", "path_scaled_speeds": True}}
     with pytest.raises(ConfigError, match="model_detection"):
         EstimatorSettings(model_detection="fast")

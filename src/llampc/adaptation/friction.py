@@ -492,8 +492,8 @@ class PeakDropTest(_HeldDetection):
     :class:`NoiseCusum`, and a detection holds the estimate at ``c mu`` plus the gap's RMS for
     ``hold`` steps after the last one (the fit's own change test, a ratio of errors, cannot see a
     drop under the noise floor, and lags one without noise). Used by the controller in every race
-    with the fit (``[refine] peak_drop``). ``release`` (0: off) ends a held detection early as the
-    look-back's noise test does (``[lookback] drop_release``), the short-window estimate being ``c mu``.
+    with the fit (``[refine] peak_drop``). ``release`` (0: off; noisy races: ``[lookback] drop_release``)
+    ends a held detection early as the look-back's noise test does, the short-window estimate being ``c mu``.
     ``reference`` (:data:`PEAK_REFERENCES`; ``[refine] peak_hold``, noisy races) is the ``mu`` of that
     short-window estimate and of the held one: the fit's current ``mu`` ("fit"), or the lower of it and
     the estimate of the step before the detection, frozen while it is held ("estimate": under a wide
@@ -523,6 +523,17 @@ class PeakDropTest(_HeldDetection):
         """The held factor is ``c - lead (c0 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
         self.reset()
+
+    def expect_noise(self, k: float, h: float, release: int, reference: str, lead: float) -> None:
+        """The settings of a race with observation noise (``LLAController.expect_noise``): the CUSUM's
+        allowance ``k`` and threshold ``h`` (``[refine] peak_noise_k``, ``peak_noise_h``), the early
+        ``release`` (``[lookback] drop_release``), the held mu's ``reference`` and the ``lead``
+        (``[refine] peak_hold``, ``peak_lead``); a noise-free race keeps those it was built with."""
+        check_value("PeakDropTest release", release, integer(0))
+        check_value("PeakDropTest reference", reference, one_of(*PEAK_REFERENCES))
+        check_value("PeakDropTest lead", lead, in_range(0.0, 4.0))
+        self._cusum.k, self._cusum.h = float(k), float(h)
+        self.release, self.reference, self.lead = int(release), reference, float(lead)
 
     def reset(self) -> None:
         """No detection, no gap seen."""

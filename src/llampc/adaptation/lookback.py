@@ -212,14 +212,14 @@ class LookBackSettings:
                                   check=in_range(0.0, 100.0))
     drop_noise_h: float = setting(DEFAULT_DROP_NOISE_H, "friction-drop detector under noise: a drop is detected when "
                                   "the CUSUM exceeds this", check=in_range(0.0, 1000.0, lo_open=True))
-    drop_release: int = setting(0, "friction-drop tests under noise (the noise test above, the [refine] fit's peak "
+    drop_release: int = setting(2, "friction-drop tests under noise (the noise test above, the [refine] fit's peak "
                                 "test): release a detection's hold early once the test's short-window estimate is "
                                 "back within its gap's RMS of the estimate before the "
                                 "detection for this many samples in a row, and restore that estimate (a false "
                                 "alarm then costs a few steps, not the hold; benchmarks/README.md, 'A drop test under noise whose false "
                                 "alarms cost a few steps'); 0: off, the full hold",
                                 check=integer(0, 1000))
-    drop_residual_h: float = setting(0.0, "friction-drop detector under noise: a second test beside the CUSUM of "
+    drop_residual_h: float = setting(4.0, "friction-drop detector under noise: a second test beside the CUSUM of "
                                      "the gap, a CUSUM of the selected model's one-step lateral residual (vy, omega) "
                                      "signed with the turn, in units of its RMS, on loaded samples only (a drop makes "
                                      "the car turn less than the model predicts once its tyres are loaded); a drop is "
@@ -230,7 +230,7 @@ class LookBackSettings:
     drop_residual_load: float = setting(0.3, "friction-drop detector under noise, residual test: a sample counts when "
                                         "its lateral acceleration |vx omega| is above this fraction of mu g (the "
                                         "estimate's)", check=in_range(0.0, 10.0))
-    drop_residual_step: float = setting(0.0, "friction-drop detector under noise, residual test: a detection of it "
+    drop_residual_step: float = setting(0.1, "friction-drop detector under noise, residual test: a detection of it "
                                         "holds the friction estimate at most this much below the estimate before "
                                         "the detection (when the residual turns first the short window has not "
                                         "fallen yet, and its value, the hold of the gap's test, changes nothing); "

@@ -85,29 +85,37 @@ class RefineSettings:
                                        "drops at once when a scaling of the fit's peak forces predicts the last "
                                        "samples better): 'always', or 'noisy' (only in races with observation "
                                        "noise, as before 2026-12-17)", check=one_of("always", "noisy"))
-    peak_model: str = setting("never", "fit: while a detection of the peak-force drop test holds the planner's mu, "
+    peak_model: str = setting("noisy", "fit: while a detection of the peak-force drop test holds the planner's mu, "
                                        "the NMPC's model gets its Df, Dr scaled down to that mu (else it keeps the "
-                                       "fit's, possibly high, peaks): 'never' (measured no better under noise: see "
-                                       "benchmarks/README.md, 'The drop response under noise'), 'noisy' (only in "
-                                       "races with observation noise) or 'always'", check=one_of("noisy", "always", "never"))
+                                       "fit's, possibly high, peaks): 'noisy' (only in races with observation noise: "
+                                       "with peak_hold 'estimate' and peak_lead 1 it keeps the noisy races on the "
+                                       "track, benchmarks/README.md, 'The prior-paper fit's drop response under "
+                                       "noise'), 'always' or 'never' (alone it measured no better under noise: 'The "
+                                       "drop response under noise')", check=one_of("noisy", "always", "never"))
     peak_refit: str = setting("never", "fit: on a detection of the peak-force drop test, scale the fit's own Df, Dr by "
                                        "its factor at once and fit Df, Dr alone for 'memory' steps, the shape held "
                                        "(WindowFit.rescale_peaks; the NMPC's model drops too): 'never' (measured worse "
                                        "under noise: benchmarks/README.md, 'The drop response under noise'), "
                                        "'noisy' (only in races with observation noise) or 'always'",
                             check=one_of("noisy", "always", "never"))
-    peak_hold: str = setting("fit", "fit, races with observation noise: the mu that the peak-force drop test's factor c "
+    peak_hold: str = setting("estimate", "fit, races with observation noise: the mu that the peak-force drop test's factor c "
                                     "scales in its held estimate c mu + RMS (and in its release): 'fit' (the fit's "
                                     "current mu) or 'estimate' (at most the estimate of the step before the detection, "
                                     "frozen while held: under the wide prior the fit's mu rises across a drop while c falls; "
                                     "benchmarks/README.md, 'The prior-paper fit's drop response under noise'); "
                                     "noise-free races always 'fit'", check=one_of("fit", "estimate"))
-    peak_lead: float = setting(0.0, "fit, races with observation noise: the peak-force drop test holds the factor "
+    peak_lead: float = setting(1.0, "fit, races with observation noise: the peak-force drop test holds the factor "
                                     "c - peak_lead (c0 - c) instead of its c (at least 0.5), c0 its factor at the held "
                                     "detection's first step: its short window's factor lags a drop still going on "
                                     "(benchmarks/README.md, 'The prior-paper fit's drop response under noise'); 0: "
                                     "none; noise-free races always 0",
                                check=in_range(0.0, 4.0))
+    peak_noise_k: float = setting(0.5, "fit, races with observation noise: the peak-force drop test's CUSUM allowance "
+                                       "(noise-free races: the look-back's drop_noise_k)", check=in_range(0.0, 100.0))
+    peak_noise_h: float = setting(2.0, "fit, races with observation noise: the peak-force drop test's CUSUM threshold "
+                                       "(noise-free races: the look-back's drop_noise_h; the early release "
+                                       "drop_release makes a low one affordable: benchmarks/README.md, 'A drop test "
+                                       "under noise whose false alarms cost a few steps')", check=in_range(0.0, 1000.0))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
                                      "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",

@@ -333,19 +333,22 @@ class LLAController(MPCController):
             self.correction = None
         self._add_peak_drop()
         rs = getattr(self.refiner, "settings", None)
-        if self.peak_drop is not None:
-            self.peak_drop.reference = getattr(rs, "peak_hold", "fit")  # [refine] peak_hold, peak_lead: noisy
-            self.peak_drop.lead = float(getattr(rs, "peak_lead", 0.0))  # races only
+        if self.peak_drop is not None:  # [refine] peak_noise_*, peak_hold, peak_lead, [lookback] drop_release
+            s = self.lookback.settings
+            self.peak_drop.expect_noise(getattr(rs, "peak_noise_k", s.drop_noise_k),
+                                        getattr(rs, "peak_noise_h", s.drop_noise_h), int(s.drop_release),
+                                        getattr(rs, "peak_hold", "fit"), float(getattr(rs, "peak_lead", 0.0)))
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
         self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
     def _add_peak_drop(self) -> None:
         """The refined estimate's :class:`~llampc.adaptation.friction.PeakDropTest` (the look-back's
-        ``drop_noise_*`` settings), where the refiner has ``peak_scale`` and ``drop_noise_samples`` > 0."""
+        ``drop_noise_*`` settings, no early release: :meth:`expect_noise` sets a noisy race's), where the
+        refiner has ``peak_scale`` and ``drop_noise_samples`` > 0."""
         s = getattr(self.lookback, "settings", None)
         m = int(getattr(s, "drop_noise_samples", 0))
         if m > 0 and hasattr(self.refiner, "peak_scale") and self.peak_drop is None:
-            self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h, getattr(s, "drop_release", 0))
+            self.peak_drop = PeakDropTest(m, s.drop_hold, s.drop_noise_k, s.drop_noise_h)
 
     def wait_ready(self, timeout: float | None = None) -> None:
         super().wait_ready(timeout)

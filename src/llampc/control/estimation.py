@@ -108,18 +108,19 @@ class EstimatorSettings:
                                             "now but not plan a spin (benchmarks/README.md, 'Measurement noise on "
                                             "ETHZMobil: a bound on the plan's end'); 1 = every stage",
                                         check=integer(1))
-    path: str = setting("fixed", "with the estimator running: the min-time reference's [planner] path unless "
-                        "the [planner] table sets one; 'fixed' (the nominal lap's path at every friction) because "
-                        "under noise the per-mu paths' low-grip lines cost the filtered Oracle more than the "
-                        "noise does (benchmarks/README.md, 'Per-mu paths and r_delta 0.3 as the defaults'); "
-                        "'per-mu': the noise-free default", check=one_of("fixed", "per-mu"))
-    max_slip: float = setting(0.0, "with the estimator running: the min-time reference's [planner] max_slip (bound "
+    path: str = setting("per-mu", "with the estimator running: the min-time reference's [planner] path unless "
+                        "the [planner] table sets one; 'per-mu' (as noise-free; with max_slip and path_hysteresis "
+                        "below: benchmarks/README.md, 'The per-mu paths under noise', and the noisy defaults of "
+                        "2026-12-17) or 'fixed' (the nominal lap's path at every friction: the noisy default "
+                        "before, whose low-grip laps cost the filtered Oracle up to 4.7 %)",
+                        check=one_of("fixed", "per-mu"))
+    max_slip: float = setting(0.45, "with the estimator running: the min-time reference's [planner] max_slip (bound "
                               "on the planned laps' body slip [rad]) unless the [planner] table sets one; a line "
                               "the noisy races' rear-slip bound lets the MPC follow: the per-mu low-grip laps "
                               "drift past the rear tyre's peak in the hairpins (benchmarks/README.md, 'The "
-                              "per-mu paths under noise'); 0 = the planner's own",
-                              check=_zero_or_slip)
-    path_hysteresis: float = setting(0.0, "with the estimator running: the min-time reference's [planner] "
+                              "per-mu paths under noise'; 0.5 and 0.6 measured no better, 0.6 and 0.75 "
+                              "spun); 0 = the planner's own", check=_zero_or_slip)
+    path_hysteresis: float = setting(0.2, "with the estimator running: the min-time reference's [planner] "
                                      "path_hysteresis (the friction change that moves a per-mu path) unless the "
                                      "[planner] table sets one: a noisy friction estimate otherwise moves the "
                                      "path at nominal grip (benchmarks/README.md, 'The per-mu paths under "
