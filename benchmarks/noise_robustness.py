@@ -23,6 +23,10 @@ Noise levels (``--level``; std of [x, y, psi, vx, vy, omega]):
 
 Usage::
 
+    python benchmarks/noise_robustness.py --level orca --seeds 0 1 2 --jobs 2 --variants "oracle clean" "oracle ekf" \
+        "lla ekf" [--prior paper]
+        # today's noisy defaults, no tables (benchmarks/README.md, "The local correction compiled, and the
+        # filtered Oracle's floor on ETHZ exp. 3": per-mu paths, drop_release, the residual test, peak_hold)
     python benchmarks/noise_robustness.py --seeds 0 1                     # the full table
     python benchmarks/noise_robustness.py --tracks ethz --scenarios paper-exp2 --seeds 0 --defaults today
     python benchmarks/noise_robustness.py --json rows.json --jobs 2
