@@ -231,6 +231,20 @@ def test_peak_hold_and_lead_are_checked():
         from_mapping(RefineSettings, {"peak_lead": -1.0})
     assert RefineSettings().peak_hold == "estimate" and RefineSettings().peak_lead == 1.0  # noisy races only
     assert (RefineSettings().peak_noise_k, RefineSettings().peak_noise_h) == (0.5, 2.0)
-    for bad in ({"peak_noise_k": -0.1}, {"peak_noise_h": float("nan")}):
+    for bad in ({"peak_noise_k": -0.1}, {"peak_noise_h": float("nan")}, {"peak_noise_h": 0.0}):
         with pytest.raises(ConfigError):
             from_mapping(RefineSettings, bad)
+
+
+def test_the_peak_test_takes_its_noisy_settings_only_in_noisy_races(planned):
+    """Noise-free: the look-back's drop_noise_k / h, no early release, the fit's mu, no lead (the races of
+    before the noisy defaults); expect_noise: [refine] peak_noise_k / h, [lookback] drop_release, peak_hold,
+    peak_lead."""
+    track, rl, lib = planned
+    tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True}, "lookback": {"drop_noise_k": 1.5}}
+    ctrl = build_controller(RaceSettings(controller="lla", bank_size=500, seed=1), tables, track, rl, lib)
+    test = ctrl.peak_drop
+    assert (test._cusum.k, test._cusum.h, test.release, test.reference, test.lead) == (1.5, 3.0, 0, "fit", 0.0)
+    ctrl.expect_noise()
+    assert ctrl.peak_drop is test
+    assert (test._cusum.k, test._cusum.h, test.release, test.reference, test.lead) == (0.5, 2.0, 2, "estimate", 1.0)

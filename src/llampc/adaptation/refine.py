@@ -115,7 +115,7 @@ class RefineSettings:
     peak_noise_h: float = setting(2.0, "fit, races with observation noise: the peak-force drop test's CUSUM threshold "
                                        "(noise-free races: the look-back's drop_noise_h; the early release "
                                        "drop_release makes a low one affordable: benchmarks/README.md, 'A drop test "
-                                       "under noise whose false alarms cost a few steps')", check=in_range(0.0, 1000.0))
+                                       "under noise whose false alarms cost a few steps')", check=in_range(0.0, 1000.0, lo_open=True))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
                                      "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",
