@@ -467,23 +467,34 @@ def test_noise_test_release_setting():
         DropDetector(window=2, threshold=0.04, hold=10, release=-1)
 
 
-def test_peak_drop_test_release_ends_a_false_alarm_early():
+class _PeakFit:
+    """A refiner stand-in for :class:`PeakDropTest`: ``c`` is the factor of Df, Dr that predicts the last
+    samples best."""
+
+    c = 1.0
+
+    def peak_scale(self, m, factors):
+        return self.c
+
+
+def _warm_peak_test(**kw):
+    """``(fit, estimator, test)``: a ``PeakDropTest(samples=5, hold=10, k=1, h=3, **kw)`` after its warm-up
+    and 20 samples of a factor scattering by one step about 1 at mu 0.9."""
     from llampc.adaptation.friction import NoiseCusum, PeakDropTest
 
-    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
-        c = 1.0
+    fit, est = _PeakFit(), FrictionEstimator(gamma=1.0, mu0=0.9)
+    test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, **kw)
+    rng = np.random.default_rng(0)
+    for _ in range(NoiseCusum.WARMUP + 20):
+        fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
+        est.update(0.9)
+        test.update(fit, 0.9, est)
+    return fit, est, test
 
-        def peak_scale(self, m, factors):
-            return self.c
 
+def test_peak_drop_test_release_ends_a_false_alarm_early():
     def race(release):
-        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
-        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, release=release)
-        rng = np.random.default_rng(0)
-        for _ in range(NoiseCusum.WARMUP + 20):
-            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
-            est.update(0.9)
-            test.update(fit, 0.9, est)
+        fit, est, test = _warm_peak_test(release=release)
         outs = []
         for c in [0.7] * 3 + [1.0] * 10:  # the peak factor low for 3 samples, then back: a false alarm
             fit.c = c
@@ -499,23 +510,11 @@ def test_peak_drop_test_release_ends_a_false_alarm_early():
 
 
 def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the_detection():
-    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
-
-    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
-        c = 1.0
-
-        def peak_scale(self, m, factors):
-            return self.c
+    from llampc.adaptation.friction import PeakDropTest
 
     def race(reference):
         """The fit's mu rises 0.9 -> 1.2 across a drop while its factor c falls to 0.6 (the wide prior)."""
-        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
-        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference=reference)
-        rng = np.random.default_rng(0)
-        for _ in range(NoiseCusum.WARMUP + 20):
-            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
-            est.update(0.9)
-            test.update(fit, 0.9, est)
+        fit, est, test = _warm_peak_test(reference=reference)
         outs = []
         for mu_fit, c in zip(np.linspace(0.95, 1.2, 6), np.linspace(0.9, 0.6, 6), strict=True):
             fit.c = c
@@ -536,22 +535,10 @@ def test_peak_drop_test_reference_estimate_holds_c_times_the_estimate_before_the
 
 
 def test_peak_drop_test_lead_leads_the_fall_of_the_factor_since_the_detection():
-    from llampc.adaptation.friction import PEAK_FACTORS, NoiseCusum, PeakDropTest
-
-    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
-        c = 1.0
-
-        def peak_scale(self, m, factors):
-            return self.c
+    from llampc.adaptation.friction import PEAK_FACTORS, PeakDropTest
 
     def race(lead, factors):
-        fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
-        test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, reference="estimate", lead=lead)
-        rng = np.random.default_rng(0)
-        for _ in range(NoiseCusum.WARMUP + 20):
-            fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
-            est.update(0.9)
-            test.update(fit, 0.9, est)
+        fit, est, test = _warm_peak_test(reference="estimate", lead=lead)
         for c in factors:
             fit.c = c
             est.update(0.9)
@@ -570,21 +557,7 @@ def test_peak_drop_test_lead_leads_the_fall_of_the_factor_since_the_detection():
 
 
 def test_peak_drop_test_reference_estimate_follows_a_fit_that_followed_the_drop():
-    from llampc.adaptation.friction import NoiseCusum, PeakDropTest
-
-    class Fit:  # a refiner stand-in: the factor of Df, Dr that predicts the last samples best
-        c = 1.0
-
-        def peak_scale(self, m, factors):
-            return self.c
-
-    fit, est = Fit(), FrictionEstimator(gamma=1.0, mu0=0.9)
-    test = PeakDropTest(samples=5, hold=10, k=1.0, h=3.0, release=2, reference="estimate")
-    rng = np.random.default_rng(0)
-    for _ in range(NoiseCusum.WARMUP + 20):
-        fit.c = 1.0 + 0.025 * rng.integers(-1, 2)
-        est.update(0.9)
-        test.update(fit, 0.9, est)
+    fit, est, test = _warm_peak_test(release=2, reference="estimate")
     outs = []
     for mu_fit, c in [(0.9, 0.7)] * 3 + [(0.65, 1.0)] * 6:  # the fit follows the drop: c back at 1
         fit.c = c

@@ -513,27 +513,25 @@ class PeakDropTest(_HeldDetection):
                  lead: float = 0.0):
         check_value("PeakDropTest samples", samples, integer(1))
         check_value("PeakDropTest hold", hold, integer(1))
-        check_value("PeakDropTest release", release, integer(0))
-        check_value("PeakDropTest reference", reference, one_of(*PEAK_REFERENCES))
-        check_value("PeakDropTest lead", lead, in_range(0.0, 4.0))
-        self.samples, self.hold, self.release = int(samples), int(hold), int(release)
-        self.reference = reference
-        """The ``mu`` that the factor ``c`` scales (:data:`PEAK_REFERENCES`)."""
-        self.lead = float(lead)
-        """The held factor is ``c - lead (c0 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
+        self.samples, self.hold = int(samples), int(hold)
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
+        self.expect_noise(k, h, release, reference, lead)
         self.reset()
 
     def expect_noise(self, k: float, h: float, release: int, reference: str, lead: float) -> None:
-        """The settings of a race with observation noise (``LLAController.expect_noise``): the CUSUM's
-        allowance ``k`` and threshold ``h`` (``[refine] peak_noise_k``, ``peak_noise_h``), the early
-        ``release`` (``[lookback] drop_release``), the held mu's ``reference`` and the ``lead``
-        (``[refine] peak_hold``, ``peak_lead``); a noise-free race keeps those it was built with."""
+        """The settings of a race with observation noise (``LLAController.expect_noise``; the constructor
+        sets a noise-free race's the same way): the CUSUM's allowance ``k`` and threshold ``h`` (``[refine]
+        peak_noise_k``, ``peak_noise_h``), the early ``release`` (``[lookback] drop_release``), the held
+        mu's ``reference`` and the ``lead`` (``[refine] peak_hold``, ``peak_lead``)."""
         check_value("PeakDropTest release", release, integer(0))
         check_value("PeakDropTest reference", reference, one_of(*PEAK_REFERENCES))
         check_value("PeakDropTest lead", lead, in_range(0.0, 4.0))
         self._cusum.k, self._cusum.h = float(k), float(h)
-        self.release, self.reference, self.lead = int(release), reference, float(lead)
+        self.release = int(release)
+        self.reference = reference
+        """The ``mu`` that the factor ``c`` scales (:data:`PEAK_REFERENCES`)."""
+        self.lead = float(lead)
+        """The held factor is ``c - lead (c0 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
 
     def reset(self) -> None:
         """No detection, no gap seen."""
