@@ -354,6 +354,11 @@ def test_fit_peak_scale_finds_the_scaled_peak_forces():
         fit.add(x, u, xn)
         x = xn
     assert fit.peak_scale(5, PEAK_FACTORS) == pytest.approx(0.7)
+    x_prev, u_prev, x_obs = fit.last_sample  # the newest sample and the estimate's residual on it
+    np.testing.assert_array_equal(x_obs, x)
+    np.testing.assert_allclose(fit.last_residual, x - rk4(F, x_prev, u_prev, ORCA.theta, ORCA.fixed, 0.02, 1),
+                               rtol=1e-9, atol=1e-12)
+    assert fit.last_residual[5] * x_prev[5] < 0  # lower peaks than the estimate's: the car turns less
     assert fit.peak_scale(100, PEAK_FACTORS) is None  # fewer samples than asked
 
 
@@ -565,3 +570,38 @@ def test_peak_drop_test_reference_estimate_follows_a_fit_that_followed_the_drop(
         outs.append(test.update(fit, mu_fit, est))
     assert test.active and test.releases == 0  # c mu_fit stays low: not taken for a false alarm's return
     assert max(outs[3:]) <= 0.65
+
+
+def test_peak_drop_test_confirmed_by_the_residual_counts_only_turning_less():
+    from llampc.adaptation.friction import ResidualCusum
+
+    x = np.array([0.0, 0.0, 0.0, 2.0, 0.0, 3.0])  # a loaded left turn
+
+    def race(e_omega, confirm):
+        fit, est, test = _warm_peak_test()
+        if confirm:
+            test.confirm_with(ResidualCusum(0.5, 4.0, 0.3), level=1.0)
+        rng = np.random.default_rng(1)
+        fit.last_sample = (x, np.zeros(2), x)
+        fit.c = 1.0
+        fit.c = 1.0
+        for k in range(ResidualCusum.WARMUP + 20):  # the residual test's warm-up: residuals scattering about 0
+            fit.last_residual = np.r_[np.zeros(4), 0.01 * rng.standard_normal(2) * (k < ResidualCusum.WARMUP + 10)]
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        assert not test.active and (test.confirm is None or test.confirm.value == 0.0)
+        fit.c = 0.7  # the factor falls...
+        for _ in range(4):  # ... with the car turning less than predicted (e_omega < 0) or as predicted
+            fit.last_residual = np.r_[np.zeros(5), e_omega]
+            est.update(0.9)
+            test.update(fit, 0.9, est)
+        return test
+
+    assert race(-0.05, True).active and race(0.0, False).active
+    assert not race(0.0, True).active and race(0.0, True).detections == 0  # the dip alone: not confirmed
+    test = race(-0.05, True)
+    assert test.confirm.value > test.confirm_level
+    test.reset()
+    assert test.confirm.value == 0.0 and not test.active
+    with pytest.raises(LlampcInputError):
+        test.confirm_with(None, level=-1.0)

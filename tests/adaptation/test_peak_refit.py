@@ -79,22 +79,33 @@ def test_peak_scale_is_remembered():
     assert c == fit.last_peak_scale == 1.0  # the fit's own peaks predict the plant that made the samples
 
 
+LOADED = (np.array([0.0, 0.0, 0.0, 2.0, 0.0, 3.0]), np.zeros(2), np.zeros(6))
+"""A sample in a left turn whose lateral load is high: the residual test counts it."""
+
+
 class ScriptedFit:
-    """A refiner with the fit's interface whose trust and peak-drop factor the test sets."""
+    """A refiner with the fit's interface whose trust and peak-drop factor the test sets. Its residual on
+    the newest sample (the peak test's confirmation under noise, ``[refine] peak_confirm``) scatters
+    about 0, and while the factor is below 1 it says the car turns less than predicted (a drop), unless
+    ``turning = False`` (a false alarm's factor)."""
 
     def __init__(self, settings):
         self.settings = settings
-        self.scale, self.rescaled = 1.0, []
+        self.scale, self.rescaled, self.turning = 1.0, [], True
         self.reset()
 
     def reset(self):
         self.ready, self.posterior, self.last_peak_scale = True, TRUSTED, None
+        self.last_residual, self.last_sample = None, LOADED
+        self._rng = np.random.default_rng(0)
 
     def observe(self, look, x_prev, u_prev, x_obs):
         pass
 
     def peak_scale(self, m, factors):
         self.last_peak_scale = self.scale
+        self.last_residual = np.zeros(6)
+        self.last_residual[4:] = 0.01 * self._rng.standard_normal(2) - (0.05 if self.scale < 1 and self.turning else 0)
         return self.scale
 
     def rescale_peaks(self, c):
@@ -115,15 +126,16 @@ def planned():
     return (track,) + tuple(plan_track(track))
 
 
-def drive(planned, refine, noisy, scale, steps=140, posterior=None):
+def drive(planned, refine, noisy, scale, steps=140, posterior=None, turning=True):
     """Closed loop on the oval with the scripted fit (``[refine]`` table ``refine``), its peak test
     finding ``scale(k, rescaled)`` x its peaks at step ``k`` (and its estimate ``posterior(k)``, else
-    the trusted one); per step the NMPC's model and the planner's mu, and the factors the controller
-    rescaled the fit by."""
+    the trusted one; ``turning``: its residual says a drop while the factor is below 1); per step the
+    NMPC's model and the planner's mu, and the factors the controller rescaled the fit by."""
     track, rl, lib = planned
     tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, **refine}}
     built = build_controller(RaceSettings(controller="lla", bank_size=2000, seed=1), tables, track, rl, lib)
     fake = ScriptedFit(from_mapping(RefineSettings, tables["refine"]))
+    fake.turning = turning
     ctrl = LLAController(built.nmpc, built.planner, built.lookback, built.estimator, refiner=fake)
     if noisy:
         ctrl.expect_noise()
@@ -248,3 +260,40 @@ def test_the_peak_test_takes_its_noisy_settings_only_in_noisy_races(planned):
     ctrl.expect_noise()
     assert ctrl.peak_drop is test
     assert (test._cusum.k, test._cusum.h, test.release, test.reference, test.lead) == (0.5, 2.0, 2, "estimate", 1.0)
+
+
+@pytest.mark.parametrize("confirm, noisy, turning, detected", [
+    (True, True, True, True),     # a drop: the car turns less than the fit predicts
+    (True, True, False, False),   # the factor's dip alone (a false alarm's): not confirmed
+    (False, True, False, True),   # without the confirmation the dip is a detection
+    (True, False, False, True),   # noise-free races never confirm
+])
+def test_peak_confirm_needs_the_fit_s_residual_in_noisy_races(planned, confirm, noisy, turning, detected):
+    def drop_for_20(k, rescaled):
+        return 0.5 if 100 <= k < 120 else 1.0
+
+    _, mus, _ = drive(planned, {"peak_confirm": confirm}, noisy, drop_for_20, steps=125, turning=turning)
+    assert mus[99] == pytest.approx(TRUSTED.mu, abs=1e-3)
+    if detected:
+        assert mus[110] < 0.45  # held near 0.5 x 0.7 + the RMS of the gaps
+    else:
+        assert mus[110] == pytest.approx(TRUSTED.mu, abs=1e-3)
+
+
+def test_peak_confirm_is_checked_and_takes_the_residual_test_s_settings(planned):
+    track, rl, lib = planned
+    assert RefineSettings().peak_confirm is True and RefineSettings().peak_confirm_level == 1.0
+    for bad in ({"peak_confirm_level": -0.5}, {"peak_confirm_level": float("nan")}, {"peak_confirm": "yes"}):
+        with pytest.raises(ConfigError):
+            from_mapping(RefineSettings, bad)
+    tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, "peak_confirm_level": 2.0},
+              "lookback": {"drop_residual_k": 0.25, "drop_residual_h": 3.0, "drop_residual_load": 0.5}}
+    ctrl = build_controller(RaceSettings(controller="lla", bank_size=500, seed=1), tables, track, rl, lib)
+    assert ctrl.peak_drop.confirm is None  # noise-free
+    ctrl.expect_noise()
+    c = ctrl.peak_drop.confirm
+    assert (c.k, c.h, c.load, ctrl.peak_drop.confirm_level) == (0.25, 3.0, 0.5, 2.0)
+    tables["lookback"]["drop_residual_h"] = 0.0  # the residual test off: no confirmation either
+    ctrl = build_controller(RaceSettings(controller="lla", bank_size=500, seed=1), tables, track, rl, lib)
+    ctrl.expect_noise()
+    assert ctrl.peak_drop.confirm is None

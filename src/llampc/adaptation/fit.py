@@ -80,6 +80,11 @@ class WindowFit:
         """Friction changes detected (each restarts the buffer and fits Df, Dr alone for a while)."""
         self.last_peak_scale: float | None = None
         """The factor :meth:`peak_scale` found last (None before)."""
+        self.last_residual: np.ndarray | None = None
+        """The estimate's one-step residual ``x_obs - f(x_prev, u_prev)`` (6,) on the newest sample, as
+        :meth:`peak_scale` (with a factor 1 among its factors) found it last; NaN where an error weight is 0."""
+        self.last_sample: tuple | None = None
+        """That sample ``(x_prev, u_prev, x_obs)`` (the heading's increment wrapped)."""
         self.posterior: Posterior | None = None
 
     def add(self, x_prev, u_prev, x_obs) -> None:
@@ -111,7 +116,8 @@ class WindowFit:
     def peak_scale(self, m: int, factors: np.ndarray) -> float | None:
         """The factor of ``factors`` on the estimate's ``Df, Dr`` whose model predicts the last ``m``
         samples best (the shape held: a drop test under noise, :class:`~llampc.adaptation.friction.PeakDropTest`);
-        None before an estimate or ``m`` samples."""
+        None before an estimate or ``m`` samples. With a factor 1 among ``factors`` it also notes the
+        estimate's residual on the newest sample (:attr:`last_residual`, :attr:`last_sample`)."""
         if self.log_theta is None or self._n < m:
             return None
         idx = (self._pos - 1 - np.arange(int(m))) % self._x.shape[0]
@@ -119,6 +125,11 @@ class WindowFit:
         th[:, 4:6] += np.log(np.asarray(factors, np.float64))[:, None]
         r = self._residuals(th, idx)
         self.last_peak_scale = float(factors[int(np.argmin(np.einsum("kni,kni->k", r, r)))])
+        one = np.flatnonzero(np.asarray(factors, np.float64) == 1.0)
+        if one.size:  # the estimate's own residual on the newest sample (weighted by sw > 0 only)
+            i = int(idx[0])
+            self.last_residual = np.divide(-r[int(one[0]), 0], self.sw, out=np.full(6, np.nan), where=self.sw > 0)
+            self.last_sample = (self._x[i], self._u[i], self._x[i] + self._d[i])
         return self.last_peak_scale
 
     def rescale_peaks(self, c: float) -> None:

@@ -515,6 +515,9 @@ class PeakDropTest(_HeldDetection):
         check_value("PeakDropTest hold", hold, integer(1))
         self.samples, self.hold = int(samples), int(hold)
         self._cusum = NoiseCusum(k, h, self.RMS_FLOOR)
+        self.confirm: ResidualCusum | None = None
+        """The residual test that confirms each detection (:meth:`confirm_with`; None: off)."""
+        self.confirm_level = 1.0
         self.expect_noise(k, h, release, reference, lead)
         self.reset()
 
@@ -533,9 +536,20 @@ class PeakDropTest(_HeldDetection):
         self.lead = float(lead)
         """The held factor is ``c - lead (c0 - c)`` (at least the smallest of :data:`PEAK_FACTORS`)."""
 
+    def confirm_with(self, residual: "ResidualCusum | None", level: float = 1.0) -> None:
+        """Confirm every detection by the fit's own residual (``[refine] peak_confirm``, races with observation
+        noise): it counts only while the :class:`ResidualCusum` ``residual`` of the fit's turn-signed lateral
+        residual on its newest sample (``fit.last_residual``, ``fit.last_sample``) is above ``level``; None: off."""
+        check_value("PeakDropTest confirm level", level, in_range(0.0, 100.0))
+        self.confirm, self.confirm_level = residual, float(level)
+        if residual is not None:
+            residual.reset()
+
     def reset(self) -> None:
         """No detection, no gap seen."""
         self._cusum.reset()
+        if self.confirm is not None:
+            self.confirm.reset()
         self.detections = 0
         """Steps with a detection since the last reset."""
         self.active = False
@@ -552,7 +566,12 @@ class PeakDropTest(_HeldDetection):
         c = fit.peak_scale(self.samples, PEAK_FACTORS)
         if c is not None:
             rms, base = self._cusum.rms, self._base(mu_fit)
-            if self._cusum.update(mu_fit * (1.0 - c)):
+            hit = self._cusum.update(mu_fit * (1.0 - c))
+            if self.confirm is not None:  # (it learns on every step)
+                self.confirm.update(getattr(fit, "last_residual", None), getattr(fit, "last_sample", None),
+                                    estimator.mu)
+                hit = hit and self.confirm.value > self.confirm_level
+            if hit:
                 self._c0 = c if self._left == 0 else self._c0
                 held = max(c - self.lead * max(self._c0 - c, 0.0), PEAK_FACTORS[0]) if self.lead else c
                 self._detect_released(held * base + rms, estimator)

@@ -116,6 +116,16 @@ class RefineSettings:
                                        "(noise-free races: the look-back's drop_noise_h; the early release "
                                        "drop_release makes a low one affordable: benchmarks/README.md, 'A drop test "
                                        "under noise whose false alarms cost a few steps')", check=in_range(0.0, 1000.0, lo_open=True))
+    peak_confirm: bool = setting(True, "fit, races with observation noise: a detection of the peak-force drop test counts "
+                                       "only while the CUSUM of the fit's own turn-signed lateral residual "
+                                       "(ResidualCusum with [lookback] drop_residual_k, drop_residual_h, "
+                                       "drop_residual_load; off when drop_residual_h is 0) is above peak_confirm_level: "
+                                       "the factor's false alarms come with zero-mean residuals, a drop with the car "
+                                       "turning less than the fit predicts (benchmarks/README.md, 'The prior-paper peak "
+                                       "test confirmed by the fit's residual'); noise-free races never")
+    peak_confirm_level: float = setting(1.0, "fit, races with observation noise, peak_confirm: the residual CUSUM's "
+                                             "level [RMS] above which a detection counts (its cap is drop_residual_h + 1)",
+                                        check=in_range(0.0, 100.0))
     bank_drop: bool = setting(False, "fit: the look-back's friction-drop detector (its drop_* settings, a short window "
                                      "of the bank) also runs on the refined estimate: a detection holds the planner's "
                                      "mu as without the fit, and the NMPC's model gets its Df, Dr scaled down to it",

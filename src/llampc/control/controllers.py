@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..adaptation.fit import PeakCorrection
-from ..adaptation.friction import DropDetector, PeakDropTest
+from ..adaptation.friction import DropDetector, PeakDropTest, ResidualCusum
 from ..settings import check_value, integer
 from ..vehicle import ORCA, VehicleParams, friction_coefficient
 
@@ -324,7 +324,8 @@ class LLAController(MPCController):
         refiner that has :meth:`~llampc.adaptation.fit.WindowFit.peak_scale` its estimate gets the
         drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
         "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
-        ``drop_noise_samples`` is 0; its held value: ``[refine] peak_hold``, ``peak_lead``). The local
+        ``drop_noise_samples`` is 0; its held value: ``[refine] peak_hold``, ``peak_lead``; its detections
+        confirmed by the fit's residual: ``peak_confirm``). The local
         correction (``[lookback] mu_correct``) stops unless ``mu_correct_noisy``. Noise-free races never
         call this."""
         if self.drop is not None:
@@ -338,6 +339,9 @@ class LLAController(MPCController):
             self.peak_drop.expect_noise(getattr(rs, "peak_noise_k", s.drop_noise_k),
                                         getattr(rs, "peak_noise_h", s.drop_noise_h), int(s.drop_release),
                                         getattr(rs, "peak_hold", "fit"), float(getattr(rs, "peak_lead", 0.0)))
+            if getattr(rs, "peak_confirm", False) and s.drop_residual_h > 0:  # [refine] peak_confirm
+                self.peak_drop.confirm_with(ResidualCusum(s.drop_residual_k, s.drop_residual_h, s.drop_residual_load),
+                                            rs.peak_confirm_level)
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
         self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
