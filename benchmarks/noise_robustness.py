@@ -26,7 +26,10 @@ Usage::
     python benchmarks/noise_robustness.py --level orca --seeds 0 1 2 --jobs 2 --variants "oracle clean" "oracle ekf" \
         "lla ekf" [--prior paper]
         # today's noisy defaults, no tables (benchmarks/README.md, "The local correction compiled, and the
-        # filtered Oracle's floor on ETHZ exp. 3": per-mu paths, drop_release, the residual test, peak_hold)
+        # filtered Oracle's floor on ETHZ exp. 3": per-mu paths, drop_release, the residual test, peak_hold;
+        # "The prior-paper peak test confirmed by the fit's residual": peak_confirm)
+    python benchmarks/noise_robustness.py --level orca --seeds 0 1 2 --variants "lla ekf" --prior paper \
+        --tables '{"refine": {"peak_confirm": false}}'     # the fit's peak test without the confirmation
     python benchmarks/noise_robustness.py --seeds 0 1                     # the full table
     python benchmarks/noise_robustness.py --tracks ethz --scenarios paper-exp2 --seeds 0 --defaults today
     python benchmarks/noise_robustness.py --json rows.json --jobs 2
