@@ -17,13 +17,14 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..adaptation.fit import PeakCorrection
 from ..adaptation.friction import DropDetector, PeakDropTest, ResidualCusum
-from ..settings import check_value, integer
+from ..settings import check_value, integer, setting, validate
 from ..vehicle import ORCA, VehicleParams, friction_coefficient
 
 
@@ -205,16 +206,47 @@ class NominalController(MPCController):
         return self.theta, self.mu, -1
 
 
+@dataclass(frozen=True)
+class OracleSettings:
+    """Settings of the Oracle baseline (table ``[oracle]``)."""
+
+    truth_delay: int = setting(0, "control steps by which the Oracle's knowledge of the plant's parameters lags "
+                                  "the plant: each step it predicts and plans with the truth of that many steps "
+                                  "before (the first truth until then). 0: the paper's Oracle. A bound on what a "
+                                  "friction estimator with that detection lag can do (benchmarks/README.md, 'An "
+                                  "Oracle that learns the drop late')", check=integer(0, 10_000))
+
+    def __post_init__(self):
+        validate(self)
+
+
 class OracleController(MPCController):
-    """MPC that knows the plant's true current parameters and true mu at every step."""
+    """MPC that knows the plant's true current parameters and true mu at every step, or (``truth_delay``,
+    :class:`OracleSettings`) those of ``truth_delay`` steps before."""
 
     name = "oracle"
     needs_truth = True
 
+    def __init__(self, nmpc, planner, truth_delay: int = 0):
+        super().__init__(nmpc, planner)
+        check_value("OracleController truth_delay", truth_delay, integer(0))
+        self.truth_delay = int(truth_delay)
+        self._truths: deque = deque()
+
+    def reset(self, x0: np.ndarray) -> None:
+        super().reset(x0)
+        self._truths.clear()
+
     def adapt(self, obs, diag):
         if obs.truth is None:
             raise ValueError("the oracle controller needs the plant's truth in each observation")
-        return obs.truth.theta, float(obs.truth.mu), -1
+        if self.truth_delay == 0:
+            return obs.truth.theta, float(obs.truth.mu), -1
+        self._truths.append((np.array(obs.truth.theta, float), float(obs.truth.mu)))
+        while len(self._truths) > self.truth_delay + 1:
+            self._truths.popleft()
+        theta, mu = self._truths[0]
+        return theta, mu, -1
 
 
 class LLAController(MPCController):

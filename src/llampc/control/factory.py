@@ -10,7 +10,12 @@ import numpy as np
 from ..errors import ConfigError
 from ..settings import from_mapping
 from ..vehicle import ORCA
-from .controllers import LLAController, NominalController, OracleController
+from .controllers import (
+    LLAController,
+    NominalController,
+    OracleController,
+    OracleSettings,
+)
 from .models import PredictionModel
 from .mpc import NMPC, MPCSettings
 
@@ -125,7 +130,8 @@ def build_controller(settings, tables, track, raceline, library, vehicle=None):
     if name == "nominal":
         return NominalController(nmpc, planner, params)
     if name == "oracle":
-        return OracleController(nmpc, planner)
+        oracle = from_mapping(OracleSettings, tables.get("oracle", {}), where="[oracle]")
+        return OracleController(nmpc, planner, oracle.truth_delay)
     if name == "lla":
         from ..adaptation import BankBounds, LookBack, sample_bank
 

@@ -171,7 +171,7 @@ def check_memory(settings: "RaceSettings", available: int | None = None) -> None
                           f"{avail / 2**30:.3g} GiB of memory available; use a smaller bank or window")
 
 
-TABLES = ("mpc", "planner", "bank", "lookback", "refine", "scenario", "apacrace", "estimator")
+TABLES = ("mpc", "planner", "bank", "lookback", "refine", "scenario", "apacrace", "estimator", "oracle")
 """Tables a race configuration may have."""
 
 _TOP_LEVEL_IN_TABLE = {"lookback": {"window": "window", "dt": "dt", "backend": "bank_backend"}}
@@ -183,12 +183,14 @@ def _table_settings() -> dict[str, type]:
     from ..adaptation import BankBounds, LookBackSettings
     from ..adaptation.refine import RefineSettings
     from ..control.apacrace import APACRaceSettings
+    from ..control.controllers import OracleSettings
     from ..control.estimation import EstimatorSettings
     from ..control.mpc import MPCSettings
     from ..planning.reference import PlannerSettings
 
     return {"mpc": MPCSettings, "planner": PlannerSettings, "bank": BankBounds, "lookback": LookBackSettings,
-            "refine": RefineSettings, "apacrace": APACRaceSettings, "estimator": EstimatorSettings}
+            "refine": RefineSettings, "apacrace": APACRaceSettings, "estimator": EstimatorSettings,
+            "oracle": OracleSettings}
 
 
 def validate_tables(tables: dict, where: str = "") -> None:
