@@ -85,7 +85,7 @@ LOADED = (np.array([0.0, 0.0, 0.0, 2.0, 0.0, 3.0]), np.zeros(2), np.zeros(6))
 
 class ScriptedFit:
     """A refiner with the fit's interface whose trust and peak-drop factor the test sets. Its residual on
-    the newest sample (the peak test's confirmation under noise, ``[refine] peak_confirm``) scatters
+    the newest sample (the peak test's confirmation under noise, ``[refine] peak_confirm``) alternates
     about 0, and while the factor is below 1 it says the car turns less than predicted (a drop), unless
     ``turning = False`` (a false alarm's factor)."""
 
@@ -97,15 +97,16 @@ class ScriptedFit:
     def reset(self):
         self.ready, self.posterior, self.last_peak_scale = True, TRUSTED, None
         self.last_residual, self.last_sample = None, LOADED
-        self._rng = np.random.default_rng(0)
+        self._sign = 1.0
 
     def observe(self, look, x_prev, u_prev, x_obs):
         pass
 
     def peak_scale(self, m, factors):
         self.last_peak_scale = self.scale
+        self._sign = -self._sign  # a scatter of +-1 RMS, alternating: its CUSUM stays below 1 (k 0.5, z +-1.41)
         self.last_residual = np.zeros(6)
-        self.last_residual[4:] = 0.01 * self._rng.standard_normal(2) - (0.05 if self.scale < 1 and self.turning else 0)
+        self.last_residual[4:] = 0.01 * self._sign - (0.05 if self.scale < 1 and self.turning else 0)
         return self.scale
 
     def rescale_peaks(self, c):

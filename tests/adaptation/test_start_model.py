@@ -21,13 +21,16 @@ def planned():
     return (track,) + tuple(plan_track(track))
 
 
-def drive(planned, start_model, steps=150, true=None):
-    """A closed loop under the paper prior with the fit; per step: the NMPC's model, whether the fit's
-    estimate was used, that estimate's theta and the planner's mu."""
+def drive(planned, start_model, steps=150, true=None, noisy=False, refine=None):
+    """A closed loop under the paper prior with the fit (``noisy``: the controller told of observation
+    noise, :meth:`LLAController.expect_noise`, the observations still exact); per step: the NMPC's model,
+    whether the fit's estimate was used, that estimate's theta and the planner's mu."""
     track, rl, lib = planned
     settings = RaceSettings(controller="lla", bank_size=2000, seed=1)
-    tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, "start_model": start_model}}
+    tables = {"bank": {"prior": "paper"}, "refine": {"enabled": True, "start_model": start_model, **(refine or {})}}
     ctrl = build_controller(settings, tables, track, rl, lib)
+    if noisy:
+        ctrl.expect_noise()
     sim = Simulator(true or ORCA, ORCA_LIMITS, track=track, dt=settings.dt, substeps=settings.plant_substeps)
     x0 = start_state(track)
     x, u_prev = sim.reset(x0), np.zeros(2)
@@ -68,6 +71,18 @@ def test_nominal_start_model_until_the_fit_is_trusted_on_start_samples_steps(pla
     assert not np.array_equal(out[k][0], ORCA.theta)
 
 
+@pytest.mark.parametrize("noisy, refine, n", [(False, {}, 50), (True, {}, 25),
+                                               (True, {"start_samples_noisy": 40}, 40),
+                                               (False, {"start_samples_noisy": 40}, 50)])
+def test_the_start_takes_start_samples_noisy_in_noisy_races(planned, noisy, refine, n):
+    ctrl, out = drive(planned, "nominal", noisy=noisy, refine=refine)
+    k = start_end(out, n)
+    assert all(mu == ctrl.estimator.mu0 for *_, mu in out[:k])  # the start: the nominal friction
+    assert out[k][3] != ctrl.estimator.mu0 and not np.array_equal(out[k][0], ORCA.theta)  # then the fit's
+    if n < 50:
+        assert k < start_end(out, 50)  # shorter than a noise-free race's
+
+
 def test_nominal_start_model_is_the_vehicles_not_the_plants(planned):
     """The start model is the controller's nominal vehicle, whatever the plant's truth."""
     _, out = drive(planned, "nominal", steps=15, true=ORCA.scaled(Df=0.7, Dr=0.7))
@@ -92,3 +107,6 @@ def test_start_model_is_checked():
         from_mapping(RefineSettings, {"start_model": "truth"}, where="[refine]")
     with pytest.raises(ConfigError, match="start_samples"):
         from_mapping(RefineSettings, {"start_samples": 0}, where="[refine]")
+    assert RefineSettings().start_samples_noisy == 25
+    with pytest.raises(ConfigError, match="start_samples_noisy"):
+        from_mapping(RefineSettings, {"start_samples_noisy": 0}, where="[refine]")

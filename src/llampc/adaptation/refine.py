@@ -74,6 +74,11 @@ class RefineSettings:
                                      "this many consecutive samples (a fit trusted on launch data alone can be "
                                      "far off: see benchmarks/README.md, 'The start after the adaptive RTI')",
                                  check=integer(1, 100_000))
+    start_samples_noisy: int = setting(25, "start_model 'nominal', races with observation noise: start_samples there. "
+                                           "Under noise the fit's spread crosses the trust bar back and forth, so 50 "
+                                           "consecutive trusted samples took up to 3.5 s, and no drop test runs during "
+                                           "the start (benchmarks/README.md, 'A shorter start under noise')",
+                                       check=integer(1, 100_000))
     untrusted: str = setting("hold", "fit: once the start is over, what the controller uses on a step whose fit is not "
                                      "trusted (mu_std above trust): 'hold' (the last trusted model and the "
                                      "estimator's mu: under a wide prior the "

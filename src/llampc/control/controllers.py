@@ -357,7 +357,7 @@ class LLAController(MPCController):
         drop test :class:`~llampc.adaptation.friction.PeakDropTest` where ``[refine] peak_drop =
         "noisy"`` left it off (the look-back's ``drop_noise_*`` settings; both off when
         ``drop_noise_samples`` is 0; its held value: ``[refine] peak_hold``, ``peak_lead``; its detections
-        confirmed by the fit's residual: ``peak_confirm``). The local
+        confirmed by the fit's residual: ``peak_confirm``; the start: ``start_samples_noisy``). The local
         correction (``[lookback] mu_correct``) stops unless ``mu_correct_noisy``. Noise-free races never
         call this."""
         if self.drop is not None:
@@ -374,6 +374,8 @@ class LLAController(MPCController):
             if getattr(rs, "peak_confirm", False) and s.drop_residual_h > 0:  # [refine] peak_confirm
                 self.peak_drop.confirm_with(ResidualCusum(s.drop_residual_k, s.drop_residual_h, s.drop_residual_load),
                                             rs.peak_confirm_level)
+        if self._start_nominal:  # [refine] start_samples_noisy
+            self._start_samples = int(getattr(rs, "start_samples_noisy", self._start_samples))
         self._peak_refit = self._peak_refit or getattr(rs, "peak_refit", "") == "noisy"
         self._peak_model = self._peak_model or getattr(rs, "peak_model", "") == "noisy"
 
