@@ -231,7 +231,7 @@ class OracleController(MPCController):
         super().__init__(nmpc, planner)
         check_value("OracleController truth_delay", truth_delay, integer(0))
         self.truth_delay = int(truth_delay)
-        self._truths: deque = deque()
+        self._truths: deque = deque(maxlen=self.truth_delay + 1)  # the last truth_delay + 1 truths
 
     def reset(self, x0: np.ndarray) -> None:
         super().reset(x0)
@@ -243,9 +243,7 @@ class OracleController(MPCController):
         if self.truth_delay == 0:
             return obs.truth.theta, float(obs.truth.mu), -1
         self._truths.append((np.array(obs.truth.theta, float), float(obs.truth.mu)))
-        while len(self._truths) > self.truth_delay + 1:
-            self._truths.popleft()
-        theta, mu = self._truths[0]
+        theta, mu = self._truths[0]  # the oldest: truth_delay steps before (the first one until then)
         return theta, mu, -1
 
 
