@@ -605,3 +605,5 @@ def test_peak_drop_test_confirmed_by_the_residual_counts_only_turning_less():
     assert test.confirm.value == 0.0 and not test.active
     with pytest.raises(LlampcInputError):
         test.confirm_with(None, level=-1.0)
+    with pytest.raises(LlampcInputError, match="cap"):  # a level the capped CUSUM never reaches
+        test.confirm_with(ResidualCusum(0.5, 4.0, 0.3), level=5.0)

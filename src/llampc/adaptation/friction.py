@@ -541,6 +541,10 @@ class PeakDropTest(_HeldDetection):
         noise): it counts only while the :class:`ResidualCusum` ``residual`` of the fit's turn-signed lateral
         residual on its newest sample (``fit.last_residual``, ``fit.last_sample``) is above ``level``; None: off."""
         check_value("PeakDropTest confirm level", level, in_range(0.0, 100.0))
+        if residual is not None and not level < residual.h + 1.0:  # its CUSUM is capped at h + 1: never confirmed
+            raise LlampcInputError(f"PeakDropTest confirm level {level} must be below the residual test's cap "
+                                   f"h + 1 = {residual.h + 1.0} ([refine] peak_confirm_level, [lookback] "
+                                   "drop_residual_h), else no detection is ever confirmed")
         self.confirm, self.confirm_level = residual, float(level)
         if residual is not None:
             residual.reset()
