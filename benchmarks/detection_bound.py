@@ -65,7 +65,7 @@ def bound(job) -> dict:
     mu = tr["mu_true"]
     falls = np.flatnonzero(np.diff(mu) < -1e-9)
     if not falls.size:
-        raise SystemExit(f"{track} {scenario}: no sudden drop in the race")
+        raise ValueError(f"{track} {scenario}: no friction drop in the race")
     tau = int(falls[0]) + 1  # the first trace row whose step ran on dropped parameters
     defaults = RaceSettings()  # the races above run at its dt and plant substeps
     step = make_stepper("dynamic", dt=defaults.dt, substeps=defaults.plant_substeps)
@@ -84,6 +84,8 @@ def bound(job) -> dict:
         check = max(check, float(np.abs(x1 - X[k]).max()))
         d = (x1 - x0) / sigma
         llr.append(0.5 * float(d @ d))
+    if check > 1e-9:  # H1 must reproduce the plant, else the parameters above are not the plant's
+        raise ValueError(f"{track} {scenario} seed {seed}: H1 is {check:.1e} from the recorded states")
     cum = np.cumsum(llr)
     lags = {name: (int(np.argmax(cum >= math.log(arl))) + 1 if np.any(cum >= math.log(arl)) else None)
             for name, arl in ARLS.items()}
