@@ -17,6 +17,8 @@ test with a mean run length of ARL steps between false alarms needs an LLR of ab
 races the filtered Oracle with ``[oracle] truth_delay = n*`` (ARL: one race): the Oracle that learns the
 truth as late as that genie would.
 
+``--noise-scale 0.5`` asks the same of a sensor half as noisy.
+
 Usage::
 
     python benchmarks/detection_bound.py --cells ethz:paper-exp2 --seeds 0 1 2 3 4 5 6 7 8 9 --oracle-at-bound
@@ -43,11 +45,16 @@ STEPS = 15
 """Steps after the onset over which the LLR is accumulated."""
 
 
-def _race(track: str, scenario: str, controller: str, seed: int, tables: dict):
+def _sigma(scale: float) -> np.ndarray:
+    """The observation noise std of the races: the ``orca`` level times ``scale`` (``--noise-scale``)."""
+    return np.asarray(LEVELS["orca"], float) * scale
+
+
+def _race(track: str, scenario: str, controller: str, seed: int, tables: dict, scale: float):
     from llampc.experiments.runner import RaceSettings, run_race
 
     settings = RaceSettings(track=TRACKS.get(track, track), controller=controller, scenario=scenario, seed=seed,
-                            state_noise=list(LEVELS["orca"]))
+                            state_noise=_sigma(scale).tolist())
     return run_race(settings, {"estimator": {"mode": "on"}, **tables})
 
 
@@ -57,8 +64,8 @@ def bound(job) -> dict:
     from llampc.simulation.plant import make_stepper
     from llampc.vehicle import ORCA
 
-    track, scenario, controller, seed = job
-    result = _race(track, scenario, controller, seed, {})
+    track, scenario, controller, seed, scale = job
+    result = _race(track, scenario, controller, seed, {}, scale)
     tr = {k: np.asarray(v) for k, v in result.trace.items()}
     X = np.stack([tr[k] for k in ("x", "y", "psi", "vx", "vy", "omega")], 1)
     U = np.stack([tr["d"], tr["delta"]], 1)
@@ -76,7 +83,7 @@ def bound(job) -> dict:
         th[4:6] *= m / mu[0]
         return th
 
-    sigma = np.asarray(LEVELS["orca"])
+    sigma = _sigma(scale)
     x0, x1, llr, check = X[tau - 1].copy(), X[tau - 1].copy(), [], 0.0
     for j in range(min(STEPS, len(mu) - tau)):
         k = tau + j
@@ -89,7 +96,7 @@ def bound(job) -> dict:
     cum = np.cumsum(llr)
     lags = {name: (int(np.argmax(cum >= math.log(arl))) + 1 if np.any(cum >= math.log(arl)) else None)
             for name, arl in ARLS.items()}
-    return {"track": track, "scenario": scenario, "controller": controller, "seed": seed,
+    return {"track": track, "scenario": scenario, "controller": controller, "seed": seed, "noise_scale": scale,
             "onset_t": float(tr["t"][tau]), "onset_vx": float(X[tau, 3]), "check": check,
             "off_s": float(result.summary["violation_time_s"]), "llr": cum.tolist(), "lags": lags}
 
@@ -99,7 +106,8 @@ def oracle_at(row: dict) -> dict:
     lag = row["lags"]["a race"]
     if lag is None:
         return dict(row, oracle_delay=None, oracle_off_s=None)
-    result = _race(row["track"], row["scenario"], "oracle", row["seed"], {"oracle": {"truth_delay": lag}})
+    result = _race(row["track"], row["scenario"], "oracle", row["seed"], {"oracle": {"truth_delay": lag}},
+                   row["noise_scale"])
     return dict(row, oracle_delay=lag, oracle_off_s=float(result.summary["violation_time_s"]),
                 oracle_end=result.summary["end_reason"])
 
@@ -111,10 +119,14 @@ def main(argv=None) -> None:
     ap.add_argument("--controller", default="lla", choices=("lla", "oracle"), help="whose race gives the trajectory")
     ap.add_argument("--oracle-at-bound", action="store_true",
                     help="also race the filtered Oracle with truth_delay = the lag for one false alarm per race")
+    ap.add_argument("--noise-scale", type=float, default=1.0,
+                    help="the races' observation noise: the orca level times this (0.5: a sensor half as noisy)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the rows to this file")
     a = ap.parse_args(argv)
-    jobs = [(*cell.split(":", 1), a.controller, seed) for cell in a.cells for seed in a.seeds]
+    if not a.noise_scale > 0:
+        ap.error("--noise-scale must be > 0")
+    jobs = [(*cell.split(":", 1), a.controller, seed, a.noise_scale) for cell in a.cells for seed in a.seeds]
     with ProcessPoolExecutor(a.jobs) as ex:
         rows = list(ex.map(bound, jobs))
         if a.oracle_at_bound:
