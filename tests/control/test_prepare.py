@@ -1,5 +1,7 @@
 """LLAController with the look-back preparation phase: the same closed loop bit for bit."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -34,17 +36,34 @@ def count_prepares(lookback) -> list:
     return made
 
 
-def drive(planned, prepare_ahead, steps=45, nan_at=(20,)):
+def push_out_of_box(nmpc, steps):
+    """Wrap ``nmpc.solve`` (public) so that on its calls number ``steps`` (1-based) the first input's
+    throttle is 0.05 above the box: the plant clips it, as it clips an input the QP's tolerance left
+    just outside. Whether the closed loop's own inputs ever leave the box depends on the CPU and the
+    libraries' rounding, so the clipped-input path of the preparation is exercised this way."""
+    solve, calls = nmpc.solve, [0]
+
+    def pushed(*args, **kwargs):
+        res = solve(*args, **kwargs)
+        calls[0] += 1
+        if calls[0] in steps:
+            u = np.array(res.u, float)
+            u[0, 0] = nmpc.limits.upper[0] + 0.05
+            res = dataclasses.replace(res, u=u)
+        return res
+
+    nmpc.solve = pushed
+
+
+def drive(planned, prepare_ahead, steps=45, nan_at=(20,), pushed_at=(8, 30)):
     """Controller + plant closed loop (as the race runner and the benchmark step it), friction drop
-    included; the observation at the steps ``nan_at`` has a NaN (a rejected sample)."""
+    included; the observation at the steps ``nan_at`` has a NaN (a rejected sample), and the
+    controller's input at the steps ``pushed_at`` (0-based) leaves the box (:func:`push_out_of_box`)."""
     track, rl, lib = planned
     settings = RaceSettings(controller="lla", bank_size=3000, scenario="sudden", window=5)
-    # the classic one-step RTI: its inputs sit at the limits within the QP's tolerance, so the plant
-    # clips some, and the clipped-input path of the preparation is exercised
-    # (the estimate as before 2026-12-17: with the slow one and its friction-scaled model this short
-    # drive clips no input)
     tables = {"lookback": {"prepare_ahead": prepare_ahead, **PLAIN_ESTIMATE}, "mpc": {"rti_max_iter": 1}}
     ctrl = build_controller(settings, tables, track, rl, lib)
+    push_out_of_box(ctrl.nmpc, {k + 1 for k in pushed_at})
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
                     dt=settings.dt, substeps=settings.plant_substeps)
     x0 = start_state(track)
@@ -78,7 +97,7 @@ def test_closed_loop_with_preparation_is_bit_identical(planned):
     assert sum(t[3] for t in on) == 1  # the rejected sample
     assert any(t[1] >= 0 for t in on)  # the bank selected models (not only the nominal one)
     # every accepted sample after an accepted one came prepared, clipped inputs included
-    assert clipped >= 1
+    assert clipped >= 2  # the two pushed out of the box (and any the QP's tolerance left outside)
     assert c_on.lookback.n_prepared == expect == len(on) - 3   # not the first step, not around the NaN
     assert made_on == [True] * (len(on) - 1)   # after every accepted step (not the NaN one)
     assert c_off.lookback.n_prepared == 0 and made_off == []   # off: no prediction is ever made
