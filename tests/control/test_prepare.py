@@ -37,7 +37,7 @@ def count_prepares(lookback) -> list:
 
 
 def push_out_of_box(nmpc, steps):
-    """Wrap ``nmpc.solve`` (public) so that on its calls number ``steps`` (1-based) the first input's
+    """Wrap ``nmpc.solve`` (public) so that on its calls number ``steps`` (0-based: one call a step) the first input's
     throttle is 0.05 above the box: the plant clips it, as it clips an input the QP's tolerance left
     just outside. Whether the closed loop's own inputs ever leave the box depends on the CPU and the
     libraries' rounding, so the clipped-input path of the preparation is exercised this way."""
@@ -46,7 +46,7 @@ def push_out_of_box(nmpc, steps):
     def pushed(*args, **kwargs):
         res = solve(*args, **kwargs)
         calls[0] += 1
-        if calls[0] in steps:
+        if calls[0] - 1 in steps:
             u = np.array(res.u, float)
             u[0, 0] = nmpc.limits.upper[0] + 0.05
             res = dataclasses.replace(res, u=u)
@@ -63,7 +63,7 @@ def drive(planned, prepare_ahead, steps=45, nan_at=(20,), pushed_at=(8, 30)):
     settings = RaceSettings(controller="lla", bank_size=3000, scenario="sudden", window=5)
     tables = {"lookback": {"prepare_ahead": prepare_ahead, **PLAIN_ESTIMATE}, "mpc": {"rti_max_iter": 1}}
     ctrl = build_controller(settings, tables, track, rl, lib)
-    push_out_of_box(ctrl.nmpc, {k + 1 for k in pushed_at})
+    push_out_of_box(ctrl.nmpc, pushed_at)
     sim = Simulator(ORCA, ORCA_LIMITS, schedule=scenario_from_name("sudden", track.name), track=track,
                     dt=settings.dt, substeps=settings.plant_substeps)
     x0 = start_state(track)
